@@ -1,0 +1,167 @@
+"""DeepMimic's pre-trained humanoid3d PPO actors as torch / TorchRL modules.
+
+The actor is pybullet's ``PGAgent._build_net_actor`` (pybullet_envs/deep_mimic/learning/pg_agent.py)
+with the ``fc_2layers_1024units`` net::
+
+    a = unnormalize_a(W2 relu(W1 relu(W0 normalize_s(s) + b0) + b1) + b2)
+
+where ``normalize_s(s) = (s - s_norm.mean) / s_norm.std`` and ``unnormalize_a(n) = n * a_norm.std +
+a_norm.mean`` (tf_normalizer.py ``normalize_tf`` / ``unnormalize_tf``).  DeepMimic builds every
+normaliser with ``clip=np.inf``, so nothing is clipped, and action bounds only enter the training loss
+(``calc_bound_loss``), so actions are not clipped either.  The forward pass is the deterministic mean
+action the agent takes when not training (``_enable_stoch_policy`` is false).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import pybullet_data
+import torch
+from tensordict import NestedKey
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+
+from mjhumanoid.experts.tf_checkpoint import CheckpointReader
+
+__all__ = ["EXPLORATION_NOISE", "SKILLS", "DeepMimicPolicy", "skill_checkpoint"]
+
+SKILLS = ("walk", "jump", "spinkick", "backflip", "walk_COMenabled")
+
+# ExpParams "Noise" in pybullet_data/data/agents/ct_agent_humanoid_ppo.txt (the same at start and end
+# of training): PPOAgent samples a = mean + noise * N(0, 1) * a_norm.std (ppo_agent.py, _build_nets).
+EXPLORATION_NOISE = 0.05
+
+_ACTOR = "agent/main/actor"
+_LAYERS = (f"{_ACTOR}/0/dense", f"{_ACTOR}/1/dense", f"{_ACTOR}/dense")
+_NORM = "agent/resource"
+_USED = (
+    *(f"{layer}/{part}" for layer in _LAYERS for part in ("kernel", "bias")),
+    *(f"{_NORM}/{norm}/{stat}" for norm in ("s_norm", "a_norm", "g_norm") for stat in ("mean", "std")),
+)
+
+
+def skill_checkpoint(skill: str) -> str:
+    """Checkpoint prefix of a skill's policy inside the installed ``pybullet_data``."""
+    if skill not in SKILLS:
+        raise ValueError(f"unknown DeepMimic skill {skill!r}; valid skills: {', '.join(SKILLS)}")
+    return os.fspath(Path(pybullet_data.getDataPath(), "data", "policies", "humanoid3d", f"humanoid3d_{skill}.ckpt"))
+
+
+def _vector(tensors: Mapping[str, np.ndarray], name: str, size: int) -> Tensor:
+    value = tensors[name]
+    if value.shape != (size,):
+        raise ValueError(f"{name} has shape {list(value.shape)}, expected [{size}]")
+    return torch.as_tensor(np.asarray(value, dtype=np.float32))
+
+
+class DeepMimicPolicy(nn.Module):
+    """DeepMimic PPO actor: normalise state, 2 ReLU layers, linear, de-normalise action.
+
+    ``forward(state[..., state_size]) -> action[..., action_size]`` gives the mean (deterministic)
+    action, i.e. PD targets in DeepMimic's action layout.  ``exploration_std`` is the per-dimension
+    std of the Gaussian noise DeepMimic added while training, for building a stochastic policy.
+    """
+
+    state_mean: Tensor
+    state_std: Tensor
+    action_mean: Tensor
+    action_std: Tensor
+
+    def __init__(
+        self, state_size: int = 197, action_size: int = 36, hidden_sizes: tuple[int, int] = (1024, 512)
+    ) -> None:
+        super().__init__()
+        self.hidden0 = nn.Linear(state_size, hidden_sizes[0])
+        self.hidden1 = nn.Linear(hidden_sizes[0], hidden_sizes[1])
+        self.output = nn.Linear(hidden_sizes[1], action_size)
+        self.register_buffer("state_mean", torch.zeros(state_size))
+        self.register_buffer("state_std", torch.ones(state_size))
+        self.register_buffer("action_mean", torch.zeros(action_size))
+        self.register_buffer("action_std", torch.ones(action_size))
+
+    @property
+    def state_size(self) -> int:
+        return self.hidden0.in_features
+
+    @property
+    def action_size(self) -> int:
+        return self.output.out_features
+
+    @property
+    def exploration_std(self) -> Tensor:
+        """Std of DeepMimic's training-time action noise, in action units."""
+        return EXPLORATION_NOISE * self.action_std
+
+    @classmethod
+    def from_skill(cls, skill: str) -> DeepMimicPolicy:
+        """Load a pre-trained skill shipped with pybullet: one of :data:`SKILLS`."""
+        return cls.from_checkpoint(skill_checkpoint(skill))
+
+    @classmethod
+    def from_checkpoint(cls, prefix: str | os.PathLike[str]) -> DeepMimicPolicy:
+        """Load the actor from a DeepMimic TensorFlow checkpoint (path without ``.index``)."""
+        reader = CheckpointReader(prefix)
+        tensors = {name: reader.read(name) for name in _USED if name in reader}
+        try:
+            return cls.from_tensors(tensors)
+        except ValueError as error:
+            raise ValueError(f"{os.fspath(prefix)}: {error}") from None
+
+    @classmethod
+    def from_tensors(cls, tensors: Mapping[str, np.ndarray]) -> DeepMimicPolicy:
+        """Build the actor from DeepMimic's TensorFlow variables, keyed by their checkpoint names."""
+        missing = [name for name in _USED if name not in tensors]
+        if missing:
+            raise ValueError(f"not a DeepMimic actor checkpoint: missing tensors {missing}")
+        if tensors[f"{_NORM}/g_norm/mean"].size:
+            raise ValueError("goal-conditioned policies (non-empty g_norm) are not supported")
+        kernels = [tensors[f"{layer}/kernel"] for layer in _LAYERS]
+        if any(kernel.ndim != 2 for kernel in kernels) or not (
+            kernels[0].shape[1] == kernels[1].shape[0] and kernels[1].shape[1] == kernels[2].shape[0]
+        ):
+            raise ValueError(f"actor kernels have incompatible shapes {[list(k.shape) for k in kernels]}")
+        state_size, action_size = kernels[0].shape[0], kernels[2].shape[1]
+        policy = cls(state_size, action_size, (kernels[0].shape[1], kernels[1].shape[1]))
+        with torch.no_grad():
+            for layer, name, kernel in zip((policy.hidden0, policy.hidden1, policy.output), _LAYERS, kernels):
+                layer.weight.copy_(torch.as_tensor(np.asarray(kernel.T, dtype=np.float32)))
+                layer.bias.copy_(_vector(tensors, f"{name}/bias", kernel.shape[1]))
+            policy.state_mean.copy_(_vector(tensors, f"{_NORM}/s_norm/mean", state_size))
+            policy.state_std.copy_(_vector(tensors, f"{_NORM}/s_norm/std", state_size))
+            policy.action_mean.copy_(_vector(tensors, f"{_NORM}/a_norm/mean", action_size))
+            policy.action_std.copy_(_vector(tensors, f"{_NORM}/a_norm/std", action_size))
+        if not bool((policy.state_std > 0).all()):
+            raise ValueError("s_norm/std has non-positive entries")
+        return policy
+
+    def forward(self, state: Tensor) -> Tensor:
+        """Mean action for ``state`` of shape ``[..., state_size]``."""
+        if not isinstance(state, Tensor):
+            raise TypeError(f"DeepMimicPolicy expects a torch.Tensor state, got {type(state).__name__}")
+        if state.dtype != self.state_mean.dtype:
+            raise TypeError(
+                f"DeepMimicPolicy expects {self.state_mean.dtype} states (its parameter dtype), got {state.dtype}"
+            )
+        if state.ndim == 0 or state.shape[-1] != self.state_size:
+            raise ValueError(
+                f"DeepMimicPolicy expects states of shape [..., {self.state_size}], got {list(state.shape)}"
+            )
+        hidden = torch.relu(self.hidden0((state - self.state_mean) / self.state_std))
+        hidden = torch.relu(self.hidden1(hidden))
+        return self.output(hidden) * self.action_std + self.action_mean
+
+    def as_tensordict_module(
+        self, in_keys: NestedKey | list[NestedKey] = "state", out_keys: NestedKey | list[NestedKey] = "action"
+    ) -> TensorDictModule:
+        """Wrap as a TorchRL policy reading the state at ``in_keys`` and writing the action at ``out_keys``.
+
+        Keys follow tensordict's convention: a string or tuple is one (nested) key, a list is a list of keys.
+        """
+        module = TensorDictModule(self, in_keys=in_keys, out_keys=out_keys)
+        if len(module.in_keys) != 1 or len(module.out_keys) != 1:
+            raise ValueError(f"expected one input and one output key, got {module.in_keys} -> {module.out_keys}")
+        return module

@@ -1,0 +1,202 @@
+"""DeepMimic motion clips: frames -> MuJoCo ``qpos(t)``, ``qvel(t)``, cycle time and phase at any time t.
+
+A DeepMimic motion file is JSON ``{"Loop": "wrap" | "none", "Frames": [[duration, root pos (3), root quat
+wxyz (4), then per joint a quaternion (4) or an angle (1)], ...]}``. Between frames, positions and angles are
+interpolated linearly and quaternions by slerp; velocities are the finite difference over the frame interval,
+as DeepMimic and pybullet compute them. A "wrap" clip repeats with its root displaced by the cycle offset (the
+horizontal root displacement from the first to the last frame, as DeepMimic's ``CalcCycleRootDelta``; pybullet
+also adds the vertical displacement, which makes its reference drift up or down cycle after cycle).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mjhumanoid import quaternion as quat
+from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco, vec_to_deepmimic, vec_to_mujoco
+from mjhumanoid.layout import Layout
+
+__all__ = ["Clip", "MotionFormatError", "clip_path", "available_clips"]
+
+LOOP_MODES = ("wrap", "none")
+
+
+class MotionFormatError(ValueError):
+    """A motion file that is not a valid DeepMimic clip; the message names the file and the frame."""
+
+
+def _motions_dir() -> Path:
+    import pybullet_data
+
+    return Path(pybullet_data.getDataPath()) / "data" / "motions"
+
+
+def available_clips() -> tuple[str, ...]:
+    """Names of the humanoid3d clips the installed pybullet_data ships (e.g. ``"walk"``, ``"backflip"``)."""
+    return tuple(sorted(p.stem.removeprefix("humanoid3d_") for p in _motions_dir().glob("humanoid3d_*.txt")))
+
+
+def clip_path(name_or_path: str | os.PathLike) -> Path:
+    """A clip name from pybullet_data (``"walk"``) or a path to any DeepMimic-format file."""
+    p = Path(name_or_path)
+    if p.suffix or p.exists() or os.sep in str(name_or_path):
+        if not p.is_file():
+            raise FileNotFoundError(f"motion file {p} does not exist")
+        return p
+    candidate = _motions_dir() / f"humanoid3d_{name_or_path}.txt"
+    if not candidate.is_file():
+        raise KeyError(f"no clip named {name_or_path!r}; pybullet_data ships: {', '.join(available_clips())}")
+    return candidate
+
+
+class Clip:
+    """One DeepMimic motion clip, answering in MuJoCo's coordinates and qpos/qvel layout.
+
+    Frames are converted to MuJoCo's frame and order once, at load; a query interpolates two rows.
+    """
+
+    def __init__(self, name: str, path: Path, loop: str, frames: np.ndarray, layout: Layout) -> None:
+        self.name, self.path, self.loop, self.layout = name, path, loop, layout
+        self.frames = frames  # (F, 1 + pose_size) as in the file, quaternions normalised
+        self.durations = frames[:, 0].copy()
+        self.num_frames = len(frames)
+        self.cycle_time = float(self.durations[:-1].sum())
+        self._starts = np.concatenate([[0.0], np.cumsum(self.durations[:-1])])
+        offset = frames[-1, 1:4] - frames[0, 1:4]
+        offset[1] = 0.0
+        self.cycle_offset = offset  # horizontal root displacement per cycle, DeepMimic's y-up frame
+        self._offset_mj = vec_to_mujoco(offset)
+
+        ball = layout.of_kind("ball")
+        self._quat_cols = np.stack([np.arange(3, 7)] + [layout.qpos_index(int(i)) for i in ball])
+        self._qpos = self._to_qpos(frames[:, 1:])  # (F, nq)
+        self._qvel_segments = self._segment_velocities(frames[:, 1:])  # (F-1, nv), root angular in world frame
+
+    @classmethod
+    def load(cls, name_or_path: str | os.PathLike, layout: Layout) -> Clip:
+        path = clip_path(name_or_path)
+        try:
+            data = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise MotionFormatError(f"{path}: not valid JSON ({err})") from err
+        frames = _validate(data, path, layout)
+        return cls(path.stem.removeprefix("humanoid3d_"), path, data["Loop"], frames, layout)
+
+    def __repr__(self) -> str:
+        return f"Clip({self.name!r}, frames={self.num_frames}, cycle_time={self.cycle_time:.4f}, loop={self.loop!r})"
+
+    def _to_qpos(self, pose: np.ndarray) -> np.ndarray:
+        L = self.layout
+        out = np.empty(pose.shape[:-1] + (L.pose_size,))
+        out[..., 0:3] = vec_to_mujoco(pose[..., 0:3])
+        out[..., 3:7] = quat_to_mujoco(pose[..., 3:7])
+        for i, dm in L.dm_pose.items():
+            mj = L.qpos_index(i)
+            out[..., mj] = quat_to_mujoco(pose[..., dm]) if L.kinds[i] == "ball" else pose[..., dm]
+        return out
+
+    def _segment_velocities(self, pose: np.ndarray) -> np.ndarray:
+        """Finite-difference velocity over each frame interval, as DeepMimic and pybullet compute it."""
+        L = self.layout
+        a, b = pose[:-1], pose[1:]
+        dt = self.durations[:-1, None]
+        out = np.empty((len(a), L.nv))
+        out[:, 0:3] = vec_to_mujoco((b[:, 0:3] - a[:, 0:3]) / dt)
+        out[:, 3:6] = vec_to_mujoco(quat.to_rotvec(quat.mul(b[:, 3:7], quat.conj(a[:, 3:7]))) / dt)
+        for i, dm in L.dm_pose.items():
+            mj = L.qvel_index(i)
+            if L.kinds[i] == "ball":
+                out[:, mj] = vec_to_mujoco(quat.to_rotvec(quat.mul(quat.conj(a[:, dm]), b[:, dm])) / dt)
+            else:
+                out[:, mj] = (b[:, dm] - a[:, dm]) / dt
+        return out
+
+    def phase(self, t: float | np.ndarray) -> float | np.ndarray:
+        """Fraction of the cycle at time t, in [0, 1)."""
+        p = np.mod(np.asarray(t, dtype=np.float64) / self.cycle_time, 1.0)
+        return float(p) if np.ndim(p) == 0 else p
+
+    def _locate(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cycle count, segment index and fraction within the segment for time(s) t."""
+        t = np.asarray(t, dtype=np.float64)
+        if not np.all(np.isfinite(t)):
+            raise ValueError(f"clip {self.name}: time must be finite, got {t}")
+        if self.loop == "wrap":
+            count = np.floor(t / self.cycle_time)
+            local = t - count * self.cycle_time
+        else:
+            count = np.zeros_like(t)
+            local = np.clip(t, 0.0, self.cycle_time)
+        seg = np.clip(np.searchsorted(self._starts, local, side="right") - 1, 0, self.num_frames - 2)
+        frac = np.clip((local - self._starts[seg]) / self.durations[seg], 0.0, 1.0)
+        return count, seg, frac
+
+    def qpos(self, t: float | np.ndarray) -> np.ndarray:
+        """MuJoCo qpos (z-up, MuJoCo order) of the clip at time(s) t."""
+        count, seg, frac = self._locate(t)
+        a, b = self._qpos[seg], self._qpos[seg + 1]
+        out = a + frac[..., None] * (b - a)
+        out[..., 0:3] += count[..., None] * self._offset_mj
+        cols = self._quat_cols
+        out[..., cols] = quat.slerp(a[..., cols], b[..., cols], frac[..., None])
+        return out
+
+    def qvel(self, t: float | np.ndarray) -> np.ndarray:
+        """MuJoCo qvel of the clip at time(s) t: finite differences over the current frame interval.
+
+        Root linear velocity in the world frame and angular velocity in the root's frame (MuJoCo's free joint
+        convention); ball joints' angular velocity in the child frame; hinge rates.
+        """
+        _, seg, _ = self._locate(t)
+        out = self._qvel_segments[seg].copy()
+        root = self.qpos(t)[..., 3:7]
+        out[..., 3:6] = quat.rotate(quat.conj(root), out[..., 3:6])
+        return out
+
+    def pose(self, t: float | np.ndarray) -> np.ndarray:
+        """DeepMimic pose vector(s) (y-up, DeepMimic joint order) at time(s) t."""
+        q = self.qpos(t)
+        L = self.layout
+        out = np.empty(q.shape[:-1] + (L.pose_size,))
+        out[..., 0:3] = vec_to_deepmimic(q[..., 0:3])
+        out[..., 3:7] = quat_to_deepmimic(q[..., 3:7])
+        for i, dm in L.dm_pose.items():
+            mj = L.qpos_index(i)
+            out[..., dm] = quat_to_deepmimic(q[..., mj]) if L.kinds[i] == "ball" else q[..., mj]
+        return out
+
+
+def _validate(data: object, path: Path, layout: Layout) -> np.ndarray:
+    if not isinstance(data, dict) or "Frames" not in data:
+        raise MotionFormatError(f"{path}: expected a JSON object with 'Frames'")
+    loop = data.get("Loop")
+    if loop not in LOOP_MODES:
+        raise MotionFormatError(f"{path}: 'Loop' must be one of {LOOP_MODES}, got {loop!r}")
+    raw = data["Frames"]
+    if not isinstance(raw, list) or len(raw) < 2:
+        raise MotionFormatError(f"{path}: needs at least 2 frames")
+    width = 1 + layout.pose_size
+    frames = np.empty((len(raw), width))
+    for k, frame in enumerate(raw):
+        if not isinstance(frame, list) or len(frame) != width:
+            n = len(frame) if isinstance(frame, list) else type(frame).__name__
+            raise MotionFormatError(f"{path}: frame {k} has {n} entries, expected {width}")
+        for v in frame:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise MotionFormatError(f"{path}: frame {k} holds a non-finite or non-numeric value {v!r}")
+        frames[k] = frame
+        if frames[k, 0] < 0 or (k < len(raw) - 1 and frames[k, 0] == 0):
+            raise MotionFormatError(f"{path}: frame {k} has duration {frames[k, 0]}; durations must be positive")
+    quat_blocks = [np.arange(4, 8)] + [layout.dm_pose[i] + 1 for i in layout.of_kind("ball")]
+    for idx in quat_blocks:
+        norms = np.linalg.norm(frames[:, idx], axis=1)
+        bad = np.flatnonzero(norms < 1e-6)
+        if bad.size:
+            raise MotionFormatError(f"{path}: frame {bad[0]} has a zero quaternion at entries {idx[0]}-{idx[-1]}")
+        frames[:, idx] /= norms[:, None]
+    return frames

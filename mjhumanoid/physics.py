@@ -1,0 +1,185 @@
+"""dm_control Physics for humanoid3d: DeepMimic's 197-D state, stable-PD targets, fall contacts, divergence."""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from dm_control import mujoco as dm_mujoco
+
+from mjhumanoid import quaternion as quat
+from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco, vec_to_deepmimic
+from mjhumanoid.layout import Layout
+
+__all__ = ["Physics", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE"]
+
+SCENE_XML = Path(__file__).resolve().parent / "assets" / "scene.xml"
+STATE_SIZE = 197  # phase (1) + root height (1) + 15 links x (pos 3 + quat 4) + 15 links x (lin 3 + ang 3)
+ACTION_SIZE = 36  # 8 spherical joints x angle-axis (4) + 4 revolute joints x angle (1)
+#: MuJoCo warnings that mean the simulation has blown up.
+_DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+                        mujoco.mjtWarning.mjWARN_BADQVEL)
+
+
+class Physics(dm_mujoco.Physics):
+    """humanoid3d physics with DeepMimic's conventions. Arrays are in DeepMimic joint order."""
+
+    @classmethod
+    def from_scene(cls, timestep: float | None = None) -> Physics:
+        """Load ``assets/scene.xml``; ``timestep`` overrides the physics step (default 1/240 s)."""
+        physics = cls.from_xml_path(str(SCENE_XML))
+        if timestep is not None:
+            if not timestep > 0:
+                raise ValueError(f"timestep must be positive, got {timestep}")
+            physics.model.opt.timestep = timestep
+        physics.configure_stable_pd()
+        return physics
+
+    @cached_property
+    def layout(self) -> Layout:
+        return Layout.from_model(self.model.ptr)
+
+    @cached_property
+    def _index(self) -> dict[str, np.ndarray]:
+        """Flat index arrays for vectorised reads and writes, built once."""
+        L = self.layout
+        ball, hinge = L.of_kind("ball"), L.of_kind("hinge")
+        action = L.action
+        floor = self.model.name2id("floor", "geom")
+        fall = np.ones(self.model.nbody, dtype=bool)
+        fall[0] = False
+        fall[L.body_id[[L.names.index("right_ankle"), L.names.index("left_ankle")]]] = False
+        return {
+            "ball": ball,
+            "hinge": hinge,
+            "ball_qpos": np.stack([L.qpos_index(i) for i in ball]),
+            "hinge_qpos": np.array([L.qpos_adr[i] for i in hinge]),
+            "ball_qvel": np.stack([L.qvel_index(i) for i in ball]),
+            "hinge_qvel": np.array([L.dof_adr[i] for i in hinge]),
+            "ball_action": np.stack([action[int(i)] for i in ball]),
+            "hinge_action": np.array([action[int(i)][0] for i in hinge]),
+            "floor": np.array(floor),
+            "fall_body": fall,
+        }
+
+    def configure_stable_pd(self) -> None:
+        """Stable PD (Tan et al. 2011) with MuJoCo's own machinery, for the current timestep.
+
+        The joints' ``stiffness`` is kp and their target is ``qpos_spring``; the damping is kd plus kp*h (the
+        ``kp * h * qdot`` term of stable PD's predicted position error), integrated implicitly by the Euler
+        integrator. Only the torque limits are not applied: MuJoCo does not clamp passive forces.
+        """
+        L = self.layout
+        h = self.model.opt.timestep
+        for i in L.actuated:
+            dofs = L.qvel_index(int(i))
+            self.model.dof_damping[dofs] = L.kd[i] + L.kp[i] * h
+            self.model.jnt_stiffness[self.model.dof_jntid[dofs[0]]] = L.kp[i]
+
+    # ---- DeepMimic action -> PD targets --------------------------------------------------------------------
+    def set_pd_targets(self, action: np.ndarray) -> None:
+        """Write DeepMimic's 36-D action (angle-axis per spherical joint, angle per revolute) as PD targets."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_SIZE,):
+            raise ValueError(f"action must have shape ({ACTION_SIZE},), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action holds non-finite values: {action}")
+        ix = self._index
+        aa = action[ix["ball_action"]]  # (8, 4): angle, axis x, y, z (DeepMimic frame)
+        targets = quat_to_mujoco(quat.from_axis_angle(aa[:, 1:], aa[:, 0]))
+        spring = self.model.qpos_spring
+        spring[ix["ball_qpos"]] = targets
+        spring[ix["hinge_qpos"]] = action[ix["hinge_action"]]
+
+    def pd_targets_as_action(self, qpos: np.ndarray) -> np.ndarray:
+        """The 36-D action whose PD targets are the joint positions in a MuJoCo ``qpos`` (e.g. a clip pose)."""
+        ix = self._index
+        q = quat_to_deepmimic(qpos[ix["ball_qpos"]])
+        q = np.where(q[:, :1] < 0, -q, q)
+        rotvec = quat.to_rotvec(q)
+        theta = np.linalg.norm(rotvec, axis=-1)
+        axis = np.where(theta[:, None] > 1e-12, rotvec / np.maximum(theta, 1e-12)[:, None], [1.0, 0.0, 0.0])
+        action = np.empty(ACTION_SIZE)
+        action[ix["ball_action"]] = np.concatenate([theta[:, None], axis], axis=1)
+        action[ix["hinge_action"]] = qpos[ix["hinge_qpos"]]
+        return action
+
+    # ---- named quantities, DeepMimic order, world frame (z-up) ------------------------------------------------
+    def link_com(self) -> np.ndarray:
+        """(15, 3) centre of mass of each link."""
+        return self.data.xipos[self.layout.body_id].copy()
+
+    def link_quat(self) -> np.ndarray:
+        """(15, 4) orientation of each link frame (w, x, y, z)."""
+        return self.data.xquat[self.layout.body_id].copy()
+
+    def link_com_velocity(self) -> tuple[np.ndarray, np.ndarray]:
+        """(15, 3) linear velocity of each link's centre of mass and (15, 3) angular velocity, world frame."""
+        ids = self.layout.body_id
+        cvel = self.data.cvel[ids]  # [angular, linear at the tree's subtree com], world orientation
+        ref = self.data.subtree_com[self.model.body_rootid[ids]]
+        ang = cvel[:, :3]
+        lin = cvel[:, 3:] + np.cross(ang, self.data.xipos[ids] - ref)
+        return lin, ang.copy()
+
+    def root_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Root joint position and orientation."""
+        b = self.layout.body_id[0]
+        return self.data.xpos[b].copy(), self.data.xquat[b].copy()
+
+    # ---- DeepMimic's 197-D state ----------------------------------------------------------------------------
+    def deepmimic_state(self, phase: float) -> np.ndarray:
+        """DeepMimic's state of the current physics state (as ``getState()`` in pybullet's port).
+
+        Phase, root height, then per link the centre of mass relative to the root and the orientation
+        (w >= 0), then per link linear and angular velocity; everything in the root's heading frame, y-up.
+        """
+        root_pos, root_quat = self.root_pose()
+        inv_heading = quat.conj(quat.yaw_about(root_quat, up=2))
+        com = self.link_com()
+        pos = quat.rotate(inv_heading, com - root_pos)
+        orn = quat.mul(inv_heading, self.link_quat())
+        orn = np.where(orn[:, :1] < 0, -orn, orn)
+        lin, ang = self.link_com_velocity()
+        lin, ang = quat.rotate(inv_heading, lin), quat.rotate(inv_heading, ang)
+        state = np.empty(STATE_SIZE)
+        state[0] = phase
+        state[1] = root_pos[2]
+        pose = np.concatenate([vec_to_deepmimic(pos), quat_to_deepmimic(orn)], axis=1)
+        state[2:107] = pose.ravel()
+        state[107:] = np.concatenate([vec_to_deepmimic(lin), vec_to_deepmimic(ang)], axis=1).ravel()
+        return state
+
+    # ---- contacts and divergence ------------------------------------------------------------------------------
+    def fall_contact(self) -> bool:
+        """Whether the floor touches any link but the ankles (DeepMimic's fall_contact_bodies)."""
+        ncon = self.data.ncon
+        if ncon == 0:
+            return False
+        geom = self.data.contact.geom[:ncon]
+        floor = self._index["floor"]
+        other = np.where(geom[:, 0] == floor, geom[:, 1], np.where(geom[:, 1] == floor, geom[:, 0], -1))
+        other = other[other >= 0]
+        return bool(self._index["fall_body"][self.model.geom_bodyid[other]].any())
+
+    def diverged(self) -> bool:
+        """Whether MuJoCo flagged an unstable simulation or the state holds non-finite numbers."""
+        warnings = self.data.warning.number
+        return bool(any(warnings[w] > 0 for w in _DIVERGENCE_WARNINGS)) or not (
+            np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))
+        )
+
+    def step(self, nstep: int = 1) -> None:
+        """Advance ``nstep`` physics steps; instability is recorded (see ``diverged``) instead of raised."""
+        with self.suppress_physics_errors():
+            super().step(nstep)
+
+    def set_clip_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Put the character in a pose and velocity (MuJoCo layout) and recompute derived quantities."""
+        self.data.qpos[:] = qpos
+        self.data.qvel[:] = qvel
+        mujoco.mj_forward(self.model.ptr, self.data.ptr)
+
+

@@ -1,0 +1,1 @@
+"""Skill-composition trajectory CVAE (TorchRL): modules, objectives and their shared TensorDict keys."""
