@@ -20,7 +20,6 @@ Choices (each measured or taken from the reference implementation, see mjhumanoi
 from __future__ import annotations
 
 import argparse
-import math
 import os
 from pathlib import Path
 from xml.etree import ElementTree as ET

@@ -10,11 +10,13 @@ also adds the vertical displacement, which makes its reference drift up or down 
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import os
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from mjhumanoid import quaternion as quat
@@ -67,6 +69,7 @@ class Clip:
         self.num_frames = len(frames)
         self.cycle_time = float(self.durations[:-1].sum())
         self._starts = np.concatenate([[0.0], np.cumsum(self.durations[:-1])])
+        self._starts_list = self._starts.tolist()
         offset = frames[-1, 1:4] - frames[0, 1:4]
         offset[1] = 0.0
         self.cycle_offset = offset  # horizontal root displacement per cycle, DeepMimic's y-up frame
@@ -76,6 +79,7 @@ class Clip:
         self._quat_cols = np.stack([np.arange(3, 7)] + [layout.qpos_index(int(i)) for i in ball])
         self._qpos = self._to_qpos(frames[:, 1:])  # (F, nq)
         self._qvel_segments = self._segment_velocities(frames[:, 1:])  # (F-1, nv), root angular in world frame
+        self._slerp = self._slerp_tables()
 
     @classmethod
     def load(cls, name_or_path: str | os.PathLike, layout: Layout) -> Clip:
@@ -99,6 +103,15 @@ class Clip:
             mj = L.qpos_index(i)
             out[..., mj] = quat_to_mujoco(pose[..., dm]) if L.kinds[i] == "ball" else pose[..., dm]
         return out
+
+    def _slerp_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per segment and quaternion: start, shorter-arc end and arc angle, so a query is two sines."""
+        a = self._qpos[:-1][:, self._quat_cols]
+        b = self._qpos[1:][:, self._quat_cols]
+        dot = np.sum(a * b, axis=-1, keepdims=True)
+        b = np.where(dot < 0.0, -b, b)
+        theta = np.arccos(np.clip(np.abs(dot), 0.0, 1.0))[..., 0]
+        return a, b, theta
 
     def _segment_velocities(self, pose: np.ndarray) -> np.ndarray:
         """Finite-difference velocity over each frame interval, as DeepMimic and pybullet compute it."""
@@ -136,6 +149,19 @@ class Clip:
         frac = np.clip((local - self._starts[seg]) / self.durations[seg], 0.0, 1.0)
         return count, seg, frac
 
+    def _locate_scalar(self, t: float) -> tuple[float, int, float]:
+        """``_locate`` for one time, without array overhead."""
+        if not math.isfinite(t):
+            raise ValueError(f"clip {self.name}: time must be finite, got {t}")
+        if self.loop == "wrap":
+            count = math.floor(t / self.cycle_time)
+            local = t - count * self.cycle_time
+        else:
+            count, local = 0, min(max(t, 0.0), self.cycle_time)
+        seg = min(max(bisect.bisect_right(self._starts_list, local) - 1, 0), self.num_frames - 2)
+        frac = min(max((local - self._starts_list[seg]) / self.durations[seg], 0.0), 1.0)
+        return float(count), seg, frac
+
     def qpos(self, t: float | np.ndarray) -> np.ndarray:
         """MuJoCo qpos (z-up, MuJoCo order) of the clip at time(s) t."""
         count, seg, frac = self._locate(t)
@@ -157,6 +183,25 @@ class Clip:
         root = self.qpos(t)[..., 3:7]
         out[..., 3:6] = quat.rotate(quat.conj(root), out[..., 3:6])
         return out
+
+    def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(qpos(t), qvel(t))`` for one time, computed together (the environment's per-step query)."""
+        count, seg, frac = self._locate_scalar(float(t))
+        a, b = self._qpos[seg], self._qpos[seg + 1]
+        qpos = a + frac * (b - a)
+        qpos[0:3] += count * self._offset_mj
+        qa, qb, theta = self._slerp[0][seg], self._slerp[1][seg], self._slerp[2][seg]
+        sin = np.sin(theta)
+        small = sin < 1e-9
+        safe = np.where(small, 1.0, sin)
+        wa = np.where(small, 1.0 - frac, np.sin((1.0 - frac) * theta) / safe)
+        wb = np.where(small, frac, np.sin(frac * theta) / safe)
+        qpos[self._quat_cols] = wa[:, None] * qa + wb[:, None] * qb
+        qvel = self._qvel_segments[seg].copy()
+        inverse_root = np.empty(4)
+        mujoco.mju_negQuat(inverse_root, qpos[3:7])
+        mujoco.mju_rotVecQuat(qvel[3:6], self._qvel_segments[seg, 3:6], inverse_root)
+        return qpos, qvel
 
     def pose(self, t: float | np.ndarray) -> np.ndarray:
         """DeepMimic pose vector(s) (y-up, DeepMimic joint order) at time(s) t."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from functools import cached_property
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import numpy as np
 from dm_control import mujoco as dm_mujoco
 
 from mjhumanoid import quaternion as quat
-from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco, vec_to_deepmimic
+from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco
 from mjhumanoid.layout import Layout
 
 __all__ = ["Physics", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE"]
@@ -19,6 +20,8 @@ SCENE_XML = Path(__file__).resolve().parent / "assets" / "scene.xml"
 STATE_SIZE = 197  # phase (1) + root height (1) + 15 links x (pos 3 + quat 4) + 15 links x (lin 3 + ang 3)
 ACTION_SIZE = 36  # 8 spherical joints x angle-axis (4) + 4 revolute joints x angle (1)
 #: MuJoCo warnings that mean the simulation has blown up.
+#: DeepMimic's fall_contact_bodies for humanoid3d: every link but the ankles (5 and 11).
+DEFAULT_FALL_CONTACT_BODIES = (0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 12, 13, 14)
 _DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
                         mujoco.mjtWarning.mjWARN_BADQVEL)
 
@@ -48,9 +51,8 @@ class Physics(dm_mujoco.Physics):
         ball, hinge = L.of_kind("ball"), L.of_kind("hinge")
         action = L.action
         floor = self.model.name2id("floor", "geom")
-        fall = np.ones(self.model.nbody, dtype=bool)
-        fall[0] = False
-        fall[L.body_id[[L.names.index("right_ankle"), L.names.index("left_ankle")]]] = False
+        fall = np.zeros(self.model.nbody, dtype=bool)
+        fall[L.body_id[list(DEFAULT_FALL_CONTACT_BODIES)]] = True
         return {
             "ball": ball,
             "hinge": hinge,
@@ -135,26 +137,55 @@ class Physics(dm_mujoco.Physics):
 
         Phase, root height, then per link the centre of mass relative to the root and the orientation
         (w >= 0), then per link linear and angular velocity; everything in the root's heading frame, y-up.
+        This is the hot path of every control step, so it is written with matrices rather than quaternion calls.
         """
-        root_pos, root_quat = self.root_pose()
-        inv_heading = quat.conj(quat.yaw_about(root_quat, up=2))
-        com = self.link_com()
-        pos = quat.rotate(inv_heading, com - root_pos)
-        orn = quat.mul(inv_heading, self.link_quat())
-        orn = np.where(orn[:, :1] < 0, -orn, orn)
-        lin, ang = self.link_com_velocity()
-        lin, ang = quat.rotate(inv_heading, lin), quat.rotate(inv_heading, ang)
+        ids = self.layout.body_id
+        data = self.data
+        root = ids[0]
+        root_pos = data.xpos[root]
+        xmat = data.xmat[root]
+        heading = math.atan2(xmat[3], xmat[0])  # angle of the root's forward (+x) axis about z
+        c, s = math.cos(heading), math.sin(heading)
+        # Undo the heading (rotate by -heading about z), then change axes z-up -> y-up: (x, y, z) -> (x, z, -y).
+        to_local = np.array([[c, s, 0.0], [0.0, 0.0, 1.0], [s, -c, 0.0]])
+        com = data.xipos[ids]
+        q = data.xquat[ids]
+        ch, sh = math.cos(0.5 * heading), -math.sin(0.5 * heading)  # inverse heading quaternion (ch, 0, 0, sh)
+        w = ch * q[:, 0] - sh * q[:, 3]
+        x = ch * q[:, 1] - sh * q[:, 2]
+        y = ch * q[:, 2] + sh * q[:, 1]
+        z = ch * q[:, 3] + sh * q[:, 0]
+        sign = np.where(w < 0.0, -1.0, 1.0)
+        cvel = data.cvel[ids]
+        ang = cvel[:, :3]
+        lin = cvel[:, 3:] + quat.cross(ang, com - data.subtree_com[self.model.body_rootid[ids]])
+
         state = np.empty(STATE_SIZE)
         state[0] = phase
         state[1] = root_pos[2]
-        pose = np.concatenate([vec_to_deepmimic(pos), quat_to_deepmimic(orn)], axis=1)
-        state[2:107] = pose.ravel()
-        state[107:] = np.concatenate([vec_to_deepmimic(lin), vec_to_deepmimic(ang)], axis=1).ravel()
+        pose = state[2:107].reshape(15, 7)
+        pose[:, 0:3] = (com - root_pos) @ to_local.T
+        pose[:, 3] = sign * w
+        pose[:, 4] = sign * x
+        pose[:, 5] = sign * z  # y-up quaternion vector part: (x, z, -y)
+        pose[:, 6] = -sign * y
+        vel = state[107:].reshape(15, 6)
+        vel[:, 0:3] = lin @ to_local.T
+        vel[:, 3:6] = ang @ to_local.T
         return state
 
     # ---- contacts and divergence ------------------------------------------------------------------------------
+    def set_fall_contact_bodies(self, links: tuple[int, ...]) -> None:
+        """DeepMimic link ids whose contact with the floor is a fall."""
+        L = self.layout
+        if any(not 0 <= i < len(L.names) for i in links):
+            raise ValueError(f"fall contact bodies must be link ids in [0, {len(L.names)}), got {links}")
+        mask = np.zeros(self.model.nbody, dtype=bool)
+        mask[L.body_id[list(links)]] = True
+        self._index["fall_body"] = mask
+
     def fall_contact(self) -> bool:
-        """Whether the floor touches any link but the ankles (DeepMimic's fall_contact_bodies)."""
+        """Whether the floor touches a fall-contact link (by default any link but the ankles)."""
         ncon = self.data.ncon
         if ncon == 0:
             return False
@@ -172,9 +203,15 @@ class Physics(dm_mujoco.Physics):
         )
 
     def step(self, nstep: int = 1) -> None:
-        """Advance ``nstep`` physics steps; instability is recorded (see ``diverged``) instead of raised."""
-        with self.suppress_physics_errors():
-            super().step(nstep)
+        """Advance ``nstep`` physics steps, then refresh positions, velocities and contacts (``mj_step1``).
+
+        Full ``mj_step`` calls (not dm_control's step2/step1 split) so that PD targets written just before
+        take effect on the very first substep. Instability is not raised: MuJoCo resets the state and records
+        a warning, which ``diverged`` reports.
+        """
+        m, d = self.model.ptr, self.data.ptr
+        mujoco.mj_step(m, d, nstep)
+        mujoco.mj_step1(m, d)
 
     def set_clip_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Put the character in a pose and velocity (MuJoCo layout) and recompute derived quantities."""

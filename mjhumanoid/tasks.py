@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import collections
 import functools
+import re
+from pathlib import Path
 
 import numpy as np
 from dm_control.rl import control
@@ -18,7 +20,7 @@ from dm_control.utils import containers
 from dm_env import specs
 
 from mjhumanoid.motion import Clip, available_clips
-from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE, Physics
+from mjhumanoid.physics import ACTION_SIZE, DEFAULT_FALL_CONTACT_BODIES, STATE_SIZE, Physics
 from mjhumanoid.reward import ImitationReward
 
 __all__ = ["SUITE", "ALL_TASKS", "load", "Imitation", "CONTROL_TIMESTEP", "DEFAULT_TIME_LIMIT"]
@@ -41,9 +43,14 @@ SUITE = containers.TaggedTasks()
 class Imitation(base.Task):
     """Track one clip; ``clip`` answers ``qpos(t)``, ``qvel(t)``, ``cycle_time`` and ``phase(t)``."""
 
-    def __init__(self, clip_name: str, physics: Physics, random=None, rsi: bool = True) -> None:
+    def __init__(self, clip_name: str, physics: Physics, random=None, rsi: bool = True,
+                 fall_contact_bodies: tuple[int, ...] | None = None) -> None:
         super().__init__(random=random)
         self.clip = Clip.load(clip_name, physics.layout)
+        if fall_contact_bodies is None:
+            fall_contact_bodies = deepmimic_fall_contact_bodies(self.clip.name)
+        self.fall_contact_bodies = tuple(fall_contact_bodies)
+        physics.set_fall_contact_bodies(self.fall_contact_bodies)
         self.rsi = rsi
         self.start_time = 0.0
         self.diverged = False
@@ -81,22 +88,34 @@ class Imitation(base.Task):
         if self.diverged:
             return collections.OrderedDict(state=np.zeros(STATE_SIZE))
         t = self.clip_time(physics)
-        return collections.OrderedDict(state=physics.deepmimic_state(self.clip.phase(t)))
+        return collections.OrderedDict(state=physics.deepmimic_state(t / self.clip.cycle_time % 1.0))
 
     def get_reward(self, physics: Physics) -> float:
         if self.diverged:
             return 0.0
-        t = self.clip_time(physics)
-        return self._reward(physics, self.clip.qpos(t), self.clip.qvel(t))
+        return self._reward(physics, *self.clip.reference(self.clip_time(physics)))
 
     def get_termination(self, physics: Physics) -> float | None:
         return 0.0 if (self.fallen or self.diverged) else None
 
 
+def deepmimic_fall_contact_bodies(clip_name: str) -> tuple[int, ...]:
+    """The fall-contact links DeepMimic's own arguments file sets for a clip (pybullet_data/args), else the
+    default (every link but the ankles). Crawling and get-up clips allow more contacts, or all."""
+    import pybullet_data
+
+    args = Path(pybullet_data.getDataPath()) / "args" / f"run_humanoid3d_{clip_name}_args.txt"
+    if not args.is_file():
+        return DEFAULT_FALL_CONTACT_BODIES
+    match = re.search(r"--fall_contact_bodies((?:\s+\d+)*)", args.read_text())
+    return tuple(int(x) for x in match.group(1).split()) if match else ()
+
+
 def _make(clip_name: str, time_limit: float = DEFAULT_TIME_LIMIT, random=None, rsi: bool = True,
-          physics_timestep: float | None = None, environment_kwargs: dict | None = None) -> control.Environment:
+          physics_timestep: float | None = None, fall_contact_bodies: tuple[int, ...] | None = None,
+          environment_kwargs: dict | None = None) -> control.Environment:
     physics = Physics.from_scene(timestep=physics_timestep)
-    task = Imitation(clip_name, physics, random=random, rsi=rsi)
+    task = Imitation(clip_name, physics, random=random, rsi=rsi, fall_contact_bodies=fall_contact_bodies)
     kwargs = dict(environment_kwargs or {})
     kwargs.setdefault("time_limit", time_limit)
     kwargs.setdefault("control_timestep", CONTROL_TIMESTEP)
@@ -116,7 +135,8 @@ def load(task_name: str, task_kwargs: dict | None = None, environment_kwargs: di
     """A dm_control Environment imitating one clip.
 
     ``task_kwargs``: ``random`` (seed or RandomState), ``rsi`` (reference state initialisation, default on),
-    ``physics_timestep`` (seconds, default 1/240). ``environment_kwargs``: ``time_limit`` (seconds, default 20)
+    ``physics_timestep`` (seconds, default 1/240), ``fall_contact_bodies`` (DeepMimic link ids; default: the
+    clip's DeepMimic arguments file, else every link but the ankles). ``environment_kwargs``: ``time_limit`` (seconds, default 20)
     and anything else ``control.Environment`` takes.
     """
     if task_name not in SUITE:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import struct
 import tracemalloc
 from collections.abc import Callable
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pybullet_data
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from mjhumanoid.experts import tf_checkpoint
@@ -64,8 +65,14 @@ def shape_proto(shape: tuple[int, ...]) -> bytes:
 
 
 def entry_proto(dtype: int, shape: tuple[int, ...], offset: int, size: int, crc: int, shard: int = 0) -> bytes:
-    return (pb_int(1, dtype) + pb_bytes(2, shape_proto(shape)) + pb_int(3, shard) + pb_int(4, offset)
-            + pb_int(5, size) + pb_fixed32(6, crc))
+    return (
+        pb_int(1, dtype)
+        + pb_bytes(2, shape_proto(shape))
+        + pb_int(3, shard)
+        + pb_int(4, offset)
+        + pb_int(5, size)
+        + pb_fixed32(6, crc)
+    )
 
 
 HEADER = pb_int(1, 1) + pb_bytes(3, pb_int(1, 1))  # one shard, little-endian, producer version 1
@@ -76,7 +83,7 @@ def block(entries: list[tuple[bytes, bytes]], restart_interval: int = 2) -> byte
     for i, (key, value) in enumerate(entries):
         shared = 0
         if i % restart_interval:
-            shared = next((j for j, (a, b) in enumerate(zip(previous, key)) if a != b), min(len(previous), len(key)))
+            shared = len(os.path.commonprefix([previous, key]))
         else:
             restarts.append(len(out))
         out += varint(shared) + varint(len(key) - shared) + varint(len(value)) + key[shared:] + value
@@ -85,8 +92,14 @@ def block(entries: list[tuple[bytes, bytes]], restart_interval: int = 2) -> byte
     return bytes(out + struct.pack(f"<{len(restarts)}I", *restarts) + struct.pack("<I", len(restarts)))
 
 
-def table(entries: list[tuple[bytes, bytes]], *, per_block: int = 3, compression: int = 0,
-          mutate_block: Callable[[bytes], bytes] = lambda b: b) -> bytes:
+def table(
+    entries: list[tuple[bytes, bytes]],
+    *,
+    per_block: int = 3,
+    compression: int = 0,
+    mutate_block: Callable[[bytes], bytes] = lambda b: b,
+    handle_suffix: bytes = b"",
+) -> bytes:
     out = bytearray()
 
     def put(contents: bytes) -> bytes:
@@ -98,14 +111,28 @@ def table(entries: list[tuple[bytes, bytes]], *, per_block: int = 3, compression
     index = []
     for start in range(0, len(entries), per_block):
         chunk = entries[start : start + per_block]
-        index.append((chunk[-1][0], put(mutate_block(block(chunk)))))
+        index.append((chunk[-1][0], put(mutate_block(block(chunk))) + handle_suffix))
     metaindex_handle = put(block([]))
     index_handle = put(block(index))
     return bytes(out) + (metaindex_handle + index_handle).ljust(40, b"\0") + MAGIC
 
 
-DTYPE_ENUMS = {"float32": 1, "float64": 2, "int32": 3, "uint8": 4, "int16": 5, "int8": 6, "complex64": 8,
-               "int64": 9, "bool": 10, "uint16": 17, "complex128": 18, "float16": 19, "uint32": 22, "uint64": 23}
+DTYPE_ENUMS = {
+    "float32": 1,
+    "float64": 2,
+    "int32": 3,
+    "uint8": 4,
+    "int16": 5,
+    "int8": 6,
+    "complex64": 8,
+    "int64": 9,
+    "bool": 10,
+    "uint16": 17,
+    "complex128": 18,
+    "float16": 19,
+    "uint32": 22,
+    "uint64": 23,
+}
 
 
 def write_bundle(prefix: Path, tensors: dict[str, np.ndarray], header: bytes = HEADER, **table_options) -> None:
@@ -114,8 +141,12 @@ def write_bundle(prefix: Path, tensors: dict[str, np.ndarray], header: bytes = H
     for name in sorted(tensors, key=str.encode):
         array = tensors[name]
         raw = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<")).tobytes()
-        items.append((name.encode(), entry_proto(DTYPE_ENUMS[array.dtype.name], array.shape, len(data), len(raw),
-                                                 masked_crc32c(raw))))
+        items.append(
+            (
+                name.encode(),
+                entry_proto(DTYPE_ENUMS[array.dtype.name], array.shape, len(data), len(raw), masked_crc32c(raw)),
+            )
+        )
         data += raw
     write_index(prefix, items, **table_options)
     Path(f"{prefix}.data-00000-of-00001").write_bytes(bytes(data))
@@ -199,8 +230,12 @@ def test_reader_lists_tensors_without_reading_them() -> None:
 def test_round_trip_of_every_supported_dtype(prefix: Path) -> None:
     rng = np.random.default_rng(1)
     tensors = {f"t/{name}": (rng.standard_normal((2, 3)) * 100).astype(name) for name in DTYPE_ENUMS}
-    tensors |= {"scalar": np.array(3.5, np.float32), "empty": np.zeros((0, 4), np.int64),
-                "big": rng.standard_normal(40_000).astype(np.float32), "é/unicode": np.arange(3, dtype=np.int8)}
+    tensors |= {
+        "scalar": np.array(3.5, np.float32),
+        "empty": np.zeros((0, 4), np.int64),
+        "big": rng.standard_normal(40_000).astype(np.float32),
+        "é/unicode": np.arange(3, dtype=np.int8),
+    }
     write_bundle(prefix, tensors)
     read = read_checkpoint(prefix)
     assert read.keys() == tensors.keys()
@@ -222,12 +257,15 @@ BAD_INDEXES = {
     "negative offset": (corrupt_entry(offset=-5), "negative offset"),
     "shard out of range": (corrupt_entry(shard=1), "shard 1 of a 1-shard bundle"),
     "rank too high": (corrupt_entry(shape=(1,) * 65, size=4), "rank 65"),
-    "huge shape": (corrupt_entry(shape=(2**40, 2**40)), "needs"),
+    "huge shape": (corrupt_entry(shape=(2**20, 2**20)), "needs 4398046511104 bytes but the entry records 8"),
+    "shape too large": (corrupt_entry(shape=(0, 2**62), size=0), "too large for an array"),
     "unknown rank": ([(b"", HEADER), (b"x", pb_bytes(2, pb_int(3, 1)))], "unknown rank"),
     "slices": ([(b"", HEADER), (b"x", pb_int(1, 1) + pb_bytes(7, b""))], "partitioned into slices"),
     "overlong varint": ([(b"", HEADER), (b"x", b"\x08" + b"\xff" * 10 + b"\x01")], "varint longer than 64 bits"),
     "truncated varint": ([(b"", HEADER), (b"x", b"\x08\xff")], "truncated varint"),
     "field past message": ([(b"", HEADER), (b"x", b"\x12\x05ab")], "runs 3 bytes past"),
+    "tag overflow": ([(b"", HEADER), (b"x", b"\xff\xff\xff\xff\x7f")], "does not fit in 32 bits"),
+    "truncated fixed32": ([(b"", HEADER), (b"x", b"\x35\x01\x02")], "truncated fixed-width protobuf field 6"),
     "group wire type": ([(b"", HEADER), (b"x", b"\x0b")], "wire type 3"),
     "wrong wire type": ([(b"", HEADER), (b"x", pb_bytes(1, b"ab"))], "field 1 has wire type 2, expected 0"),
     "field number 0": ([(b"", HEADER), (b"x", b"\x00\x01")], "field number 0"),
@@ -261,8 +299,11 @@ def test_bad_tables_are_rejected_clearly(prefix: Path) -> None:
         table(items, mutate_block=lambda b: b"\x01" + b[1:]): "shares 1 bytes of a 0-byte key",
         table(items, mutate_block=lambda b: b"\x00\x00\x50" + b[3:]): "runs past the block's entries",
         table(items, mutate_block=lambda b: b"\x00"): "too short for its restart count",
-        bytes(40) + MAGIC: "empty index block",  # all-zero footer: zero-length blocks without trailers
-        b"\x00" * 8 + b"\x80\x01\x05" + bytes(29) + MAGIC: "past the table data",
+        table(items, mutate_block=lambda b: b[:-8] + struct.pack("<2I", 1, 1)): "not entry starts",
+        table(items, mutate_block=lambda b: struct.pack("<2I", 5, 1)): r"empty data block has restart points \[5\]",
+        table(items, handle_suffix=b"\x00"): "trailing bytes after its block handle",
+        bytes(40) + MAGIC: "metaindex block at offset 0 with size 0 extends past the table data",
+        b"\xff" * 40 + MAGIC: "varint longer than 64 bits",
     }
     for contents, message in cases.items():
         index.write_bytes(contents)
@@ -287,7 +328,8 @@ def test_bad_data_is_rejected_and_names_the_shard(prefix: Path) -> None:
         reader.read("a")
     assert raised.value.path == str(shard)
     shard.write_bytes(data[:50])
-    with pytest.raises(CheckpointFormatError, match=r"tensor 'b' occupies bytes \[40, 64\) but the shard has only 50"):
+    message = r"tensor 'b' occupies bytes \[40, 64\) but the shard has only 50"
+    with pytest.raises(CheckpointFormatError, match=message):
         reader.read("b")
 
 
@@ -328,8 +370,9 @@ def reader_or_error(prefix: Path) -> CheckpointReader | None:
 
 @FUZZ
 @given(data=st.data())
-def test_fuzz_byte_flips_of_a_real_index(data: st.DataObject, walk_index: bytes, walk_infos: dict,
-                                         prefix: Path) -> None:
+def test_fuzz_byte_flips_of_a_real_index(
+    data: st.DataObject, walk_index: bytes, walk_infos: dict, prefix: Path
+) -> None:
     damaged = bytearray(walk_index)
     for _ in range(data.draw(st.integers(1, 3))):
         damaged[data.draw(st.integers(0, len(damaged) - 1))] ^= data.draw(st.integers(1, 255))
@@ -342,6 +385,7 @@ def test_fuzz_byte_flips_of_a_real_index(data: st.DataObject, walk_index: bytes,
 @FUZZ
 @given(length=st.integers(0, 1287), tail=st.binary(max_size=8))
 def test_fuzz_truncated_or_extended_real_index(length: int, tail: bytes, walk_index: bytes, prefix: Path) -> None:
+    assume(walk_index[:length] + tail != walk_index)
     Path(f"{prefix}.index").write_bytes(walk_index[:length] + tail)
     assert reader_or_error(prefix) is None
 
@@ -363,10 +407,23 @@ def test_fuzz_garbage_blocks_with_valid_checksums(contents: bytes, prefix: Path)
 dims = st.lists(st.one_of(st.integers(-3, 5), st.integers(-(2**63), 2**63 - 1)), max_size=4)
 entries = st.one_of(
     st.binary(max_size=60),
-    st.builds(entry_proto, st.integers(-2, 25), dims.map(tuple), st.integers(-5, 80), st.integers(-5, 80),
-              st.integers(0, 2**32 - 1), st.integers(-1, 2)),
-    st.builds(entry_proto, st.integers(-2, 25), dims.map(tuple), st.integers(-(2**63), 2**63 - 1),
-              st.integers(-(2**63), 2**63 - 1), st.integers(0, 2**32 - 1)),
+    st.builds(
+        entry_proto,
+        st.integers(-2, 25),
+        dims.map(tuple),
+        st.integers(-5, 80),
+        st.integers(-5, 80),
+        st.integers(0, 2**32 - 1),
+        st.integers(-1, 2),
+    ),
+    st.builds(
+        entry_proto,
+        st.integers(-2, 25),
+        dims.map(tuple),
+        st.integers(-(2**63), 2**63 - 1),
+        st.integers(-(2**63), 2**63 - 1),
+        st.integers(0, 2**32 - 1),
+    ),
 )
 
 

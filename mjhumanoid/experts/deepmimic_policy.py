@@ -127,7 +127,9 @@ class DeepMimicPolicy(nn.Module):
         state_size, action_size = kernels[0].shape[0], kernels[2].shape[1]
         policy = cls(state_size, action_size, (kernels[0].shape[1], kernels[1].shape[1]))
         with torch.no_grad():
-            for layer, name, kernel in zip((policy.hidden0, policy.hidden1, policy.output), _LAYERS, kernels):
+            for layer, name, kernel in zip(
+                (policy.hidden0, policy.hidden1, policy.output), _LAYERS, kernels, strict=True
+            ):
                 layer.weight.copy_(torch.as_tensor(np.asarray(kernel.T, dtype=np.float32)))
                 layer.bias.copy_(_vector(tensors, f"{name}/bias", kernel.shape[1]))
             policy.state_mean.copy_(_vector(tensors, f"{_NORM}/s_norm/mean", state_size))

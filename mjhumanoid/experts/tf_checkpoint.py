@@ -236,12 +236,13 @@ def _read_block(table: bytes, handle: tuple[int, int], kind: str) -> bytes:
     computed = masked_crc32c(memoryview(table)[offset : offset + size + 1])
     if stored != computed:
         raise _Malformed(
-            f"{kind} block at offset {offset}: CRC32C mismatch "
-            f"(stored 0x{stored:08x}, computed 0x{computed:08x})"
+            f"{kind} block at offset {offset}: CRC32C mismatch (stored 0x{stored:08x}, computed 0x{computed:08x})"
         )
     if compression != _NO_COMPRESSION:
-        raise _Malformed(f"{kind} block at offset {offset} uses compression type {compression}; "
-                         "only uncompressed tables are supported")
+        raise _Malformed(
+            f"{kind} block at offset {offset} uses compression type {compression}; "
+            "only uncompressed tables are supported"
+        )
     return table[offset : offset + size]
 
 
@@ -287,8 +288,10 @@ def _table_entries(table: bytes) -> list[tuple[bytes, bytes]]:
     footer = table[-_FOOTER_SIZE:]
     (magic,) = struct.unpack_from("<Q", footer, _FOOTER_HANDLES_SIZE)
     if magic != _TABLE_MAGIC:
-        raise _Malformed(f"bad table magic number 0x{magic:016x} (expected 0x{_TABLE_MAGIC:016x}); "
-                         "not a TensorFlow checkpoint index, or truncated")
+        raise _Malformed(
+            f"bad table magic number 0x{magic:016x} (expected 0x{_TABLE_MAGIC:016x}); "
+            "not a TensorFlow checkpoint index, or truncated"
+        )
     metaindex_handle, pos = _decode_handle(footer, 0, _FOOTER_HANDLES_SIZE)
     index_handle, _ = _decode_handle(footer, pos, _FOOTER_HANDLES_SIZE)
     _read_block(table, metaindex_handle, "metaindex")  # checked only: bundles carry no filters
@@ -324,10 +327,19 @@ _DTYPES: dict[int, np.dtype] = {
     23: np.dtype("<u8"),
 }
 _UNSUPPORTED_DTYPE_NAMES = {
-    0: "DT_INVALID", 7: "DT_STRING", 11: "DT_QINT8", 12: "DT_QUINT8", 13: "DT_QINT32",
-    14: "DT_BFLOAT16", 15: "DT_QINT16", 16: "DT_QUINT16", 20: "DT_RESOURCE", 21: "DT_VARIANT",
+    0: "DT_INVALID",
+    7: "DT_STRING",
+    11: "DT_QINT8",
+    12: "DT_QUINT8",
+    13: "DT_QINT32",
+    14: "DT_BFLOAT16",
+    15: "DT_QINT16",
+    16: "DT_QUINT16",
+    20: "DT_RESOURCE",
+    21: "DT_VARIANT",
 }
-_MAX_RANK = 64  # numpy's limit on array dimensions
+_MAX_RANK = 64  # numpy's limits on array dimensions and size
+_MAX_ARRAY_BYTES = np.iinfo(np.intp).max
 _BUNDLE_VERSION = 1  # kTensorBundleVersion: the format version this reader implements
 
 
@@ -366,8 +378,10 @@ def _decode_header(value: bytes) -> _Header:
     if endianness != 0:
         raise _Malformed("bundle is big-endian; only little-endian bundles are supported")
     if min_consumer > _BUNDLE_VERSION:
-        raise _Malformed(f"bundle needs a reader of format version >= {min_consumer}; "
-                         f"this one implements version {_BUNDLE_VERSION}")
+        raise _Malformed(
+            f"bundle needs a reader of format version >= {min_consumer}; "
+            f"this one implements version {_BUNDLE_VERSION}"
+        )
     return _Header(num_shards)
 
 
@@ -393,7 +407,7 @@ def _decode_entry(name: str, value: bytes, header: _Header) -> TensorInfo:
         if field == 1:
             dtype_enum = _int_field(field, wire, data, "BundleEntryProto")
         elif field == 2:
-            shape = _decode_shape(_bytes_field(field, wire, data, "BundleEntryProto"))
+            shape += _decode_shape(_bytes_field(field, wire, data, "BundleEntryProto"))  # protobuf merges repeats
         elif field == 3:
             shard_id = _int_field(field, wire, data, "BundleEntryProto")
         elif field == 4:
@@ -416,10 +430,13 @@ def _decode_entry(name: str, value: bytes, header: _Header) -> TensorInfo:
         raise _Malformed(f"tensor {name!r} is in shard {shard_id} of a {header.num_shards}-shard bundle")
     if offset < 0 or size < 0:
         raise _Malformed(f"tensor {name!r} has negative offset {offset} or size {size}")
+    if math.prod(dim for dim in shape if dim) * dtype.itemsize > _MAX_ARRAY_BYTES:
+        raise _Malformed(f"tensor {name!r}: shape {list(shape)} is too large for an array")
     needed = math.prod(shape) * dtype.itemsize
     if needed != size:
-        raise _Malformed(f"tensor {name!r}: shape {list(shape)} of {dtype.name} needs {needed} bytes "
-                         f"but the entry records {size}")
+        raise _Malformed(
+            f"tensor {name!r}: shape {list(shape)} of {dtype.name} needs {needed} bytes but the entry records {size}"
+        )
     return TensorInfo(name, dtype, shape, shard_id, offset, size, crc)
 
 
@@ -474,8 +491,10 @@ class CheckpointReader(Mapping[str, TensorInfo]):
             file_size = os.fstat(file.fileno()).st_size
             if info.offset + info.size > file_size:
                 raise CheckpointFormatError(
-                    path, f"tensor {name!r} occupies bytes [{info.offset}, {info.offset + info.size}) "
-                    f"but the shard has only {file_size}")
+                    path,
+                    f"tensor {name!r} occupies bytes [{info.offset}, {info.offset + info.size}) "
+                    f"but the shard has only {file_size}",
+                )
             file.seek(info.offset)
             buffer = bytearray(info.size)
             if file.readinto(buffer) != info.size:
@@ -483,8 +502,10 @@ class CheckpointReader(Mapping[str, TensorInfo]):
         computed = masked_crc32c(buffer)
         if computed != info.masked_crc32c:
             raise CheckpointFormatError(
-                path, f"tensor {name!r}: CRC32C mismatch (index records 0x{info.masked_crc32c:08x}, "
-                f"data gives 0x{computed:08x})")
+                path,
+                f"tensor {name!r}: CRC32C mismatch (index records 0x{info.masked_crc32c:08x}, "
+                f"data gives 0x{computed:08x})",
+            )
         return np.frombuffer(buffer, dtype=info.dtype).reshape(info.shape)
 
     def read_all(self) -> dict[str, np.ndarray]:

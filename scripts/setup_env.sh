@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Idempotent set-up on a fresh Debian machine with Python 3.11: libosmesa6 (apt, when missing), a .venv in the
+# repo root with torch 2.13.0 (CPU) installed first, then this package with its dev extras. Sourced by
+# scripts/run.sh and scripts/test.sh; a rerun with nothing changed takes well under a second.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="$ROOT/.venv"
+STAMP="$VENV/.setup-stamp"
+PYTHON="${PYTHON:-python3.11}"
+command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
+
+if ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then
+  echo "[setup] installing libosmesa6 (offscreen rendering)" >&2
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libosmesa6 >/dev/null
+fi
+
+WANT="$(cat "$ROOT/pyproject.toml" "$ROOT/scripts/setup_env.sh" | sha256sum | cut -d' ' -f1)"
+if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
+  echo "[setup] creating/updating $VENV" >&2
+  [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
+  "$VENV/bin/python" -m pip install -q --upgrade pip
+  # torch first and pinned: anything else would pull a multi-GB CUDA build.
+  "$VENV/bin/python" -m pip install -q "torch==2.13.0"
+  "$VENV/bin/python" -m pip install -q -e "$ROOT[dev]"
+  echo "$WANT" > "$STAMP"
+fi
+export MUJOCO_GL="${MUJOCO_GL:-osmesa}"
+export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
