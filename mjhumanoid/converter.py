@@ -114,7 +114,8 @@ def character_to_mjcf(char: Character, root_height: float = 0.95) -> str:
     ET.SubElement(default, "joint", {"armature": "0", "frictionloss": "0", "limited": "false"})
     ET.SubElement(default, "geom", {"friction": _fmt([GROUND_FRICTION, 0.005, 0.0001]), "rgba": RGBA})
     ET.SubElement(ET.SubElement(default, "default", {"class": "spherical"}), "joint", {"type": "ball"})
-    ET.SubElement(ET.SubElement(default, "default", {"class": "revolute"}), "joint", {"type": "hinge", "limited": "true"})
+    revolute = ET.SubElement(default, "default", {"class": "revolute"})
+    ET.SubElement(revolute, "joint", {"type": "hinge", "limited": "true"})
     ET.SubElement(ET.SubElement(default, "default", {"class": "collision"}), "geom", {"condim": "3", "group": "0"})
 
     world = ET.SubElement(mj, "worldbody")

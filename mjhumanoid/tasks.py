@@ -136,8 +136,8 @@ def load(task_name: str, task_kwargs: dict | None = None, environment_kwargs: di
 
     ``task_kwargs``: ``random`` (seed or RandomState), ``rsi`` (reference state initialisation, default on),
     ``physics_timestep`` (seconds, default 1/240), ``fall_contact_bodies`` (DeepMimic link ids; default: the
-    clip's DeepMimic arguments file, else every link but the ankles). ``environment_kwargs``: ``time_limit`` (seconds, default 20)
-    and anything else ``control.Environment`` takes.
+    clip's DeepMimic arguments file, else every link but the ankles). ``environment_kwargs``: ``time_limit``
+    (seconds, default 20) and anything else ``control.Environment`` takes.
     """
     if task_name not in SUITE:
         raise KeyError(f"unknown task {task_name!r}; available: {', '.join(ALL_TASKS)}")

@@ -59,7 +59,8 @@ def main() -> None:
 
     print()
     print("PD targets from the clip, no policy, from phase 0, 30 Hz control over 240 Hz stable PD")
-    print(f"{'clip':16s} {'cycle (s)':>9s} {'kinematic reward':>16s} {'physics reward':>14s} {'time to fall (s)':>16s}")
+    header = ("clip", "cycle (s)", "kinematic reward", "physics reward", "time to fall (s)")
+    print(f"{header[0]:16s} {header[1]:>9s} {header[2]:>16s} {header[3]:>14s} {header[4]:>16s}")
     for name, cycle, kin, reward, fall in rows:
         fall_text = f"{fall:.2f}" if fall is not None else f"> {args.seconds:g}"
         print(f"{name:16s} {cycle:9.3f} {kin:16.4f} {reward:14.3f} {fall_text:>16s}")

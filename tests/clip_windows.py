@@ -48,9 +48,10 @@ def clip_path(name: str) -> str:
     raise FileNotFoundError(f"no humanoid3d_{name}.txt under {root}")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def clip_poses(name: str) -> np.ndarray:
-    """The clip's poses resampled at 30 Hz, [n_steps, 43]: root position, root quaternion, joints."""
+    """The clip resampled at 30 Hz, [n_steps, 44]: phase (time / clip duration), then the 43 pose numbers
+    (root position, root quaternion, joints)."""
     frames = np.asarray(json.load(open(clip_path(name)))["Frames"], dtype=np.float64)
     durations, poses = frames[:, 0], frames[:, 1:].copy()
     for start in _QUATERNION_STARTS:  # keep each quaternion on the hemisphere of the previous frame's
@@ -64,15 +65,14 @@ def clip_poses(name: str) -> np.ndarray:
     for start in _QUATERNION_STARTS:
         block = resampled[:, start:start + 4]
         block /= np.linalg.norm(block, axis=1, keepdims=True)
-    return resampled
+    return np.concatenate([steps[:, None] / times[-1], resampled], axis=1)
 
 
 def clip_windows(name: str, length: int, stride: int = 1) -> TensorDict:
     """All windows of `length` transitions of a clip, every `stride` steps: a TensorDict [N, length]."""
-    poses = clip_poses(name)
-    phase = np.linspace(0.0, 1.0, len(poses))[:, None]
-    states = torch.as_tensor(np.concatenate([phase, poses[:, 1:2], poses[:, 3:]], axis=1), dtype=torch.float32)
-    actions = torch.as_tensor(poses[1:, 7:], dtype=torch.float32)
+    poses = clip_poses(name)  # phase, root position (x, y, z), root quaternion, joints
+    states = torch.as_tensor(np.concatenate([poses[:, :1], poses[:, 2:3], poses[:, 4:]], axis=1), dtype=torch.float32)
+    actions = torch.as_tensor(poses[1:, 8:], dtype=torch.float32)
     starts = range(0, len(poses) - 1 - length + 1, stride)
     if not starts:
         raise ValueError(f"clip {name} has {len(poses) - 1} transitions, fewer than a window of {length}")

@@ -61,7 +61,8 @@ class TrajectoryEncoder(nn.Module):
         return loc.reshape(*batch, -1), scale.reshape(*batch, -1)
 
     def forward(self, *sequences: Tensor) -> tuple[Tensor, Tensor]:
-        """Like :meth:`encode`, repeated over time ([..., T, latent_dim], an expanded view) for a [..., T] TensorDict."""
+        """Like :meth:`encode`, repeated over time ([..., T, latent_dim], an expanded view), so the posterior can
+        sit in a [..., T] TensorDict."""
         loc, scale = self.encode(*sequences)
         shape = (*sequences[0].shape[:-1], self.latent_dim)
         return loc.unsqueeze(-2).expand(shape), scale.unsqueeze(-2).expand(shape)

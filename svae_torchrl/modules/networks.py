@@ -1,6 +1,7 @@
 """TensorDictModule wrappers: the CVAE's networks reading and writing the keys of :mod:`svae_torchrl.keys`.
 
-All of them run on window batches [..., T] (any leading batch dims: [B, T] or [B, M, T]).
+All of them run on window batches [..., T] (any leading batch dims: [B, T] or [B, M, T]); ``config=None`` means
+the module's default config.
 """
 
 from __future__ import annotations
@@ -13,33 +14,33 @@ from svae_torchrl.modules.policy import GaussianPolicy, PolicyConfig
 from svae_torchrl.modules.wavenet import ConditionalWaveNet, WaveNetConfig
 
 
-def make_encoder_network(state_dim: int, latent_dim: int, config: EncoderConfig = EncoderConfig()) -> TensorDictModule:
+def make_encoder_network(state_dim: int, latent_dim: int, config: EncoderConfig | None = None) -> TensorDictModule:
     """q(z | s_1:T): reads "state" [..., T, D]; writes "z_loc", "z_scale" [..., T, L] (one posterior per window,
     repeated over T)."""
-    return TensorDictModule(TrajectoryEncoder(state_dim, latent_dim, config),
+    return TensorDictModule(TrajectoryEncoder(state_dim, latent_dim, config or EncoderConfig()),
                             in_keys=[keys.STATE], out_keys=[keys.Z_LOC, keys.Z_SCALE])
 
 
 def make_state_decoder_network(state_dim: int, latent_dim: int,
-                               config: WaveNetConfig = WaveNetConfig()) -> TensorDictModule:
+                               config: WaveNetConfig | None = None) -> TensorDictModule:
     """P(s_t+1 | s_1:t, z): reads "state" [..., T, D] and "z" [..., T, L]; writes "next_state_loc",
     "next_state_scale" [..., T, K, D] and "next_state_logits" [..., T, K]. Its ``.module`` is the
     :class:`ConditionalWaveNet`, whose ``rollout`` generates with the cache."""
-    return TensorDictModule(ConditionalWaveNet(state_dim, latent_dim, config),
+    return TensorDictModule(ConditionalWaveNet(state_dim, latent_dim, config or WaveNetConfig()),
                             in_keys=[keys.STATE, keys.Z],
                             out_keys=[keys.NEXT_STATE_LOC, keys.NEXT_STATE_SCALE, keys.NEXT_STATE_LOGITS])
 
 
 def make_policy_network(state_dim: int, latent_dim: int, action_dim: int,
-                        config: PolicyConfig = PolicyConfig()) -> TensorDictModule:
+                        config: PolicyConfig | None = None) -> TensorDictModule:
     """pi(a_t | s_t, z): reads "state" and "z"; writes "action_loc", "action_scale" [..., T, A]."""
-    return TensorDictModule(GaussianPolicy(state_dim, latent_dim, action_dim, config),
+    return TensorDictModule(GaussianPolicy(state_dim, latent_dim, action_dim, config or PolicyConfig()),
                             in_keys=[keys.STATE, keys.Z], out_keys=[keys.ACTION_LOC, keys.ACTION_SCALE])
 
 
-def make_variational_network(state_dim: int, action_dim: int, latent_dim: int,
-                             config: EncoderConfig = EncoderConfig()) -> TensorDictModule:
+def make_variational_network(state_dim: int, latent_dim: int, action_dim: int,
+                             config: EncoderConfig | None = None) -> TensorDictModule:
     """Q_alpha(V | tau~) of eq. 6: a BiLSTM-attention encoder over (state, action) sequences; reads "state" and
     "action" [..., T, .]; writes "q_v_loc", "q_v_scale" [..., T, L] (one Gaussian per trajectory, repeated)."""
-    return TensorDictModule(TrajectoryEncoder(state_dim + action_dim, latent_dim, config),
+    return TensorDictModule(TrajectoryEncoder(state_dim + action_dim, latent_dim, config or EncoderConfig()),
                             in_keys=[keys.STATE, keys.ACTION], out_keys=[keys.Q_V_LOC, keys.Q_V_SCALE])

@@ -43,7 +43,7 @@ class GaussianPolicy(nn.Module):
         self.net = nn.Sequential(*layers)
 
     def forward(self, state: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
-        """state [..., state_dim], z [..., latent_dim] with the same leading dims -> (loc, scale) [..., action_dim]."""
+        """state [..., state_dim] and z [..., latent_dim], same leading dims -> (loc, scale), [..., action_dim]."""
         check_input(state, "state", last_dim=self.state_dim)
         check_input(z, "z", last_dim=self.latent_dim)
         if z.shape[:-1] != state.shape[:-1]:

@@ -114,8 +114,8 @@ class ConditionalWaveNet(nn.Module):
             for _ in range(config.num_stacks)
             for dilation in config.dilations
         )
-        k = config.num_mixtures
-        self.head = nn.Sequential(nn.ReLU(), nn.Linear(skip, skip), nn.ReLU(), nn.Linear(skip, k * (2 * state_dim + 1)))
+        outputs = config.num_mixtures * (2 * state_dim + 1)  # per component: a logit, D means, D log-stds
+        self.head = nn.Sequential(nn.ReLU(), nn.Linear(skip, skip), nn.ReLU(), nn.Linear(skip, outputs))
 
     @property
     def receptive_field(self) -> int:

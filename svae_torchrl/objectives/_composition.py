@@ -11,7 +11,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import Tensor
 
-from svae_torchrl.modules.distributions import diag_gaussian_entropy, rsample_diag_gaussian, sum_of_independent_gaussians
+from svae_torchrl.modules.distributions import (
+    diag_gaussian_entropy,
+    rsample_diag_gaussian,
+    sum_of_independent_gaussians,
+)
 from svae_torchrl.objectives.cvae import GROUPS, CVAELoss, Group, Posterior
 
 TauSource = Literal["complex", "V"]
@@ -144,7 +148,7 @@ class TrajectoryMILoss(CompositionLoss):
 
     @abc.abstractmethod
     def log_q(self, tau: TensorDictBase, subskill_z: Tensor, v: Tensor) -> Tensor:
-        """The bound's second term for each draw, [N, B] (eq. 6: log Q_alpha(V|tau~); eq. 7: sum_i log q(z_i|tau~))."""
+        """The bound's second term per draw, [N, B]: eq. 6 log Q_alpha(V | tau~), eq. 7 sum_i log q(z_i | tau~)."""
 
     def mutual_information_bound(self, windows: Mapping[Group, TensorDictBase],
                                  posteriors: Mapping[Group, Posterior]) -> tuple[Tensor, Tensor, Tensor]:

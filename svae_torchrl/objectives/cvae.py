@@ -24,7 +24,7 @@ Posterior = tuple[Tensor, Tensor]  # (loc, scale), one per window: [*window_batc
 class CVAELoss(LossModule):
     """The CVAE objective, eq. 1 of the paper (section 2)::
 
-        L = -E_{z ~ q(z|s_1:T)} [ sum_t log pi(a_t | s_t, z) + log P(s_t+1 | s_1:t, z) ] + beta * KL(q(z|s_1:T) || N(0, I))
+        L = -E_{z ~ q(z|s_1:T)} [ sum_t log pi(a_t|s_t,z) + log P(s_t+1|s_1:t,z) ] + beta * KL(q(z|s_1:T) || N(0, I))
 
     per window, averaged over windows. The expectation uses one reparameterised sample of z per window; the
     KL is analytic. ``beta = 1`` is the paper's objective (beta != 1 is the beta-CVAE of its section 5).

@@ -54,7 +54,7 @@ class VariationalMILoss(TrajectoryMILoss):
         ...     make_encoder_network(state_dim, latent_dim, small),
         ...     make_state_decoder_network(state_dim, latent_dim, WaveNetConfig(8, 8, dilations=(1, 2))),
         ...     make_policy_network(state_dim, latent_dim, action_dim, PolicyConfig(hidden_sizes=(16,))),
-        ...     make_variational_network(state_dim, action_dim, latent_dim, small),
+        ...     make_variational_network(state_dim, latent_dim, action_dim, small),
         ...     lmbda=0.1, tau_source="complex")
         >>> def windows(*batch):
         ...     return TensorDict({"state": torch.randn(*batch, state_dim), "action": torch.randn(*batch, action_dim),

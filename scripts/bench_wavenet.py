@@ -1,0 +1,60 @@
+"""Cached (incremental) vs naive WaveNet generation, same process: a 40-step rollout of the default model.
+
+The naive rollout re-runs the whole stack over the growing prefix at every step (O(T^2) work); the cached
+one feeds one state per step through the per-layer queues (O(T)). Both start from the same first state and
+latent, in inference mode; the script checks that they generate the same trajectory, then prints the
+median wall time of each over the repeats and the speed-up, per batch size.
+
+    python scripts/bench_wavenet.py --steps 40 --batch 1 32 64 --repeats 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from svae_torchrl.modules import ConditionalWaveNet, WaveNetConfig
+
+
+def median_seconds(fn: Callable[[], torch.Tensor], repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=40, help="generated states per rollout")
+    parser.add_argument("--batch", type=int, nargs="+", default=[1, 32, 64], help="rollouts run together")
+    parser.add_argument("--repeats", type=int, default=10, help="timed runs per measurement (median reported)")
+    parser.add_argument("--state-dim", type=int, default=197, help="DeepMimic's state width")
+    parser.add_argument("--latent-dim", type=int, default=32, help="width of z")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    torch.manual_seed(args.seed)
+    config = WaveNetConfig()
+    net = ConditionalWaveNet(args.state_dim, args.latent_dim, config).eval()
+    print(f"WaveNet {config}, receptive field {net.receptive_field}, {sum(p.numel() for p in net.parameters())} "
+          f"parameters; {args.steps}-step rollouts; torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"{'batch':>6} {'cached ms':>10} {'naive ms':>10} {'speed-up':>9} {'max |diff|':>11}")
+    with torch.inference_mode():
+        for batch in args.batch:
+            first, z = torch.randn(batch, args.state_dim), torch.randn(batch, args.latent_dim)
+            difference = (net.rollout(first, z, args.steps) - net.rollout_naive(first, z, args.steps)).abs().max()
+            cached = median_seconds(lambda first=first, z=z: net.rollout(first, z, args.steps), args.repeats)
+            naive = median_seconds(lambda first=first, z=z: net.rollout_naive(first, z, args.steps), args.repeats)
+            print(f"{batch:>6} {1e3 * cached:>10.2f} {1e3 * naive:>10.2f} {naive / cached:>8.1f}x "
+                  f"{float(difference):>11.2e}")
+
+
+if __name__ == "__main__":
+    main()
