@@ -1,0 +1,41 @@
+"""Every script, end to end, with tiny settings."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(*args: str) -> str:
+    out = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "Traceback" not in out.stderr
+    return out.stdout
+
+
+def test_play_clips_prints_the_table():
+    out = _run("scripts/play_clips.py", "--clips", "walk", "roll", "--seconds", "0.5")
+    lines = [line for line in out.splitlines() if line.startswith(("walk", "roll"))]
+    assert len(lines) == 2
+    walk = lines[0].split()
+    assert float(walk[1]) == pytest_approx(1.2666) and float(walk[2]) == 1.0
+
+
+def test_bench_env_prints_ratios():
+    out = _run("scripts/bench_env.py", "--steps", "30", "--repeats", "1")
+    assert "mjhumanoid / pybullet" in out and "env overhead over raw mj_step" in out
+
+
+def test_converter_cli_writes_the_committed_model(tmp_path):
+    target = tmp_path / "humanoid3d.xml"
+    _run("-m", "mjhumanoid.converter", "--out", str(target))
+    assert target.read_text() == (ROOT / "mjhumanoid" / "assets" / "humanoid3d.xml").read_text()
+
+
+def pytest_approx(x: float, rel: float = 1e-3):
+    import pytest
+
+    return pytest.approx(x, rel=rel)

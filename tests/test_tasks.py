@@ -1,0 +1,117 @@
+"""dm_control contract over every registered task, plus divergence handling and the env-facing interface."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+import mjhumanoid
+from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
+
+
+def _near_clip_actions(env, rng, steps: int, noise: float = 0.05) -> list[np.ndarray]:
+    phys, clip = env.physics, env.task.clip
+    t0 = env.task.start_time
+    return [phys.pd_targets_as_action(clip.qpos(t0 + (k + 1) / 30)) + noise * rng.standard_normal(ACTION_SIZE)
+            for k in range(steps)]
+
+
+@pytest.mark.parametrize("task", mjhumanoid.ALL_TASKS)
+def test_task_contract(task):
+    env = mjhumanoid.load(task, task_kwargs={"random": 3}, environment_kwargs={"time_limit": 0.5})
+    action_spec = env.action_spec()
+    assert action_spec.shape == (ACTION_SIZE,) and action_spec.dtype == np.float64
+    obs_spec = env.observation_spec()
+    assert list(obs_spec) == ["state"] and obs_spec["state"].shape == (STATE_SIZE,)
+
+    ts = env.reset()
+    assert ts.first() and ts.observation["state"].dtype == np.float64
+    state = ts.observation["state"]
+    assert state[0] == pytest.approx(env.task.clip.phase(env.task.start_time))
+    rng = np.random.default_rng(0)
+    actions = _near_clip_actions(env, rng, 15)
+    rewards, states = [], [state]
+    for a in actions:
+        ts = env.step(a)
+        assert np.all(np.isfinite(ts.observation["state"]))
+        assert 0.0 <= ts.reward <= 1.0
+        rewards.append(ts.reward)
+        states.append(ts.observation["state"])
+        if ts.last():
+            break
+    assert ts.last()  # 0.5 s time limit = 15 control steps, or an earlier fall
+    assert not np.any(env.physics.data.warning.number), "MuJoCo warnings during a short rollout"
+    assert not env.task.diverged
+
+    # Same seed, same actions: the same episode, bit for bit.
+    twin = mjhumanoid.load(task, task_kwargs={"random": 3}, environment_kwargs={"time_limit": 0.5})
+    ts2 = twin.reset()
+    np.testing.assert_array_equal(ts2.observation["state"], states[0])
+    for k, a in enumerate(actions[: len(rewards)]):
+        ts2 = twin.step(a)
+        np.testing.assert_array_equal(ts2.observation["state"], states[k + 1])
+        assert ts2.reward == rewards[k]
+
+
+def test_rsi_randomises_the_start_and_can_be_turned_off():
+    starts = set()
+    env = mjhumanoid.load("walk", task_kwargs={"random": 0})
+    for _ in range(5):
+        env.reset()
+        starts.add(round(env.task.start_time, 9))
+        assert 0 <= env.task.start_time < env.task.clip.cycle_time
+    assert len(starts) == 5
+    other = mjhumanoid.load("walk", task_kwargs={"random": 1})
+    other.reset()
+    assert round(other.task.start_time, 9) not in starts
+    fixed = mjhumanoid.load("walk", task_kwargs={"random": 0, "rsi": False})
+    ts = fixed.reset()
+    assert fixed.task.start_time == 0.0 and ts.observation["state"][0] == 0.0
+    np.testing.assert_allclose(fixed.physics.data.qpos, fixed.task.clip.qpos(0.0))
+
+
+def test_reset_pose_scores_one_and_matches_the_clip():
+    env = mjhumanoid.load("backflip", task_kwargs={"random": 5})
+    env.reset()
+    clip, t = env.task.clip, env.task.start_time
+    np.testing.assert_allclose(env.physics.data.qpos, clip.qpos(t))
+    assert env.task.get_reward(env.physics) == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(env.physics.deepmimic_state(clip.phase(t)),
+                               env.task.get_observation(env.physics)["state"])
+
+
+def test_fall_ends_the_episode_with_zero_discount():
+    env = mjhumanoid.load("walk", task_kwargs={"random": 0, "rsi": False}, environment_kwargs={"time_limit": 10})
+    ts = env.reset()
+    slack = np.zeros(ACTION_SIZE)
+    slack[1::4] = 1.0  # unit axes, zero angles: all joints straight, the character collapses
+    while not ts.last():
+        ts = env.step(slack)
+    assert env.task.fallen and ts.discount == 0.0 and env.physics.data.time < 3.0
+
+
+def test_divergence_is_flagged_and_never_leaks_nan():
+    env = mjhumanoid.load("walk", task_kwargs={"random": 0})
+    env.reset()
+    env.physics.data.qvel[:] = 1e12  # blows up the integrator
+    ts = env.step(env.physics.pd_targets_as_action(env.physics.data.qpos.copy()))
+    assert env.task.diverged and ts.last() and ts.discount == 0.0
+    assert np.all(np.isfinite(ts.observation["state"])) and ts.reward == 0.0
+    flagged = [mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS]
+    assert any(env.physics.data.warning.number[w] > 0 for w in flagged)
+    ts = env.reset()
+    assert not env.task.diverged and np.all(np.isfinite(ts.observation["state"]))
+
+
+@pytest.mark.parametrize("bad", [np.zeros(35), np.full(ACTION_SIZE, np.nan)])
+def test_bad_actions_fail_clearly(bad):
+    env = mjhumanoid.load("walk")
+    env.reset()
+    with pytest.raises(ValueError, match="action"):
+        env.step(bad)
+
+
+def test_unknown_task_lists_the_tasks():
+    with pytest.raises(KeyError, match="backflip"):
+        mjhumanoid.load("moonwalk")
