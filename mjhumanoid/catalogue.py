@@ -1,0 +1,40 @@
+"""The motion catalogue (``motions/catalogue.json``): each skill's clip and, for composite skills, subskills."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["Skill", "load_catalogue", "CATALOGUE"]
+
+CATALOGUE = Path(__file__).resolve().parents[1] / "motions" / "catalogue.json"
+
+
+@dataclass(frozen=True)
+class Skill:
+    name: str
+    clip: str  # a pybullet_data clip name or a path to a DeepMimic-format file
+    subskills: tuple[str, ...] = ()  # for composite skills: embedding(name) ~ sum of embeddings(subskills)
+    why: str = ""
+
+
+def load_catalogue(path: str | Path = CATALOGUE) -> dict[str, Skill]:
+    """Parse and validate the catalogue: every subskill must itself be a skill, and not composite."""
+    path = Path(path)
+    try:
+        raw = json.loads(path.read_text())["skills"]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: expected {{'skills': {{name: {{'clip': ...}}}}}} ({err})") from err
+    skills = {}
+    for name, entry in raw.items():
+        if not isinstance(entry, dict) or not isinstance(entry.get("clip"), str):
+            raise ValueError(f"{path}: skill {name!r} needs a 'clip' string")
+        skills[name] = Skill(name, entry["clip"], tuple(entry.get("subskills", ())), entry.get("why", ""))
+    for skill in skills.values():
+        for sub in skill.subskills:
+            if sub not in skills:
+                raise ValueError(f"{path}: {skill.name!r} lists unknown subskill {sub!r}")
+            if skills[sub].subskills:
+                raise ValueError(f"{path}: subskill {sub!r} of {skill.name!r} is itself composite")
+    return skills
