@@ -39,3 +39,9 @@ def pytest_approx(x: float, rel: float = 1e-3):
     import pytest
 
     return pytest.approx(x, rel=rel)
+
+
+def test_sweep_physics_rate_runs():
+    out = _run("scripts/sweep_physics_rate.py", "--rates", "240", "--clips", "walk", "kick", "--seconds", "0.3")
+    rows = [line.split() for line in out.splitlines()[1:]]
+    assert [r[1:3] for r in rows] == [["walk", "clip"], ["walk", "policy"], ["kick", "clip"]]
