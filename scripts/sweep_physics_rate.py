@@ -46,7 +46,9 @@ def main() -> None:
     print(f"{'rate (Hz)':>9s} {'clip':10s} {'controller':10s} {'time up (s)':>11s} {'reward':>7s} {'steps/s':>8s}")
     for rate in args.rates:
         for clip in args.clips:
-            controllers = [("clip PD", None)] + ([("policy", DeepMimicPolicy.from_skill(clip))] if clip in SKILLS else [])
+            controllers = [("clip PD", None)]
+            if clip in SKILLS:
+                controllers.append(("policy", DeepMimicPolicy.from_skill(clip)))
             for label, policy in controllers:
                 up, reward, sps = play(clip, rate, args.seconds, policy)
                 print(f"{rate:9.0f} {clip:10s} {label:10s} {up:11.2f} {reward:7.3f} {sps:8.0f}", flush=True)

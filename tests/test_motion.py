@@ -90,11 +90,13 @@ def _walk_json() -> dict:
         (lambda d: {**d, "Loop": "bounce"}, "'Loop' must be one of"),
         (lambda d: {**d, "Frames": d["Frames"][:1]}, "at least 2 frames"),
         (lambda d: {**d, "Frames": d["Frames"][:3] + [d["Frames"][3][:-1]]}, "frame 3 has 43 entries"),
-        (lambda d: {**d, "Frames": d["Frames"][:2] + [[math.nan] + d["Frames"][2][1:]]}, "frame 2 holds a non-finite"),
+        (lambda d: {**d, "Frames": d["Frames"][:2] + [[math.nan] + d["Frames"][2][1:]]},
+         "frame 2 holds a non-finite"),
         (lambda d: {**d, "Frames": [[-0.1] + d["Frames"][0][1:]] + d["Frames"][1:]}, "frame 0 has duration -0.1"),
         (lambda d: {**d, "Frames": d["Frames"][:4] + [d["Frames"][4][:8] + [0, 0, 0, 0] + d["Frames"][4][12:]]},
          "frame 4 has a zero quaternion"),
-        (lambda d: {**d, "Frames": d["Frames"][:1] + [[0.03] + ["x"] * 43]}, "frame 1 holds a non-finite or non-numeric"),
+        (lambda d: {**d, "Frames": d["Frames"][:1] + [[0.03] + ["x"] * 43]},
+         "frame 1 holds a non-finite or non-numeric"),
     ],
 )
 def test_malformed_files_fail_naming_file_and_frame(tmp_path, layout, mutate, message):
