@@ -45,3 +45,8 @@ def test_sweep_physics_rate_runs():
     out = _run("scripts/sweep_physics_rate.py", "--rates", "240", "--clips", "walk", "kick", "--seconds", "0.3")
     rows = [line.split() for line in out.splitlines()[1:]]
     assert [r[1:3] for r in rows] == [["walk", "clip"], ["walk", "policy"], ["kick", "clip"]]
+
+
+def test_compare_dynamics_prints_every_link():
+    out = _run("scripts/compare_dynamics.py", "--skill", "walk", "--updates", "1", "--clip-pd")
+    assert "after 1 update(s)" in out and sum(line.startswith(("root", "left_wrist")) for line in out.splitlines()) == 2
