@@ -50,7 +50,8 @@ def main() -> None:
     print(f"{'link':15s} {'pybullet angular velocity':>28s} {'mjhumanoid':>28s}")
     for i, name in enumerate(phys.layout.names):
         sl = slice(107 + 6 * i + 3, 107 + 6 * i + 6)
-        print(f"{name:15s} {np.array2string(theirs[sl], precision=3):>28s} {np.array2string(ours[sl], precision=3):>28s}")
+        theirs_text, ours_text = np.array2string(theirs[sl], precision=3), np.array2string(ours[sl], precision=3)
+        print(f"{name:15s} {theirs_text:>28s} {ours_text:>28s}")
 
 
 if __name__ == "__main__":

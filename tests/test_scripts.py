@@ -49,4 +49,5 @@ def test_sweep_physics_rate_runs():
 
 def test_compare_dynamics_prints_every_link():
     out = _run("scripts/compare_dynamics.py", "--skill", "walk", "--updates", "1", "--clip-pd")
-    assert "after 1 update(s)" in out and sum(line.startswith(("root", "left_wrist")) for line in out.splitlines()) == 2
+    assert "after 1 update(s)" in out
+    assert sum(line.startswith(("root", "left_wrist")) for line in out.splitlines()) == 2
