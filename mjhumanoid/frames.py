@@ -10,11 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["vec_to_mujoco", "vec_to_deepmimic", "quat_to_mujoco", "quat_to_deepmimic", "YUP_TO_ZUP"]
-
-#: Rotation matrix taking DeepMimic (y-up) coordinates to MuJoCo (z-up) coordinates.
-YUP_TO_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
-
+__all__ = ["vec_to_mujoco", "vec_to_deepmimic", "quat_to_mujoco", "quat_to_deepmimic"]
 
 def vec_to_mujoco(v: np.ndarray) -> np.ndarray:
     """DeepMimic vector(s) ``[..., 3]`` (y-up) to MuJoCo (z-up)."""

@@ -149,6 +149,22 @@ class Clip:
         frac = np.clip((local - self._starts[seg]) / self.durations[seg], 0.0, 1.0)
         return count, seg, frac
 
+    def _interpolate(self, count, seg, frac) -> np.ndarray:
+        """qpos from cycle count, segment and fraction (scalars or arrays): lerp, then slerp from the tables."""
+        frac = np.asarray(frac, dtype=np.float64)
+        a, b = self._qpos[seg], self._qpos[seg + 1]
+        out = a + frac[..., None] * (b - a)
+        out[..., 0:3] += np.asarray(count)[..., None] * self._offset_mj
+        qa, qb, theta = self._slerp[0][seg], self._slerp[1][seg], self._slerp[2][seg]
+        f = frac[..., None]
+        sin = np.sin(theta)
+        small = sin < 1e-9
+        safe = np.where(small, 1.0, sin)
+        wa = np.where(small, 1.0 - f, np.sin((1.0 - f) * theta) / safe)
+        wb = np.where(small, f, np.sin(f * theta) / safe)
+        out[..., self._quat_cols] = wa[..., None] * qa + wb[..., None] * qb
+        return out
+
     def _locate_scalar(self, t: float) -> tuple[float, int, float]:
         """``_locate`` for one time, without array overhead."""
         if not math.isfinite(t):
@@ -164,13 +180,7 @@ class Clip:
 
     def qpos(self, t: float | np.ndarray) -> np.ndarray:
         """MuJoCo qpos (z-up, MuJoCo order) of the clip at time(s) t."""
-        count, seg, frac = self._locate(t)
-        a, b = self._qpos[seg], self._qpos[seg + 1]
-        out = a + frac[..., None] * (b - a)
-        out[..., 0:3] += count[..., None] * self._offset_mj
-        cols = self._quat_cols
-        out[..., cols] = quat.slerp(a[..., cols], b[..., cols], frac[..., None])
-        return out
+        return self._interpolate(*self._locate(t))
 
     def qvel(self, t: float | np.ndarray) -> np.ndarray:
         """MuJoCo qvel of the clip at time(s) t: finite differences over the current frame interval.
@@ -187,16 +197,7 @@ class Clip:
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(qpos(t), qvel(t))`` for one time, computed together (the environment's per-step query)."""
         count, seg, frac = self._locate_scalar(float(t))
-        a, b = self._qpos[seg], self._qpos[seg + 1]
-        qpos = a + frac * (b - a)
-        qpos[0:3] += count * self._offset_mj
-        qa, qb, theta = self._slerp[0][seg], self._slerp[1][seg], self._slerp[2][seg]
-        sin = np.sin(theta)
-        small = sin < 1e-9
-        safe = np.where(small, 1.0, sin)
-        wa = np.where(small, 1.0 - frac, np.sin((1.0 - frac) * theta) / safe)
-        wb = np.where(small, frac, np.sin(frac * theta) / safe)
-        qpos[self._quat_cols] = wa[:, None] * qa + wb[:, None] * qb
+        qpos = self._interpolate(count, seg, frac)
         qvel = self._qvel_segments[seg].copy()
         inverse_root = np.empty(4)
         mujoco.mju_negQuat(inverse_root, qpos[3:7])

@@ -54,12 +54,8 @@ class Physics(dm_mujoco.Physics):
         fall = np.zeros(self.model.nbody, dtype=bool)
         fall[L.body_id[list(DEFAULT_FALL_CONTACT_BODIES)]] = True
         return {
-            "ball": ball,
-            "hinge": hinge,
             "ball_qpos": np.stack([L.qpos_index(i) for i in ball]),
             "hinge_qpos": np.array([L.qpos_adr[i] for i in hinge]),
-            "ball_qvel": np.stack([L.qvel_index(i) for i in ball]),
-            "hinge_qvel": np.array([L.dof_adr[i] for i in hinge]),
             "ball_action": np.stack([action[int(i)] for i in ball]),
             "hinge_action": np.array([action[int(i)][0] for i in hinge]),
             "floor": np.array(floor),

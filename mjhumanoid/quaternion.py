@@ -13,12 +13,8 @@ __all__ = [
     "conj",
     "rotate",
     "cross",
-    "normalize",
-    "slerp",
     "to_rotvec",
     "from_axis_angle",
-    "angle",
-    "yaw_about",
 ]
 
 
@@ -62,29 +58,6 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def normalize(q: np.ndarray) -> np.ndarray:
-    """Scale to unit length."""
-    q = np.asarray(q, dtype=np.float64)
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray | float) -> np.ndarray:
-    """Spherical interpolation from ``a`` (t=0) to ``b`` (t=1) along the shorter arc."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    t = np.asarray(t, dtype=np.float64)[..., None]
-    dot = np.sum(a * b, axis=-1, keepdims=True)
-    b = np.where(dot < 0.0, -b, b)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin_theta = np.sin(theta)
-    small = sin_theta < 1e-9
-    safe = np.where(small, 1.0, sin_theta)
-    wa = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / safe)
-    wb = np.where(small, t, np.sin(t * theta) / safe)
-    return normalize(wa * a + wb * b)
-
-
 def to_rotvec(q: np.ndarray) -> np.ndarray:
     """Rotation vector (axis times angle, angle in [0, pi]) of unit quaternion(s)."""
     q = np.asarray(q, dtype=np.float64)
@@ -104,27 +77,3 @@ def from_axis_angle(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
     half = 0.5 * theta
     w = np.where(norm > 1e-12, np.cos(half), 1.0)
     return np.concatenate([w, unit * np.sin(half)], axis=-1)
-
-
-def angle(q: np.ndarray) -> np.ndarray:
-    """Rotation angle in [0, pi] of unit quaternion(s)."""
-    q = np.asarray(q, dtype=np.float64)
-    return 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
-
-
-def yaw_about(q: np.ndarray, up: int) -> np.ndarray:
-    """Quaternion(s) of the heading rotation of ``q`` about world axis ``up`` (1 = y, 2 = z).
-
-    The heading is the angle of the body's forward (+x) axis projected on the ground plane, as DeepMimic's
-    ``BuildHeadingTrans`` computes it.
-    """
-    fwd = rotate(q, np.array([1.0, 0.0, 0.0]))
-    if up == 1:
-        heading = np.arctan2(-fwd[..., 2], fwd[..., 0])
-    elif up == 2:
-        heading = np.arctan2(fwd[..., 1], fwd[..., 0])
-    else:
-        raise ValueError(f"up axis must be 1 (y) or 2 (z), got {up}")
-    axis = np.zeros(heading.shape + (3,))
-    axis[..., up] = 1.0
-    return from_axis_angle(axis, heading)

@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -21,7 +23,7 @@ def test_play_clips_prints_the_table():
     lines = [line for line in out.splitlines() if line.startswith(("walk", "roll"))]
     assert len(lines) == 2
     walk = lines[0].split()
-    assert float(walk[1]) == pytest_approx(1.2666) and float(walk[2]) == 1.0
+    assert float(walk[1]) == pytest.approx(1.2666, rel=1e-3) and float(walk[2]) == 1.0
 
 
 def test_bench_env_prints_ratios():
@@ -33,12 +35,6 @@ def test_converter_cli_writes_the_committed_model(tmp_path):
     target = tmp_path / "humanoid3d.xml"
     _run("-m", "mjhumanoid.converter", "--out", str(target))
     assert target.read_text() == (ROOT / "mjhumanoid" / "assets" / "humanoid3d.xml").read_text()
-
-
-def pytest_approx(x: float, rel: float = 1e-3):
-    import pytest
-
-    return pytest.approx(x, rel=rel)
 
 
 def test_sweep_physics_rate_runs():
