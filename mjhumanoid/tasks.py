@@ -11,6 +11,7 @@ from __future__ import annotations
 import collections
 import functools
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,11 +20,12 @@ from dm_control.suite import base
 from dm_control.utils import containers
 from dm_env import specs
 
+from mjhumanoid import quaternion as quat
 from mjhumanoid.motion import Clip, available_clips
 from mjhumanoid.physics import ACTION_SIZE, DEFAULT_FALL_CONTACT_BODIES, STATE_SIZE, Physics
 from mjhumanoid.reward import ImitationReward
 
-__all__ = ["SUITE", "ALL_TASKS", "load", "Imitation", "CONTROL_TIMESTEP", "DEFAULT_TIME_LIMIT"]
+__all__ = ["SUITE", "ALL_TASKS", "load", "Imitation", "RootAssist", "CONTROL_TIMESTEP", "DEFAULT_TIME_LIMIT"]
 
 CONTROL_TIMESTEP = 1 / 30  # seconds per action, DeepMimic's UpdateRate
 DEFAULT_TIME_LIMIT = 20.0  # seconds, as pybullet's DeepMimic env
@@ -40,12 +42,71 @@ ACTION_MAX = np.array([
 SUITE = containers.TaggedTasks()
 
 
+@dataclass(frozen=True)
+class RootAssist:
+    """A non-physical PD wrench on the root body toward the clip's root pose: off unless asked for.
+
+    Computed once per control step from the error to the clip's root pose at the end of that step and held over
+    its physics substeps (``data.xfrc_applied``, world frame, at the root's centre of mass). Held explicitly over
+    1/30 s, a damping term on the light root (6 kg, 0.02 kg m^2) overshoots, so the rotational damping is small:
+    the joints' stable PD couples the root to the rest of the body and damps it. The defaults keep every clip up
+    for 10 s under :class:`~mjhumanoid.experts.tracking.TrackingExpert` (``scripts/track_clips.py``).
+    """
+
+    kp_pos: float = 2000.0  # N/m, root position error
+    kd_pos: float = 200.0  # N s/m, root linear velocity error
+    kp_rot: float = 300.0  # N m/rad, root orientation error (rotation vector)
+    kd_rot: float = 5.0  # N m s/rad, root angular velocity error
+
+    def __post_init__(self) -> None:
+        gains = (self.kp_pos, self.kd_pos, self.kp_rot, self.kd_rot)
+        if not all(np.isfinite(g) and g >= 0 for g in gains):
+            raise ValueError(f"root assist gains must be finite and non-negative, got {gains}")
+
+    @classmethod
+    def coerce(cls, value: RootAssist | dict | bool | None) -> RootAssist | None:
+        """``True`` or a dict of gains -> a RootAssist; ``False`` / ``None`` -> no assistance."""
+        if value is None or value is False:
+            return None
+        if value is True:
+            return cls()
+        if isinstance(value, dict):
+            return cls(**value)
+        if isinstance(value, cls):
+            return value
+        raise TypeError(f"root_assist must be a bool, a dict of gains or a RootAssist, got {type(value).__name__}")
+
+    def wrench(self, physics: Physics, qpos_ref: np.ndarray, qvel_ref: np.ndarray) -> np.ndarray:
+        """(6,) world force (N) and torque (N m) pulling the root toward ``qpos_ref[:7]`` / ``qvel_ref[:6]``."""
+        q, v = physics.data.qpos, physics.data.qvel
+        force = self.kp_pos * (qpos_ref[:3] - q[:3]) + self.kd_pos * (qvel_ref[:3] - v[:3])
+        q_err = quat.mul(qpos_ref[3:7], quat.conj(q[3:7]))  # to_rotvec takes the short way round
+        omega = quat.rotate(q[3:7], v[3:6])  # free-joint angular velocity is in the body frame
+        omega_ref = quat.rotate(qpos_ref[3:7], qvel_ref[3:6])
+        torque = self.kp_rot * quat.to_rotvec(q_err) + self.kd_rot * (omega_ref - omega)
+        return np.concatenate([force, torque])
+
+
 class Imitation(base.Task):
-    """Track one clip; ``clip`` answers ``qpos(t)``, ``qvel(t)``, ``cycle_time`` and ``phase(t)``."""
+    """Track one clip; ``clip`` answers ``qpos(t)``, ``qvel(t)``, ``cycle_time`` and ``phase(t)``.
+
+    ``root_assist`` (a :class:`RootAssist`, ``True`` for its default gains; default off) adds a labelled,
+    non-physical wrench on the root; ``assist_force`` / ``assist_torque`` sum the magnitudes it applied per
+    control step over the episode (``assist_steps`` steps). ``extra_observations`` adds ``"clip_time"`` (1,), the
+    clip time of the observation in s, and ``"root_assist"`` (6,), the wrench held over the last control step
+    (zeros when off), so that policies and datasets outside the process can read them.
+    """
 
     def __init__(self, clip_name: str, physics: Physics, random=None, rsi: bool = True,
-                 fall_contact_bodies: tuple[int, ...] | None = None) -> None:
+                 fall_contact_bodies: tuple[int, ...] | None = None,
+                 root_assist: RootAssist | dict | bool | None = None, extra_observations: bool = False) -> None:
         super().__init__(random=random)
+        self.root_assist = RootAssist.coerce(root_assist)
+        self.extra_observations = extra_observations
+        self._root_body = int(physics.layout.body_id[0])
+        self._wrench = np.zeros(6)
+        self.assist_force = self.assist_torque = 0.0
+        self.assist_steps = 0
         self.clip = Clip.load(clip_name, physics.layout)
         if fall_contact_bodies is None:
             fall_contact_bodies = deepmimic_fall_contact_bodies(self.clip.name)
@@ -66,6 +127,9 @@ class Imitation(base.Task):
         self.start_time = float(self.random.uniform(0.0, self.clip.cycle_time)) if self.rsi else 0.0
         self.diverged = False
         self.fallen = False
+        self._wrench = np.zeros(6)
+        self.assist_force = self.assist_torque = 0.0
+        self.assist_steps = 0
         qpos = self.clip.qpos(self.start_time)
         physics.data.qpos[:] = qpos
         physics.data.qvel[:] = self.clip.qvel(self.start_time)
@@ -73,6 +137,18 @@ class Imitation(base.Task):
 
     def before_step(self, action, physics: Physics) -> None:
         physics.set_pd_targets(action)
+        if self.root_assist is not None:
+            reference = self.clip.reference(self.clip_time(physics) + CONTROL_TIMESTEP)
+            self._wrench = self.root_assist.wrench(physics, *reference)
+            physics.data.xfrc_applied[self._root_body] = self._wrench
+            self.assist_force += float(np.linalg.norm(self._wrench[:3]))
+            self.assist_torque += float(np.linalg.norm(self._wrench[3:]))
+            self.assist_steps += 1
+
+    def mean_assist(self) -> tuple[float, float]:
+        """Mean root-assist force (N) and torque (N m) magnitude per control step this episode (0 when off)."""
+        steps = max(self.assist_steps, 1)
+        return self.assist_force / steps, self.assist_torque / steps
 
     def after_step(self, physics: Physics) -> None:
         self.diverged = self.diverged or physics.diverged()
@@ -82,13 +158,22 @@ class Imitation(base.Task):
         return specs.BoundedArray((ACTION_SIZE,), np.float64, ACTION_MIN, ACTION_MAX, name="pd_targets")
 
     def observation_spec(self, physics: Physics) -> collections.OrderedDict:
-        return collections.OrderedDict(state=specs.Array((STATE_SIZE,), np.float64, name="state"))
+        obs = collections.OrderedDict(state=specs.Array((STATE_SIZE,), np.float64, name="state"))
+        if self.extra_observations:
+            obs["clip_time"] = specs.Array((1,), np.float64, name="clip_time")
+            obs["root_assist"] = specs.Array((6,), np.float64, name="root_assist")
+        return obs
 
     def get_observation(self, physics: Physics) -> collections.OrderedDict:
-        if self.diverged:
-            return collections.OrderedDict(state=np.zeros(STATE_SIZE))
         t = self.clip_time(physics)
-        return collections.OrderedDict(state=physics.deepmimic_state(t / self.clip.cycle_time % 1.0))
+        if self.diverged:
+            obs = collections.OrderedDict(state=np.zeros(STATE_SIZE))
+        else:
+            obs = collections.OrderedDict(state=physics.deepmimic_state(t / self.clip.cycle_time % 1.0))
+        if self.extra_observations:
+            obs["clip_time"] = np.array([t])
+            obs["root_assist"] = self._wrench.copy()
+        return obs
 
     def get_reward(self, physics: Physics) -> float:
         if self.diverged:
@@ -113,9 +198,11 @@ def deepmimic_fall_contact_bodies(clip_name: str) -> tuple[int, ...]:
 
 def _make(clip_name: str, time_limit: float = DEFAULT_TIME_LIMIT, random=None, rsi: bool = True,
           physics_timestep: float | None = None, fall_contact_bodies: tuple[int, ...] | None = None,
+          root_assist: RootAssist | dict | bool | None = None, extra_observations: bool = False,
           environment_kwargs: dict | None = None) -> control.Environment:
     physics = Physics.from_scene(timestep=physics_timestep)
-    task = Imitation(clip_name, physics, random=random, rsi=rsi, fall_contact_bodies=fall_contact_bodies)
+    task = Imitation(clip_name, physics, random=random, rsi=rsi, fall_contact_bodies=fall_contact_bodies,
+                     root_assist=root_assist, extra_observations=extra_observations)
     kwargs = dict(environment_kwargs or {})
     kwargs.setdefault("time_limit", time_limit)
     kwargs.setdefault("control_timestep", CONTROL_TIMESTEP)
@@ -136,7 +223,9 @@ def load(task_name: str, task_kwargs: dict | None = None, environment_kwargs: di
 
     ``task_kwargs``: ``random`` (seed or RandomState), ``rsi`` (reference state initialisation, default on),
     ``physics_timestep`` (seconds, default 1/240), ``fall_contact_bodies`` (DeepMimic link ids; default: the
-    clip's DeepMimic arguments file, else every link but the ankles). ``environment_kwargs``: ``time_limit``
+    clip's DeepMimic arguments file, else every link but the ankles), ``root_assist`` (``True``, a dict of
+    :class:`RootAssist` gains, or a RootAssist; default off), ``extra_observations`` (add ``"clip_time"`` and
+    ``"root_assist"`` to the observation; default off). ``environment_kwargs``: ``time_limit``
     (seconds, default 20) and anything else ``control.Environment`` takes.
     """
     if task_name not in SUITE:

@@ -1,4 +1,5 @@
-"""Cached (incremental) vs naive WaveNet generation, same process: a 40-step rollout of the default model.
+"""Cached (incremental) vs naive WaveNet generation, same process: a 40-step rollout of the default model
+(the training defaults of svae_torchrl/config.py: latent size and WaveNet sizes).
 
 The naive rollout re-runs the whole stack over the growing prefix at every step (O(T^2) work); the cached
 one feeds one state per step through the per-layer queues (O(T)). Both start from the same first state and
@@ -17,7 +18,8 @@ from collections.abc import Callable
 
 import torch
 
-from svae_torchrl.modules import ConditionalWaveNet, WaveNetConfig
+from svae_torchrl.config import TrainConfig
+from svae_torchrl.modules import ConditionalWaveNet
 
 
 def median_seconds(fn: Callable[[], torch.Tensor], repeats: int) -> float:
@@ -36,12 +38,12 @@ def main() -> None:
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 32, 64], help="rollouts run together")
     parser.add_argument("--repeats", type=int, default=10, help="timed runs per measurement (median reported)")
     parser.add_argument("--state-dim", type=int, default=197, help="DeepMimic's state width")
-    parser.add_argument("--latent-dim", type=int, default=32, help="width of z")
+    parser.add_argument("--latent-dim", type=int, default=TrainConfig().latent_dim, help="width of z")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
     torch.manual_seed(args.seed)
-    config = WaveNetConfig()
+    config = TrainConfig().wavenet_config()
     net = ConditionalWaveNet(args.state_dim, args.latent_dim, config).eval()
     print(f"WaveNet {config}, receptive field {net.receptive_field}, {sum(p.numel() for p in net.parameters())} "
           f"parameters; {args.steps}-step rollouts; torch {torch.__version__}, {torch.get_num_threads()} threads")

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Idempotent set-up on a fresh Debian machine with Python 3.11: libosmesa6 (apt, when missing), a .venv in the
-# repo root with torch 2.13.0 (CPU) installed first, then this package with its dev extras. Sourced by
+# Idempotent set-up on a fresh Debian machine with Python 3.11: libosmesa6 and chromium (apt, when missing), a
+# .venv in the repo root with torch 2.13.0 (CPU) installed first, then this package with its dev extras. Sourced by
 # scripts/run.sh and scripts/test.sh; a rerun with nothing changed takes well under a second.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -13,6 +13,11 @@ if ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then
   echo "[setup] installing libosmesa6 (offscreen rendering)" >&2
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libosmesa6 >/dev/null
+fi
+if ! command -v chromium >/dev/null 2>&1; then
+  echo "[setup] installing chromium (headless browser: the report test plays its videos)" >&2
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq && $SUDO DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
 fi
 
 WANT="$(cat "$ROOT/pyproject.toml" "$ROOT/scripts/setup_env.sh" | sha256sum | cut -d' ' -f1)"

@@ -96,3 +96,8 @@ def composite_batch(batch_size: int, length: int, *, seed: int = 0) -> TensorDic
 
     subskills = torch.stack([draw(name) for name in SUBSKILLS], dim=1)
     return TensorDict({keys.COMPLEX: draw(COMPLEX), keys.SUBSKILLS: subskills}, batch_size=[batch_size])
+
+
+def clip_episode(name: str) -> TensorDict:
+    """The whole clip as one episode, a TensorDict [n_transitions] (the layout of one demonstration)."""
+    return clip_windows(name, len(clip_poses(name)) - 1)[0]

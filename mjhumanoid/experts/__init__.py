@@ -1,4 +1,4 @@
-"""Pre-trained expert policies: DeepMimic's humanoid3d actors, read from TensorFlow checkpoints without TF."""
+"""Expert policies: DeepMimic's pre-trained humanoid3d actors (TF checkpoints read without TF) and a clip tracker."""
 
 from mjhumanoid.experts.deepmimic_policy import (
     EXPLORATION_NOISE,
@@ -14,6 +14,7 @@ from mjhumanoid.experts.tf_checkpoint import (
     masked_crc32c,
     read_checkpoint,
 )
+from mjhumanoid.experts.tracking import TrackingExpert
 
 __all__ = [
     "EXPLORATION_NOISE",
@@ -22,6 +23,7 @@ __all__ = [
     "CheckpointReader",
     "DeepMimicPolicy",
     "TensorInfo",
+    "TrackingExpert",
     "crc32c",
     "masked_crc32c",
     "read_checkpoint",

@@ -1,0 +1,182 @@
+"""The training configuration: one typed, documented dataclass, with ``--key value`` command-line overrides.
+
+The defaults are a quick preset that trains at a useful rate on a 2-core CPU; every field is documented where
+it is declared. ``TrainConfig.from_args(["--objective", "nonvariational_mi", "--steps", "200"])`` gives the
+defaults with those two fields replaced; types are checked and unknown keys rejected with the known ones listed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import typing
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from mjhumanoid.catalogue import load_catalogue
+from svae_torchrl.modules import EncoderConfig, PolicyConfig, WaveNetConfig
+
+OBJECTIVES = ("cvae", "variational_mi", "nonvariational_mi", "composition_kl")
+TAU_SOURCES = ("complex", "V")
+LOGGERS = ("csv", "tensorboard")
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on; saved in every checkpoint."""
+
+    # What to optimise (paper section 2-3; "composition_kl" is ours, not the paper's).
+    objective: str = "cvae"  # cvae (eq. 1), variational_mi (eq. 6), nonvariational_mi (eq. 7), composition_kl
+    complex_skill: str = "spinkick"  # a composite skill of motions/catalogue.json
+    subskills: tuple[str, ...] = ()  # its subskills, in batch order; () = the catalogue's list for complex_skill
+    reconstruct: tuple[str, ...] = ("complex", "subskills")  # window groups eq. 1 reconstructs
+    lmbda: float = 0.1  # the paper's lambda: weight of the shaping term (MI bound or composition KL)
+    beta: float = 1.0  # weight of eq. 1's KL(q(z|s) || N(0, I)); 1 is the paper's CVAE
+    tau_source: str = "complex"  # latent tau~ is generated from (MI objectives): "complex" posterior or "V"
+    num_samples: int = 1  # N draws of (z_1:M, V, tau~) per row in the MI bound
+
+    # Data.
+    data: str = ""  # demonstrations root (svae_torchrl.data.DemoWindows); "" = clip-tracking rollouts (below)
+    tracking_episodes: int = 8  # without --data: episodes per skill of clip-PD tracking in mjhumanoid (RSI)
+    tracking_steps: int = 90  # without --data: control steps per tracking episode at most (30 Hz)
+    complex_window: int = 16  # T_c: transitions per complex-skill window
+    subskill_window: int = 16  # T_s: transitions per subskill window
+    batch_size: int = 16  # rows per composition batch (one complex + M subskill windows each)
+
+    # Model sizes.
+    latent_dim: int = 16  # dimension of z
+    encoder_hidden: int = 64  # BiLSTM units per direction (encoder and Q_alpha)
+    attention_size: int = 32  # width of the attention scorer
+    wavenet_channels: int = 32  # residual and skip channels of the state decoder
+    wavenet_dilations: tuple[int, ...] = (1, 2, 4, 8)  # one dilation stack (kernel 2: receptive field 16)
+    num_mixtures: int = 1  # Gaussian components per next state
+    policy_hidden: tuple[int, ...] = (128, 128)  # policy MLP hidden layers
+
+    # Optimisation.
+    seed: int = 0  # seeds torch, numpy, python's random and the window samplers
+    lr: float = 1e-3  # Adam learning rate
+    max_grad_norm: float = 10.0  # gradient-norm clip; 0 disables
+    steps: int = 300  # optimiser steps in all (a resumed run continues up to this)
+
+    # Evaluation, logging, checkpoints (intervals in optimiser steps; 0 disables).
+    eval_interval: int = 50  # evaluate (generation/composition MSE, additivity, physics) every this many steps
+    eval_demos: int = 4  # demonstrations per skill in the evaluation set (the first of each episode list)
+    eval_window: int = 32  # transitions generated per evaluation rollout (clipped to the demo's length)
+    physics_eval: bool = True  # also run the policy in mjhumanoid physics (needs 197-D states, 36-D actions)
+    log_interval: int = 10  # log training losses every this many steps
+    checkpoint_interval: int = 50  # write out_dir/checkpoint.pt every this many steps (and at the end)
+    out_dir: str = "runs/default"  # checkpoint and logs (out_dir/logs/scalars/*.csv)
+    logger: str = "csv"  # "csv" (torchrl CSVLogger) or "tensorboard" (needs the tensorboard package)
+    progress: bool = True  # tqdm progress bar
+    resume: bool = False  # continue from out_dir/checkpoint.pt (config must match, steps may grow)
+
+    def __post_init__(self) -> None:
+        catalogue = load_catalogue()
+        _check_choice("objective", self.objective, OBJECTIVES)
+        _check_choice("tau_source", self.tau_source, TAU_SOURCES)
+        _check_choice("logger", self.logger, LOGGERS)
+        if self.complex_skill not in catalogue:
+            raise ValueError(f"complex_skill {self.complex_skill!r} is not in the catalogue: {sorted(catalogue)}")
+        if not self.subskills:
+            if not catalogue[self.complex_skill].subskills:
+                raise ValueError(f"complex_skill {self.complex_skill!r} has no subskills in the catalogue; "
+                                 "pass --subskills a,b,c")
+            object.__setattr__(self, "subskills", catalogue[self.complex_skill].subskills)
+        unknown = [s for s in self.subskills if s not in catalogue]
+        if unknown:
+            raise ValueError(f"subskills {unknown} are not in the catalogue: {sorted(catalogue)}")
+        if not self.reconstruct or any(g not in ("complex", "subskills") for g in self.reconstruct):
+            raise ValueError(f"reconstruct must name 'complex' and/or 'subskills', got {self.reconstruct}")
+        for name in ("num_samples", "tracking_episodes", "tracking_steps", "complex_window", "subskill_window",
+                     "batch_size", "latent_dim", "encoder_hidden", "attention_size", "wavenet_channels",
+                     "num_mixtures", "steps", "eval_demos", "eval_window"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("eval_interval", "log_interval", "checkpoint_interval", "max_grad_norm"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0 disables), got {getattr(self, name)}")
+        if self.complex_window < 2 and self.objective in ("variational_mi", "nonvariational_mi"):
+            raise ValueError("the MI objectives need complex_window >= 2 to generate tau~")
+        if self.lr <= 0 or self.lmbda < 0 or self.beta < 0:
+            raise ValueError(f"need lr > 0, lmbda >= 0, beta >= 0; got {self.lr}, {self.lmbda}, {self.beta}")
+        if not self.wavenet_dilations or min(self.wavenet_dilations) < 1 or not self.policy_hidden:
+            raise ValueError("wavenet_dilations and policy_hidden must be non-empty lists of positive integers")
+
+    # ---- the module configs these sizes describe ----------------------------------------------------------
+    def encoder_config(self) -> EncoderConfig:
+        return EncoderConfig(hidden_size=self.encoder_hidden, attention_size=self.attention_size)
+
+    def wavenet_config(self) -> WaveNetConfig:
+        return WaveNetConfig(residual_channels=self.wavenet_channels, skip_channels=self.wavenet_channels,
+                             dilations=self.wavenet_dilations, num_mixtures=self.num_mixtures)
+
+    def policy_config(self) -> PolicyConfig:
+        return PolicyConfig(hidden_sizes=self.policy_hidden)
+
+    def skills(self) -> tuple[str, ...]:
+        """The complex skill, then its subskills: the order of skill ids."""
+        return (self.complex_skill, *self.subskills)
+
+    def to_dict(self) -> dict[str, object]:
+        """Plain types only (str, int, float, bool, tuples), so it loads with ``torch.load(weights_only=True)``."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, object]) -> TrainConfig:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+    @classmethod
+    def from_args(cls, argv: Sequence[str], base: TrainConfig | None = None) -> TrainConfig:
+        """``base`` (default: the defaults) with ``--key value`` / ``--key=value`` overrides.
+
+        Keys may use dashes or underscores; tuples are comma-separated (``--subskills kick,spin``); a bool key
+        given with no value means true (``--resume``).
+        """
+        base = base or cls()
+        hints = typing.get_type_hints(cls)
+        names = [f.name for f in dataclasses.fields(cls)]
+        overrides: dict[str, object] = {}
+        args = list(argv)
+        while args:
+            token = args.pop(0)
+            if not token.startswith("--") or token == "--":
+                raise ValueError(f"expected --key value, got {token!r} (keys: {', '.join(names)})")
+            key, _, value = token[2:].partition("=")
+            key = key.replace("-", "_")
+            if key not in hints:
+                close = difflib.get_close_matches(key, names, n=3)
+                hint = f"; did you mean {', '.join('--' + c for c in close)}?" if close else ""
+                raise ValueError(f"unknown config key --{key}{hint} (keys: {', '.join(names)})")
+            if not value and "=" not in token:
+                if hints[key] is bool and (not args or args[0].startswith("--")):
+                    value = "true"
+                elif not args:
+                    raise ValueError(f"--{key} needs a value")
+                else:
+                    value = args.pop(0)
+            overrides[key] = _parse(key, value, hints[key])
+        return dataclasses.replace(base, **overrides)
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+
+
+def _parse(key: str, text: str, kind: object) -> object:
+    """Parse a command-line value as the field's type: int, float, bool, str or tuple[int | str, ...]."""
+    try:
+        if kind is bool:
+            if text.lower() not in (*_TRUE, *_FALSE):
+                raise ValueError(f"expected one of {_TRUE + _FALSE}")
+            return text.lower() in _TRUE
+        if kind is int or kind is float or kind is str:
+            return kind(text)
+        if typing.get_origin(kind) is tuple:
+            item = typing.get_args(kind)[0]
+            return tuple(item(part) for part in text.split(",") if part.strip())
+    except ValueError as err:
+        raise ValueError(f"--{key}: cannot read {text!r} as {getattr(kind, '__name__', kind)} ({err})") from err
+    raise TypeError(f"--{key}: unsupported field type {kind}")
+

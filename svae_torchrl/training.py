@@ -1,0 +1,195 @@
+"""The training loop: sample a composition batch, evaluate the objective, take an Adam step; log, evaluate and
+checkpoint at their intervals. Seeded end to end and resumable exactly (see :mod:`svae_torchrl.checkpoint`).
+
+    result = train(TrainConfig(objective="nonvariational_mi", steps=200, out_dir="runs/nvmi"))
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.record.loggers import Logger
+from tqdm import tqdm
+
+from mjhumanoid.catalogue import load_catalogue
+from svae_torchrl.batches import CompositionBatches, EpisodeWindows, tracking_episodes
+from svae_torchrl.checkpoint import global_rng_state, load_checkpoint, save_checkpoint, set_global_rng_state
+from svae_torchrl.config import TrainConfig
+from svae_torchrl.evaluate import DEEPMIMIC_ACTION_DIM, DEEPMIMIC_STATE_DIM, EvalSet, evaluate
+from svae_torchrl.modules import (
+    make_encoder_network,
+    make_policy_network,
+    make_state_decoder_network,
+    make_variational_network,
+)
+from svae_torchrl.objectives import CompositionKLLoss, CVAELoss, NonVariationalMILoss, VariationalMILoss
+
+CHECKPOINT = "checkpoint.pt"
+# Fields a resumed run may change: they do not alter what is computed at a given step.
+_RESUMABLE_CHANGES = frozenset({"steps", "resume", "progress", "log_interval", "checkpoint_interval", "logger"})
+
+
+@dataclass
+class TrainResult:
+    """What a call to :func:`train` did: the total loss at each step it ran, evaluations by step, checkpoint."""
+
+    losses: dict[int, float] = field(default_factory=dict)
+    evaluations: dict[int, dict[str, float]] = field(default_factory=dict)
+    checkpoint: Path | None = None
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch, numpy and python's global generators (the window samplers are seeded by their sources)."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def build_loss(config: TrainConfig, state_dim: int, action_dim: int) -> CVAELoss:
+    """The objective ``config.objective`` over freshly initialised networks of the configured sizes."""
+    latent = config.latent_dim
+    nets = (make_encoder_network(state_dim, latent, config.encoder_config()),
+            make_state_decoder_network(state_dim, latent, config.wavenet_config()),
+            make_policy_network(state_dim, latent, action_dim, config.policy_config()))
+    common = {"beta": config.beta, "reconstruct": config.reconstruct}
+    mi = {"lmbda": config.lmbda, "tau_source": config.tau_source, "num_samples": config.num_samples, **common}
+    if config.objective == "cvae":
+        return CVAELoss(*nets, **common)
+    if config.objective == "variational_mi":
+        q_alpha = make_variational_network(state_dim, latent, action_dim, config.encoder_config())
+        return VariationalMILoss(*nets, q_alpha, **mi)
+    if config.objective == "nonvariational_mi":
+        return NonVariationalMILoss(*nets, **mi)
+    return CompositionKLLoss(*nets, lmbda=config.lmbda, **common)
+
+
+def make_batches(config: TrainConfig) -> CompositionBatches:
+    """The complex skill's and its subskills' window sources: recorded demonstrations under ``config.data``
+    (:class:`svae_torchrl.data.DemoWindows`), or else clip-tracking rollouts in mjhumanoid."""
+    windows = (config.complex_window, *[config.subskill_window] * len(config.subskills))
+    seeds = [config.seed + i for i in range(len(windows))]  # one sampler stream per skill
+    if config.data:
+        try:
+            from svae_torchrl.data import DemoWindows
+        except ImportError as err:
+            raise RuntimeError(f"--data {config.data} needs svae_torchrl.data.DemoWindows, which cannot be "
+                               f"imported ({err}); leave --data empty to train on clip-tracking rollouts") from err
+        sources = [DemoWindows(config.data, skill, window, seed=seed)
+                   for skill, window, seed in zip(config.skills(), windows, seeds, strict=True)]
+    else:
+        catalogue = load_catalogue()
+        sources = [EpisodeWindows(tracking_episodes(catalogue[skill].clip, skill_id=i,
+                                                    num_episodes=config.tracking_episodes,
+                                                    max_steps=config.tracking_steps, seed=seed),
+                                  window, skill=skill, seed=seed)
+                   for i, (skill, window, seed) in enumerate(zip(config.skills(), windows, seeds, strict=True))]
+    return CompositionBatches(sources[0], sources[1:])
+
+
+def make_eval_set(config: TrainConfig, batches: CompositionBatches) -> EvalSet:
+    """The first ``eval_demos`` episodes of each skill (the sources' ``episodes()``), and the physics demo."""
+    sources = (batches.complex_source, *batches.subskill_sources)
+    if not all(callable(getattr(s, "episodes", None)) for s in sources):
+        raise ValueError("evaluation needs sources with episodes(); set --eval_interval 0 to train without it")
+    physical = (batches.state_dim, batches.action_dim) == (DEEPMIMIC_STATE_DIM, DEEPMIMIC_ACTION_DIM)
+    clip = load_catalogue()[config.complex_skill].clip if config.physics_eval and physical else None
+    return EvalSet.from_episodes(sources[0].episodes(), [s.episodes() for s in sources[1:]],
+                                 num_demos=config.eval_demos, rollout_steps=config.eval_window,
+                                 complex_window=config.complex_window, subskill_window=config.subskill_window,
+                                 clip=clip)
+
+
+def make_logger(config: TrainConfig) -> Logger:
+    """A TorchRL logger writing under ``out_dir/logs`` (CSV: ``scalars/<name>.csv``, rows ``step,value``)."""
+    if config.logger == "tensorboard":
+        try:
+            from torchrl.record.loggers.tensorboard import TensorboardLogger
+            return TensorboardLogger(exp_name="logs", log_dir=config.out_dir)
+        except ImportError as err:
+            raise RuntimeError(f"--logger tensorboard needs the tensorboard package ({err}); "
+                               "use --logger csv") from err
+    from torchrl.record.loggers import CSVLogger
+    return CSVLogger(exp_name="logs", log_dir=config.out_dir)
+
+
+def train(config: TrainConfig, batches: CompositionBatches | None = None, *, stop_after: int | None = None
+          ) -> TrainResult:
+    """Train ``config.objective`` up to ``config.steps`` optimiser steps (from the checkpoint if ``config.resume``).
+
+    ``batches``: the composition sampler (default :func:`make_batches`); ``stop_after``: return after that
+    step as if killed there (for tests), without the final checkpoint.
+    """
+    seed_everything(config.seed)
+    batches = batches or make_batches(config)
+    loss = build_loss(config, batches.state_dim, batches.action_dim)
+    optimiser = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    eval_set = make_eval_set(config, batches) if config.eval_interval else None
+    path = Path(config.out_dir) / CHECKPOINT
+    start = _restore(path, config, loss, optimiser, batches) if config.resume else 0
+    if config.resume:
+        _truncate_csv_logs(Path(config.out_dir) / "logs" / "scalars", start)
+    logger, result = make_logger(config), TrainResult(checkpoint=path)
+
+    def evaluate_and_log(step: int) -> None:
+        result.evaluations[step] = evaluate(loss, eval_set, seed=config.seed)
+        for name, value in result.evaluations[step].items():
+            logger.log_scalar(f"eval/{name}", value, step=step)
+
+    if start == 0 and eval_set is not None:
+        evaluate_and_log(0)
+    progress = tqdm(range(start + 1, config.steps + 1), initial=start, total=config.steps,
+                    disable=not config.progress, desc=config.objective)
+    for step in progress:
+        out = loss(batches.sample(config.batch_size))
+        total = sum(value for key, value in out.items() if key.startswith("loss_"))
+        optimiser.zero_grad()
+        total.backward()
+        if config.max_grad_norm:
+            torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
+        optimiser.step()
+        result.losses[step] = total.item()
+
+        if config.log_interval and step % config.log_interval == 0:
+            logger.log_scalar("train/loss", result.losses[step], step=step)
+            for name, value in out.items():
+                logger.log_scalar(f"train/{name}", value.item(), step=step)
+            progress.set_postfix(loss=f"{result.losses[step]:.4g}")
+        if eval_set is not None and step % config.eval_interval == 0:
+            evaluate_and_log(step)
+        if step == stop_after:
+            return result
+        if (config.checkpoint_interval and step % config.checkpoint_interval == 0) or step == config.steps:
+            save_checkpoint(path, {"step": step, "config": config.to_dict(), "model": loss.state_dict(),
+                                   "optimiser": optimiser.state_dict(), "rng": global_rng_state(),
+                                   "sampler": batches.state_dict()})
+    return result
+
+
+def _restore(path: Path, config: TrainConfig, loss: CVAELoss, optimiser: torch.optim.Optimizer,
+             batches: CompositionBatches) -> int:
+    """Load the checkpoint into the model, optimiser, generators and sampler; returns its step."""
+    state = load_checkpoint(path)
+    saved = TrainConfig.from_dict(state["config"])
+    changed = {k for k, v in config.to_dict().items() if saved.to_dict()[k] != v} - _RESUMABLE_CHANGES
+    if changed:
+        raise ValueError(f"{path} was written with a different config: {sorted(changed)} differ "
+                         f"({', '.join(f'{k}={saved.to_dict()[k]!r}' for k in sorted(changed))})")
+    if state["step"] > config.steps:
+        raise ValueError(f"{path} is at step {state['step']}, beyond --steps {config.steps}")
+    loss.load_state_dict(state["model"])
+    optimiser.load_state_dict(state["optimiser"])
+    set_global_rng_state(state["rng"])
+    batches.load_state_dict(state["sampler"])
+    return int(state["step"])
+
+
+def _truncate_csv_logs(folder: Path, step: int) -> None:
+    """Drop CSV rows logged after ``step`` (written by a run killed after its last checkpoint): the resumed
+    run logs those steps again."""
+    for csv in folder.rglob("*.csv"):
+        rows = csv.read_text().splitlines(keepends=True)
+        csv.write_text("".join(r for r in rows if int(r.split(",", 1)[0]) <= step))

@@ -1,0 +1,55 @@
+"""The TorchRL env over mjhumanoid: specs, dtypes, per-episode seeding, expert policies."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from svae_torchrl import keys
+from svae_torchrl.envs import episode_seed, expert_policy, make_env, skill_names
+
+
+@pytest.mark.parametrize("root_assist", [False, True])
+def test_env_specs_pass_torchrl_checks(root_assist):
+    env = make_env("spinkick", seed=0, time_limit=0.3, root_assist=root_assist)
+    check_env_specs(env)
+    td = env.rollout(5, expert_policy("tracking", "spinkick"))
+    assert td[keys.STATE].shape == (5, 197) and td[keys.STATE].dtype == torch.float32
+    assert td[keys.ACTION].shape == (5, 36) and td[keys.ACTION].dtype == torch.float32
+    assert td[keys.NEXT_STATE].dtype == torch.float32
+    assert (td[keys.NEXT, keys.ROOT_ASSIST].abs().sum() > 0) == root_assist
+
+
+def test_episode_depends_only_on_its_id():
+    """Episode 3 starts from the same RSI state whether it is played first or fourth."""
+    alone = make_env("walk", seed=7, episode_ids=[3]).reset()
+    env = make_env("walk", seed=7, episode_ids=[0, 1, 2, 3])
+    starts = [env.reset() for _ in range(4)]
+    assert [int(s[keys.EPISODE_ID]) for s in starts] == [0, 1, 2, 3]
+    torch.testing.assert_close(starts[3][keys.STATE], alone[keys.STATE], rtol=0, atol=0)
+    assert not torch.equal(starts[0][keys.CLIP_TIME], starts[1][keys.CLIP_TIME])  # RSI varies the start
+    assert int(env.reset()[keys.EPISODE_ID]) == -1  # past the schedule: a surplus episode
+    assert episode_seed(7, "walk", 3) != episode_seed(7, "jump", 3)
+
+
+def test_action_noise_is_reproducible_per_episode_and_step():
+    env = make_env("kick", seed=0, episode_ids=[0], time_limit=0.2)
+    clean = env.rollout(4, expert_policy("tracking", "kick"))
+    env = make_env("kick", seed=0, episode_ids=[0], time_limit=0.2)
+    noisy = env.rollout(4, expert_policy("tracking", "kick", noise_std=0.1, seed=5))
+    again = noisy.exclude(keys.ACTION, keys.NEXT).clone()
+    expert_policy("tracking", "kick", noise_std=0.1, seed=5)(again)
+    torch.testing.assert_close(again[keys.ACTION], noisy[keys.ACTION], rtol=0, atol=0)
+    assert torch.equal(clean[0][keys.STATE], noisy[0][keys.STATE])
+    assert 0.05 < (noisy[keys.ACTION] - clean[keys.ACTION])[0].std() < 0.2
+
+
+def test_bad_arguments_are_refused():
+    assert "spinkick" in skill_names()
+    with pytest.raises(KeyError, match="unknown skill"):
+        make_env("moonwalk", seed=0)
+    with pytest.raises(ValueError, match="no DeepMimic policy"):
+        expert_policy("deepmimic", "kick")
+    with pytest.raises(ValueError, match="unknown expert"):
+        expert_policy("oracle", "walk")

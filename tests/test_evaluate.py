@@ -1,0 +1,141 @@
+"""Evaluation on real 197-D demonstrations: clip-tracking rollouts in mjhumanoid (spin kick, kick, spin, jump)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import mjhumanoid
+from svae_torchrl import keys
+from svae_torchrl.batches import CompositionBatches, EpisodeWindows, tracking_episodes
+from svae_torchrl.config import TrainConfig
+from svae_torchrl.evaluate import (
+    EvalSet,
+    _start_at_phase,
+    additivity,
+    encode,
+    evaluate,
+    policy_in_physics,
+    rollout_mse,
+    skill_embedding,
+)
+from svae_torchrl.training import build_loss
+
+SKILLS = ("spinkick", "kick", "spin", "jump")
+CONFIG = TrainConfig(latent_dim=4, encoder_hidden=16, attention_size=16, wavenet_channels=32,
+                     wavenet_dilations=(1, 2, 4), policy_hidden=(64,), complex_window=8, subskill_window=8,
+                     batch_size=8, lr=3e-3, reconstruct=("complex",))
+
+
+@pytest.fixture(scope="module")
+def episodes() -> dict[str, list]:
+    return {name: tracking_episodes(name, skill_id=i, num_episodes=2, max_steps=24, seed=i)
+            for i, name in enumerate(SKILLS)}
+
+
+@pytest.fixture(scope="module")
+def eval_set(episodes) -> EvalSet:
+    return EvalSet.from_episodes(episodes["spinkick"], [episodes[s] for s in SKILLS[1:]], num_demos=2,
+                                 rollout_steps=12, complex_window=8, subskill_window=8, clip="spinkick")
+
+
+def narrow(episode, width: int):
+    """The episode with only the first ``width`` state and action entries (a wrongly shaped demo)."""
+    return episode.apply(lambda x: x[..., :width] if x.ndim > 1 else x)
+
+
+def fresh_loss():
+    torch.manual_seed(0)
+    return build_loss(CONFIG, 197, 36)
+
+
+def test_tracking_episodes_are_real_deepmimic_rollouts(episodes):
+    episode = episodes["spinkick"][0]
+    assert episode[keys.STATE].shape[-1] == 197 and episode[keys.ACTION].shape[-1] == 36
+    torch.testing.assert_close(episode[keys.NEXT_STATE][:-1], episode[keys.STATE][1:])
+    phase = episode[keys.STATE][:, 0]
+    assert ((phase >= 0) & (phase <= 1)).all() and (phase.diff().abs() > 0).any()
+    assert episodes["spinkick"][0][keys.STATE][0, 0] != episodes["spinkick"][1][keys.STATE][0, 0]  # RSI, seeded
+    again = tracking_episodes("spinkick", skill_id=0, num_episodes=1, max_steps=24, seed=0)[0]
+    torch.testing.assert_close(again[keys.STATE], episode[keys.STATE])
+
+
+def test_generation_mse_is_the_cached_rollout_error_and_falls_with_training(episodes, eval_set):
+    loss = fresh_loss()
+    windows = eval_set.complex
+    z = encode(loss, windows[:, :8])
+    rollout = loss.state_decoder_network.module.rollout(windows[keys.STATE][:, 0], z, 12)
+    expected = (rollout[:, 1:] - windows[keys.NEXT_STATE]).pow(2).mean()
+    torch.testing.assert_close(rollout_mse(loss, windows, z).mean(), expected.detach())
+    before = evaluate(loss, eval_set)
+    assert before["generation_mse"] == pytest.approx(expected.item())
+
+    sources = [EpisodeWindows(episodes[s], 8, skill=s, seed=i) for i, s in enumerate(SKILLS)]
+    batches = CompositionBatches(sources[0], sources[1:])
+    optimiser = torch.optim.Adam(loss.parameters(), lr=CONFIG.lr)
+    for _ in range(60):
+        out = loss(batches.sample(CONFIG.batch_size))
+        optimiser.zero_grad()
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        optimiser.step()
+    after = evaluate(loss, eval_set)
+    # Raw (unnormalised) 197-D states: the rollout error falls slowly (measured 10.8 -> 9.9 here).
+    assert after["generation_mse"] < 0.95 * before["generation_mse"], (before, after)
+
+
+def test_composition_decodes_the_sum_of_subskill_embeddings(eval_set):
+    loss = fresh_loss()
+    total = sum(skill_embedding(loss, w) for w in eval_set.subskills)
+    expected = rollout_mse(loss, eval_set.complex, total.expand(len(eval_set.complex), -1)).mean()
+    result = evaluate(loss, eval_set)
+    assert result["composition_mse"] == pytest.approx(float(expected))
+    assert result["composition_mse"] != pytest.approx(result["generation_mse"])
+    own = encode(loss, eval_set.complex[:, :8]).mean(0)
+    assert result["additivity_error"] == pytest.approx(float((own - total).norm()), rel=1e-5)
+
+
+def test_additivity_is_zero_when_additive_and_normalised_to_one_at_worst():
+    z = torch.tensor([1.0, -2.0, 0.5])
+    assert additivity(z, [0.25 * z, 0.75 * z]) == {"additivity_error": 0.0, "additivity_relative": 0.0}
+    opposite = additivity(z, [-z])
+    assert opposite["additivity_relative"] == pytest.approx(1.0)
+    assert opposite["additivity_error"] == pytest.approx(2 * float(z.norm()))
+    assert additivity(z, [z, z])["additivity_relative"] == pytest.approx(1 / 3)
+
+
+def test_physics_rollout_starts_at_the_demo_phase_and_is_deterministic(eval_set):
+    demo = eval_set.physics_demo
+    env = mjhumanoid.load("spinkick", task_kwargs={"random": 0, "rsi": False})
+    phase = float(demo[keys.STATE][0, 0])
+    state = _start_at_phase(env, phase)
+    env.close()
+    assert state[0] == pytest.approx(phase, abs=1e-6)
+    loss = fresh_loss()
+    z = encode(loss, eval_set.complex[:1, :8])[0]
+    first, second = (policy_in_physics(loss, demo, "spinkick", z, seed=3) for _ in range(2))
+    assert first == second
+    assert 0 < first["physics_time_up"] <= demo.batch_size[0] / 30 + 1e-9
+    assert 0 <= first["physics_mean_reward"] <= 1 and first["physics_state_mse"] > 0
+
+
+def test_evaluation_leaves_the_global_generator_and_training_mode_alone(eval_set):
+    loss = fresh_loss()
+    rng = torch.get_rng_state()
+    result = evaluate(loss, eval_set)
+    assert torch.equal(rng, torch.get_rng_state()) and loss.training
+    assert set(result) == {"generation_mse", "composition_mse", "additivity_error", "additivity_relative",
+                           "physics_time_up", "physics_mean_reward", "physics_state_mse"}
+
+
+def test_bad_inputs_fail_clearly(episodes):
+    loss = fresh_loss()
+    with pytest.raises(ValueError, match="needs DeepMimic's 197-D states"):
+        policy_in_physics(loss, narrow(episodes["kick"][0], 5), "kick", torch.zeros(4))
+    with pytest.raises(ValueError, match="no complex-skill episodes"):
+        EvalSet.from_episodes([], [episodes["kick"]], num_demos=1, rollout_steps=4, complex_window=4,
+                              subskill_window=4)
+    with pytest.raises(ValueError, match="fewer than a window"):
+        EpisodeWindows(episodes["kick"], 1000, skill="kick")
+    with pytest.raises(ValueError, match="disagree"):
+        CompositionBatches(EpisodeWindows(episodes["kick"], 4, skill="kick"),
+                           [EpisodeWindows([narrow(e, 3) for e in episodes["spin"]], 4, skill="spin")])

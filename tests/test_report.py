@@ -1,0 +1,178 @@
+"""Figure 3 analogue, its table and verdict, and the report page as headless Chromium loads it from disk."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import subprocess
+from html import escape
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from matplotlib.image import imread
+from torchrl.record.loggers import CSVLogger
+
+from mjhumanoid.motion import Clip
+from svae_torchrl.figures import (
+    EvalRecord,
+    Stat,
+    plot_mse_curves,
+    records_from_csv,
+    records_from_scalar_logs,
+    summarize,
+)
+from svae_torchrl.render import render_comparison
+from svae_torchrl.report import write_report
+
+#: (objective, seed) -> MSE at iterations 0, 100, 200 on one task.
+CURVES = {
+    ("cvae", 0): (1.0, 0.5, 0.2), ("cvae", 1): (1.0, 0.6, 0.4),  # final 0.3 +- 0.1; mean curve hits 0.3 at 200
+    ("variational_mi", 0): (0.8, 0.3, 0.1), ("variational_mi", 1): (0.8, 0.25, 0.1),  # lower, at 0.3 by 100
+    ("nonvariational_mi", 0): (1.0, 0.5, 0.35), ("nonvariational_mi", 1): (1.0, 0.6, 0.45),  # higher, never
+}
+
+
+def _records(objectives: tuple[str, ...], task: str = "spinkick") -> list[EvalRecord]:
+    return [EvalRecord(task, o, s, 100 * k, mse, composition_mse=2 * mse, additivity=0.1 * (s + 1))
+            for (o, s), curve in CURVES.items() if o in objectives for k, mse in enumerate(curve)]
+
+
+def test_records_from_torchrl_scalar_logs_and_from_a_csv(tmp_path):
+    logger = CSVLogger(exp_name="logs", log_dir=str(tmp_path))
+    for step in (0, 50, 100):
+        logger.log_scalar("train/loss", 1.0, step=step)
+        if step % 100 == 0:
+            logger.log_scalar("eval/generation_mse", 0.5 / (step + 1), step=step)
+            logger.log_scalar("eval/additivity_error", 0.25, step=step)
+    records = records_from_scalar_logs(tmp_path / "logs" / "scalars", task="backflip", objective="cvae", seed=3)
+    assert [(r.iteration, r.mse, r.additivity) for r in records] == [(0, 0.5, 0.25), (100, 0.5 / 101, 0.25)]
+    assert all(math.isnan(r.composition_mse) and (r.task, r.objective, r.seed) == ("backflip", "cvae", 3)
+               for r in records)
+    with pytest.raises(FileNotFoundError, match="generation_mse"):
+        records_from_scalar_logs(tmp_path, task="t", objective="cvae", seed=0)
+
+    log = tmp_path / "run.csv"
+    log.write_text("it,loss,mse,comp\n0,3.0,0.9,1.8\n10,2.0,,\n20,1.0,0.4,0.7\n")
+    records = records_from_csv(log, task="t", objective="cvae", seed=0,
+                               columns={"iteration": "it", "mse": "mse", "composition_mse": "comp"})
+    assert [(r.iteration, r.mse, r.composition_mse) for r in records] == [(0, 0.9, 1.8), (20, 0.4, 0.7)]
+    with pytest.raises(ValueError, match="no column 'step' for iteration"):
+        records_from_csv(log, task="t", objective="cvae", seed=0)
+
+
+def test_summary_numbers_and_the_verdict():
+    summary = summarize(_records(("cvae", "variational_mi", "nonvariational_mi")))
+    rows = {r.objective: r for r in summary.rows}
+    assert rows["cvae"].final_mse == Stat(pytest.approx(0.3), pytest.approx(0.1), 2)
+    assert rows["cvae"].iterations_to_reference == Stat(200.0, 0.0, 1)  # seed 1 ends above the mean
+    assert rows["cvae"].mean_curve_iterations == 200.0
+    assert rows["variational_mi"].iterations_to_reference == Stat(100.0, 0.0, 2)
+    assert rows["variational_mi"].composition_mse == Stat(pytest.approx(0.2), 0.0, 2)
+    assert rows["variational_mi"].additivity == Stat(pytest.approx(0.15), pytest.approx(0.05), 2)
+    assert rows["nonvariational_mi"].iterations_to_reference.n == 0
+    assert math.isnan(rows["nonvariational_mi"].mean_curve_iterations)
+    assert "holds for only 1 of 2" in summary.claim
+    assert "nonvariational_mi ends higher (0.4 vs 0.3) and never reaches cvae's final MSE" in summary.claim
+    assert "not reached" in summary.to_markdown() and "100 ± 0 (2/2 seeds)" in summary.to_markdown()
+
+    assert " holds: " in summarize(_records(("cvae", "variational_mi"))).claim
+    assert "does not hold" in summarize(_records(("cvae", "nonvariational_mi"))).claim
+    assert "cannot be judged" in summarize(_records(("cvae",))).claim
+    with pytest.raises(ValueError, match="no 'cvae' runs"):
+        summarize(_records(("variational_mi",)))
+
+
+def test_figure_has_one_panel_per_task_and_a_line_per_objective(tmp_path):
+    records = _records(("cvae", "variational_mi")) + _records(("cvae", "variational_mi"), task="backflip")
+    path = plot_mse_curves(records, tmp_path / "figure3.png", spread="std")
+    image = imread(path)[..., :3]
+    assert image.shape == (456, 1200, 3)  # 10 x 3.8 inches at 120 dpi: two panels
+    for colour in ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05)):  # matplotlib's C0 and C1 lines, in both halves
+        hits = np.all(np.abs(image - colour) < 0.06, axis=-1)
+        assert hits[:, :600].sum() > 100 and hits[:, 600:].sum() > 100
+    with pytest.raises(ValueError, match="spread"):
+        plot_mse_curves(records, tmp_path / "x.png", spread="iqr")
+
+
+_PROBE = """<script>
+let reported = false;
+function report() {
+  if (reported) return;
+  reported = true;
+  const videos = [...document.querySelectorAll('video')].map(v => ({
+    readyState: v.readyState, videoWidth: v.videoWidth, error: v.error ? v.error.code : null}));
+  const out = document.createElement('pre');
+  out.id = 'probe';
+  out.textContent = JSON.stringify({figure: document.getElementById('figure').naturalWidth, videos});
+  document.body.appendChild(out);
+}
+window.addEventListener('load', () => {
+  const waits = [...document.querySelectorAll('video')].map(v => v.readyState >= 2 ? null : new Promise(done => {
+    v.addEventListener('loadeddata', done); v.addEventListener('error', done);}));
+  Promise.all(waits).then(report);
+  setTimeout(report, 8000);
+});
+</script>"""
+
+
+def _open_in_chromium(page: Path, profile: Path) -> dict:
+    """Load a copy of the page with a probe script in headless Chromium; the probe's findings."""
+    chromium = shutil.which("chromium")
+    assert chromium, "chromium is missing: scripts/setup_env.sh installs it"
+    probed = page.with_name("probed_" + page.name)
+    probed.write_text(page.read_text().replace("</body>", _PROBE + "</body>"))
+    result = subprocess.run(
+        [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--mute-audio", f"--user-data-dir={profile}",
+         "--virtual-time-budget=10000", "--dump-dom", probed.as_uri()],
+        capture_output=True, text=True, timeout=90,
+    )
+    found = re.search(r'<pre id="probe">(.*?)</pre>', result.stdout)
+    assert found, f"no probe output; chromium stderr: {result.stderr[-2000:]}"
+    return json.loads(found.group(1))
+
+
+@pytest.fixture(scope="module")
+def assets(layout, tmp_path_factory) -> dict[str, Path]:
+    """A real figure, a VP9 comparison video of two clips, and an mp4v video (which browsers cannot decode)."""
+    folder = tmp_path_factory.mktemp("assets")
+    clips = {n: Clip.load(n, layout).qpos(np.arange(0, 0.4, 1 / 30)) for n in ("walk", "spinkick")}
+    video = render_comparison(folder / "walk_spinkick.mp4", clips, width=160, height=120, progress=False)
+    mp4v = folder / "mp4v.mp4"
+    writer = cv2.VideoWriter(str(mp4v), cv2.VideoWriter_fourcc(*"mp4v"), 30, (64, 48))
+    for k in range(10):
+        writer.write(np.full((48, 64, 3), 20 * k, np.uint8))
+    writer.release()
+    figure = plot_mse_curves(_records(("cvae", "variational_mi")), folder / "figure3.png")
+    return {"figure": figure, "video": video, "mp4v": mp4v}
+
+
+def test_self_contained_report_plays_in_chromium(assets, tmp_path):
+    summary = summarize(_records(("cvae", "variational_mi")))
+    page = write_report(tmp_path / "report", assets["figure"], summary,
+                        {"demonstration | generated": assets["video"], "mp4v control": assets["mp4v"]},
+                        "First paragraph.\n\nSecond <paragraph> & more.")
+    html = page.read_text()
+    assert html.count("data:video/mp4;base64,") == 2 and "data:image/png;base64," in html
+    assert "Second &lt;paragraph&gt; &amp; more." in html and escape(summary.claim) in html
+    assert sorted(p.name for p in page.parent.iterdir()) == ["report.html"]  # nothing else needed
+    probe = _open_in_chromium(page, tmp_path / "profile")
+    assert probe["figure"] == 600  # one task: one 5-inch panel at 120 dpi
+    vp9, control = probe["videos"]
+    assert vp9["readyState"] >= 2 and vp9["videoWidth"] == 320 and vp9["error"] is None
+    assert control["readyState"] < 2 and control["error"] == 4  # MEDIA_ERR_SRC_NOT_SUPPORTED: the probe can fail
+
+
+def test_report_with_assets_beside_it_plays_in_chromium(assets, tmp_path):
+    page = write_report(tmp_path / "report", assets["figure"], "<p>table</p>", {"clip": assets["video"]},
+                        ["one note"], embed_limit_mb=0)
+    assert (page.parent / "assets" / assets["video"].name).is_file() and "base64" not in page.read_text()
+    probe = _open_in_chromium(page, tmp_path / "profile")
+    assert probe["figure"] == 600 and probe["videos"][0]["readyState"] >= 2
+    with pytest.raises(FileNotFoundError):
+        write_report(tmp_path / "r2", tmp_path / "missing.png", "", {}, "")
+    with pytest.raises(ValueError, match="unsupported asset type"):
+        write_report(tmp_path / "r3", page, "", {}, "")

@@ -1,0 +1,120 @@
+"""The config, the training loop, checkpoints and exact resumption, and scripts/train.py end to end."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from clip_windows import COMPLEX, SUBSKILLS, clip_episode
+
+from svae_torchrl.batches import CompositionBatches, EpisodeWindows
+from svae_torchrl.checkpoint import load_checkpoint
+from svae_torchrl.config import OBJECTIVES, TrainConfig
+from svae_torchrl.training import train
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
+        "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "6",
+        "--subskill_window", "5", "--eval_window", "8", "--eval_demos", "1", "--progress", "false"]
+
+
+def tiny(tmp_path: Path, *overrides: str) -> TrainConfig:
+    return TrainConfig.from_args([*TINY, "--out_dir", str(tmp_path), *overrides])
+
+
+def clip_batches(config: TrainConfig) -> CompositionBatches:
+    """Composition batches over the spin-kick clip and its subskills' clips (42-D stand-in states)."""
+    windows = (config.complex_window, *[config.subskill_window] * len(SUBSKILLS))
+    sources = [EpisodeWindows([clip_episode(name)], window, skill=name, seed=config.seed + i)
+               for i, (name, window) in enumerate(zip((COMPLEX, *SUBSKILLS), windows, strict=True))]
+    return CompositionBatches(sources[0], sources[1:])
+
+
+def csv_rows(out_dir: Path, name: str) -> dict[int, float]:
+    lines = (out_dir / "logs" / "scalars" / f"{name}.csv").read_text().splitlines()
+    steps = [int(line.split(",")[0]) for line in lines]
+    assert len(steps) == len(set(steps)), f"duplicate steps in {name}: {steps}"
+    return {int(s): float(v) for s, v in (line.split(",") for line in lines)}
+
+
+def test_overrides_are_typed_and_unknown_keys_are_rejected():
+    config = TrainConfig.from_args(["--objective", "variational_mi", "--lmbda=0.5", "--subskills", "kick,spin",
+                                    "--wavenet-dilations", "1,2,4", "--resume"])
+    assert (config.objective, config.lmbda, config.subskills, config.wavenet_dilations, config.resume) == (
+        "variational_mi", 0.5, ("kick", "spin"), (1, 2, 4), True)
+    assert TrainConfig().subskills == ("kick", "spin", "jump")  # from motions/catalogue.json
+    assert TrainConfig(complex_skill="backflip").subskills == ("jump", "roll")
+    assert TrainConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ValueError, match="unknown config key --stpes; did you mean --steps"):
+        TrainConfig.from_args(["--stpes", "3"])
+    with pytest.raises(ValueError, match="cannot read 'many' as int"):
+        TrainConfig.from_args(["--steps", "many"])
+    with pytest.raises(ValueError, match="objective must be one of"):
+        TrainConfig.from_args(["--objective", "elbo"])
+    with pytest.raises(ValueError, match="no subskills in the catalogue"):
+        TrainConfig(complex_skill="walk")
+    with pytest.raises(ValueError, match="needs a value"):
+        TrainConfig.from_args(["--steps"])
+
+
+@pytest.mark.parametrize("objective", OBJECTIVES)
+def test_a_resumed_run_repeats_the_uninterrupted_one_exactly(objective, tmp_path):
+    """Train 6 steps; separately train, 'die' after step 4 (checkpoint at 3, step 4 already logged), resume to 6.
+    The resumed losses, evaluations and CSV rows equal the uninterrupted run's bit for bit."""
+    common = ["--objective", objective, "--steps", "6", "--eval_interval", "3", "--log_interval", "1",
+              "--checkpoint_interval", "3"]
+    full_config = tiny(tmp_path / "full", *common)
+    full = train(full_config, clip_batches(full_config))
+    assert len(full.losses) == 6 and sorted(full.evaluations) == [0, 3, 6]
+    assert full.losses[6] < full.losses[1]
+
+    killed_config = tiny(tmp_path / "killed", *common)
+    killed = train(killed_config, clip_batches(killed_config), stop_after=4)
+    assert sorted(killed.losses) == [1, 2, 3, 4] and load_checkpoint(killed.checkpoint)["step"] == 3
+    resumed_config = dataclasses.replace(killed_config, resume=True)
+    resumed = train(resumed_config, clip_batches(resumed_config))
+
+    assert resumed.losses == {s: full.losses[s] for s in (4, 5, 6)}
+    assert resumed.evaluations[6] == full.evaluations[6]
+    assert csv_rows(tmp_path / "killed", "train/loss") == csv_rows(tmp_path / "full", "train/loss")
+    assert csv_rows(tmp_path / "killed", "eval/generation_mse") == csv_rows(tmp_path / "full", "eval/generation_mse")
+
+
+def test_checkpoints_are_plain_and_resuming_with_another_config_fails(tmp_path):
+    config = tiny(tmp_path, "--steps", "2", "--eval_interval", "0")
+    train(config, clip_batches(config))
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 2 and TrainConfig.from_dict(state["config"]) == config
+    assert set(state) == {"step", "config", "model", "optimiser", "rng", "sampler"}
+    assert not list(tmp_path.glob(".checkpoint.pt.*"))  # no temporary file left behind
+    changed = dataclasses.replace(config, lr=1e-2, resume=True)
+    with pytest.raises(ValueError, match=r"different config: \['lr'\] differ"):
+        train(changed, clip_batches(changed))
+
+
+def test_train_script_runs_on_physics_rollouts_and_resumes(tmp_path):
+    """scripts/train.py on its default data (clip-tracking rollouts in mjhumanoid, 197-D), with the physics
+    evaluation: 2 steps, then --resume to 3; the result equals an uninterrupted in-process run."""
+    args = [*TINY, "--out_dir", str(tmp_path / "script"), "--objective", "composition_kl", "--tracking_episodes",
+            "1", "--tracking_steps", "20", "--eval_interval", "1", "--log_interval", "1"]
+    env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}
+    for steps in (["--steps", "2"], ["--steps", "3", "--resume"]):
+        run = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *args, *steps], env=env,
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr[-2000:]
+    reference = train(TrainConfig.from_args([*args, "--out_dir", str(tmp_path / "reference"), "--steps", "3"]))
+    assert csv_rows(tmp_path / "script", "train/loss") == reference.losses
+    physics = csv_rows(tmp_path / "script", "eval/physics_time_up")
+    assert sorted(physics) == [0, 1, 2, 3] and all(0 < t <= 20 / 30 + 1e-9 for t in physics.values())
+    assert "loss" in run.stdout
+
+
+def test_missing_data_module_or_folder_fails_clearly(tmp_path):
+    config = tiny(tmp_path, "--data", str(tmp_path / "nowhere"))
+    with pytest.raises((RuntimeError, FileNotFoundError, ValueError), match="DemoWindows|nowhere"):
+        train(config)
