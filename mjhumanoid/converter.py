@@ -9,11 +9,16 @@ Choices (each measured or taken from the reference implementation, see mjhumanoi
 * Inertia as Bullet computes it from the collision shapes (DeepMimic and pybullet both do): solid spheres and
   boxes, capsules approximated by their bounding box grown by pybullet's 1 mm collision margin. The values
   equal pybullet's ``getDynamicsInfo`` for every link.
-* The PD controller is the joints' own spring and damper: ``stiffness = kp`` pulls each joint to its
-  ``springref`` (the PD target, rewritten every control step in ``model.qpos_spring``) and ``damping = kd`` is
-  integrated implicitly by MuJoCo's Euler integrator. That is stable PD (Tan et al. 2011): the stiff damping that
-  makes explicit PD blow up is handled implicitly. There are no actuators: DeepMimic's action is a PD target, not
-  a torque.
+* One motor per actuated dof, named after its joint (ball joints get ``<joint>_x``, ``_y``, ``_z``, about the
+  joint's local axes), in dof order, with ``ctrlrange`` = DeepMimic's ``TorqueLim``. The PD controller is not in
+  the model: :mod:`mjhumanoid.stable_pd` computes DeepMimic's stable-PD torques every physics step and writes
+  them to ``ctrl``, so the torque limit clips them exactly as pybullet's ``STABLE_PD_CONTROL`` does. The gains
+  are kept in ``<custom>``.
+* Gravity 9.8 m/s^2, DeepMimic's and pybullet's value.
+* ``noslip_iterations = 5``: Bullet solves friction as a hard constraint, MuJoCo's soft friction lets a stance
+  foot creep. The creep turned the walking policy's heading by about 6 deg/s against pybullet's 2; with the
+  noslip pass, 11 of 16 policy runs (4 skills, 4 start times) meet the transfer target instead of 8
+  (``scripts/transfer_policies.py --rsi 3``).
 * Collisions as pybullet's URDF loader sets them: self-collision on, except between a link and its ancestors.
 """
 
@@ -88,7 +93,7 @@ def _joint(char: Character, i: int) -> ET.Element | None:
         return ET.Element("freejoint", {"name": j.name})
     if j.type == "fixed":
         return None
-    attrs = {"name": j.name, "stiffness": _fmt([j.kp]), "damping": _fmt([j.kd])}
+    attrs = {"name": j.name}
     if j.type == "spherical":
         attrs.update(type="ball", **{"class": "spherical"})
     else:  # revolute about DeepMimic's z, which is MuJoCo's -y; limits enforced as in pybullet's URDF
@@ -109,7 +114,8 @@ def character_to_mjcf(char: Character, root_height: float = 0.95) -> str:
     """The character MJCF (no floor, no lights: see scene.xml) as a string."""
     mj = ET.Element("mujoco", {"model": "humanoid3d"})
     ET.SubElement(mj, "compiler", {"angle": "radian", "autolimits": "true"})
-    ET.SubElement(mj, "option", {"timestep": _fmt([1 / 240]), "integrator": "Euler"})
+    ET.SubElement(mj, "option", {"timestep": _fmt([1 / 240]), "integrator": "Euler", "gravity": "0 0 -9.8",
+                                 "noslip_iterations": "5"})
     default = ET.SubElement(ET.SubElement(mj, "default"), "default", {"class": "humanoid3d"})
     ET.SubElement(default, "joint", {"armature": "0", "frictionloss": "0", "limited": "false"})
     ET.SubElement(default, "geom", {"friction": _fmt([GROUND_FRICTION, 0.005, 0.0001]), "rgba": RGBA})
@@ -133,6 +139,16 @@ def character_to_mjcf(char: Character, root_height: float = 0.95) -> str:
             el.append(joint)
         el.append(_geom(b))
         elements[i] = el
+
+    actuator = ET.SubElement(mj, "actuator")
+    for j in char.joints:
+        limit = _fmt([-j.torque_limit, j.torque_limit])
+        if j.type == "spherical":
+            for axis, gear in zip("xyz", ("1 0 0 0 0 0", "0 1 0 0 0 0", "0 0 1 0 0 0")):
+                ET.SubElement(actuator, "motor", {"name": f"{j.name}_{axis}", "joint": j.name, "gear": gear,
+                                                  "ctrlrange": limit})
+        elif j.type == "revolute":
+            ET.SubElement(actuator, "motor", {"name": j.name, "joint": j.name, "ctrlrange": limit})
 
     custom = ET.SubElement(mj, "custom")
     ET.SubElement(custom, "text", {"name": "deepmimic_joints", "data": " ".join(char.names)})

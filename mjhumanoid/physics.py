@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from functools import cached_property
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from dm_control import mujoco as dm_mujoco
 from mjhumanoid import quaternion as quat
 from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco
 from mjhumanoid.layout import Layout
+from mjhumanoid.stable_pd import StablePD
 
 __all__ = ["Physics", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE"]
 
@@ -27,7 +29,13 @@ _DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWA
 
 
 class Physics(dm_mujoco.Physics):
-    """humanoid3d physics with DeepMimic's conventions. Arrays are in DeepMimic joint order."""
+    """humanoid3d physics with DeepMimic's conventions. Arrays are in DeepMimic joint order.
+
+    ``root_wrench``, when set, is called before every physics step and its (6,) result (world force, torque)
+    is applied to the root body: the hook for the optional, labelled root assist of :mod:`mjhumanoid.tasks`.
+    """
+
+    root_wrench: Callable[[Physics], np.ndarray] | None = None
 
     @classmethod
     def from_scene(cls, timestep: float | None = None) -> Physics:
@@ -37,7 +45,6 @@ class Physics(dm_mujoco.Physics):
             if not timestep > 0:
                 raise ValueError(f"timestep must be positive, got {timestep}")
             physics.model.opt.timestep = timestep
-        physics.configure_stable_pd()
         return physics
 
     @cached_property
@@ -62,19 +69,10 @@ class Physics(dm_mujoco.Physics):
             "fall_body": fall,
         }
 
-    def configure_stable_pd(self) -> None:
-        """Stable PD (Tan et al. 2011) with MuJoCo's own machinery, for the current timestep.
-
-        The joints' ``stiffness`` is kp and their target is ``qpos_spring``; the damping is kd plus kp*h (the
-        ``kp * h * qdot`` term of stable PD's predicted position error), integrated implicitly by the Euler
-        integrator. Only the torque limits are not applied: MuJoCo does not clamp passive forces.
-        """
-        L = self.layout
-        h = self.model.opt.timestep
-        for i in L.actuated:
-            dofs = L.qvel_index(int(i))
-            self.model.dof_damping[dofs] = L.kd[i] + L.kp[i] * h
-            self.model.jnt_stiffness[self.model.dof_jntid[dofs[0]]] = L.kp[i]
+    @cached_property
+    def stable_pd(self) -> StablePD:
+        """DeepMimic's stable-PD controller; its targets are set by :meth:`set_pd_targets`."""
+        return StablePD(self.model.ptr, self.layout)
 
     # ---- DeepMimic action -> PD targets --------------------------------------------------------------------
     def set_pd_targets(self, action: np.ndarray) -> None:
@@ -86,10 +84,9 @@ class Physics(dm_mujoco.Physics):
             raise ValueError(f"action holds non-finite values: {action}")
         ix = self._index
         aa = action[ix["ball_action"]]  # (8, 4): angle, axis x, y, z (DeepMimic frame)
-        targets = quat_to_mujoco(quat.from_axis_angle(aa[:, 1:], aa[:, 0]))
-        spring = self.model.qpos_spring
-        spring[ix["ball_qpos"]] = targets
-        spring[ix["hinge_qpos"]] = action[ix["hinge_action"]]
+        pd = self.stable_pd
+        pd.target_quat[:] = quat_to_mujoco(quat.from_axis_angle(aa[:, 1:], aa[:, 0]))
+        pd.target_angle[:] = action[ix["hinge_action"]]
 
     def pd_targets_as_action(self, qpos: np.ndarray) -> np.ndarray:
         """The 36-D action whose PD targets are the joint positions in a MuJoCo ``qpos`` (e.g. a clip pose)."""
@@ -199,14 +196,23 @@ class Physics(dm_mujoco.Physics):
         )
 
     def step(self, nstep: int = 1) -> None:
-        """Advance ``nstep`` physics steps, then refresh positions, velocities and contacts (``mj_step1``).
+        """Advance ``nstep`` physics steps under stable PD, then refresh positions, velocities and contacts.
 
-        Full ``mj_step`` calls (not dm_control's step2/step1 split) so that PD targets written just before
-        take effect on the very first substep. Instability is not raised: MuJoCo resets the state and records
-        a warning, which ``diverged`` reports.
+        Each step recomputes the PD torques from its own state, as pybullet does every update. Like dm_control's
+        ``Physics.step``, the first step relies on the state being forwarded (every step ends with ``mj_step1``;
+        resets and :meth:`set_clip_state` forward). Instability is not raised: MuJoCo resets the state and
+        records a warning, which ``diverged`` reports.
         """
         m, d = self.model.ptr, self.data.ptr
-        mujoco.mj_step(m, d, nstep)
+        pd = self.stable_pd
+        root = self.layout.body_id[0]
+        for i in range(nstep):
+            if i:
+                mujoco.mj_step1(m, d)
+            if self.root_wrench is not None:
+                self.data.xfrc_applied[root] = self.root_wrench(self)
+            pd.apply(d)
+            mujoco.mj_step2(m, d)
         mujoco.mj_step1(m, d)
 
     def set_clip_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:

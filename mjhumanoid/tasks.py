@@ -46,11 +46,10 @@ SUITE = containers.TaggedTasks()
 class RootAssist:
     """A non-physical PD wrench on the root body toward the clip's root pose: off unless asked for.
 
-    Computed once per control step from the error to the clip's root pose at the end of that step and held over
-    its physics substeps (``data.xfrc_applied``, world frame, at the root's centre of mass). Held explicitly over
-    1/30 s, a damping term on the light root (6 kg, 0.02 kg m^2) overshoots, so the rotational damping is small:
-    the joints' stable PD couples the root to the rest of the body and damps it. The defaults keep every clip up
-    for 10 s under :class:`~mjhumanoid.experts.tracking.TrackingExpert` (``scripts/track_clips.py``).
+    Recomputed before every physics step from the error to the clip's root pose one physics step ahead
+    (``data.xfrc_applied``, world frame, at the root's centre of mass); held over a whole 1/30 s control step
+    instead, it drives the light root (6 kg, 0.02 kg m^2) unstable. The defaults keep every clip up for 10 s
+    under :class:`~mjhumanoid.experts.tracking.TrackingExpert` (``scripts/track_clips.py``).
     """
 
     kp_pos: float = 2000.0  # N/m, root position error
@@ -92,15 +91,20 @@ class Imitation(base.Task):
 
     ``root_assist`` (a :class:`RootAssist`, ``True`` for its default gains; default off) adds a labelled,
     non-physical wrench on the root; ``assist_force`` / ``assist_torque`` sum the magnitudes it applied per
-    control step over the episode (``assist_steps`` steps). ``extra_observations`` adds ``"clip_time"`` (1,), the
-    clip time of the observation in s, and ``"root_assist"`` (6,), the wrench held over the last control step
-    (zeros when off), so that policies and datasets outside the process can read them.
+    physics step over the episode (``assist_steps`` steps). ``extra_observations`` adds ``"clip_time"`` (1,), the
+    clip time of the observation in s, and ``"root_assist"`` (6,), the mean wrench over the last control step
+    (zeros when off), so that policies and datasets outside the process can read them. ``start_time`` starts
+    every episode at that clip time (overriding RSI).
     """
 
     def __init__(self, clip_name: str, physics: Physics, random=None, rsi: bool = True,
                  fall_contact_bodies: tuple[int, ...] | None = None,
-                 root_assist: RootAssist | dict | bool | None = None, extra_observations: bool = False) -> None:
+                 root_assist: RootAssist | dict | bool | None = None, extra_observations: bool = False,
+                 start_time: float | None = None) -> None:
         super().__init__(random=random)
+        if start_time is not None and not (np.isfinite(start_time) and start_time >= 0):
+            raise ValueError(f"start_time must be a finite, non-negative clip time in s, got {start_time}")
+        self.fixed_start_time = start_time
         self.root_assist = RootAssist.coerce(root_assist)
         self.extra_observations = extra_observations
         self._root_body = int(physics.layout.body_id[0])
@@ -108,6 +112,8 @@ class Imitation(base.Task):
         self.assist_force = self.assist_torque = 0.0
         self.assist_steps = 0
         self.clip = Clip.load(clip_name, physics.layout)
+        self._substeps = 0
+        physics.root_wrench = None if self.root_assist is None else self._assist_wrench
         if fall_contact_bodies is None:
             fall_contact_bodies = deepmimic_fall_contact_bodies(self.clip.name)
         self.fall_contact_bodies = tuple(fall_contact_bodies)
@@ -123,8 +129,11 @@ class Imitation(base.Task):
         return self.start_time + float(physics.data.time)
 
     def initialize_episode(self, physics: Physics) -> None:
-        """Start on the clip: at a uniformly random time under RSI, else at its first frame."""
-        self.start_time = float(self.random.uniform(0.0, self.clip.cycle_time)) if self.rsi else 0.0
+        """Start on the clip: at ``start_time`` if given, else at a uniformly random time under RSI, else at 0."""
+        if self.fixed_start_time is not None:
+            self.start_time = float(self.fixed_start_time)
+        else:
+            self.start_time = float(self.random.uniform(0.0, self.clip.cycle_time)) if self.rsi else 0.0
         self.diverged = False
         self.fallen = False
         self._wrench = np.zeros(6)
@@ -135,22 +144,30 @@ class Imitation(base.Task):
         physics.data.qvel[:] = self.clip.qvel(self.start_time)
         physics.set_pd_targets(physics.pd_targets_as_action(qpos))
 
+    def _assist_wrench(self, physics: Physics) -> np.ndarray:
+        """The root-assist wrench for the coming physics step (``Physics.root_wrench``), with its statistics."""
+        reference = self.clip.reference(self.clip_time(physics) + float(physics.model.opt.timestep))
+        wrench = self.root_assist.wrench(physics, *reference)
+        self.assist_force += float(np.linalg.norm(wrench[:3]))
+        self.assist_torque += float(np.linalg.norm(wrench[3:]))
+        self.assist_steps += 1
+        self._wrench += wrench
+        self._substeps += 1
+        return wrench
+
     def before_step(self, action, physics: Physics) -> None:
         physics.set_pd_targets(action)
-        if self.root_assist is not None:
-            reference = self.clip.reference(self.clip_time(physics) + CONTROL_TIMESTEP)
-            self._wrench = self.root_assist.wrench(physics, *reference)
-            physics.data.xfrc_applied[self._root_body] = self._wrench
-            self.assist_force += float(np.linalg.norm(self._wrench[:3]))
-            self.assist_torque += float(np.linalg.norm(self._wrench[3:]))
-            self.assist_steps += 1
+        self._wrench = np.zeros(6)
+        self._substeps = 0
 
     def mean_assist(self) -> tuple[float, float]:
-        """Mean root-assist force (N) and torque (N m) magnitude per control step this episode (0 when off)."""
+        """Mean root-assist force (N) and torque (N m) magnitude per physics step this episode (0 when off)."""
         steps = max(self.assist_steps, 1)
         return self.assist_force / steps, self.assist_torque / steps
 
     def after_step(self, physics: Physics) -> None:
+        if self._substeps:
+            self._wrench /= self._substeps
         self.diverged = self.diverged or physics.diverged()
         self.fallen = self.fallen or physics.fall_contact()
 
@@ -199,10 +216,10 @@ def deepmimic_fall_contact_bodies(clip_name: str) -> tuple[int, ...]:
 def _make(clip_name: str, time_limit: float = DEFAULT_TIME_LIMIT, random=None, rsi: bool = True,
           physics_timestep: float | None = None, fall_contact_bodies: tuple[int, ...] | None = None,
           root_assist: RootAssist | dict | bool | None = None, extra_observations: bool = False,
-          environment_kwargs: dict | None = None) -> control.Environment:
+          start_time: float | None = None, environment_kwargs: dict | None = None) -> control.Environment:
     physics = Physics.from_scene(timestep=physics_timestep)
     task = Imitation(clip_name, physics, random=random, rsi=rsi, fall_contact_bodies=fall_contact_bodies,
-                     root_assist=root_assist, extra_observations=extra_observations)
+                     root_assist=root_assist, extra_observations=extra_observations, start_time=start_time)
     kwargs = dict(environment_kwargs or {})
     kwargs.setdefault("time_limit", time_limit)
     kwargs.setdefault("control_timestep", CONTROL_TIMESTEP)
@@ -225,7 +242,8 @@ def load(task_name: str, task_kwargs: dict | None = None, environment_kwargs: di
     ``physics_timestep`` (seconds, default 1/240), ``fall_contact_bodies`` (DeepMimic link ids; default: the
     clip's DeepMimic arguments file, else every link but the ankles), ``root_assist`` (``True``, a dict of
     :class:`RootAssist` gains, or a RootAssist; default off), ``extra_observations`` (add ``"clip_time"`` and
-    ``"root_assist"`` to the observation; default off). ``environment_kwargs``: ``time_limit``
+    ``"root_assist"`` to the observation; default off), ``start_time`` (clip time in s to start every episode
+    at, overriding RSI; default none). ``environment_kwargs``: ``time_limit``
     (seconds, default 20) and anything else ``control.Environment`` takes.
     """
     if task_name not in SUITE:

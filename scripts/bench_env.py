@@ -1,8 +1,10 @@
 """Control steps per second: mjhumanoid vs pybullet's DeepMimic env vs a raw ``mj_step`` loop, same run.
 
-All three drive the same clip with the same actions (the clip's own pose as PD targets, 8 physics steps of
-1/240 s per 1/30 s action; pybullet is forced to 8 updates per action instead of its usual 8-or-9), one process
-each in turn, restarting an episode whenever the character falls. Prints the rates and the ratios.
+All drive the same clip with the same actions (the clip's own pose as PD targets, 8 physics steps of 1/240 s
+per 1/30 s action; pybullet is forced to 8 updates per action instead of its usual 8-or-9), one after the other
+in one process, restarting an episode whenever the character falls. Two raw loops bound what the env could
+reach: ``mj_step`` alone (motors off: physics and contacts only) and
+``mj_step`` with stable PD recomputed every physics step (what the env simulates, without the env).
 
     python scripts/bench_env.py --clip walk --steps 2000
 """
@@ -39,21 +41,32 @@ def bench_mjhumanoid(clip: str, actions: np.ndarray) -> float:
     return len(actions) / (time.perf_counter() - start)
 
 
-def bench_raw(clip: str, actions: np.ndarray) -> float:
-    """The same physics (model, PD targets, 8 substeps) with nothing but mj_step: the ceiling."""
+def _raw_env(clip: str):
     env = mjhumanoid.load(clip, task_kwargs={"random": 0, "rsi": False})
     env.reset()
-    phys = env.physics
+    return env.physics
+
+
+def bench_raw(clip: str, actions: np.ndarray) -> float:
+    """Physics only: 8 x ``mj_step`` per action, motors off, back to the start pose whenever the root is low."""
+    phys = _raw_env(clip)
     m, d = phys.model.ptr, phys.data.ptr
-    spring = phys.model.qpos_spring
-    targets = []
+    qpos0, qvel0 = phys.data.qpos.copy(), phys.data.qvel.copy()
+    start = time.perf_counter()
+    for _ in actions:
+        mujoco.mj_step(m, d, 8)
+        if d.qpos[2] < 0.5:
+            d.qpos[:], d.qvel[:] = qpos0, qvel0
+    return len(actions) / (time.perf_counter() - start)
+
+
+def bench_raw_pd(clip: str, actions: np.ndarray) -> float:
+    """Physics and stable PD every substep (``Physics.step``), with no dm_control env, state or reward."""
+    phys = _raw_env(clip)
+    start = time.perf_counter()
     for a in actions:
         phys.set_pd_targets(a)
-        targets.append(spring.copy())
-    start = time.perf_counter()
-    for target in targets:
-        spring[:] = target
-        mujoco.mj_step(m, d, 8)
+        phys.step(8)
     return len(actions) / (time.perf_counter() - start)
 
 
@@ -78,15 +91,18 @@ def main() -> None:
     actions = clip_actions(mjhumanoid.load(args.clip, task_kwargs={"rsi": False}), args.steps)
     rates = {
         name: max(fn(args.clip, actions) for _ in range(args.repeats))
-        for name, fn in (("pybullet", bench_pybullet), ("mjhumanoid", bench_mjhumanoid), ("raw mj_step", bench_raw))
+        for name, fn in (("pybullet", bench_pybullet), ("mjhumanoid", bench_mjhumanoid), ("raw mj_step", bench_raw),
+                         ("raw + PD", bench_raw_pd))
     }
     print(f"clip {args.clip}, {args.steps} control steps (1/30 s, 8 x 1/240 s physics), best of {args.repeats}")
     for name, rate in rates.items():
         print(f"  {name:12s} {rate:8.0f} control steps/s")
     print(f"  mjhumanoid / pybullet       = {rates['mjhumanoid'] / rates['pybullet']:.2f}x  (target >= 6x)")
     print(f"  raw mj_step / pybullet      = {rates['raw mj_step'] / rates['pybullet']:.2f}x")
+    print(f"  raw + PD / pybullet         = {rates['raw + PD'] / rates['pybullet']:.2f}x")
     overhead = rates["raw mj_step"] / rates["mjhumanoid"] - 1
     print(f"  env overhead over raw mj_step = {overhead:.0%}  (target < 30%)")
+    print(f"  env overhead over raw + PD    = {rates['raw + PD'] / rates['mjhumanoid'] - 1:.0%}")
 
 
 if __name__ == "__main__":

@@ -29,7 +29,14 @@ def test_structure_matches_deepmimic(physics, layout):
     assert layout.names[:3] == ("root", "chest", "neck")
     assert layout.kinds.count("ball") == 8 and layout.kinds.count("hinge") == 4 and layout.kinds.count("fixed") == 2
     assert m.nq == 43 and m.nv == 34 and layout.action_size == 36
-    assert m.nu == 0  # DeepMimic's action is a PD target: the PD is the joints' spring and damper
+    # One motor per actuated dof (3 per ball joint, 1 per hinge), clipped at DeepMimic's TorqueLim.
+    assert m.nu == 28 and np.all(m.jnt_stiffness == 0) and np.all(m.dof_damping == 0)
+    for i in layout.actuated:
+        name = layout.names[i]
+        motors = [f"{name}_{a}" for a in "xyz"] if layout.kinds[i] == "ball" else [name]
+        for motor in motors:
+            assert np.allclose(m.actuator_ctrlrange[m.name2id(motor, "actuator")], [-layout.torque_limit[i],
+                                                                                    layout.torque_limit[i]])
     for name in layout.names:  # every element named after DeepMimic's link
         assert mujoco.mj_name2id(m.ptr, mujoco.mjtObj.mjOBJ_BODY, name) >= 0
         assert mujoco.mj_name2id(m.ptr, mujoco.mjtObj.mjOBJ_GEOM, name) >= 0

@@ -2,7 +2,7 @@
      Generated file: do not edit; run `python -m mjhumanoid.converter` to regenerate. -->
 <mujoco model="humanoid3d">
   <compiler angle="radian" autolimits="true" />
-  <option timestep="0.00416666667" integrator="Euler" />
+  <option timestep="0.00416666667" integrator="Euler" gravity="0 0 -9.8" noslip_iterations="5" />
   <default>
     <default class="humanoid3d">
       <joint armature="0" frictionloss="0" limited="false" />
@@ -25,20 +25,20 @@
       <geom name="root" class="collision" pos="0 0 0.07" type="sphere" size="0.09" />
       <body name="chest" pos="0 0 0.236151">
         <inertial pos="0 0 0.12" mass="14" diaginertia="0.06776 0.06776 0.06776" />
-        <joint name="chest" stiffness="1000" damping="100" type="ball" class="spherical" />
+        <joint name="chest" type="ball" class="spherical" />
         <geom name="chest" class="collision" pos="0 0 0.12" type="sphere" size="0.11" />
         <body name="neck" pos="0 0 0.223894">
           <inertial pos="0 0 0.175" mass="2" diaginertia="0.008405 0.008405 0.008405" />
-          <joint name="neck" stiffness="100" damping="10" type="ball" class="spherical" />
+          <joint name="neck" type="ball" class="spherical" />
           <geom name="neck" class="collision" pos="0 0 0.175" type="sphere" size="0.1025" />
         </body>
         <body name="right_shoulder" pos="-0.02405 -0.18311 0.2435">
           <inertial pos="0 0 -0.14" mass="1.5" diaginertia="0.010306 0.010306 0.002116" />
-          <joint name="right_shoulder" stiffness="400" damping="40" type="ball" class="spherical" />
+          <joint name="right_shoulder" type="ball" class="spherical" />
           <geom name="right_shoulder" class="collision" pos="0 0 -0.14" type="capsule" size="0.045 0.09" />
           <body name="right_elbow" pos="0 0 -0.274788">
             <inertial pos="0 0 -0.12" mass="1" diaginertia="0.00448441667 0.00448441667 0.00112066667" />
-            <joint name="right_elbow" stiffness="300" damping="30" type="hinge" axis="0 -1 0" range="0 3.14" class="revolute" />
+            <joint name="right_elbow" type="hinge" axis="0 -1 0" range="0 3.14" class="revolute" />
             <geom name="right_elbow" class="collision" pos="0 0 -0.12" type="capsule" size="0.04 0.0675" />
             <body name="right_wrist" pos="0 0 -0.258947">
               <inertial pos="0 0 0" mass="0.5" diaginertia="0.00032 0.00032 0.00032" />
@@ -48,11 +48,11 @@
         </body>
         <body name="left_shoulder" pos="-0.02405 0.18311 0.2435">
           <inertial pos="0 0 -0.14" mass="1.5" diaginertia="0.010306 0.010306 0.002116" />
-          <joint name="left_shoulder" stiffness="400" damping="40" type="ball" class="spherical" />
+          <joint name="left_shoulder" type="ball" class="spherical" />
           <geom name="left_shoulder" class="collision" pos="0 0 -0.14" type="capsule" size="0.045 0.09" />
           <body name="left_elbow" pos="0 0 -0.274788">
             <inertial pos="0 0 -0.12" mass="1" diaginertia="0.00448441667 0.00448441667 0.00112066667" />
-            <joint name="left_elbow" stiffness="300" damping="30" type="hinge" axis="0 -1 0" range="0 3.14" class="revolute" />
+            <joint name="left_elbow" type="hinge" axis="0 -1 0" range="0 3.14" class="revolute" />
             <geom name="left_elbow" class="collision" pos="0 0 -0.12" type="capsule" size="0.04 0.0675" />
             <body name="left_wrist" pos="0 0 -0.258947">
               <inertial pos="0 0 0" mass="0.5" diaginertia="0.00032 0.00032 0.00032" />
@@ -63,36 +63,66 @@
       </body>
       <body name="right_hip" pos="0 -0.084887 0">
         <inertial pos="0 0 -0.21" mass="4.5" diaginertia="0.068358 0.068358 0.009408" />
-        <joint name="right_hip" stiffness="500" damping="50" type="ball" class="spherical" />
+        <joint name="right_hip" type="ball" class="spherical" />
         <geom name="right_hip" class="collision" pos="0 0 -0.21" type="capsule" size="0.055 0.15" />
         <body name="right_knee" pos="0 0 -0.421546">
           <inertial pos="0 0 -0.2" mass="3" diaginertia="0.045037 0.045037 0.005202" />
-          <joint name="right_knee" stiffness="500" damping="50" type="hinge" axis="0 -1 0" range="-3.14 0" class="revolute" />
+          <joint name="right_knee" type="hinge" axis="0 -1 0" range="-3.14 0" class="revolute" />
           <geom name="right_knee" class="collision" pos="0 0 -0.2" type="capsule" size="0.05 0.155" />
           <body name="right_ankle" pos="0 0 -0.40987">
             <inertial pos="0.045 0 -0.0225" mass="1" diaginertia="0.000927083333 0.00286283333 0.00328575" />
-            <joint name="right_ankle" stiffness="400" damping="40" type="ball" class="spherical" />
+            <joint name="right_ankle" type="ball" class="spherical" />
             <geom name="right_ankle" class="collision" pos="0.045 0 -0.0225" type="box" size="0.0885 0.045 0.0275" />
           </body>
         </body>
       </body>
       <body name="left_hip" pos="0 0.084887 0">
         <inertial pos="0 0 -0.21" mass="4.5" diaginertia="0.068358 0.068358 0.009408" />
-        <joint name="left_hip" stiffness="500" damping="50" type="ball" class="spherical" />
+        <joint name="left_hip" type="ball" class="spherical" />
         <geom name="left_hip" class="collision" pos="0 0 -0.21" type="capsule" size="0.055 0.15" />
         <body name="left_knee" pos="0 0 -0.421546">
           <inertial pos="0 0 -0.2" mass="3" diaginertia="0.045037 0.045037 0.005202" />
-          <joint name="left_knee" stiffness="500" damping="50" type="hinge" axis="0 -1 0" range="-3.14 0" class="revolute" />
+          <joint name="left_knee" type="hinge" axis="0 -1 0" range="-3.14 0" class="revolute" />
           <geom name="left_knee" class="collision" pos="0 0 -0.2" type="capsule" size="0.05 0.155" />
           <body name="left_ankle" pos="0 0 -0.40987">
             <inertial pos="0.045 0 -0.0225" mass="1" diaginertia="0.000927083333 0.00286283333 0.00328575" />
-            <joint name="left_ankle" stiffness="400" damping="40" type="ball" class="spherical" />
+            <joint name="left_ankle" type="ball" class="spherical" />
             <geom name="left_ankle" class="collision" pos="0.045 0 -0.0225" type="box" size="0.0885 0.045 0.0275" />
           </body>
         </body>
       </body>
     </body>
   </worldbody>
+  <actuator>
+    <motor name="chest_x" joint="chest" gear="1 0 0 0 0 0" ctrlrange="-200 200" />
+    <motor name="chest_y" joint="chest" gear="0 1 0 0 0 0" ctrlrange="-200 200" />
+    <motor name="chest_z" joint="chest" gear="0 0 1 0 0 0" ctrlrange="-200 200" />
+    <motor name="neck_x" joint="neck" gear="1 0 0 0 0 0" ctrlrange="-50 50" />
+    <motor name="neck_y" joint="neck" gear="0 1 0 0 0 0" ctrlrange="-50 50" />
+    <motor name="neck_z" joint="neck" gear="0 0 1 0 0 0" ctrlrange="-50 50" />
+    <motor name="right_hip_x" joint="right_hip" gear="1 0 0 0 0 0" ctrlrange="-200 200" />
+    <motor name="right_hip_y" joint="right_hip" gear="0 1 0 0 0 0" ctrlrange="-200 200" />
+    <motor name="right_hip_z" joint="right_hip" gear="0 0 1 0 0 0" ctrlrange="-200 200" />
+    <motor name="right_knee" joint="right_knee" ctrlrange="-150 150" />
+    <motor name="right_ankle_x" joint="right_ankle" gear="1 0 0 0 0 0" ctrlrange="-90 90" />
+    <motor name="right_ankle_y" joint="right_ankle" gear="0 1 0 0 0 0" ctrlrange="-90 90" />
+    <motor name="right_ankle_z" joint="right_ankle" gear="0 0 1 0 0 0" ctrlrange="-90 90" />
+    <motor name="right_shoulder_x" joint="right_shoulder" gear="1 0 0 0 0 0" ctrlrange="-100 100" />
+    <motor name="right_shoulder_y" joint="right_shoulder" gear="0 1 0 0 0 0" ctrlrange="-100 100" />
+    <motor name="right_shoulder_z" joint="right_shoulder" gear="0 0 1 0 0 0" ctrlrange="-100 100" />
+    <motor name="right_elbow" joint="right_elbow" ctrlrange="-60 60" />
+    <motor name="left_hip_x" joint="left_hip" gear="1 0 0 0 0 0" ctrlrange="-200 200" />
+    <motor name="left_hip_y" joint="left_hip" gear="0 1 0 0 0 0" ctrlrange="-200 200" />
+    <motor name="left_hip_z" joint="left_hip" gear="0 0 1 0 0 0" ctrlrange="-200 200" />
+    <motor name="left_knee" joint="left_knee" ctrlrange="-150 150" />
+    <motor name="left_ankle_x" joint="left_ankle" gear="1 0 0 0 0 0" ctrlrange="-90 90" />
+    <motor name="left_ankle_y" joint="left_ankle" gear="0 1 0 0 0 0" ctrlrange="-90 90" />
+    <motor name="left_ankle_z" joint="left_ankle" gear="0 0 1 0 0 0" ctrlrange="-90 90" />
+    <motor name="left_shoulder_x" joint="left_shoulder" gear="1 0 0 0 0 0" ctrlrange="-100 100" />
+    <motor name="left_shoulder_y" joint="left_shoulder" gear="0 1 0 0 0 0" ctrlrange="-100 100" />
+    <motor name="left_shoulder_z" joint="left_shoulder" gear="0 0 1 0 0 0" ctrlrange="-100 100" />
+    <motor name="left_elbow" joint="left_elbow" ctrlrange="-60 60" />
+  </actuator>
   <custom>
     <text name="deepmimic_joints" data="root chest neck right_hip right_knee right_ankle right_shoulder right_elbow right_wrist left_hip left_knee left_ankle left_shoulder left_elbow left_wrist" />
     <numeric name="deepmimic_diff_weight" size="15" data="1 0.5 0.3 0.5 0.3 0.2 0.3 0.2 0 0.5 0.3 0.2 0.3 0.2 0" />

@@ -1,0 +1,175 @@
+"""DeepMimic's stable PD controller, computed exactly as pybullet's ``STABLE_PD_CONTROL`` computes it.
+
+Per physics step, from the current pose q and velocity v (generalised, the root's six dofs included), with
+per-dof gains Kp, Kd (zero on the root) and PD targets q*:
+
+    e   = q* (-) (q (+) h v)                       error of the pose predicted one step ahead (angle-axis
+                                                   in the child frame for ball joints, difference for hinges)
+    acc = (M + h Kd)^-1 (Kp e - Kd v - C)          the whole body's acceleration under that PD, ignoring
+                                                   contacts (M: mass matrix, C: gravity and Coriolis)
+    tau = clip(Kp e - Kd (v + h acc), -TorqueLim, TorqueLim)
+
+(DeepMimic's ``cImpPDController``, after Tan et al. 2011.) tau is then applied as an ordinary joint torque
+through the model's motors (one per actuated dof), whose ``ctrlrange`` is DeepMimic's ``TorqueLim``, so MuJoCo
+does the clip.
+
+One detail matters for parity: pybullet's controller builds M and C from DeepMimic's own rigid-body model,
+whose capsule inertia (a cylinder plus two half spheres) differs from the inertia Bullet simulates with (the
+capsule's bounding box). The controller therefore runs on a copy of the MuJoCo model whose capsule bodies
+carry DeepMimic's capsule inertia. With it, one physics update away from the floor matches pybullet to 1e-4
+(``tests/test_stable_pd.py``); without it the torques differ by up to 4%.
+
+The arithmetic is compiled with numba; the rigid-body quantities come from MuJoCo's own (sparse) routines:
+``M + h Kd`` is the controller model's mass matrix with ``h Kd`` as joint armature.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import mujoco
+import numba
+import numpy as np
+
+from mjhumanoid.layout import Layout
+
+__all__ = ["StablePD", "deepmimic_capsule_inertia"]
+
+
+def deepmimic_capsule_inertia(mass: float, radius: float, length: float) -> tuple[float, float]:
+    """Moments (across, along the axis) of a solid capsule: cylinder of ``length`` plus two half spheres.
+
+    DeepMimic's ``cRBDUtil::BuildMomentInertiaCapsule``; the half spheres' moment about the capsule's centre
+    uses DeepMimic's own parallel-axis terms.
+    """
+    r, h = radius, length
+    cyl_volume = math.pi * r * r * h
+    cap_volume = math.pi * 2.0 / 3.0 * r**3
+    density = mass / (cyl_volume + 2.0 * cap_volume)
+    cyl_mass, cap_mass = cyl_volume * density, cap_volume * density
+    across = cyl_mass * (0.25 * r * r + h * h / 12.0) + 2.0 * cap_mass * (0.4 * r * r + 0.375 * r * h + 0.5 * h * h)
+    along = (0.5 * cyl_mass + 0.8 * cap_mass) * r * r
+    return across, along
+
+
+@numba.njit(cache=True, fastmath=False)
+def _pd_error_torque(qpos, qvel, ball_qadr, ball_dadr, hinge_qadr, hinge_dadr, target_quat, target_angle,
+                     kp, kd, bias, h, kp_err, rhs):  # pragma: no cover - compiled
+    """kp_err = Kp e (per dof) and rhs = Kp e - Kd v - C."""
+    kp_err[:] = 0.0
+    for j in range(ball_qadr.shape[0]):
+        a, d = ball_qadr[j], ball_dadr[j]
+        qw, qx, qy, qz = qpos[a], qpos[a + 1], qpos[a + 2], qpos[a + 3]
+        # q_inc = q * exp(h w): the pose one step ahead (w is the child-frame angular velocity).
+        wx, wy, wz = h * qvel[d], h * qvel[d + 1], h * qvel[d + 2]
+        angle = math.sqrt(wx * wx + wy * wy + wz * wz)
+        c = math.cos(0.5 * angle)
+        s = 0.5 - angle * angle / 48.0 if angle < 1e-6 else math.sin(0.5 * angle) / angle
+        ew, ex, ey, ez = c, s * wx, s * wy, s * wz
+        iw = qw * ew - qx * ex - qy * ey - qz * ez
+        ix = qw * ex + qx * ew + qy * ez - qz * ey
+        iy = qw * ey - qx * ez + qy * ew + qz * ex
+        iz = qw * ez + qx * ey - qy * ex + qz * ew
+        # rel = conj(q_inc) * q_target, on the w >= 0 hemisphere; e = its rotation vector.
+        tw, tx, ty, tz = target_quat[j, 0], target_quat[j, 1], target_quat[j, 2], target_quat[j, 3]
+        rw = iw * tw + ix * tx + iy * ty + iz * tz
+        rx = iw * tx - ix * tw - iy * tz + iz * ty
+        ry = iw * ty + ix * tz - iy * tw - iz * tx
+        rz = iw * tz - ix * ty + iy * tx - iz * tw
+        if rw < 0.0:
+            rw, rx, ry, rz = -rw, -rx, -ry, -rz
+        norm = math.sqrt(rx * rx + ry * ry + rz * rz)
+        scale = 2.0 / rw if norm < 1e-12 else 2.0 * math.atan2(norm, rw) / norm
+        kp_err[d] = kp[d] * scale * rx
+        kp_err[d + 1] = kp[d + 1] * scale * ry
+        kp_err[d + 2] = kp[d + 2] * scale * rz
+    for j in range(hinge_qadr.shape[0]):
+        a, d = hinge_qadr[j], hinge_dadr[j]
+        kp_err[d] = kp[d] * (target_angle[j] - (qpos[a] + h * qvel[d]))
+    for i in range(qvel.shape[0]):
+        rhs[i] = kp_err[i] - kd[i] * qvel[i] - bias[i]
+
+
+@numba.njit(cache=True, fastmath=False)
+def _pd_torque(kp_err, kd, qvel, acc, h, motor_dof, ctrl):  # pragma: no cover - compiled
+    """ctrl = Kp e - Kd (v + h acc) for each motor's dof."""
+    for i in range(ctrl.shape[0]):
+        d = motor_dof[i]
+        ctrl[i] = kp_err[d] - kd[d] * (qvel[d] + h * acc[d])
+
+
+def _motor_dofs(model: mujoco.MjModel) -> np.ndarray:
+    """The dof each motor drives: its joint's dof, plus the gear axis for ball joints."""
+    joints = model.actuator_trnid[:, 0]
+    dofs = model.jnt_dofadr[joints].copy()
+    ball = model.jnt_type[joints] == int(mujoco.mjtJoint.mjJNT_BALL)
+    dofs[ball] += np.argmax(np.abs(model.actuator_gear[ball, :3]), axis=1)
+    return dofs
+
+
+class StablePD:
+    """Writes DeepMimic's stable-PD torques for the current state into ``data.ctrl``; see the module doc."""
+
+    def __init__(self, model: mujoco.MjModel, layout: Layout) -> None:
+        self._model = model
+        ball, hinge = layout.of_kind("ball"), layout.of_kind("hinge")
+        self._ball_qadr = np.array([layout.qpos_adr[i] for i in ball], dtype=np.int64)
+        self._ball_dadr = np.array([layout.dof_adr[i] for i in ball], dtype=np.int64)
+        self._hinge_qadr = np.array([layout.qpos_adr[i] for i in hinge], dtype=np.int64)
+        self._hinge_dadr = np.array([layout.dof_adr[i] for i in hinge], dtype=np.int64)
+        self._kp = np.zeros(model.nv)
+        self._kd = np.zeros(model.nv)
+        for i in layout.actuated:
+            dofs = layout.qvel_index(int(i))
+            self._kp[dofs], self._kd[dofs] = layout.kp[i], layout.kd[i]
+        self._motor_dof = _motor_dofs(model)
+        if not np.array_equal(np.sort(self._motor_dof), np.arange(6, model.nv)):  # the free root's 6 are unactuated
+            raise ValueError(f"expected one motor per actuated dof (dofs 6-{model.nv - 1}), got {self._motor_dof}")
+        self.target_quat = np.tile([1.0, 0.0, 0.0, 0.0], (len(ball), 1))
+        self.target_angle = np.zeros(len(hinge))
+        self._controller = self._controller_model(model)
+        self._cdata = mujoco.MjData(self._controller)
+        self._kp_err = np.zeros(model.nv)
+        self._rhs = np.zeros(model.nv)
+        self._acc = np.zeros(model.nv)
+        self._bias = np.zeros(model.nv)
+        self._timestep = -1.0
+
+    def _controller_model(self, model: mujoco.MjModel) -> mujoco.MjModel:
+        """A copy of the model with DeepMimic's capsule inertias, used only to compute M + h Kd and C."""
+        controller = copy.deepcopy(model)
+        for g in range(model.ngeom):
+            if model.geom_type[g] == int(mujoco.mjtGeom.mjGEOM_CAPSULE):
+                b = model.geom_bodyid[g]
+                radius, half_length = model.geom_size[g][:2]
+                across, along = deepmimic_capsule_inertia(model.body_mass[b], radius, 2.0 * half_length)
+                controller.body_inertia[b] = (across, across, along)  # the converter puts the axis on z
+        return controller
+
+    def _sync_timestep(self) -> None:
+        """Keep the controller's armature at h Kd for the model's current timestep."""
+        h = float(self._model.opt.timestep)
+        if h != self._timestep:
+            self._controller.dof_armature[:] = h * self._kd
+            self._controller.opt.gravity[:] = self._model.opt.gravity
+            self._timestep = h
+
+    def apply(self, data: mujoco.MjData) -> None:
+        """Compute the torques for ``data``'s pose and velocity and write them to ``data.ctrl``."""
+        self._sync_timestep()
+        m, d = self._controller, self._cdata
+        d.qpos[:] = data.qpos
+        d.qvel[:] = data.qvel
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_crb(m, d)  # M + armature (= h Kd)
+        mujoco.mj_factorM(m, d)
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 0, self._bias)  # C: gravity, Coriolis and centrifugal forces
+        h = self._timestep
+        _pd_error_torque(d.qpos, d.qvel, self._ball_qadr, self._ball_dadr, self._hinge_qadr, self._hinge_dadr,
+                         self.target_quat, self.target_angle, self._kp, self._kd, self._bias, h, self._kp_err,
+                         self._rhs)
+        mujoco.mj_solveM(m, d, self._acc.reshape(1, -1), self._rhs.reshape(1, -1))
+        _pd_torque(self._kp_err, self._kd, d.qvel, self._acc, h, self._motor_dof, data.ctrl)

@@ -1,0 +1,92 @@
+"""DeepMimic's pre-trained policies in mjhumanoid against pybullet: time up and mean reward, side by side.
+
+Each policy acts deterministically (its mean action) from the clip's pose at phase 0 (and, with ``--rsi N``,
+from N random start times) for ``--seconds``; pybullet's DeepMimic env runs the same policy from the same start
+in the same process. The target (issue 3): no fall in 10 s and a mean reward of at least 90% of pybullet's.
+
+    python scripts/transfer_policies.py --seconds 10 --rsi 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+import mjhumanoid
+from mjhumanoid.experts import DeepMimicPolicy
+from mjhumanoid.motion import clip_path
+from mjhumanoid.pybullet_reference import PybulletDeepMimic
+
+SKILLS = ("walk", "jump", "spinkick", "backflip")
+TARGET_RATIO = 0.9
+
+
+def run_mujoco(policy: DeepMimicPolicy, skill: str, start: float, seconds: float) -> tuple[float, float]:
+    """(time up in s, mean per-step reward) of the policy in mjhumanoid from clip time ``start``."""
+    env = mjhumanoid.load(skill, task_kwargs={"start_time": start}, environment_kwargs={"time_limit": seconds})
+    ts = env.reset()
+    rewards = []
+    while not ts.last():
+        with torch.no_grad():
+            action = policy(torch.as_tensor(ts.observation["state"], dtype=torch.float32)).double().numpy()
+        ts = env.step(action)
+        rewards.append(ts.reward)
+    return float(env.physics.data.time), float(np.mean(rewards))
+
+
+def run_pybullet(policy: DeepMimicPolicy, skill: str, start: float, seconds: float,
+                 n_updates: int | None) -> tuple[float, float]:
+    """(time up in s, mean per-step reward) of the policy in pybullet's DeepMimic env from clip time ``start``."""
+    with PybulletDeepMimic(str(clip_path(skill))) as pb:
+        pb.set_time(start)
+        state, rewards, done = pb.state(), [], False
+        while pb.time - start < seconds - 1e-9 and not done:
+            with torch.no_grad():
+                action = policy(torch.as_tensor(state, dtype=torch.float32)).double().numpy()
+            state, reward, done = pb.step(action, n_updates=n_updates)
+            rewards.append(reward)
+        return float(pb.time - start), float(np.mean(rewards))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--skills", nargs="+", default=list(SKILLS), choices=SKILLS)
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--rsi", type=int, default=0, help="extra random start times per skill (seeded)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-pybullet", action="store_true", help="skip the pybullet reference runs")
+    parser.add_argument("--pybullet-updates", type=int, default=None,
+                        help="physics updates per action in pybullet (default: its own 8-or-9 cadence)")
+    args = parser.parse_args()
+
+    rng = np.random.default_rng(args.seed)
+    print(f"{'skill':10s} {'start':>6s} {'mj up':>6s} {'mj reward':>9s} {'pb up':>6s} {'pb reward':>9s} "
+          f"{'ratio':>6s}  target met")
+    summary = []
+    for skill in args.skills:
+        policy = DeepMimicPolicy.from_skill(skill)
+        cycle = mjhumanoid.load(skill).task.clip.cycle_time
+        starts = [0.0] + [float(t) for t in rng.uniform(0.0, cycle, size=args.rsi)]
+        for start in starts:
+            t0 = time.perf_counter()
+            up, reward = run_mujoco(policy, skill, start, args.seconds)
+            mj_wall = time.perf_counter() - t0
+            fell = up < args.seconds - 1e-6
+            if args.no_pybullet:
+                pb_text, ratio_text, met = f"{'-':>6s} {'-':>9s}", f"{'-':>6s}", not fell
+            else:
+                pb_up, pb_reward = run_pybullet(policy, skill, start, args.seconds, args.pybullet_updates)
+                ratio = reward / pb_reward
+                met = not fell and ratio >= TARGET_RATIO
+                pb_text, ratio_text = f"{pb_up:6.2f} {pb_reward:9.3f}", f"{ratio:6.2f}"
+            summary.append(met)
+            print(f"{skill:10s} {start:6.2f} {up:6.2f} {reward:9.3f} {pb_text} {ratio_text}  "
+                  f"{'yes' if met else 'NO'}  ({mj_wall:.1f} s wall)", flush=True)
+    print(f"target met in {sum(summary)} of {len(summary)} runs")
+
+
+if __name__ == "__main__":
+    main()
