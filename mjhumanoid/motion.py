@@ -16,7 +16,7 @@ import math
 import os
 from pathlib import Path
 
-import mujoco
+import numba
 import numpy as np
 
 from mjhumanoid import quaternion as quat
@@ -197,11 +197,9 @@ class Clip:
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(qpos(t), qvel(t))`` for one time, computed together (the environment's per-step query)."""
         count, seg, frac = self._locate_scalar(float(t))
-        qpos = self._interpolate(count, seg, frac)
-        qvel = self._qvel_segments[seg].copy()
-        inverse_root = np.empty(4)
-        mujoco.mju_negQuat(inverse_root, qpos[3:7])
-        mujoco.mju_rotVecQuat(qvel[3:6], self._qvel_segments[seg, 3:6], inverse_root)
+        qpos, qvel = np.empty(self._qpos.shape[1]), np.empty(self._qvel_segments.shape[1])
+        _reference_kernel(self._qpos, self._offset_mj, self._quat_cols, self._slerp[0], self._slerp[1],
+                          self._slerp[2], self._qvel_segments, count, seg, frac, qpos, qvel)
         return qpos, qvel
 
     def pose(self, t: float | np.ndarray) -> np.ndarray:
@@ -215,6 +213,36 @@ class Clip:
             mj = L.qpos_index(i)
             out[..., dm] = quat_to_deepmimic(q[..., mj]) if L.kinds[i] == "ball" else q[..., mj]
         return out
+
+
+@numba.njit(cache=True)
+def _reference_kernel(frames, offset, quat_cols, qa, qb, theta, qvel_segments, count, seg, frac, qpos,
+                      qvel):  # pragma: no cover - compiled
+    """``Clip._interpolate`` and ``Clip.qvel`` for one (count, segment, fraction), written into qpos, qvel."""
+    for i in range(qpos.shape[0]):
+        qpos[i] = frames[seg, i] + frac * (frames[seg + 1, i] - frames[seg, i])
+    for i in range(3):
+        qpos[i] += count * offset[i]
+    for k in range(quat_cols.shape[0]):
+        th = theta[seg, k]
+        sin = math.sin(th)
+        if sin < 1e-9:
+            wa, wb = 1.0 - frac, frac
+        else:
+            wa, wb = math.sin((1.0 - frac) * th) / sin, math.sin(frac * th) / sin
+        for c in range(4):
+            qpos[quat_cols[k, c]] = wa * qa[seg, k, c] + wb * qb[seg, k, c]
+    for i in range(qvel.shape[0]):
+        qvel[i] = qvel_segments[seg, i]
+    # Root angular velocity: world frame in the table, root frame in MuJoCo's free joint (R^T w).
+    w, x, y, z = qpos[3], qpos[4], qpos[5], qpos[6]
+    wx, wy, wz = qvel_segments[seg, 3], qvel_segments[seg, 4], qvel_segments[seg, 5]
+    r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    qvel[3] = r00 * wx + r10 * wy + r20 * wz
+    qvel[4] = r01 * wx + r11 * wy + r21 * wz
+    qvel[5] = r02 * wx + r12 * wy + r22 * wz
 
 
 def _validate(data: object, path: Path, layout: Layout) -> np.ndarray:

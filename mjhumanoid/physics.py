@@ -8,11 +8,12 @@ from functools import cached_property
 from pathlib import Path
 
 import mujoco
+import numba
 import numpy as np
 from dm_control import mujoco as dm_mujoco
 
 from mjhumanoid import quaternion as quat
-from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco
+from mjhumanoid.frames import quat_to_deepmimic
 from mjhumanoid.layout import Layout
 from mjhumanoid.stable_pd import StablePD
 
@@ -26,6 +27,78 @@ ACTION_SIZE = 36  # 8 spherical joints x angle-axis (4) + 4 revolute joints x an
 DEFAULT_FALL_CONTACT_BODIES = (0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 12, 13, 14)
 _DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
                         mujoco.mjtWarning.mjWARN_BADQVEL)
+
+
+@numba.njit(cache=True)
+def _state_kernel(phase, ids, rootid, xpos, xmat, xipos, xquat, cvel, subtree_com, out):  # pragma: no cover
+    """Fill ``out`` (197) with DeepMimic's state: see :meth:`Physics.deepmimic_state`."""
+    root = ids[0]
+    heading = math.atan2(xmat[root, 3], xmat[root, 0])  # angle of the root's forward (+x) axis about z
+    c, s = math.cos(heading), math.sin(heading)
+    ch, sh = math.cos(0.5 * heading), -math.sin(0.5 * heading)  # inverse heading quaternion (ch, 0, 0, sh)
+    out[0] = phase
+    out[1] = xpos[root, 2]
+    for k in range(ids.shape[0]):
+        b = ids[k]
+        # Undo the heading (rotate by -heading about z), then z-up -> y-up: (x, y, z) -> (x, z, -y).
+        dx, dy, dz = xipos[b, 0] - xpos[root, 0], xipos[b, 1] - xpos[root, 1], xipos[b, 2] - xpos[root, 2]
+        p = 2 + 7 * k
+        out[p] = c * dx + s * dy
+        out[p + 1] = dz
+        out[p + 2] = s * dx - c * dy
+        qw, qx, qy, qz = xquat[b, 0], xquat[b, 1], xquat[b, 2], xquat[b, 3]
+        w = ch * qw - sh * qz
+        x = ch * qx - sh * qy
+        y = ch * qy + sh * qx
+        z = ch * qz + sh * qw
+        sign = -1.0 if w < 0.0 else 1.0
+        out[p + 3] = sign * w
+        out[p + 4] = sign * x
+        out[p + 5] = sign * z  # y-up quaternion vector part: (x, z, -y)
+        out[p + 6] = -sign * y
+        # Linear velocity of the com: cvel is [angular, linear at the tree's subtree com], world orientation.
+        r = rootid[b]
+        ax, ay, az = cvel[b, 0], cvel[b, 1], cvel[b, 2]
+        ox, oy, oz = xipos[b, 0] - subtree_com[r, 0], xipos[b, 1] - subtree_com[r, 1], xipos[b, 2] - subtree_com[r, 2]
+        lx = cvel[b, 3] + ay * oz - az * oy
+        ly = cvel[b, 4] + az * ox - ax * oz
+        lz = cvel[b, 5] + ax * oy - ay * ox
+        v = 107 + 6 * k
+        out[v] = c * lx + s * ly
+        out[v + 1] = lz
+        out[v + 2] = s * lx - c * ly
+        out[v + 3] = c * ax + s * ay
+        out[v + 4] = az
+        out[v + 5] = s * ax - c * ay
+
+
+@numba.njit(cache=True)
+def _targets_kernel(action, ball_action, hinge_action, target_quat, target_angle):  # pragma: no cover - compiled
+    """DeepMimic's action -> MuJoCo PD targets: per ball joint, angle and DeepMimic-frame axis -> quaternion
+    (the axis normalised; a zero axis gives identity; y-up axis (x, y, z) -> z-up (x, -z, y)); hinge angles."""
+    for j in range(ball_action.shape[0]):
+        angle = action[ball_action[j, 0]]
+        x, y, z = action[ball_action[j, 1]], action[ball_action[j, 2]], action[ball_action[j, 3]]
+        norm = math.sqrt(x * x + y * y + z * z)
+        if norm > 1e-12:
+            s = math.sin(0.5 * angle) / norm
+            target_quat[j, 0] = math.cos(0.5 * angle)
+            target_quat[j, 1], target_quat[j, 2], target_quat[j, 3] = s * x, -s * z, s * y
+        else:
+            target_quat[j, 0], target_quat[j, 1], target_quat[j, 2], target_quat[j, 3] = 1.0, 0.0, 0.0, 0.0
+    for j in range(hinge_action.shape[0]):
+        target_angle[j] = action[hinge_action[j]]
+
+
+@numba.njit(cache=True)
+def _touches_floor(contact_geoms, floor, geom_body, fall_body):  # pragma: no cover - compiled
+    """Whether any contact pairs the floor with a geom of a fall-contact body."""
+    for i in range(contact_geoms.shape[0]):
+        a, b = contact_geoms[i, 0], contact_geoms[i, 1]
+        other = b if a == floor else (a if b == floor else -1)
+        if other >= 0 and fall_body[geom_body[other]]:
+            return True
+    return False
 
 
 class Physics(dm_mujoco.Physics):
@@ -83,10 +156,8 @@ class Physics(dm_mujoco.Physics):
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action holds non-finite values: {action}")
         ix = self._index
-        aa = action[ix["ball_action"]]  # (8, 4): angle, axis x, y, z (DeepMimic frame)
         pd = self.stable_pd
-        pd.target_quat[:] = quat_to_mujoco(quat.from_axis_angle(aa[:, 1:], aa[:, 0]))
-        pd.target_angle[:] = action[ix["hinge_action"]]
+        _targets_kernel(action, ix["ball_action"], ix["hinge_action"], pd.target_quat, pd.target_angle)
 
     def pd_targets_as_action(self, qpos: np.ndarray) -> np.ndarray:
         """The 36-D action whose PD targets are the joint positions in a MuJoCo ``qpos`` (e.g. a clip pose)."""
@@ -130,41 +201,12 @@ class Physics(dm_mujoco.Physics):
 
         Phase, root height, then per link the centre of mass relative to the root and the orientation
         (w >= 0), then per link linear and angular velocity; everything in the root's heading frame, y-up.
-        This is the hot path of every control step, so it is written with matrices rather than quaternion calls.
+        This is the hot path of every control step, so it is one compiled kernel.
         """
-        ids = self.layout.body_id
         data = self.data
-        root = ids[0]
-        root_pos = data.xpos[root]
-        xmat = data.xmat[root]
-        heading = math.atan2(xmat[3], xmat[0])  # angle of the root's forward (+x) axis about z
-        c, s = math.cos(heading), math.sin(heading)
-        # Undo the heading (rotate by -heading about z), then change axes z-up -> y-up: (x, y, z) -> (x, z, -y).
-        to_local = np.array([[c, s, 0.0], [0.0, 0.0, 1.0], [s, -c, 0.0]])
-        com = data.xipos[ids]
-        q = data.xquat[ids]
-        ch, sh = math.cos(0.5 * heading), -math.sin(0.5 * heading)  # inverse heading quaternion (ch, 0, 0, sh)
-        w = ch * q[:, 0] - sh * q[:, 3]
-        x = ch * q[:, 1] - sh * q[:, 2]
-        y = ch * q[:, 2] + sh * q[:, 1]
-        z = ch * q[:, 3] + sh * q[:, 0]
-        sign = np.where(w < 0.0, -1.0, 1.0)
-        cvel = data.cvel[ids]
-        ang = cvel[:, :3]
-        lin = cvel[:, 3:] + quat.cross(ang, com - data.subtree_com[self.model.body_rootid[ids]])
-
         state = np.empty(STATE_SIZE)
-        state[0] = phase
-        state[1] = root_pos[2]
-        pose = state[2:107].reshape(15, 7)
-        pose[:, 0:3] = (com - root_pos) @ to_local.T
-        pose[:, 3] = sign * w
-        pose[:, 4] = sign * x
-        pose[:, 5] = sign * z  # y-up quaternion vector part: (x, z, -y)
-        pose[:, 6] = -sign * y
-        vel = state[107:].reshape(15, 6)
-        vel[:, 0:3] = lin @ to_local.T
-        vel[:, 3:6] = ang @ to_local.T
+        _state_kernel(float(phase), self.layout.body_id, self.model.body_rootid, data.xpos, data.xmat, data.xipos,
+                      data.xquat, data.cvel, data.subtree_com, state)
         return state
 
     # ---- contacts and divergence ------------------------------------------------------------------------------
@@ -179,14 +221,11 @@ class Physics(dm_mujoco.Physics):
 
     def fall_contact(self) -> bool:
         """Whether the floor touches a fall-contact link (by default any link but the ankles)."""
-        ncon = self.data.ncon
-        if ncon == 0:
+        data = self.data.ptr
+        if data.ncon == 0:
             return False
-        geom = self.data.contact.geom[:ncon]
-        floor = self._index["floor"]
-        other = np.where(geom[:, 0] == floor, geom[:, 1], np.where(geom[:, 1] == floor, geom[:, 0], -1))
-        other = other[other >= 0]
-        return bool(self._index["fall_body"][self.model.geom_bodyid[other]].any())
+        ix = self._index
+        return _touches_floor(data.contact.geom, ix["floor"], self.model.geom_bodyid, ix["fall_body"])
 
     def diverged(self) -> bool:
         """Whether MuJoCo flagged an unstable simulation or the state holds non-finite numbers."""

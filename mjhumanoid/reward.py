@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 import mujoco
+import numba
 import numpy as np
 
 from mjhumanoid.physics import Physics
@@ -40,6 +41,52 @@ class RewardTerms:
     root: float
 
 
+@numba.njit(cache=True)
+def _rotation_angle(qa, a, qb, b):  # pragma: no cover - compiled
+    """Rotation angle between unit quaternions qa[a:a+4] and qb[b:b+4]: 2 acos |<qa, qb>|, in [0, pi]."""
+    dot = abs(qa[a] * qb[b] + qa[a + 1] * qb[b + 1] + qa[a + 2] * qb[b + 2] + qa[a + 3] * qb[b + 3])
+    return 2.0 * math.acos(min(1.0, dot))
+
+
+@numba.njit(cache=True)
+def _reward_kernel(q, v, xmat, xipos, xpos, rq, rv, rxmat, rxipos, rxpos, rb, ends, ball_qadr, ball_dadr, ball_w,
+                   hinge_qadr, hinge_dadr, hinge_w, root_w):  # pragma: no cover - compiled
+    """(reward, pose, velocity, end-effector, root terms) of the simulated state against the reference."""
+    root_rot_err = _rotation_angle(q, 3, rq, 3) ** 2
+    # Free-joint angular velocity is body-frame in MuJoCo: rotate both to the world frame.
+    root_ang_vel_err = 0.0
+    for i in range(3):
+        sim_w = xmat[rb, 3 * i] * v[3] + xmat[rb, 3 * i + 1] * v[4] + xmat[rb, 3 * i + 2] * v[5]
+        ref_w = rxmat[rb, 3 * i] * rv[3] + rxmat[rb, 3 * i + 1] * rv[4] + rxmat[rb, 3 * i + 2] * rv[5]
+        root_ang_vel_err += (sim_w - ref_w) ** 2
+    pose_err = root_w * root_rot_err
+    vel_err = root_w * root_ang_vel_err
+    for j in range(ball_qadr.shape[0]):
+        pose_err += ball_w[j] * _rotation_angle(q, ball_qadr[j], rq, ball_qadr[j]) ** 2
+        d = ball_dadr[j]
+        vel_err += ball_w[j] * ((v[d] - rv[d]) ** 2 + (v[d + 1] - rv[d + 1]) ** 2 + (v[d + 2] - rv[d + 2]) ** 2)
+    for j in range(hinge_qadr.shape[0]):
+        pose_err += hinge_w[j] * (q[hinge_qadr[j]] - rq[hinge_qadr[j]]) ** 2
+        vel_err += hinge_w[j] * (v[hinge_dadr[j]] - rv[hinge_dadr[j]]) ** 2
+    end_err = 0.0
+    for b in ends:
+        end_err += (xipos[b, 0] - rxipos[b, 0]) ** 2 + (xipos[b, 1] - rxipos[b, 1]) ** 2 \
+            + (xipos[b, 2] - rxipos[b, 2]) ** 2
+    end_err /= ends.shape[0]
+    root_pos_err = (xpos[rb, 0] - rxpos[rb, 0]) ** 2 + (xpos[rb, 1] - rxpos[rb, 1]) ** 2 \
+        + (xpos[rb, 2] - rxpos[rb, 2]) ** 2
+    root_vel_err = (v[0] - rv[0]) ** 2 + (v[1] - rv[1]) ** 2 + (v[2] - rv[2]) ** 2
+    root_err = root_pos_err + 0.1 * root_rot_err + 0.01 * root_vel_err + 0.001 * root_ang_vel_err
+
+    total = POSE_W + VEL_W + END_EFF_W + ROOT_W
+    pose_r = math.exp(-POSE_SCALE * pose_err)
+    vel_r = math.exp(-VEL_SCALE * vel_err)
+    end_r = math.exp(-END_EFF_SCALE * end_err)
+    root_r = math.exp(-ROOT_SCALE * root_err)
+    reward = (POSE_W * pose_r + VEL_W * vel_r + END_EFF_W * end_r + ROOT_W * root_r) / total
+    return reward, pose_r, vel_r, end_r, root_r
+
+
 class ImitationReward:
     """Compares a Physics with a clip's kinematic pose; keeps its own MjData for the reference character."""
 
@@ -47,52 +94,25 @@ class ImitationReward:
         self._model = physics.model.ptr
         self._ref = mujoco.MjData(self._model)
         L = physics.layout
-        self._ball_v = np.concatenate([L.qvel_index(int(i)) for i in L.of_kind("ball")])
+        self._ball_dadr = np.array([L.dof_adr[i] for i in L.of_kind("ball")])
         self._ball_w = L.diff_weight[L.of_kind("ball")]
         self._hinge = np.array([L.qpos_adr[i] for i in L.of_kind("hinge")])
         self._hinge_v = np.array([L.dof_adr[i] for i in L.of_kind("hinge")])
         self._hinge_w = L.diff_weight[L.of_kind("hinge")]
-        self._root_w = L.diff_weight[0]
+        self._root_w = float(L.diff_weight[0])
         self._ends = L.body_id[list(L.end_effectors)]
-        self._root_body = L.body_id[0]
-        self._ball_qpos = np.stack([L.qpos_index(int(i)) for i in L.of_kind("ball")])
+        self._root_body = int(L.body_id[0])
+        self._ball_qadr = np.array([L.qpos_adr[i] for i in L.of_kind("ball")])
 
     def terms(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> RewardTerms:
         """Reward of the physics state against the reference pose ``ref_qpos`` / velocity ``ref_qvel``."""
-        q, v, data, ref = physics.data.qpos, physics.data.qvel, physics.data, self._ref
+        data, ref = physics.data, self._ref
         ref.qpos[:] = ref_qpos
         mujoco.mj_kinematics(self._model, ref)
-        rb = self._root_body
-
-        # Rotation angle between two unit quaternions: 2 acos |<a, b>|, in [0, pi].
-        root_rot_err = (2.0 * math.acos(min(1.0, abs(float(q[3:7] @ ref_qpos[3:7]))))) ** 2
-        sim_w = data.xmat[rb].reshape(3, 3) @ v[3:6]  # free-joint angular velocity is body-frame in MuJoCo
-        ref_w = ref.xmat[rb].reshape(3, 3) @ ref_qvel[3:6]
-        root_ang_vel_err = float(np.sum((sim_w - ref_w) ** 2))
-
-        dots = np.abs(np.einsum("ij,ij->i", q[self._ball_qpos], ref_qpos[self._ball_qpos]))
-        ball_err = (2.0 * np.arccos(np.minimum(dots, 1.0))) ** 2
-        hinge_err = (q[self._hinge] - ref_qpos[self._hinge]) ** 2
-        pose_err = self._root_w * root_rot_err + self._ball_w @ ball_err + self._hinge_w @ hinge_err
-
-        dv_ball = ((v[self._ball_v] - ref_qvel[self._ball_v]) ** 2).reshape(-1, 3).sum(axis=1)
-        dv_hinge = (v[self._hinge_v] - ref_qvel[self._hinge_v]) ** 2
-        vel_err = self._root_w * root_ang_vel_err + self._ball_w @ dv_ball + self._hinge_w @ dv_hinge
-
-        ends = data.xipos[self._ends] - ref.xipos[self._ends]
-        end_err = float(np.mean(np.sum(ends**2, axis=1)))
-
-        root_pos_err = float(np.sum((data.xpos[rb] - ref.xpos[rb]) ** 2))
-        root_vel_err = float(np.sum((v[0:3] - ref_qvel[0:3]) ** 2))
-        root_err = root_pos_err + 0.1 * root_rot_err + 0.01 * root_vel_err + 0.001 * root_ang_vel_err
-
-        total = POSE_W + VEL_W + END_EFF_W + ROOT_W
-        pose_r = math.exp(-POSE_SCALE * pose_err)
-        vel_r = math.exp(-VEL_SCALE * vel_err)
-        end_r = math.exp(-END_EFF_SCALE * end_err)
-        root_r = math.exp(-ROOT_SCALE * root_err)
-        reward = (POSE_W * pose_r + VEL_W * vel_r + END_EFF_W * end_r + ROOT_W * root_r) / total
-        return RewardTerms(reward, pose_r, vel_r, end_r, root_r)
+        return RewardTerms(*_reward_kernel(
+            data.qpos, data.qvel, data.xmat, data.xipos, data.xpos, ref_qpos, ref_qvel, ref.xmat, ref.xipos, ref.xpos,
+            self._root_body, self._ends, self._ball_qadr, self._ball_dadr, self._ball_w, self._hinge, self._hinge_v,
+            self._hinge_w, self._root_w))
 
     def __call__(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> float:
         return self.terms(physics, ref_qpos, ref_qvel).reward

@@ -150,14 +150,14 @@ class StablePD:
     def _sync_timestep(self) -> None:
         """Keep the controller's armature at h Kd for the model's current timestep."""
         h = float(self._model.opt.timestep)
-        if h != self._timestep:
-            self._controller.dof_armature[:] = h * self._kd
-            self._controller.opt.gravity[:] = self._model.opt.gravity
-            self._timestep = h
+        self._controller.dof_armature[:] = h * self._kd
+        self._controller.opt.gravity[:] = self._model.opt.gravity
+        self._timestep = h
 
     def apply(self, data: mujoco.MjData) -> None:
         """Compute the torques for ``data``'s pose and velocity and write them to ``data.ctrl``."""
-        self._sync_timestep()
+        if self._model.opt.timestep != self._timestep:
+            self._sync_timestep()
         m, d = self._controller, self._cdata
         d.qpos[:] = data.qpos
         d.qvel[:] = data.qvel
