@@ -17,7 +17,7 @@ import time
 
 from torchrl.collectors import Collector, MultiSyncCollector
 
-from svae_torchrl.envs import expert_policy, make_env
+from svae_torchrl.envs import expert_policy, make_env, make_worker_env
 
 FRAMES_PER_BATCH = 200  # per worker
 
@@ -53,13 +53,15 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=3000, help="timed frames per measurement")
     args = parser.parse_args()
     make = functools.partial(make_env, args.skill, seed=0, root_assist=True)
+    make_worker = functools.partial(make_worker_env, args.skill, seed=0, root_assist=True)
     policy = functools.partial(expert_policy, "tracking", args.skill)
 
     raw = raw_loop(make, policy(), args.frames)
     single = timed(Collector(make(), policy(), frames_per_batch=FRAMES_PER_BATCH, total_frames=-1,
                              auto_register_policy_transforms=False), args.frames)
-    multi = {n: timed(MultiSyncCollector([make] * n, policy_factory=policy, frames_per_batch=FRAMES_PER_BATCH * n,
-                                         total_frames=-1, auto_register_policy_transforms=False), args.frames)
+    multi = {n: timed(MultiSyncCollector([make_worker] * n, policy_factory=policy,
+                                         frames_per_batch=FRAMES_PER_BATCH * n, total_frames=-1,
+                                         auto_register_policy_transforms=False), args.frames)
              for n in (1, 2)}
     print(f"\n{args.skill}, tracking expert + root assist, {os.cpu_count()} CPU cores, frames per second:")
     print(f"raw env loop                {raw:8.0f}")

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from mjhumanoid.tasks import RootAssist
 from svae_torchrl import keys
-from svae_torchrl.envs import DEFAULT_TIME_LIMIT, EXPERTS, expert_policy, make_env, skill_names
+from svae_torchrl.envs import DEFAULT_TIME_LIMIT, EXPERTS, expert_policy, make_env, make_worker_env, skill_names
 
 CARD = "card.json"
 PARTIAL = ".partial"
@@ -66,7 +66,8 @@ def _make_collector(skill: str, todo: list[int], config: dict, workers: int):
     if workers == 1:
         return Collector(make_env(skill, episode_ids=todo, **env_kwargs), policy(),
                          frames_per_batch=FRAMES_PER_WORKER, **common)
-    env_fns = [functools.partial(make_env, skill, episode_ids=todo[w::workers], **env_kwargs) for w in range(workers)]
+    env_fns = [functools.partial(make_worker_env, skill, episode_ids=todo[w::workers], **env_kwargs)
+               for w in range(workers)]
     return MultiSyncCollector(env_fns, policy_factory=policy, frames_per_batch=FRAMES_PER_WORKER * workers,
                               **common)
 

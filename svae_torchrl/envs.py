@@ -28,7 +28,7 @@ from mjhumanoid.experts import DeepMimicPolicy, TrackingExpert
 from svae_torchrl import keys
 
 __all__ = ["EXPERTS", "ActionNoise", "EpisodeSeededDMControl", "episode_seed", "expert_policy", "make_env",
-           "skill_names"]
+           "make_worker_env", "skill_names"]
 
 DEFAULT_TIME_LIMIT = 10.0  # seconds per demonstration episode (DeepMimic's evaluation horizon)
 EXPERTS = ("tracking", "deepmimic")  # expert names; a dataset's "expert_id" indexes this tuple
@@ -104,6 +104,13 @@ def make_env(skill: str, *, seed: int, rsi: bool = True, time_limit: float = DEF
                              environment_kwargs={"time_limit": time_limit})
     base = EpisodeSeededDMControl(dm_env, skill=skill, seed=seed, episode_ids=episode_ids, device=device)
     return TransformedEnv(base, Compose(DoubleToFloat(), StepCounter()))
+
+
+def make_worker_env(skill: str, **kwargs) -> TransformedEnv:
+    """:func:`make_env` for a collector worker process: one torch thread, so that N workers share N cores
+    instead of oversubscribing them (the experts are small; the simulation is single-threaded anyway)."""
+    torch.set_num_threads(1)
+    return make_env(skill, **kwargs)
 
 
 class ActionNoise(nn.Module):
