@@ -52,10 +52,10 @@ class RootAssist:
     under :class:`~mjhumanoid.experts.tracking.TrackingExpert` (``scripts/track_clips.py``).
     """
 
-    kp_pos: float = 2000.0  # N/m, root position error
-    kd_pos: float = 200.0  # N s/m, root linear velocity error
-    kp_rot: float = 300.0  # N m/rad, root orientation error (rotation vector)
-    kd_rot: float = 5.0  # N m s/rad, root angular velocity error
+    kp_pos: float = 3000.0  # N/m, root position error
+    kd_pos: float = 300.0  # N s/m, root linear velocity error
+    kp_rot: float = 600.0  # N m/rad, root orientation error (rotation vector)
+    kd_rot: float = 2.0  # N m s/rad, root angular velocity error (20 is explicitly unstable on the light root)
 
     def __post_init__(self) -> None:
         gains = (self.kp_pos, self.kd_pos, self.kp_rot, self.kd_rot)
