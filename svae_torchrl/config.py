@@ -43,6 +43,8 @@ class TrainConfig:
     complex_window: int = 16  # T_c: transitions per complex-skill window
     subskill_window: int = 16  # T_s: transitions per subskill window
     batch_size: int = 16  # rows per composition batch (one complex + M subskill windows each)
+    normalize_states: bool = True  # networks read states less the training data's per-dim mean, over its std
+    state_std_floor: float = 0.05  # floor of that std (state units), for dims nearly constant in the data
 
     # Model sizes.
     latent_dim: int = 16  # dimension of z
@@ -98,6 +100,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0 (0 disables), got {getattr(self, name)}")
         if self.complex_window < 2 and self.objective in ("variational_mi", "nonvariational_mi"):
             raise ValueError("the MI objectives need complex_window >= 2 to generate tau~")
+        if self.state_std_floor <= 0:
+            raise ValueError(f"state_std_floor must be > 0, got {self.state_std_floor}")
         if self.lr <= 0 or self.lmbda < 0 or self.beta < 0:
             raise ValueError(f"need lr > 0, lmbda >= 0, beta >= 0; got {self.lr}, {self.lmbda}, {self.beta}")
         if not self.wavenet_dilations or min(self.wavenet_dilations) < 1 or not self.policy_hidden:

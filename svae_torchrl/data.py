@@ -2,7 +2,8 @@
 
 Reads the datasets ``scripts/collect_demos.py`` writes: ``root/<skill>/`` a torchrl replay buffer over
 ``LazyMemmapStorage`` and ``root/card.json``. Windows are drawn by torchrl's ``SliceSampler`` on the episode id
-(``strict_length``: episodes shorter than the window are never drawn), from a seeded generator.
+(``strict_length``: episodes shorter than the window are never drawn), from a seeded generator whose state
+``state_dict()`` / ``load_state_dict()`` save and restore, so a resumed training run draws the same windows.
 
 >>> demos = DemoWindows("demos", "walk", window=32, seed=0)  # doctest: +SKIP
 >>> demos.sample(8)["state"].shape  # doctest: +SKIP
@@ -51,12 +52,13 @@ class DemoWindows:
         lengths = self.card["lengths"]
         if max(lengths) < window:
             raise ValueError(f"no {skill!r} episode is at least {window} steps long (longest: {max(lengths)})")
+        self._generator = torch.Generator().manual_seed(seed)
         self._buffer = ReplayBuffer(
             storage=LazyMemmapStorage(self.card["num_steps"]),
             sampler=SliceSampler(slice_len=window, traj_key=keys.EPISODE_ID, strict_length=True),
-            generator=torch.Generator().manual_seed(seed),
         )
         self._buffer.loads(Path(root) / skill)
+        self._buffer.set_rng(self._generator)  # after loads, which would restore a dumped generator state
         self._data = self._buffer[:]
         self.state_dim = int(self._data[keys.STATE].shape[-1])
         self.action_dim = int(self._data[keys.ACTION].shape[-1])
@@ -69,6 +71,13 @@ class DemoWindows:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
         flat = self._buffer.sample(batch_size * self.window)
         return flat.reshape(batch_size, self.window).to_tensordict()
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The sampler's generator state (the only state sampling changes)."""
+        return {"generator": self._generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self._generator.set_state(state["generator"])
 
     def episodes(self) -> list[TensorDict]:
         """Every whole episode, in id order, each a TensorDict [T_episode] (for evaluation)."""

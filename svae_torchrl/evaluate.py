@@ -15,7 +15,12 @@ during training does not change the training run.
   started at the clip pose of the demo's first phase (state index 0): time until fall (s), mean reward, and
   state MSE against the demo over the steps both cover.
 
-MSEs average over every state entry, the phase (index 0) included, as the policy and decoder see it.
+MSEs average over every state entry, the phase (index 0) included. ``generation_mse``, ``composition_mse`` and
+``physics_state_mse`` are in raw state units (the paper's "MSE between generated and demonstration states",
+whatever normaliser the model uses), so velocity entries (up to ~10) dominate them; ``generation_mse_normalized``
+and ``composition_mse_normalized`` divide each entry's squared error by that entry's variance over the
+evaluation set's complex demos (std floored at :data:`svae_torchrl.normalizer.DEFAULT_MIN_STD`), so every entry
+counts alike. Both depend only on the demos, not on the model's own normaliser, so runs compare.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from svae_torchrl import keys
+from svae_torchrl.normalizer import StateNormalizer
 from svae_torchrl.objectives import CVAELoss
 
 PHASE = 0  # index of the phase in DeepMimic's 197-D state
@@ -78,11 +84,17 @@ def encode(loss: CVAELoss, windows: TensorDictBase) -> Tensor:
 
 
 @torch.no_grad()
-def rollout_mse(loss: CVAELoss, windows: TensorDictBase, z: Tensor) -> Tensor:
-    """Per-window MSE between the decoder's mean rollout from s_1 under z [N, L] and the demo's s_2:T+1, [N]."""
+def rollout_errors(loss: CVAELoss, windows: TensorDictBase, z: Tensor) -> Tensor:
+    """Squared errors of the decoder's mean rollout from s_1 under z [N, L] against the demo's s_2:T+1,
+    [N, T, D], raw units."""
     demo_next = windows.get(keys.NEXT_STATE)  # s_2 .. s_T+1
     generated = loss.state_decoder_network.module.rollout(windows.get(keys.STATE)[:, 0], z, demo_next.shape[1])
-    return (generated[:, 1:] - demo_next).pow(2).mean(dim=(1, 2))
+    return (generated[:, 1:] - demo_next).pow(2)
+
+
+def rollout_mse(loss: CVAELoss, windows: TensorDictBase, z: Tensor) -> Tensor:
+    """Per-window MSE of :func:`rollout_errors`, [N]."""
+    return rollout_errors(loss, windows, z).mean(dim=(1, 2))
 
 
 def skill_embedding(loss: CVAELoss, windows: TensorDictBase) -> Tensor:
@@ -162,11 +174,14 @@ def evaluate(loss: CVAELoss, eval_set: EvalSet, *, seed: int = 0) -> dict[str, f
         own_z = encode(loss, complex_windows[:, : eval_set.complex_encode])
         subskill_z = [skill_embedding(loss, w) for w in eval_set.subskills]
         composed = torch.stack(subskill_z).sum(0).expand_as(own_z)
-        out = {
-            "generation_mse": float(rollout_mse(loss, complex_windows, own_z).mean()),
-            "composition_mse": float(rollout_mse(loss, complex_windows, composed).mean()),
-            **additivity(own_z.mean(0), subskill_z),
-        }
+        states = complex_windows.get(keys.STATE)
+        variance = StateNormalizer(states.shape[-1]).fit_(states).scale.pow(2)
+        out = {}
+        for name, z in (("generation", own_z), ("composition", composed)):
+            errors = rollout_errors(loss, complex_windows, z)
+            out[f"{name}_mse"] = float(errors.mean())
+            out[f"{name}_mse_normalized"] = float((errors / variance).mean())
+        out.update(additivity(own_z.mean(0), subskill_z))
         if eval_set.physics_demo is not None:
             out.update(policy_in_physics(loss, eval_set.physics_demo, eval_set.clip, own_z[0], seed=seed))
         return out

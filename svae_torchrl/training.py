@@ -1,5 +1,6 @@
-"""The training loop: sample a composition batch, evaluate the objective, take an Adam step; log, evaluate and
-checkpoint at their intervals. Seeded end to end and resumable exactly (see :mod:`svae_torchrl.checkpoint`).
+"""The training loop: fit the state normaliser to the demonstrations once; then sample a composition batch,
+evaluate the objective, take an Adam step; log, evaluate and checkpoint at their intervals. Seeded end to end
+and resumable exactly (see :mod:`svae_torchrl.checkpoint`).
 
     result = train(TrainConfig(objective="nonvariational_mi", steps=200, out_dir="runs/nvmi"))
 """
@@ -16,6 +17,7 @@ from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
 from mjhumanoid.catalogue import load_catalogue
+from svae_torchrl import keys
 from svae_torchrl.batches import CompositionBatches, EpisodeWindows, tracking_episodes
 from svae_torchrl.checkpoint import global_rng_state, load_checkpoint, save_checkpoint, set_global_rng_state
 from svae_torchrl.config import TrainConfig
@@ -26,6 +28,7 @@ from svae_torchrl.modules import (
     make_state_decoder_network,
     make_variational_network,
 )
+from svae_torchrl.normalizer import StateNormalizer
 from svae_torchrl.objectives import CompositionKLLoss, CVAELoss, NonVariationalMILoss, VariationalMILoss
 
 CHECKPOINT = "checkpoint.pt"
@@ -49,18 +52,21 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
-def build_loss(config: TrainConfig, state_dim: int, action_dim: int) -> CVAELoss:
-    """The objective ``config.objective`` over freshly initialised networks of the configured sizes."""
+def build_loss(config: TrainConfig, state_dim: int, action_dim: int, normalizer: StateNormalizer | None = None
+               ) -> CVAELoss:
+    """The objective ``config.objective`` over freshly initialised networks of the configured sizes, all sharing
+    ``normalizer`` (default: an identity one, so a checkpoint's fitted statistics always have a place to load)."""
     latent = config.latent_dim
-    nets = (make_encoder_network(state_dim, latent, config.encoder_config()),
-            make_state_decoder_network(state_dim, latent, config.wavenet_config()),
-            make_policy_network(state_dim, latent, action_dim, config.policy_config()))
+    norm = {"normalizer": StateNormalizer(state_dim) if normalizer is None else normalizer}
+    nets = (make_encoder_network(state_dim, latent, config.encoder_config(), **norm),
+            make_state_decoder_network(state_dim, latent, config.wavenet_config(), **norm),
+            make_policy_network(state_dim, latent, action_dim, config.policy_config(), **norm))
     common = {"beta": config.beta, "reconstruct": config.reconstruct}
     mi = {"lmbda": config.lmbda, "tau_source": config.tau_source, "num_samples": config.num_samples, **common}
     if config.objective == "cvae":
         return CVAELoss(*nets, **common)
     if config.objective == "variational_mi":
-        q_alpha = make_variational_network(state_dim, latent, action_dim, config.encoder_config())
+        q_alpha = make_variational_network(state_dim, latent, action_dim, config.encoder_config(), **norm)
         return VariationalMILoss(*nets, q_alpha, **mi)
     if config.objective == "nonvariational_mi":
         return NonVariationalMILoss(*nets, **mi)
@@ -88,6 +94,19 @@ def make_batches(config: TrainConfig) -> CompositionBatches:
                                   window, skill=skill, seed=seed)
                    for i, (skill, window, seed) in enumerate(zip(config.skills(), windows, seeds, strict=True))]
     return CompositionBatches(sources[0], sources[1:])
+
+
+def fit_normalizer(config: TrainConfig, batches: CompositionBatches) -> StateNormalizer:
+    """Per-dimension mean and std of every state of the training demonstrations (all skills; the sources'
+    ``episodes()``), or the identity when ``config.normalize_states`` is off."""
+    normalizer = StateNormalizer(batches.state_dim)
+    if not config.normalize_states:
+        return normalizer
+    sources = (batches.complex_source, *batches.subskill_sources)
+    if not all(callable(getattr(s, "episodes", None)) for s in sources):
+        raise ValueError("normalize_states needs sources with episodes(); pass --normalize_states false")
+    states = torch.cat([e.get(keys.STATE) for s in sources for e in s.episodes()])
+    return normalizer.fit_(states, min_std=config.state_std_floor)
 
 
 def make_eval_set(config: TrainConfig, batches: CompositionBatches) -> EvalSet:
@@ -125,7 +144,7 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
     """
     seed_everything(config.seed)
     batches = batches or make_batches(config)
-    loss = build_loss(config, batches.state_dim, batches.action_dim)
+    loss = build_loss(config, batches.state_dim, batches.action_dim, fit_normalizer(config, batches))
     optimiser = torch.optim.Adam(loss.parameters(), lr=config.lr)
     eval_set = make_eval_set(config, batches) if config.eval_interval else None
     path = Path(config.out_dir) / CHECKPOINT

@@ -63,6 +63,16 @@ def test_sampling_is_seeded_and_episodes_are_whole(dataset):
         assert episode[keys.NEXT, "done"][-1].all() and not episode[keys.NEXT, "done"][:-1].any()
 
 
+def test_a_restored_sampler_draws_the_same_windows(dataset):
+    demos = DemoWindows(dataset, "spin", WINDOW, seed=2)
+    demos.sample(8)
+    state = demos.state_dict()
+    expected = demos.sample(8)[keys.STATE]
+    restored = DemoWindows(dataset, "spin", WINDOW, seed=99)
+    restored.load_state_dict(state)
+    assert torch.equal(restored.sample(8)[keys.STATE], expected)
+
+
 def test_bad_requests_are_refused(dataset):
     with pytest.raises(KeyError, match="not in the dataset"):
         DemoWindows(dataset, "walk", WINDOW)

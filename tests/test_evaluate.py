@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -19,7 +21,8 @@ from svae_torchrl.evaluate import (
     rollout_mse,
     skill_embedding,
 )
-from svae_torchrl.training import build_loss
+from svae_torchrl.normalizer import DEFAULT_MIN_STD
+from svae_torchrl.training import build_loss, fit_normalizer
 
 SKILLS = ("spinkick", "kick", "spin", "jump")
 CONFIG = TrainConfig(latent_dim=4, encoder_hidden=16, attention_size=16, wavenet_channels=32,
@@ -60,27 +63,44 @@ def test_tracking_episodes_are_real_deepmimic_rollouts(episodes):
     torch.testing.assert_close(again[keys.STATE], episode[keys.STATE])
 
 
-def test_generation_mse_is_the_cached_rollout_error_and_falls_with_training(episodes, eval_set):
-    loss = fresh_loss()
-    windows = eval_set.complex
-    z = encode(loss, windows[:, :8])
-    rollout = loss.state_decoder_network.module.rollout(windows[keys.STATE][:, 0], z, 12)
-    expected = (rollout[:, 1:] - windows[keys.NEXT_STATE]).pow(2).mean()
-    torch.testing.assert_close(rollout_mse(loss, windows, z).mean(), expected.detach())
-    before = evaluate(loss, eval_set)
-    assert before["generation_mse"] == pytest.approx(expected.item())
-
+def train_steps(loss, episodes, steps: int) -> None:
     sources = [EpisodeWindows(episodes[s], 8, skill=s, seed=i) for i, s in enumerate(SKILLS)]
     batches = CompositionBatches(sources[0], sources[1:])
     optimiser = torch.optim.Adam(loss.parameters(), lr=CONFIG.lr)
-    for _ in range(60):
+    for _ in range(steps):
         out = loss(batches.sample(CONFIG.batch_size))
         optimiser.zero_grad()
         sum(v for k, v in out.items() if k.startswith("loss_")).backward()
         optimiser.step()
-    after = evaluate(loss, eval_set)
-    # Raw (unnormalised) 197-D states: the rollout error falls slowly (measured 10.8 -> 9.9 here).
-    assert after["generation_mse"] < 0.95 * before["generation_mse"], (before, after)
+
+
+def test_generation_mse_is_the_cached_rollout_error_in_raw_and_normalised_units(eval_set):
+    loss = fresh_loss()
+    windows = eval_set.complex
+    z = encode(loss, windows[:, :8])
+    rollout = loss.state_decoder_network.module.rollout(windows[keys.STATE][:, 0], z, 12)
+    expected = (rollout[:, 1:] - windows[keys.NEXT_STATE]).pow(2)
+    torch.testing.assert_close(rollout_mse(loss, windows, z).mean(), expected.mean().detach())
+    result = evaluate(loss, eval_set)
+    assert result["generation_mse"] == pytest.approx(expected.mean().item())
+    std = windows[keys.STATE].reshape(-1, 197).std(0, correction=0).clamp_min(DEFAULT_MIN_STD)
+    assert result["generation_mse_normalized"] == pytest.approx((expected / std.pow(2)).mean().item(), rel=1e-5)
+
+
+def test_the_state_normaliser_lowers_the_raw_generation_mse_of_a_short_run(episodes, eval_set):
+    """60 steps each from the same initial weights, with the normaliser fitted to the demos and without. Raw
+    197-D states (velocities up to ~10) train slowly (measured 11.0 -> 10.1); normalised, 11.3 -> 5.9."""
+    after = {}
+    for normalize in (False, True):
+        config = dataclasses.replace(CONFIG, normalize_states=normalize)
+        sources = [EpisodeWindows(episodes[s], 8, skill=s) for s in SKILLS]
+        torch.manual_seed(0)
+        loss = build_loss(config, 197, 36, fit_normalizer(config, CompositionBatches(sources[0], sources[1:])))
+        before = evaluate(loss, eval_set)
+        train_steps(loss, episodes, 60)
+        after[normalize] = evaluate(loss, eval_set)
+        assert after[normalize]["generation_mse"] < 0.95 * before["generation_mse"], (normalize, before, after)
+    assert after[True]["generation_mse"] < 0.8 * after[False]["generation_mse"], after
 
 
 def test_composition_decodes_the_sum_of_subskill_embeddings(eval_set):
@@ -123,7 +143,8 @@ def test_evaluation_leaves_the_global_generator_and_training_mode_alone(eval_set
     rng = torch.get_rng_state()
     result = evaluate(loss, eval_set)
     assert torch.equal(rng, torch.get_rng_state()) and loss.training
-    assert set(result) == {"generation_mse", "composition_mse", "additivity_error", "additivity_relative",
+    assert set(result) == {"generation_mse", "generation_mse_normalized", "composition_mse",
+                           "composition_mse_normalized", "additivity_error", "additivity_relative",
                            "physics_time_up", "physics_mean_reward", "physics_state_mse"}
 
 

@@ -31,6 +31,7 @@ from svae_torchrl.modules.distributions import (
     kl_to_standard_normal,
     sum_of_independent_gaussians,
 )
+from svae_torchrl.normalizer import StateNormalizer
 
 LATENT = 4
 SMALL_WAVENET = WaveNetConfig(residual_channels=16, skip_channels=16, dilations=(1, 2, 4))
@@ -131,10 +132,15 @@ def test_full_pass_is_causal_and_accepts_per_step_z():
     torch.testing.assert_close(net(states, z.unsqueeze(1).expand(2, 12, LATENT))[0], loc)
 
 
-@pytest.mark.parametrize("mode", ["mean", "sample"])
-def test_cached_rollout_equals_naive_rollout_values_and_gradients(mode):
+@pytest.mark.parametrize(("mode", "mixtures", "delta"), [("mean", 2, True), ("sample", 2, True), ("mean", 1, True),
+                                                          ("mean", 1, False), ("sample", 1, False)])
+def test_cached_rollout_equals_naive_rollout_values_and_gradients(mode, mixtures, delta):
+    """Also with a fitted state normaliser (folded into the cached path's weights) and the single-Gaussian
+    mean rollout, which computes only the mean."""
     torch.manual_seed(0)
-    net = ConditionalWaveNet(STATE_DIM, LATENT, WaveNetConfig(16, 16, dilations=(1, 2, 4), num_mixtures=2))
+    normalizer = StateNormalizer(STATE_DIM).fit_(3.0 * torch.randn(50, STATE_DIM) + 1.0)
+    config = WaveNetConfig(16, 16, dilations=(1, 2, 4), num_mixtures=mixtures, predict_delta=delta)
+    net = ConditionalWaveNet(STATE_DIM, LATENT, config, normalizer)
     first = torch.randn(3, STATE_DIM)
     z = torch.randn(3, LATENT, requires_grad=True)
     outputs, grads = [], []
@@ -215,3 +221,22 @@ def test_bad_inputs_fail_with_clear_errors():
         net.rollout(states, z, 3)
     with pytest.raises(ValueError, match="kernel_size >= 2"):
         ConditionalWaveNet(STATE_DIM, LATENT, WaveNetConfig(kernel_size=1))
+
+
+def test_memoised_rollout_weights_follow_parameter_and_normaliser_updates():
+    """Without gradients the cached path's rearranged weights are reused; an optimiser step, a loaded state
+    dict or a refitted normaliser must still show in the next rollout."""
+    torch.manual_seed(0)
+    normalizer = StateNormalizer(STATE_DIM)
+    net = ConditionalWaveNet(STATE_DIM, LATENT, SMALL_WAVENET, normalizer)
+    first, z = torch.randn(2, STATE_DIM), torch.randn(2, LATENT)
+    with torch.inference_mode():
+        before = net.rollout(first, z, 6)
+    optimiser = torch.optim.SGD(net.parameters(), lr=0.1)
+    net(torch.randn(2, 6, STATE_DIM), z)[0].sum().backward()
+    optimiser.step()
+    normalizer.fit_(2.0 * torch.randn(40, STATE_DIM))
+    with torch.no_grad():
+        after, reference = net.rollout(first, z, 6), net.rollout_naive(first, z, 6)
+    assert not torch.allclose(after, before)
+    torch.testing.assert_close(after, reference, atol=1e-5, rtol=1e-5)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import os
 import subprocess
 import sys
@@ -18,6 +19,9 @@ from svae_torchrl.config import OBJECTIVES, TrainConfig
 from svae_torchrl.training import train
 
 ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("collect_demos", ROOT / "scripts" / "collect_demos.py")
+collect_demos = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(collect_demos)
 TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
         "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "6",
         "--subskill_window", "5", "--eval_window", "8", "--eval_demos", "1", "--progress", "false"]
@@ -83,6 +87,34 @@ def test_a_resumed_run_repeats_the_uninterrupted_one_exactly(objective, tmp_path
     assert resumed.evaluations[6] == full.evaluations[6]
     assert csv_rows(tmp_path / "killed", "train/loss") == csv_rows(tmp_path / "full", "train/loss")
     assert csv_rows(tmp_path / "killed", "eval/generation_mse") == csv_rows(tmp_path / "full", "eval/generation_mse")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> Path:
+    """A real collected dataset: the tracking expert with root assist, 2 episodes of 15 steps per skill."""
+    root = tmp_path_factory.mktemp("demos")
+    config = {"expert": "tracking", "root_assist": True, "noise_std": 0.0, "rsi": True, "time_limit": 0.5,
+              "seed": 0, "episodes": 2}
+    for skill in TrainConfig().skills():
+        collect_demos.collect_skill(root, skill, config)
+    return root
+
+
+def test_a_resumed_run_on_collected_demos_repeats_the_uninterrupted_one_exactly(demos, tmp_path):
+    """--data: the DemoWindows samplers' generators are checkpointed, so resuming draws the same windows; the
+    normaliser fitted to the demos is saved with the model."""
+    common = ["--data", str(demos), "--objective", "composition_kl", "--steps", "4", "--eval_interval", "2",
+              "--log_interval", "1", "--checkpoint_interval", "2", "--physics_eval", "false"]
+    full = train(tiny(tmp_path / "full", *common))
+    killed_config = tiny(tmp_path / "killed", *common)
+    killed = train(killed_config, stop_after=3)
+    resumed = train(dataclasses.replace(killed_config, resume=True))
+    assert sorted(killed.losses) == [1, 2, 3] and resumed.losses == {s: full.losses[s] for s in (3, 4)}
+    assert resumed.evaluations[4] == full.evaluations[4]
+    state = load_checkpoint(resumed.checkpoint)
+    assert len(state["sampler"]) == 4  # one generator per skill
+    scale = state["model"]["state_decoder_network.module.normalizer.scale"]
+    assert scale.shape == (197,) and not torch.equal(scale, torch.ones(197))
 
 
 def test_checkpoints_are_plain_and_resuming_with_another_config_fails(tmp_path):

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from svae_torchrl.modules._checks import check_input
+from svae_torchrl.normalizer import StateNormalizer
 
 
 @dataclass(frozen=True)
@@ -32,12 +33,17 @@ class TrajectoryEncoder(nn.Module):
         input_dim: features per step (the concatenated width when several sequences are given).
         latent_dim: dimension of the latent.
         config: layer sizes.
+        normalizer: applied to the first sequence, the states (None: the identity); shared with the other networks.
     """
 
-    def __init__(self, input_dim: int, latent_dim: int, config: EncoderConfig = EncoderConfig()) -> None:
+    def __init__(self, input_dim: int, latent_dim: int, config: EncoderConfig = EncoderConfig(),
+                 normalizer: StateNormalizer | None = None) -> None:
         super().__init__()
         if input_dim < 1 or latent_dim < 1:
             raise ValueError(f"input_dim and latent_dim must be positive, got {input_dim}, {latent_dim}")
+        if normalizer is not None and normalizer.dim > input_dim:
+            raise ValueError(f"a normaliser of {normalizer.dim} states is wider than the input ({input_dim})")
+        self.normalizer = normalizer
         self.input_dim, self.latent_dim, self.config = input_dim, latent_dim, config
         self.lstm = nn.LSTM(
             input_dim, config.hidden_size, num_layers=config.num_layers, batch_first=True, bidirectional=True
@@ -50,6 +56,9 @@ class TrajectoryEncoder(nn.Module):
 
     def encode(self, *sequences: Tensor) -> tuple[Tensor, Tensor]:
         """(loc, scale) of the posterior, each [..., latent_dim], from sequences [..., T, d_k] (concatenated)."""
+        if self.normalizer is not None:
+            check_input(sequences[0], "encoder state input", last_dim=self.normalizer.dim, min_ndim=2)
+            sequences = (self.normalizer(sequences[0]), *sequences[1:])
         x = sequences[0] if len(sequences) == 1 else torch.cat(sequences, dim=-1)
         check_input(x, "encoder input", last_dim=self.input_dim, min_ndim=2)
         batch, (steps, width) = x.shape[:-2], x.shape[-2:]

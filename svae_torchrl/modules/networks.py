@@ -1,7 +1,8 @@
 """TensorDictModule wrappers: the CVAE's networks reading and writing the keys of :mod:`svae_torchrl.keys`.
 
 All of them run on window batches [..., T] (any leading batch dims: [B, T] or [B, M, T]); ``config=None`` means
-the module's default config.
+the module's default config. ``normalizer``: the :class:`StateNormalizer` the network applies to the states it
+reads (pass one instance to all networks; None: the identity); inputs and outputs stay in raw state units.
 """
 
 from __future__ import annotations
@@ -12,35 +13,40 @@ from svae_torchrl import keys
 from svae_torchrl.modules.encoder import EncoderConfig, TrajectoryEncoder
 from svae_torchrl.modules.policy import GaussianPolicy, PolicyConfig
 from svae_torchrl.modules.wavenet import ConditionalWaveNet, WaveNetConfig
+from svae_torchrl.normalizer import StateNormalizer
 
 
-def make_encoder_network(state_dim: int, latent_dim: int, config: EncoderConfig | None = None) -> TensorDictModule:
+def make_encoder_network(state_dim: int, latent_dim: int, config: EncoderConfig | None = None, *,
+                         normalizer: StateNormalizer | None = None) -> TensorDictModule:
     """q(z | s_1:T): reads "state" [..., T, D]; writes "z_loc", "z_scale" [..., T, L] (one posterior per window,
     repeated over T)."""
-    return TensorDictModule(TrajectoryEncoder(state_dim, latent_dim, config or EncoderConfig()),
+    return TensorDictModule(TrajectoryEncoder(state_dim, latent_dim, config or EncoderConfig(), normalizer),
                             in_keys=[keys.STATE], out_keys=[keys.Z_LOC, keys.Z_SCALE])
 
 
 def make_state_decoder_network(state_dim: int, latent_dim: int,
-                               config: WaveNetConfig | None = None) -> TensorDictModule:
+                               config: WaveNetConfig | None = None, *,
+                               normalizer: StateNormalizer | None = None) -> TensorDictModule:
     """P(s_t+1 | s_1:t, z): reads "state" [..., T, D] and "z" [..., T, L]; writes "next_state_loc",
     "next_state_scale" [..., T, K, D] and "next_state_logits" [..., T, K]. Its ``.module`` is the
     :class:`ConditionalWaveNet`, whose ``rollout`` generates with the cache."""
-    return TensorDictModule(ConditionalWaveNet(state_dim, latent_dim, config or WaveNetConfig()),
+    return TensorDictModule(ConditionalWaveNet(state_dim, latent_dim, config or WaveNetConfig(), normalizer),
                             in_keys=[keys.STATE, keys.Z],
                             out_keys=[keys.NEXT_STATE_LOC, keys.NEXT_STATE_SCALE, keys.NEXT_STATE_LOGITS])
 
 
 def make_policy_network(state_dim: int, latent_dim: int, action_dim: int,
-                        config: PolicyConfig | None = None) -> TensorDictModule:
+                        config: PolicyConfig | None = None, *,
+                        normalizer: StateNormalizer | None = None) -> TensorDictModule:
     """pi(a_t | s_t, z): reads "state" and "z"; writes "action_loc", "action_scale" [..., T, A]."""
-    return TensorDictModule(GaussianPolicy(state_dim, latent_dim, action_dim, config or PolicyConfig()),
+    return TensorDictModule(GaussianPolicy(state_dim, latent_dim, action_dim, config or PolicyConfig(), normalizer),
                             in_keys=[keys.STATE, keys.Z], out_keys=[keys.ACTION_LOC, keys.ACTION_SCALE])
 
 
 def make_variational_network(state_dim: int, latent_dim: int, action_dim: int,
-                             config: EncoderConfig | None = None) -> TensorDictModule:
+                             config: EncoderConfig | None = None, *,
+                             normalizer: StateNormalizer | None = None) -> TensorDictModule:
     """Q_alpha(V | tau~) of eq. 6: a BiLSTM-attention encoder over (state, action) sequences; reads "state" and
     "action" [..., T, .]; writes "q_v_loc", "q_v_scale" [..., T, L] (one Gaussian per trajectory, repeated)."""
-    return TensorDictModule(TrajectoryEncoder(state_dim + action_dim, latent_dim, config or EncoderConfig()),
-                            in_keys=[keys.STATE, keys.ACTION], out_keys=[keys.Q_V_LOC, keys.Q_V_SCALE])
+    encoder = TrajectoryEncoder(state_dim + action_dim, latent_dim, config or EncoderConfig(), normalizer)
+    return TensorDictModule(encoder, in_keys=[keys.STATE, keys.ACTION], out_keys=[keys.Q_V_LOC, keys.Q_V_SCALE])

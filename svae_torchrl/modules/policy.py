@@ -8,6 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from svae_torchrl.modules._checks import check_input
+from svae_torchrl.normalizer import StateNormalizer
 
 
 @dataclass(frozen=True)
@@ -27,12 +28,17 @@ class GaussianPolicy(nn.Module):
         latent_dim: dimension of z.
         action_dim: dimension of an action.
         config: layer sizes.
+        normalizer: applied to the state before the MLP (None: the identity); shared with the other networks.
     """
 
-    def __init__(self, state_dim: int, latent_dim: int, action_dim: int, config: PolicyConfig = PolicyConfig()):
+    def __init__(self, state_dim: int, latent_dim: int, action_dim: int, config: PolicyConfig = PolicyConfig(),
+                 normalizer: StateNormalizer | None = None):
         super().__init__()
         if min(state_dim, latent_dim, action_dim) < 1:
             raise ValueError(f"dimensions must be positive, got {state_dim}, {latent_dim}, {action_dim}")
+        if normalizer is not None and normalizer.dim != state_dim:
+            raise ValueError(f"the normaliser is for {normalizer.dim}-D states, not {state_dim}-D")
+        self.normalizer = normalizer
         self.state_dim, self.latent_dim, self.action_dim, self.config = state_dim, latent_dim, action_dim, config
         layers: list[nn.Module] = []
         width = state_dim + latent_dim
@@ -43,10 +49,12 @@ class GaussianPolicy(nn.Module):
         self.net = nn.Sequential(*layers)
 
     def forward(self, state: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
-        """state [..., state_dim] and z [..., latent_dim], same leading dims -> (loc, scale), [..., action_dim]."""
+        """Raw state [..., state_dim], z [..., latent_dim], same leading dims -> (loc, scale), [..., action_dim]."""
         check_input(state, "state", last_dim=self.state_dim)
         check_input(z, "z", last_dim=self.latent_dim)
         if z.shape[:-1] != state.shape[:-1]:
             raise ValueError(f"z {tuple(z.shape)} and state {tuple(state.shape)} must share their leading dims")
+        if self.normalizer is not None:
+            state = self.normalizer(state)
         loc, log_std = self.net(torch.cat([state, z], dim=-1)).chunk(2, dim=-1)
         return loc, log_std.clamp(self.config.min_log_std, self.config.max_log_std).exp()

@@ -5,16 +5,18 @@ al., 2016), and the latent z as global conditioning. The output is a mixture of 
 s_t+1 (K = 1: one Gaussian).
 
 Every convolution is written channel-last: a kernel-k, dilation-d causal convolution is a linear map of the k
-taps x[t - (k-1) d], ..., x[t - d], x[t]. The full (teacher-forced) pass gathers those taps for all t at once;
-the one-step update takes them from a per-layer queue of the last (k-1) d inputs (fast-wavenet style,
-Paine et al., 2016). Both paths use the same weights and code, so they agree to rounding, and generation
-costs O(1) per step instead of re-running the stack over the whole prefix.
+taps x[t - (k-1) d], ..., x[t - d], x[t]. The full (teacher-forced) pass gathers those taps for all t at once.
+The one-step update (fast-wavenet style, Paine et al., 2016) pushes each new input's taps into the partial
+pre-activations of the times ahead (:class:`WaveNetCache`), with the same weights rearranged once per rollout
+(state normaliser and biases folded in) so that a step is a few small ``addmm`` calls per layer: the two
+paths agree to rounding, and generation costs O(1) per step instead of re-running the stack over the prefix.
+States are raw on both sides; the network normalises its inputs and maps its outputs back.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -22,6 +24,7 @@ from torch import Tensor, nn
 
 from svae_torchrl.modules._checks import check_input
 from svae_torchrl.modules.distributions import DiagGaussianMixture
+from svae_torchrl.normalizer import StateNormalizer
 
 RolloutMode = Literal["mean", "sample"]
 MixtureParams = tuple[Tensor, Tensor, Tensor]  # loc [..., K, D], scale [..., K, D], logits [..., K]
@@ -42,16 +45,52 @@ class WaveNetConfig:
     max_log_std: float = 2.0
 
 
-@dataclass(frozen=True)
-class WaveNetCache:
-    """Per-layer state for incremental generation.
+class _LayerStep(NamedTuple):
+    """One layer's weights rearranged for one-step products x_t [N, C] @ weight.
 
-    condition: per layer, the latent's projection [N, 2C] (z is fixed during a rollout, so computed once).
-    queues: per layer, its last (k-1) * dilation inputs [N, (k-1) * dilation, C], oldest first.
+    The layer's residual input is carried without the residual biases of the layers below (one ``addmm`` per
+    layer instead of two); their product with the taps is folded into ``offsets``.
     """
 
-    condition: tuple[Tensor, ...]
-    queues: tuple[Tensor, ...]
+    dilation: int
+    current: Tensor  # [C, 2C]: the tap of x_t itself
+    future: tuple[Tensor, ...]  # [C, 2C] each: x_t's tap in the pre-activations of t + d, t + 2d, ...
+    offsets: tuple[Tensor, ...]  # [2C] each: bases (see WaveNetCache) less z's projection
+    residual: Tensor  # [C, C]
+
+
+class _StepWeights(NamedTuple):
+    """Everything of a cache that depends on the parameters only (not on z)."""
+
+    input_weight: Tensor  # [D, C], the state normaliser folded in
+    input_bias: Tensor  # [C]
+    layers: tuple[_LayerStep, ...]
+    condition_weight: Tensor  # [L, n_layers * 2C]: every layer's projection of z, stacked
+    skip_weight: Tensor  # [n_layers * C, S]: every layer's skip projection, stacked
+    skip_bias: Tensor  # [S]
+    mean_head: tuple[Tensor, Tensor, Tensor] | None  # K = 1: see ConditionalWaveNet._mean_head
+
+
+@dataclass
+class WaveNetCache:
+    """State of an incremental rollout, updated in place by :meth:`ConditionalWaveNet.step`.
+
+    Instead of queues of past inputs, each layer keeps the partial pre-activations of the times ahead: when
+    x_t is computed, its dilated taps at t + d, ..., t + (k-1) d are added at once (one ``addmm`` each), so a
+    step costs k + 1 small matrix products per layer and no copies. Taps before the first state are the zero
+    causal padding of :meth:`ConditionalWaveNet.forward`: a time that m earlier inputs reach starts from
+    ``bases[layer][m]`` (bias, z's projection, and the folded residual biases of those m taps and the current one).
+
+    time: states fed so far.
+    weights: the rearranged weights (:class:`_StepWeights`).
+    bases: per layer, k pre-activation starts, [N, 2C] each.
+    pending: per layer, {time: its pre-activation so far}, [N, 2C] each.
+    """
+
+    time: int
+    weights: _StepWeights
+    bases: tuple[tuple[Tensor, ...], ...]
+    pending: tuple[dict[int, Tensor], ...]
 
 
 class _GatedResidualLayer(nn.Module):
@@ -81,24 +120,20 @@ class _GatedResidualLayer(nn.Module):
         residual, skip = self._gate(taps, condition)
         return x + residual, skip
 
-    def step(self, x: Tensor, condition: Tensor, queue: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """x [N, C] at time t, condition [N, 2C], queue [N, history, C] -> (output, skip, next queue)."""
-        window = torch.cat([queue, x.unsqueeze(-2)], dim=-2)  # inputs t - history, ..., t
-        taps = window[:, :: self.dilation].flatten(1)  # [N, k * C], same order as forward
-        residual, skip = self._gate(taps, condition)
-        return x + residual, skip, window[:, 1:]
-
 
 class ConditionalWaveNet(nn.Module):
-    """P(s_t+1 | s_1:t, z) as a mixture of K diagonal Gaussians.
+    """P(s_t+1 | s_1:t, z) as a mixture of K diagonal Gaussians, in raw state units.
 
     Args:
         state_dim: dimension of a state.
         latent_dim: dimension of the conditioning latent z.
         config: layer sizes and output options.
+        normalizer: the network reads normalised states and predicts in normalised units, mapped back to raw
+            units on output (None: the identity); shared with the other networks.
     """
 
-    def __init__(self, state_dim: int, latent_dim: int, config: WaveNetConfig = WaveNetConfig()) -> None:
+    def __init__(self, state_dim: int, latent_dim: int, config: WaveNetConfig = WaveNetConfig(),
+                 normalizer: StateNormalizer | None = None) -> None:
         super().__init__()
         if state_dim < 1 or latent_dim < 1:
             raise ValueError(f"state_dim and latent_dim must be positive, got {state_dim}, {latent_dim}")
@@ -106,7 +141,9 @@ class ConditionalWaveNet(nn.Module):
             raise ValueError(f"need kernel_size >= 2, positive dilations and num_stacks >= 1, got {config}")
         if config.num_mixtures < 1:
             raise ValueError(f"num_mixtures must be >= 1, got {config.num_mixtures}")
-        self.state_dim, self.latent_dim, self.config = state_dim, latent_dim, config
+        if normalizer is not None and normalizer.dim != state_dim:
+            raise ValueError(f"the normaliser is for {normalizer.dim}-D states, not {state_dim}-D")
+        self.state_dim, self.latent_dim, self.config, self.normalizer = state_dim, latent_dim, config, normalizer
         channels, skip = config.residual_channels, config.skip_channels
         self.input = nn.Linear(state_dim, channels)
         self.layers = nn.ModuleList(
@@ -116,21 +153,33 @@ class ConditionalWaveNet(nn.Module):
         )
         outputs = config.num_mixtures * (2 * state_dim + 1)  # per component: a logit, D means, D log-stds
         self.head = nn.Sequential(nn.ReLU(), nn.Linear(skip, skip), nn.ReLU(), nn.Linear(skip, outputs))
+        self._memo: tuple[tuple, _StepWeights] | None = None  # see _step_weights
 
     @property
     def receptive_field(self) -> int:
         """How many states (the current one included) a prediction can see."""
         return 1 + sum(layer.history for layer in self.layers)
 
+    def _state_affine(self) -> tuple[Tensor, Tensor]:
+        """(mean, std) of the normaliser; (0, 1) without one."""
+        if self.normalizer is None:
+            weight = self.input.weight
+            return weight.new_zeros(self.state_dim), weight.new_ones(self.state_dim)
+        return self.normalizer.loc, self.normalizer.scale
+
     def _mixture_params(self, skip_sum: Tensor, state: Tensor) -> MixtureParams:
-        """Head output for skip sums [..., S] at states [..., D] -> (loc, scale, logits)."""
+        """Head output for skip sums [..., S] at raw states [..., D] -> (loc, scale, logits), raw units."""
         k, d = self.config.num_mixtures, self.state_dim
         out = self.head(skip_sum)
         logits = out[..., :k]
         loc, log_std = out[..., k:].unflatten(-1, (2, k, d)).unbind(-3)
+        scale = log_std.clamp(self.config.min_log_std, self.config.max_log_std).exp()
+        if self.normalizer is not None:
+            loc, scale = self.normalizer.scale * loc, self.normalizer.scale * scale
+            if not self.config.predict_delta:
+                loc = loc + self.normalizer.loc
         if self.config.predict_delta:
             loc = loc + state.unsqueeze(-2)
-        scale = log_std.clamp(self.config.min_log_std, self.config.max_log_std).exp()
         return loc, scale, logits
 
     def forward(self, state: Tensor, z: Tensor) -> MixtureParams:
@@ -157,37 +206,92 @@ class ConditionalWaveNet(nn.Module):
     def _teacher_forced(self, state: Tensor, z: Tensor) -> MixtureParams:
         """:meth:`forward` on checked inputs, z [..., 1 or T, L]."""
         batch, steps = state.shape[:-2], state.shape[-2]
-        x = self.input(state.reshape(-1, steps, self.state_dim))
+        state = state.reshape(-1, steps, self.state_dim)
+        x = self.input(state if self.normalizer is None else self.normalizer(state))
         z = z.reshape(x.shape[0], -1, self.latent_dim)
         skip_sum = 0.0
         for layer in self.layers:
             x, skip = layer(x, layer.condition(z))
             skip_sum = skip_sum + skip
-        loc, scale, logits = self._mixture_params(skip_sum, state.reshape(-1, steps, self.state_dim))
+        loc, scale, logits = self._mixture_params(skip_sum, state)
         return (loc.reshape(*batch, *loc.shape[1:]), scale.reshape(*batch, *scale.shape[1:]),
                 logits.reshape(*batch, *logits.shape[1:]))
 
     def init_cache(self, z: Tensor) -> WaveNetCache:
-        """An empty cache (all-zero history, as the causal padding of :meth:`forward`) for latents z [N, L]."""
+        """An empty cache (nothing fed yet) for latents z [N, L]: z's projections and the rearranged weights."""
         check_input(z, "z", last_dim=self.latent_dim, min_ndim=2)
         if z.ndim != 2:
             raise ValueError(f"init_cache takes z of shape [N, {self.latent_dim}], got {tuple(z.shape)}")
-        channels = self.config.residual_channels
-        return WaveNetCache(
-            condition=tuple(layer.condition(z) for layer in self.layers),
-            queues=tuple(z.new_zeros(z.shape[0], layer.history, channels) for layer in self.layers),
+        weights = self._step_weights()
+        conditions = (z @ weights.condition_weight).split(2 * self.config.residual_channels, dim=-1)
+        bases = tuple(tuple(offset + condition for offset in step.offsets)
+                      for condition, step in zip(conditions, weights.layers, strict=True))
+        return WaveNetCache(time=0, weights=weights, bases=bases, pending=tuple({} for _ in self.layers))
+
+    def _step_weights(self) -> _StepWeights:
+        """The weights of :class:`WaveNetCache`, rearranged. With gradients off they are memoised until a
+        parameter or buffer is replaced or updated in place (as optimisers and ``load_state_dict`` do)."""
+        key = tuple((id(t), t._version) for t in (*self.parameters(), *self.buffers()))
+        if not torch.is_grad_enabled() and self._memo is not None and self._memo[0] == key:
+            return self._memo[1]
+        channels, taps = self.config.residual_channels, self.config.kernel_size
+        mean, std = self._state_affine()
+        input_weight = self.input.weight / std  # the normaliser folded in: W ((s - mean) / std) + b
+        layers, residual_bias = [], self.input.bias.new_zeros(channels)  # the residual biases below, summed
+        for layer in self.layers:
+            blocks = layer.dilated.weight.split(channels, dim=1)  # taps oldest first: x_t-(k-1)d, ..., x_t
+            current, future = blocks[-1].t(), tuple(blocks[taps - 1 - m].t() for m in range(1, taps))
+            offsets = [layer.dilated.bias + residual_bias @ current]
+            for weight in future:
+                offsets.append(offsets[-1] + residual_bias @ weight)
+            layers.append(_LayerStep(layer.dilation, current.contiguous(), tuple(w.contiguous() for w in future),
+                                     tuple(offsets), layer.residual_and_skip.weight[:channels].t().contiguous()))
+            residual_bias = residual_bias + layer.residual_and_skip.bias[:channels]
+        weights = _StepWeights(
+            input_weight=input_weight.t().contiguous(),
+            input_bias=self.input.bias - input_weight @ mean,
+            layers=tuple(layers),
+            condition_weight=torch.cat([layer.condition.weight for layer in self.layers]).t().contiguous(),
+            skip_weight=torch.cat([layer.residual_and_skip.weight[channels:] for layer in self.layers], 1).t()
+            .contiguous(),
+            skip_bias=sum(layer.residual_and_skip.bias[channels:] for layer in self.layers),
+            mean_head=self._mean_head() if self.config.num_mixtures == 1 else None,
         )
+        self._memo = None if torch.is_grad_enabled() else (key, weights)
+        return weights
+
+    def _advance(self, state: Tensor, cache: WaveNetCache) -> Tensor:
+        """Feed raw s_t [N, D] through every layer: the skip sum of time t, [N, S]; updates the cache."""
+        t, channels, weights = cache.time, self.config.residual_channels, cache.weights
+        x = torch.addmm(weights.input_bias, state, weights.input_weight)  # less the residual biases below
+        activations, last = [], len(weights.layers) - 1
+        for i, (layer, bases, pending) in enumerate(zip(weights.layers, cache.bases, cache.pending, strict=True)):
+            pre = torch.addmm(pending.pop(t, bases[0]), x, layer.current)
+            for m, weight in enumerate(layer.future, start=1):
+                ahead = t + m * layer.dilation
+                pending[ahead] = torch.addmm(pending.get(ahead, bases[m]), x, weight)
+            pre[:, :channels].tanh_()
+            activations.append(F.glu(pre, dim=-1))  # tanh(filter) * sigmoid(gate)
+            if i < last:  # the last layer's residual output is never read
+                x = torch.addmm(x, activations[-1], layer.residual)
+        cache.time = t + 1
+        return torch.addmm(weights.skip_bias, torch.cat(activations, dim=-1), weights.skip_weight)
 
     def step(self, state: Tensor, cache: WaveNetCache) -> tuple[MixtureParams, WaveNetCache]:
         """Feed s_t [N, D]; returns the parameters of P(s_t+1 | s_1:t, z) ([N, K, D], [N, K, D], [N, K]) and
-        the cache for time t + 1. The cache is not modified in place, so the step is differentiable."""
-        x = self.input(state)
-        skip_sum, queues = 0.0, []
-        for layer, condition, queue in zip(self.layers, cache.condition, cache.queues, strict=True):
-            x, skip, queue = layer.step(x, condition, queue)
-            skip_sum = skip_sum + skip
-            queues.append(queue)
-        return self._mixture_params(skip_sum, state), WaveNetCache(cache.condition, tuple(queues))
+        the cache, updated in place for time t + 1. Differentiable in the parameters, the states and z."""
+        return self._mixture_params(self._advance(state, cache), state), cache
+
+    def _mean_head(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The head's weights for the mean of a single Gaussian only, in raw units: (W1, b1, W_loc), with the
+        hidden layer given one more unit that is always 1 and carries the output bias (one ``addmm`` less)."""
+        d = self.state_dim
+        mean, std = self._state_affine()
+        hidden, out = self.head[1], self.head[3]
+        loc_bias = std * out.bias[1: 1 + d] + (0.0 if self.config.predict_delta else mean)
+        hidden_weight = torch.cat([hidden.weight.t(), hidden.weight.new_zeros(hidden.in_features, 1)], dim=1)
+        loc_weight = torch.cat([(std[:, None] * out.weight[1: 1 + d]).t(), loc_bias[None]])
+        return hidden_weight, torch.cat([hidden.bias, hidden.bias.new_ones(1)]), loc_weight
 
     @staticmethod
     def _draw(params: MixtureParams, mode: RolloutMode) -> Tensor:
@@ -214,10 +318,17 @@ class ConditionalWaveNet(nn.Module):
         """
         self._check_rollout(first_state, z, steps, mode)
         cache, state, states = self.init_cache(z), first_state, [first_state]
-        for _ in range(steps):
-            params, cache = self.step(state, cache)
-            state = self._draw(params, mode)
-            states.append(state)
+        if mode == "mean" and cache.weights.mean_head is not None:  # only the mean is needed: no scale, logits
+            hidden_weight, hidden_bias, loc_weight = cache.weights.mean_head
+            for _ in range(steps):
+                hidden = F.relu(torch.addmm(hidden_bias, F.relu(self._advance(state, cache)), hidden_weight))
+                state = torch.addmm(state, hidden, loc_weight) if self.config.predict_delta else hidden @ loc_weight
+                states.append(state)
+        else:
+            for _ in range(steps):
+                params, cache = self.step(state, cache)
+                state = self._draw(params, mode)
+                states.append(state)
         return torch.stack(states, dim=-2)
 
     def rollout_naive(self, first_state: Tensor, z: Tensor, steps: int, *, mode: RolloutMode = "mean") -> Tensor:

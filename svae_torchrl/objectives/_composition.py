@@ -26,9 +26,11 @@ class CompositionLoss(CVAELoss):
     """Eq. 1 plus a term relating each complex window to its row's M subskill windows (layout: keys.py).
 
     The subskill posteriors q(z | s^(i)_1:T) are taken as independent (paper, section 3.2.1), so
-    V = z_1 + ... + z_M ~ N(sum_i loc_i, sum_i scale_i^2) (:meth:`subskill_sum`).
+    V = z_1 + ... + z_M ~ N(sum_i loc_i, sum_i scale_i^2) (:meth:`subskill_sum`). Every composition loss also
+    reports the detached ``additivity_error`` (:meth:`additivity_error`) beside its own term.
     """
 
+    out_keys = CVAELoss.out_keys + ["additivity_error"]
     _schedulable_buffers = frozenset({"beta", "lmbda"})
 
     def __init__(
@@ -55,9 +57,13 @@ class CompositionLoss(CVAELoss):
         return windows
 
     @abc.abstractmethod
+    def _composition_terms(self, windows: Mapping[Group, TensorDictBase],
+                           posteriors: Mapping[Group, Posterior]) -> dict[str, Tensor]:
+        """The term on (complex, subskills) that each objective adds to eq. 1, and its diagnostics."""
+
     def _shaping_terms(self, windows: Mapping[Group, TensorDictBase],
                        posteriors: Mapping[Group, Posterior]) -> dict[str, Tensor]:
-        """The term on (complex, subskills) that each objective adds to eq. 1."""
+        return {**self._composition_terms(windows, posteriors), "additivity_error": self.additivity_error(posteriors)}
 
     @staticmethod
     def subskill_sum(subskill_posterior: Posterior) -> Posterior:
@@ -97,7 +103,7 @@ class TrajectoryMILoss(CompositionLoss):
     mutual information"); the minus sign is the one that does that.
     """
 
-    out_keys = CompositionLoss.out_keys + ["loss_mi", "mi_bound", "entropy_v", "log_q", "additivity_error"]
+    out_keys = CompositionLoss.out_keys + ["loss_mi", "mi_bound", "entropy_v", "log_q"]
 
     def __init__(
         self,
@@ -168,13 +174,12 @@ class TrajectoryMILoss(CompositionLoss):
         second = self.log_q(tau, subskill_z, v).mean(0)
         return entropy + second, entropy, second
 
-    def _shaping_terms(self, windows: Mapping[Group, TensorDictBase],
-                       posteriors: Mapping[Group, Posterior]) -> dict[str, Tensor]:
+    def _composition_terms(self, windows: Mapping[Group, TensorDictBase],
+                           posteriors: Mapping[Group, Posterior]) -> dict[str, Tensor]:
         bound, entropy, second = self.mutual_information_bound(windows, posteriors)
         return {
             "loss_mi": -self.lmbda * bound.mean(),
             "mi_bound": bound.mean().detach(),
             "entropy_v": entropy.mean().detach(),
             "log_q": second.mean().detach(),
-            "additivity_error": self.additivity_error(posteriors),
         }

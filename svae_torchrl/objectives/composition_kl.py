@@ -51,17 +51,13 @@ class CompositionKLLoss(CompositionLoss):
         >>> sum(v for k, v in out.items() if k.startswith("loss_")).backward()
     """
 
-    out_keys = CompositionLoss.out_keys + ["loss_composition", "composition_kl", "additivity_error"]
+    out_keys = CompositionLoss.out_keys + ["loss_composition", "composition_kl"]
 
     def loss_composition(self, posteriors: Mapping[Group, Posterior]) -> Tensor:
         """KL(q(z | complex) || N(sum loc_i, sum scale_i^2)) per row, [B] (unweighted)."""
         return kl_diag_gaussians(*posteriors["complex"], *self.subskill_sum(posteriors["subskills"]))
 
-    def _shaping_terms(self, windows: Mapping[Group, TensorDictBase],
-                       posteriors: Mapping[Group, Posterior]) -> dict[str, Tensor]:
+    def _composition_terms(self, windows: Mapping[Group, TensorDictBase],
+                           posteriors: Mapping[Group, Posterior]) -> dict[str, Tensor]:
         kl = self.loss_composition(posteriors).mean()
-        return {
-            "loss_composition": self.lmbda * kl,
-            "composition_kl": kl.detach(),
-            "additivity_error": self.additivity_error(posteriors),
-        }
+        return {"loss_composition": self.lmbda * kl, "composition_kl": kl.detach()}
