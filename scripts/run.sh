@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# The project's main job, with its own set-up: bash scripts/run.sh [args of scripts/play_clips.py]
+# The project's main job, with its own set-up: the quick reproduction (demonstrations, every objective, Figure 3,
+# videos, report) into runs/quick. Extra arguments go to scripts/reproduce.py: bash scripts/run.sh --preset paper
+# --out runs/paper (later options win).
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/setup_env.sh"
 cd "$ROOT"
-exec "$VENV/bin/python" scripts/play_clips.py "$@"
+exec "$VENV/bin/python" scripts/reproduce.py --preset quick --out runs/quick "$@"

@@ -1,0 +1,75 @@
+"""Reproduce the paper end to end: demonstrations, every objective x seed x task, Figure 3, videos, report.html.
+
+    python scripts/reproduce.py --preset quick --out runs/quick       # the README default (minutes)
+    python scripts/reproduce.py --preset paper --out runs/paper       # 2 tasks x 4 objectives x 5 seeds
+    python scripts/reproduce.py --preset quick --out runs/q2 --demos runs/quick/demos --seeds 1 \\
+        --expert kick=tracking --override 'spinkick/*/*' '--lmbda 0.5'
+
+Rerun with the same --out to continue: finished stages and runs are skipped, interrupted runs resume. Exits 1
+when a training run crashed (the others still finish; the report lists it), 2 on a usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+from svae_torchrl.presets import EXPERT_SPECS, PRESETS  # noqa: E402
+from svae_torchrl.reproduce import reproduce  # noqa: E402
+
+
+def _expert(text: str) -> tuple[str, str]:
+    skill, sep, spec = text.partition("=")
+    if not sep or spec not in EXPERT_SPECS:
+        raise argparse.ArgumentTypeError(f"expected SKILL=EXPERT with EXPERT one of {', '.join(EXPERT_SPECS)}")
+    return skill, spec
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (rerun to continue)")
+    parser.add_argument("--demos", type=Path, help="dataset folder to reuse or fill (default OUT/demos)")
+    parser.add_argument("--tasks", nargs="+", help="composite skills (default: the preset's)")
+    parser.add_argument("--objectives", nargs="+", help="objectives (default: the preset's)")
+    parser.add_argument("--seeds", type=int, help="number of seeds, 0..N-1 (default: the preset's)")
+    parser.add_argument("--steps", type=int, help="optimiser steps per run (a multiple of the eval interval)")
+    parser.add_argument("--workers", type=int, help="training runs in parallel (default: the preset's)")
+    parser.add_argument("--expert", type=_expert, action="append", default=[], metavar="SKILL=EXPERT",
+                        help=f"expert of a skill's demonstrations: {', '.join(EXPERT_SPECS)}")
+    parser.add_argument("--train-arg", action="append", default=[], metavar="'--key value'",
+                        help="extra scripts/train.py arguments for every run (repeatable)")
+    parser.add_argument("--override", nargs=2, action="append", default=[], metavar=("PATTERN", "ARGS"),
+                        help="extra scripts/train.py arguments for the runs whose id (task/objective/seedK) "
+                             "matches the fnmatch PATTERN (repeatable)")
+    args = parser.parse_args(argv)
+
+    preset = PRESETS[args.preset]
+    changes: dict[str, object] = {}
+    for name in ("tasks", "objectives"):
+        if getattr(args, name):
+            changes[name] = tuple(getattr(args, name))
+    if args.seeds is not None:
+        changes["seeds"] = tuple(range(args.seeds))
+    for name in ("steps", "workers"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
+    if args.train_arg:
+        changes["train_args"] = (*preset.train_args, *(a for text in args.train_arg for a in text.split()))
+    if args.expert:
+        changes["demos"] = dataclasses.replace(preset.demos, experts=(*preset.demos.experts, *args.expert))
+    try:
+        preset = preset.replace(**changes)
+        return 1 if reproduce(preset, args.out, demos=args.demos, overrides=[tuple(o) for o in args.override]) else 0
+    except (ValueError, KeyError, FileNotFoundError) as err:
+        print(f"reproduce.py: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,8 @@
+"""The whole reproduction as stages (demonstrations, training runs, figure, videos, report) under one folder.
+
+``reproduce(preset, out)`` runs them; ``scripts/reproduce.py`` is its command line.
+"""
+
+from svae_torchrl.reproduce.pipeline import reproduce
+
+__all__ = ["reproduce"]

@@ -1,0 +1,86 @@
+"""Demonstrations stage: ``scripts/collect_demos.py`` once per (expert, root assist) group of missing skills.
+
+A skill already in the dataset card with the preset's config is reused as it is; one collected with another
+config is an error (the card is the record of what produced the data). After collection every training window
+must fit the longest episode of its skill, so short expert episodes fail here, before any training.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+from mjhumanoid.catalogue import load_catalogue
+from svae_torchrl.data import CARD, read_card
+from svae_torchrl.presets import Preset, parse_expert
+
+__all__ = ["collect", "check_windows", "dataset_notes"]
+
+COLLECT_SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "collect_demos.py"
+CONTROL_HZ = 30  # control steps per second of demonstration
+
+
+def _missing(root: Path, preset: Preset) -> list[str]:
+    card = read_card(root)["skills"] if (root / CARD).is_file() else {}
+    missing = []
+    for skill in preset.skills():
+        want, have = preset.demos.collect_config(skill), card.get(skill)
+        if have is None:
+            missing.append(skill)
+        elif {k: have.get(k) for k in want} != want:
+            raise ValueError(f"{root}: {skill!r} was collected with {({k: have.get(k) for k in want})}, but the "
+                             f"preset asks for {want}; use another --out or --demos")
+    return missing
+
+
+def collect(root: Path, preset: Preset, env: Mapping[str, str]) -> list[str]:
+    """Collect the preset's skills missing from ``root``; returns the skills collected now."""
+    missing = _missing(root, preset)
+    groups: dict[tuple[str, bool], list[str]] = {}
+    for skill in missing:
+        groups.setdefault(parse_expert(preset.demos.expert_of(skill)), []).append(skill)
+    spec = preset.demos
+    for (expert, assist), skills in groups.items():
+        cmd = [sys.executable, str(COLLECT_SCRIPT), "--out", str(root), "--skills", *skills, "--expert", expert,
+               "--episodes", str(spec.episodes), "--time-limit", str(spec.time_limit), "--noise", str(spec.noise_std),
+               "--seed", str(spec.seed), "--workers", str(spec.workers)]
+        cmd += ["--root-assist"] if assist else []
+        cmd += [] if spec.rsi else ["--no-rsi"]
+        print(f"[demos] {', '.join(skills)}: {expert}{' + root assist' if assist else ''}, {spec.episodes} episodes",
+              flush=True)
+        code = subprocess.run(cmd, env=dict(env)).returncode
+        if code:
+            raise RuntimeError(f"collecting {', '.join(skills)} failed (exit {code}): {' '.join(cmd)}")
+    if not missing:
+        print(f"[demos] skip: every skill is in {root / CARD} already", flush=True)
+    return missing
+
+
+def check_windows(root: Path, task: str, complex_window: int, subskill_window: int) -> None:
+    """Raise if a skill's longest episode is shorter than the window its runs sample from it."""
+    card = read_card(root)["skills"]
+    windows = [(task, complex_window)] + [(s, subskill_window) for s in load_catalogue()[task].subskills]
+    for skill, window in windows:
+        longest = max(card[skill]["lengths"])
+        if longest < window:
+            raise ValueError(f"{skill}: the longest {card[skill]['expert']} demonstration is {longest} steps, "
+                             f"shorter than the {window}-step training window; collect longer episodes or pass "
+                             f"smaller --complex_window / --subskill_window with --train-arg")
+
+
+def dataset_notes(root: Path, skills: tuple[str, ...]) -> list[str]:
+    """One sentence per skill: which expert (and root assist) produced its dataset, and how it went."""
+    card = read_card(root)["skills"]
+    notes = []
+    for skill in skills:
+        c = card[skill]
+        assist = (f"with the labelled root-assist wrench (mean {c['mean_root_assist_force_N']:.0f} N, "
+                  f"{c['mean_root_assist_torque_Nm']:.0f} N m)") if c["root_assist"] else "without root assist"
+        lengths = c["lengths"]
+        notes.append(f"{skill}: expert {c['expert']} {assist}; {len(lengths)} episodes of {min(lengths)}-"
+                     f"{max(lengths)} steps (mean {sum(lengths) / len(lengths) / CONTROL_HZ:.2f} s of "
+                     f"{c['time_limit']:g} s), {c['falls']} falls, mean reward {c['mean_reward']:.3f}, "
+                     f"seed {c['seed']}, action noise {c['noise_std']:g}.")
+    return notes

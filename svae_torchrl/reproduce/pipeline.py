@@ -1,0 +1,185 @@
+"""The stages in order, each timed: demonstrations, training runs, figure and table, videos, report.
+
+Layout of ``out``: ``demos/`` (unless ``--demos`` names another dataset), ``runs/<task>/<objective>/seed<k>/``,
+``figure3.png``, ``summary.md``, ``videos/``, ``report.html``, ``timings.json`` (this invocation's stage wall
+times, per-run training times, rendering frame rates). Rerunning with the same ``out`` skips what is finished:
+collected skills, finished runs (interrupted ones resume), videos of unchanged runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+from svae_torchrl.presets import Preset
+from svae_torchrl.report import write_report
+from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
+from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_figure
+from svae_torchrl.reproduce.runs import CHECKPOINT, RunResult, base_config, plan_runs, run_all
+from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
+
+__all__ = ["reproduce", "child_env"]
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def child_env() -> dict[str, str]:
+    """The environment of the stage processes: one torch thread each, offscreen GL, this repo importable."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env.setdefault("MUJOCO_GL", "osmesa")
+    paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    env["PYTHONPATH"] = os.pathsep.join(paths if str(ROOT) in paths else [*paths, str(ROOT)])
+    return env
+
+
+class Timings:
+    """Wall time of each stage, printed as it ends."""
+
+    def __init__(self) -> None:
+        self.stages: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        print(f"== {name}", flush=True)
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.stages[name] = time.perf_counter() - start
+            print(f"== {name}: {self.stages[name]:.1f} s", flush=True)
+
+
+def _videos(preset: Preset, out: Path, demos: Path, results: Sequence[RunResult], stats: RenderStats
+            ) -> tuple[dict[str, Path], list[str]]:
+    """Render (or reuse) each task's videos; returns {caption: path} and notes on what could not be rendered."""
+    finished = {r.spec.id: r for r in results if r.finished}
+    folder = out / "videos"
+    manifest_path = folder / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    videos: dict[str, Path] = {}
+    notes: list[str] = []
+    seeds = [preset.video_seed, *(s for s in preset.seeds if s != preset.video_seed)]
+    chosen = [o for o in preset.video_objectives if o in preset.objectives] or [preset.objectives[0]]
+    interpolated = next(o for o in (preset.interpolation_objective, chosen[0]) if o in preset.objectives)
+    for task in preset.tasks:
+        for objective in dict.fromkeys([*chosen, interpolated]):
+            run = next((finished[i] for i in (f"{task}/{objective}/seed{s}" for s in seeds) if i in finished), None)
+            if run is None:
+                notes.append(f"No video of {task} / {objective}: none of its runs finished.")
+                continue
+            name, seed = f"{task}_{objective}", run.spec.seed
+            key = {"args": list(run.spec.args), "video": [preset.video_steps, list(preset.video_size),
+                                                          preset.interpolation_points]}
+            with_interpolation = objective == interpolated
+            files = manifest.get(name, {}).get("files", [])
+            if manifest.get(name, {}).get("key") == key and all((folder / f).is_file() for f in files):
+                print(f"[videos] skip {name}: rendered before from the same run", flush=True)
+                paths = [folder / f for f in files]
+            else:
+                try:
+                    decoded = decode(run.spec.out_dir / CHECKPOINT, demos, preset.video_steps,
+                                     preset.interpolation_points)
+                    comparison, interpolation = render_decoded(
+                        decoded, folder / f"{name}.mp4",
+                        folder / f"{task}_interpolation_{objective}.mp4" if with_interpolation else None,
+                        label=f"{objective}, seed {seed}", size=preset.video_size, stats=stats)
+                except (ValueError, RuntimeError) as err:
+                    notes.append(f"Video of {task} / {objective} (seed {seed}) failed: {err}")
+                    continue
+                paths = [p for p in (comparison, interpolation) if p is not None]
+                manifest[name] = {"key": key, "files": [p.name for p in paths]}
+                manifest_path.write_text(json.dumps(manifest, indent=1))
+                print(f"[videos] wrote {', '.join(p.name for p in paths)}", flush=True)
+            videos[f"{task}: demonstration | generated | zero-shot composition "
+                   f"({objective}, seed {seed})"] = paths[0]
+            if with_interpolation and len(paths) > 1:
+                caption = f"{task}: latent interpolation between subskill embeddings ({objective}, seed {seed})"
+                videos[caption] = paths[1]
+    return videos, notes
+
+
+def _run_notes(results: Sequence[RunResult]) -> list[str]:
+    done = [r for r in results if r.status == "done"]
+    skipped = [r for r in results if r.status == "skipped"]
+    failed = [r for r in results if r.status == "failed"]
+    notes = [f"Training runs: {len(results)} planned, {len(done)} trained now, {len(skipped)} finished before "
+             f"(skipped), {len(failed)} crashed."]
+    notes += [f"CRASHED RUN {r.spec.id} (exit {r.returncode}; log {r.spec.out_dir / 'train.log'}): {r.tail}"
+              for r in failed]
+    times = ", ".join(f"{r.spec.id} {r.wall_s:.0f} s" for r in results if r.finished)
+    if times:
+        notes.append(f"Training wall time per run (one process and one torch thread each): {times}.")
+    return notes
+
+
+def _preset_note(preset: Preset, demos: Path) -> str:
+    return (f"Preset {preset.name!r}: tasks {', '.join(preset.tasks)}; objectives {', '.join(preset.objectives)} "
+            f"(cvae = eq. 1, variational_mi = eq. 6, nonvariational_mi = eq. 7, composition_kl = ours); seeds "
+            f"{', '.join(map(str, preset.seeds))}; {preset.steps} optimiser steps per run, evaluated every "
+            f"{preset.eval_interval}; extra training arguments: {' '.join(preset.train_args) or 'none'}; "
+            f"{preset.workers} runs in parallel on {os.cpu_count()} CPU cores ({platform.processor() or 'cpu'}). "
+            f"Demonstrations: {demos}.")
+
+
+def _video_note(preset: Preset) -> str:
+    return (f"Videos: each from the final checkpoint of seed {preset.video_seed} (the next finished seed if that "
+            "run crashed; the caption names it), on the complex skill's longest demonstration (the first of "
+            f"equals; at most {preset.video_steps} steps). Generated = the decoder's mean rollout from the "
+            "demonstration's first state under its own encoding; zero-shot = the same under the sum of the "
+            "subskill embeddings; the interpolation decodes (1 - w) z_a + w z_b between the first two subskills "
+            "from that first state.")
+
+
+def reproduce(preset: Preset, out: Path, *, demos: Path | None = None, overrides: Sequence[tuple[str, str]] = ()
+              ) -> int:
+    """Run every stage of ``preset`` under ``out``; returns the number of crashed training runs."""
+    start = time.perf_counter()
+    out = Path(out)
+    demos = Path(demos) if demos is not None else out / "demos"
+    configs = {task: base_config(preset, task, demos) for task in preset.tasks}  # checks train_args up front
+    out.mkdir(parents=True, exist_ok=True)
+    env, timings, stats = child_env(), Timings(), RenderStats()
+
+    with timings.stage("demos"):
+        demos.mkdir(parents=True, exist_ok=True)
+        collect(demos, preset, env)
+        for task, config in configs.items():
+            check_windows(demos, task, config.complex_window, config.subskill_window)
+    with timings.stage("train"):
+        results = run_all(plan_runs(preset, out, demos, overrides), preset.workers, env)
+    with timings.stage("figure"):
+        records = records_of(results)
+        figure = write_figure(records, out / "figure3.png")
+        table, markdown = summary_html(records)
+        (out / "summary.md").write_text(markdown)
+        table += extra_metrics_html(results)
+        print(markdown, flush=True)
+    with timings.stage("render"):
+        videos, video_notes = _videos(preset, out, demos, results, stats)
+    with timings.stage("report"):
+        stage_times = ", ".join(f"{k} {v:.1f} s" for k, v in timings.stages.items())
+        notes = [_preset_note(preset, demos), *dataset_notes(demos, preset.skills()), *_run_notes(results),
+                 _video_note(preset), *video_notes,
+                 f"Stage wall times of this invocation: {stage_times} (the report stage itself excluded). "
+                 f"Rendering: {stats.frames} frames at {stats.render_fps:.1f} frames/s (encoding "
+                 f"{stats.encode_s:.1f} s)."]
+        report = write_report(out, figure, table, videos, notes, title=f"Reproduction report ({preset.name})")
+
+    failed = [r for r in results if r.status == "failed"]
+    timing = {"preset": preset.name, "stages": timings.stages, "total_s": time.perf_counter() - start,
+              "runs": {r.spec.id: {"status": r.status, "wall_s": r.wall_s, "skipped": r.status == "skipped"}
+                       for r in results},
+              "render": {"frames": stats.frames, "render_s": stats.render_s, "encode_s": stats.encode_s,
+                         "render_fps": stats.render_fps}}
+    (out / "timings.json").write_text(json.dumps(timing, indent=1))
+    print("stage wall times: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.stages.items())
+          + f"; total {timing['total_s']:.1f} s; rendering {stats.render_fps:.1f} frames/s")
+    if failed:
+        print(f"{len(failed)} run(s) crashed: {', '.join(r.spec.id for r in failed)} (see {report})")
+    print(f"report: {report}")
+    return len(failed)

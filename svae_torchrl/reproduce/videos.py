@@ -1,0 +1,115 @@
+"""Videos stage: decode states with a trained model and render them as labelled side-by-side mp4s.
+
+Per task and objective, from one run's final checkpoint and the complex skill's longest demonstration (the first
+of equals): demonstration | generated (decoder mean rollout from the demo's
+first state under the demo's own encoding, as ``generation_mse`` measures it) | zero-shot composition (the same
+rollout under the sum of the subskill embeddings, as ``composition_mse``). Plus a latent interpolation between
+the first two subskills' embeddings, z_w = (1 - w) z_a + w z_b, decoded from the same first state. States become
+qpos through :class:`mjhumanoid.state_pose.StatePose` (heading and root xy integrated from the velocities).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mjhumanoid.state_pose import StatePose
+from svae_torchrl import keys
+from svae_torchrl.checkpoint import load_checkpoint
+from svae_torchrl.config import TrainConfig
+from svae_torchrl.data import DemoWindows
+from svae_torchrl.evaluate import EvalSet, encode, skill_embedding
+from svae_torchrl.render import FPS, HumanoidRenderer, grid, side_by_side, write_video
+from svae_torchrl.training import build_loss
+
+__all__ = ["Decoded", "decode", "RenderStats", "render_decoded"]
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """States [T, D] of one demonstration and of what the model generates from its first state."""
+
+    task: str
+    subskills: tuple[str, ...]
+    demo: np.ndarray
+    generated: np.ndarray
+    composed: np.ndarray
+    interpolation: tuple[np.ndarray, ...]
+    weights: tuple[float, ...]
+
+
+@dataclass
+class RenderStats:
+    """Frames rendered and the seconds spent rendering (without encoding) and encoding."""
+
+    frames: int = 0
+    render_s: float = 0.0
+    encode_s: float = 0.0
+
+    @property
+    def render_fps(self) -> float:
+        return self.frames / self.render_s if self.render_s else 0.0
+
+
+@torch.no_grad()
+def decode(checkpoint: Path, demos: Path, steps: int, points: int) -> Decoded:
+    """Demonstration, generation, zero-shot composition and interpolation states of one trained run."""
+    state = load_checkpoint(checkpoint)
+    config = TrainConfig.from_dict(state["config"])
+    episodes = {s: DemoWindows(demos, s, window=1).episodes() for s in config.skills()}
+    complex_episodes = episodes[config.complex_skill]
+    demo = max(complex_episodes, key=lambda e: e.batch_size[0])[:steps]  # the longest (the first of equals)
+    loss = build_loss(config, demo[keys.STATE].shape[-1], demo[keys.ACTION].shape[-1])
+    loss.load_state_dict(state["model"])
+    loss.eval()
+    eval_set = EvalSet.from_episodes(complex_episodes, [episodes[s] for s in config.subskills],
+                                     num_demos=config.eval_demos, rollout_steps=config.eval_window,
+                                     complex_window=config.complex_window, subskill_window=config.subskill_window)
+    subskill_z = [skill_embedding(loss, w) for w in eval_set.subskills]
+    own_z = encode(loss, demo[: config.complex_window].unsqueeze(0))[0]
+    weights = np.linspace(0.0, 1.0, points) if len(subskill_z) >= 2 else np.empty(0)
+    z = torch.stack([own_z, torch.stack(subskill_z).sum(0),
+                     *[(1 - float(w)) * subskill_z[0] + float(w) * subskill_z[1] for w in weights]])
+    first = demo[keys.STATE][:1].expand(len(z), -1)
+    states = loss.state_decoder_network.module.rollout(first, z, len(demo) - 1).numpy()
+    return Decoded(config.complex_skill, config.subskills, demo[keys.STATE].numpy(), states[0], states[1],
+                   tuple(states[2:]), tuple(float(w) for w in weights))
+
+
+def _render(renderer: HumanoidRenderer, pose: StatePose, sequences: list[np.ndarray], stats: RenderStats
+            ) -> list[np.ndarray]:
+    start = time.perf_counter()
+    frames = [renderer.render(pose.trajectory(s.astype(np.float64), 1.0 / FPS), progress=False) for s in sequences]
+    stats.render_s += time.perf_counter() - start
+    stats.frames += sum(len(f) for f in frames)
+    return frames
+
+
+def _write(path: Path, frames: np.ndarray, stats: RenderStats) -> Path:
+    start = time.perf_counter()
+    path = write_video(path, frames)
+    stats.encode_s += time.perf_counter() - start
+    return path
+
+
+def render_decoded(decoded: Decoded, comparison: Path, interpolation: Path | None, *, label: str,
+                   size: tuple[int, int], stats: RenderStats) -> tuple[Path, Path | None]:
+    """Write the three-panel comparison (and, if a path is given, the interpolation at half the panel size)."""
+    width, height = size
+    with HumanoidRenderer(width, height) as renderer:
+        pose = StatePose(renderer.model)
+        frames = _render(renderer, pose, [decoded.demo, decoded.generated, decoded.composed], stats)
+        labels = ["demonstration", f"generated ({label})", "zero-shot " + " + ".join(decoded.subskills)]
+        comparison = _write(comparison, side_by_side(frames, labels), stats)
+    if interpolation is None or not decoded.interpolation:
+        return comparison, None
+    with HumanoidRenderer(max(16, width // 2), max(16, height // 2)) as renderer:
+        frames = _render(renderer, StatePose(renderer.model), list(decoded.interpolation), stats)
+        a, b = decoded.subskills[:2]
+        labels = [a if w == 0 else b if w == 1 else f"w={w:.2f}" for w in decoded.weights]
+        interpolation = _write(interpolation, grid(frames, labels, columns=min(len(frames), 5)), stats)
+    return comparison, interpolation
