@@ -160,6 +160,8 @@ class TrainConfig:
                 else:
                     value = args.pop(0)
             overrides[key] = _parse(key, value, hints[key])
+        if "complex_skill" in overrides and "subskills" not in overrides:
+            overrides["subskills"] = ()  # a new complex skill brings its own subskills from the catalogue
         return dataclasses.replace(base, **overrides)
 
 

@@ -53,6 +53,8 @@ def test_overrides_are_typed_and_unknown_keys_are_rejected():
         "variational_mi", 0.5, ("kick", "spin"), (1, 2, 4), True)
     assert TrainConfig().subskills == ("kick", "spin", "jump")  # from motions/catalogue.json
     assert TrainConfig(complex_skill="backflip").subskills == ("jump", "roll")
+    assert TrainConfig.from_args(["--complex_skill", "backflip"]).subskills == ("jump", "roll")
+    assert TrainConfig.from_args(["--complex_skill", "backflip", "--subskills", "roll"]).subskills == ("roll",)
     assert TrainConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="unknown config key --stpes; did you mean --steps"):
         TrainConfig.from_args(["--stpes", "3"])
