@@ -84,11 +84,17 @@ def encode(loss: CVAELoss, windows: TensorDictBase) -> Tensor:
 
 
 @torch.no_grad()
+def generate(loss: CVAELoss, first_state: Tensor, z: Tensor, steps: int) -> Tensor:
+    """The state decoder's mean rollout (cached WaveNet) from ``first_state`` [N, D] under ``z`` [N, L]:
+    [N, steps + 1, D] raw states, the first state included."""
+    return loss.state_decoder_network.module.rollout(first_state, z, steps)
+
+
 def rollout_errors(loss: CVAELoss, windows: TensorDictBase, z: Tensor) -> Tensor:
     """Squared errors of the decoder's mean rollout from s_1 under z [N, L] against the demo's s_2:T+1,
     [N, T, D], raw units."""
     demo_next = windows.get(keys.NEXT_STATE)  # s_2 .. s_T+1
-    generated = loss.state_decoder_network.module.rollout(windows.get(keys.STATE)[:, 0], z, demo_next.shape[1])
+    generated = generate(loss, windows.get(keys.STATE)[:, 0], z, demo_next.shape[1])
     return (generated[:, 1:] - demo_next).pow(2)
 
 

@@ -1,8 +1,8 @@
 """Budgets of ``scripts/reproduce.py``: which tasks, objectives, seeds, demonstrations, steps and videos a run does.
 
 ``smoke`` exercises every stage in seconds (tests); ``quick`` is the README default (both tasks, 2 seeds, every
-objective: about 8 minutes on this shared 2-core CPU); ``paper`` is the paper's comparison (both tasks, 5 seeds,
-every objective; about 55 minutes here, estimated from the quick preset's measured run times).
+objective, 200 steps: 3.6 minutes measured on this 2-core CPU); ``paper`` is the paper's comparison (both tasks,
+5 seeds, every objective, 1500 steps; sized to fit the 60-minute budget: at 600 steps it took 18 minutes).
 The expert of each skill is part of the preset: DeepMimic's shipped policy where there is one (walk, jump,
 spinkick, backflip), else the clip-tracking expert with the labelled root-assist wrench.
 """
@@ -119,7 +119,7 @@ PRESETS: dict[str, Preset] = {
     # README default: both tasks, 2 seeds, every objective at the default model size.
     "quick": Preset("quick", seeds=(0, 1), steps=200, eval_interval=25, demos=DemoSpec(episodes=4, workers=1)),
     # The paper's comparison: both tasks, 5 seeds, every objective, videos of every objective.
-    "paper": Preset("paper", seeds=(0, 1, 2, 3, 4), steps=600, eval_interval=50,
+    "paper": Preset("paper", seeds=(0, 1, 2, 3, 4), steps=1500, eval_interval=100,
                     demos=DemoSpec(episodes=8, workers=2), video_objectives=OBJECTIVES, video_steps=90,
                     video_size=(480, 360), interpolation_points=5),
 }

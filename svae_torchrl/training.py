@@ -73,6 +73,15 @@ def build_loss(config: TrainConfig, state_dim: int, action_dim: int, normalizer:
     return CompositionKLLoss(*nets, lmbda=config.lmbda, **common)
 
 
+def load_trained(checkpoint: str | Path, state_dim: int, action_dim: int) -> tuple[CVAELoss, TrainConfig]:
+    """The objective (networks and normaliser) of a training checkpoint, in eval mode, and its config."""
+    state = load_checkpoint(Path(checkpoint))
+    config = TrainConfig.from_dict(state["config"])
+    loss = build_loss(config, state_dim, action_dim)
+    loss.load_state_dict(state["model"])
+    return loss.eval(), config
+
+
 def make_batches(config: TrainConfig) -> CompositionBatches:
     """The complex skill's and its subskills' window sources: recorded demonstrations under ``config.data``
     (:class:`svae_torchrl.data.DemoWindows`), or else clip-tracking rollouts in mjhumanoid."""

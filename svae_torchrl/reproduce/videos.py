@@ -22,9 +22,9 @@ from svae_torchrl import keys
 from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.data import DemoWindows
-from svae_torchrl.evaluate import EvalSet, encode, skill_embedding
+from svae_torchrl.evaluate import EvalSet, encode, generate, skill_embedding
 from svae_torchrl.render import FPS, HumanoidRenderer, grid, side_by_side, write_video
-from svae_torchrl.training import build_loss
+from svae_torchrl.training import load_trained
 
 __all__ = ["Decoded", "decode", "RenderStats", "render_decoded"]
 
@@ -58,14 +58,11 @@ class RenderStats:
 @torch.no_grad()
 def decode(checkpoint: Path, demos: Path, steps: int, points: int) -> Decoded:
     """Demonstration, generation, zero-shot composition and interpolation states of one trained run."""
-    state = load_checkpoint(checkpoint)
-    config = TrainConfig.from_dict(state["config"])
+    config = TrainConfig.from_dict(load_checkpoint(checkpoint)["config"])
     episodes = {s: DemoWindows(demos, s, window=1).episodes() for s in config.skills()}
     complex_episodes = episodes[config.complex_skill]
     demo = max(complex_episodes, key=lambda e: e.batch_size[0])[:steps]  # the longest (the first of equals)
-    loss = build_loss(config, demo[keys.STATE].shape[-1], demo[keys.ACTION].shape[-1])
-    loss.load_state_dict(state["model"])
-    loss.eval()
+    loss, _ = load_trained(checkpoint, demo[keys.STATE].shape[-1], demo[keys.ACTION].shape[-1])
     eval_set = EvalSet.from_episodes(complex_episodes, [episodes[s] for s in config.subskills],
                                      num_demos=config.eval_demos, rollout_steps=config.eval_window,
                                      complex_window=config.complex_window, subskill_window=config.subskill_window)
@@ -75,7 +72,7 @@ def decode(checkpoint: Path, demos: Path, steps: int, points: int) -> Decoded:
     z = torch.stack([own_z, torch.stack(subskill_z).sum(0),
                      *[(1 - float(w)) * subskill_z[0] + float(w) * subskill_z[1] for w in weights]])
     first = demo[keys.STATE][:1].expand(len(z), -1)
-    states = loss.state_decoder_network.module.rollout(first, z, len(demo) - 1).numpy()
+    states = generate(loss, first, z, len(demo) - 1).numpy()
     return Decoded(config.complex_skill, config.subskills, demo[keys.STATE].numpy(), states[0], states[1],
                    tuple(states[2:]), tuple(float(w) for w in weights))
 
