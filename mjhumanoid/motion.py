@@ -149,21 +149,16 @@ class Clip:
         frac = np.clip((local - self._starts[seg]) / self.durations[seg], 0.0, 1.0)
         return count, seg, frac
 
-    def _interpolate(self, count, seg, frac) -> np.ndarray:
-        """qpos from cycle count, segment and fraction (scalars or arrays): lerp, then slerp from the tables."""
-        frac = np.asarray(frac, dtype=np.float64)
-        a, b = self._qpos[seg], self._qpos[seg + 1]
-        out = a + frac[..., None] * (b - a)
-        out[..., 0:3] += np.asarray(count)[..., None] * self._offset_mj
-        qa, qb, theta = self._slerp[0][seg], self._slerp[1][seg], self._slerp[2][seg]
-        f = frac[..., None]
-        sin = np.sin(theta)
-        small = sin < 1e-9
-        safe = np.where(small, 1.0, sin)
-        wa = np.where(small, 1.0 - f, np.sin((1.0 - f) * theta) / safe)
-        wb = np.where(small, f, np.sin(f * theta) / safe)
-        out[..., self._quat_cols] = wa[..., None] * qa + wb[..., None] * qb
-        return out
+    def _evaluate(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(qpos, qvel) at time(s) t, [..., nq] and [..., nv]: lerp, then slerp from the tables."""
+        count, seg, frac = self._locate(t)
+        shape = np.shape(count)
+        qpos = np.empty((int(np.prod(shape)), self._qpos.shape[1]))
+        qvel = np.empty((len(qpos), self._qvel_segments.shape[1]))
+        _reference_kernel_many(self._qpos, self._offset_mj, self._quat_cols, self._slerp[0], self._slerp[1],
+                               self._slerp[2], self._qvel_segments, np.ravel(count), np.ravel(seg), np.ravel(frac),
+                               qpos, qvel)
+        return qpos.reshape(shape + qpos.shape[1:]), qvel.reshape(shape + qvel.shape[1:])
 
     def _locate_scalar(self, t: float) -> tuple[float, int, float]:
         """``_locate`` for one time, without array overhead."""
@@ -180,7 +175,7 @@ class Clip:
 
     def qpos(self, t: float | np.ndarray) -> np.ndarray:
         """MuJoCo qpos (z-up, MuJoCo order) of the clip at time(s) t."""
-        return self._interpolate(*self._locate(t))
+        return self._evaluate(t)[0]
 
     def qvel(self, t: float | np.ndarray) -> np.ndarray:
         """MuJoCo qvel of the clip at time(s) t: finite differences over the current frame interval.
@@ -188,11 +183,7 @@ class Clip:
         Root linear velocity in the world frame and angular velocity in the root's frame (MuJoCo's free joint
         convention); ball joints' angular velocity in the child frame; hinge rates.
         """
-        _, seg, _ = self._locate(t)
-        out = self._qvel_segments[seg].copy()
-        root = self.qpos(t)[..., 3:7]
-        out[..., 3:6] = quat.rotate(quat.conj(root), out[..., 3:6])
-        return out
+        return self._evaluate(t)[1]
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(qpos(t), qvel(t))`` for one time, computed together (the environment's per-step query)."""
@@ -218,7 +209,7 @@ class Clip:
 @numba.njit(cache=True)
 def _reference_kernel(frames, offset, quat_cols, qa, qb, theta, qvel_segments, count, seg, frac, qpos,
                       qvel):  # pragma: no cover - compiled
-    """``Clip._interpolate`` and ``Clip.qvel`` for one (count, segment, fraction), written into qpos, qvel."""
+    """The clip's qpos and qvel for one (cycle count, segment, fraction), written into ``qpos`` and ``qvel``."""
     for i in range(qpos.shape[0]):
         qpos[i] = frames[seg, i] + frac * (frames[seg + 1, i] - frames[seg, i])
     for i in range(3):
@@ -243,6 +234,15 @@ def _reference_kernel(frames, offset, quat_cols, qa, qb, theta, qvel_segments, c
     qvel[3] = r00 * wx + r10 * wy + r20 * wz
     qvel[4] = r01 * wx + r11 * wy + r21 * wz
     qvel[5] = r02 * wx + r12 * wy + r22 * wz
+
+
+@numba.njit(cache=True)
+def _reference_kernel_many(frames, offset, quat_cols, qa, qb, theta, qvel_segments, counts, segs, fracs, qpos,
+                           qvel):  # pragma: no cover - compiled
+    """:func:`_reference_kernel` for each (count, segment, fraction), into the rows of qpos and qvel."""
+    for i in range(counts.shape[0]):
+        _reference_kernel(frames, offset, quat_cols, qa, qb, theta, qvel_segments, counts[i], segs[i], fracs[i],
+                          qpos[i], qvel[i])
 
 
 def _validate(data: object, path: Path, layout: Layout) -> np.ndarray:

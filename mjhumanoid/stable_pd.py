@@ -16,8 +16,8 @@ does the clip.
 One detail matters for parity: pybullet's controller builds M and C from DeepMimic's own rigid-body model,
 whose capsule inertia (a cylinder plus two half spheres) differs from the inertia Bullet simulates with (the
 capsule's bounding box). The controller therefore runs on a copy of the MuJoCo model whose capsule bodies
-carry DeepMimic's capsule inertia. With it, one physics update away from the floor matches pybullet to 1e-4
-(``tests/test_stable_pd.py``); without it the torques differ by up to 4%.
+carry DeepMimic's capsule inertia. With it, one physics update away from the floor matches pybullet to 2e-4
+(``tests/test_stable_pd.py``); without it the torques differ by up to 4.3 N m (walk, phase 0, in the air).
 
 The arithmetic is compiled with numba; the rigid-body quantities come from MuJoCo's own (sparse) routines:
 ``M + h Kd`` is the controller model's mass matrix with ``h Kd`` as joint armature.

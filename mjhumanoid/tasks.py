@@ -107,7 +107,6 @@ class Imitation(base.Task):
         self.fixed_start_time = start_time
         self.root_assist = RootAssist.coerce(root_assist)
         self.extra_observations = extra_observations
-        self._root_body = int(physics.layout.body_id[0])
         self._wrench = np.zeros(6)
         self.assist_force = self.assist_torque = 0.0
         self.assist_steps = 0

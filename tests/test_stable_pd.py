@@ -56,7 +56,7 @@ def test_one_update_in_the_air_equals_pybullet(skill):
     assert max(clipped) > 0.3  # the random actions did exercise the torque limits
 
 
-def test_torques_stay_within_deepmimic_limits(physics):
+def test_torques_stay_within_deepmimic_limits():
     env = mjhumanoid.load("backflip", task_kwargs={"random": 3})
     env.reset()
     rng = np.random.default_rng(1)
