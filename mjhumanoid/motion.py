@@ -151,6 +151,8 @@ class Clip:
 
     def _evaluate(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(qpos, qvel) at time(s) t, [..., nq] and [..., nv]: lerp, then slerp from the tables."""
+        if np.ndim(t) == 0:
+            return self.reference(t)
         count, seg, frac = self._locate(t)
         shape = np.shape(count)
         qpos = np.empty((int(np.prod(shape)), self._qpos.shape[1]))

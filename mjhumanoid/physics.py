@@ -12,8 +12,6 @@ import numba
 import numpy as np
 from dm_control import mujoco as dm_mujoco
 
-from mjhumanoid import quaternion as quat
-from mjhumanoid.frames import quat_to_deepmimic
 from mjhumanoid.layout import Layout
 from mjhumanoid.stable_pd import StablePD
 
@@ -25,8 +23,8 @@ ACTION_SIZE = 36  # 8 spherical joints x angle-axis (4) + 4 revolute joints x an
 #: MuJoCo warnings that mean the simulation has blown up.
 #: DeepMimic's fall_contact_bodies for humanoid3d: every link but the ankles (5 and 11).
 DEFAULT_FALL_CONTACT_BODIES = (0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 12, 13, 14)
-_DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
-                        mujoco.mjtWarning.mjWARN_BADQVEL)
+_DIVERGENCE_WARNINGS = np.array([mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+                                 mujoco.mjtWarning.mjWARN_BADQVEL], dtype=np.int64)
 
 
 @numba.njit(cache=True)
@@ -91,12 +89,51 @@ def _targets_kernel(action, ball_action, hinge_action, target_quat, target_angle
 
 
 @numba.njit(cache=True)
+def _action_kernel(qpos, ball_qadr, hinge_qadr, ball_action, hinge_action, action):  # pragma: no cover - compiled
+    """The inverse of ``_targets_kernel``: joint rotations in ``qpos`` -> DeepMimic angle-axis (angle in
+    [0, pi], the axis in DeepMimic's y-up frame; axis (1, 0, 0) for no rotation) and hinge angles."""
+    for j in range(ball_action.shape[0]):
+        a = ball_qadr[j]
+        w = qpos[a]
+        x, y, z = qpos[a + 1], qpos[a + 3], -qpos[a + 2]  # vector part, z-up (x, y, z) -> y-up (x, z, -y)
+        if w < 0.0:
+            w, x, y, z = -w, -x, -y, -z
+        s = math.sqrt(x * x + y * y + z * z)
+        scale = 2.0 if s < 1e-12 else 2.0 * math.atan2(s, w) / s
+        x, y, z = scale * x, scale * y, scale * z
+        angle = math.sqrt(x * x + y * y + z * z)
+        if angle > 1e-12:
+            x, y, z = x / angle, y / angle, z / angle
+        else:
+            x, y, z = 1.0, 0.0, 0.0
+        action[ball_action[j, 0]] = angle
+        action[ball_action[j, 1]], action[ball_action[j, 2]], action[ball_action[j, 3]] = x, y, z
+    for j in range(hinge_action.shape[0]):
+        action[hinge_action[j]] = qpos[hinge_qadr[j]]
+
+
+@numba.njit(cache=True)
 def _touches_floor(contact_geoms, floor, geom_body, fall_body):  # pragma: no cover - compiled
     """Whether any contact pairs the floor with a geom of a fall-contact body."""
     for i in range(contact_geoms.shape[0]):
         a, b = contact_geoms[i, 0], contact_geoms[i, 1]
         other = b if a == floor else (a if b == floor else -1)
         if other >= 0 and fall_body[geom_body[other]]:
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def _diverged(warning_counts, divergence_warnings, qpos, qvel):  # pragma: no cover - compiled
+    """Whether a divergence warning was raised or the state holds a non-finite number."""
+    for w in divergence_warnings:
+        if warning_counts[w] > 0:
+            return True
+    for x in qpos:
+        if not math.isfinite(x):
+            return True
+    for x in qvel:
+        if not math.isfinite(x):
             return True
     return False
 
@@ -161,15 +198,12 @@ class Physics(dm_mujoco.Physics):
 
     def pd_targets_as_action(self, qpos: np.ndarray) -> np.ndarray:
         """The 36-D action whose PD targets are the joint positions in a MuJoCo ``qpos`` (e.g. a clip pose)."""
+        qpos = np.asarray(qpos, dtype=np.float64)
+        if qpos.shape != (self.model.nq,):
+            raise ValueError(f"qpos must have shape ({self.model.nq},), got {qpos.shape}")
         ix = self._index
-        q = quat_to_deepmimic(qpos[ix["ball_qpos"]])
-        q = np.where(q[:, :1] < 0, -q, q)
-        rotvec = quat.to_rotvec(q)
-        theta = np.linalg.norm(rotvec, axis=-1)
-        axis = np.where(theta[:, None] > 1e-12, rotvec / np.maximum(theta, 1e-12)[:, None], [1.0, 0.0, 0.0])
         action = np.empty(ACTION_SIZE)
-        action[ix["ball_action"]] = np.concatenate([theta[:, None], axis], axis=1)
-        action[ix["hinge_action"]] = qpos[ix["hinge_qpos"]]
+        _action_kernel(qpos, ix["ball_qpos"][:, 0], ix["hinge_qpos"], ix["ball_action"], ix["hinge_action"], action)
         return action
 
     # ---- named quantities, DeepMimic order, world frame (z-up) ------------------------------------------------
@@ -229,30 +263,25 @@ class Physics(dm_mujoco.Physics):
 
     def diverged(self) -> bool:
         """Whether MuJoCo flagged an unstable simulation or the state holds non-finite numbers."""
-        warnings = self.data.warning.number
-        return bool(any(warnings[w] > 0 for w in _DIVERGENCE_WARNINGS)) or not (
-            np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))
-        )
+        data = self.data.ptr
+        return _diverged(data.warning.number, _DIVERGENCE_WARNINGS, data.qpos, data.qvel)
 
     def step(self, nstep: int = 1) -> None:
         """Advance ``nstep`` physics steps under stable PD, then refresh positions, velocities and contacts.
 
-        Each step recomputes the PD torques from its own state, as pybullet does every update. Like dm_control's
-        ``Physics.step``, the first step relies on the state being forwarded (every step ends with ``mj_step1``;
-        resets and :meth:`set_clip_state` forward). Instability is not raised: MuJoCo resets the state and
-        records a warning, which ``diverged`` reports.
+        Each step recomputes the PD torques from its own state, as pybullet does every update, in one compiled
+        call (:meth:`StablePD.advance`). Like dm_control's ``Physics.step``, this relies on the state being
+        forwarded (every step ends with ``mj_step1``; resets and :meth:`set_clip_state` forward). Instability is
+        not raised: MuJoCo resets the state and records a warning, which ``diverged`` reports.
         """
-        m, d = self.model.ptr, self.data.ptr
-        pd = self.stable_pd
+        d = self.data.ptr
+        if self.root_wrench is None:
+            self.stable_pd.advance(d, nstep)
+            return
         root = self.layout.body_id[0]
-        for i in range(nstep):
-            if i:
-                mujoco.mj_step1(m, d)
-            if self.root_wrench is not None:
-                self.data.xfrc_applied[root] = self.root_wrench(self)
-            pd.apply(d)
-            mujoco.mj_step2(m, d)
-        mujoco.mj_step1(m, d)
+        for _ in range(nstep):
+            self.data.xfrc_applied[root] = self.root_wrench(self)
+            self.stable_pd.advance(d, 1)
 
     def set_clip_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Put the character in a pose and velocity (MuJoCo layout) and recompute derived quantities."""

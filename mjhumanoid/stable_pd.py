@@ -19,8 +19,10 @@ capsule's bounding box). The controller therefore runs on a copy of the MuJoCo m
 carry DeepMimic's capsule inertia. With it, one physics update away from the floor matches pybullet to 2e-4
 (``tests/test_stable_pd.py``); without it the torques differ by up to 4.3 N m (walk, phase 0, in the air).
 
-The arithmetic is compiled with numba; the rigid-body quantities come from MuJoCo's own (sparse) routines:
-``M + h Kd`` is the controller model's mass matrix with ``h Kd`` as joint armature.
+The rigid-body quantities come from MuJoCo's own (sparse) routines: ``M + h Kd`` is the controller model's
+mass matrix with ``h Kd`` as joint armature. :meth:`StablePD.advance` runs whole control steps (every physics
+step's PD, ``mj_step2`` and ``mj_step1``) in one numba kernel that calls MuJoCo's C functions directly
+(:mod:`mjhumanoid.mujoco_c`): through the Python bindings the same work cost twice as much.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import mujoco
 import numba
 import numpy as np
 
+from mjhumanoid import mujoco_c as mjc
 from mjhumanoid.layout import Layout
 
 __all__ = ["StablePD", "deepmimic_capsule_inertia"]
@@ -99,6 +102,28 @@ def _pd_torque(kp_err, kd, qvel, acc, h, motor_dof, ctrl):  # pragma: no cover -
         ctrl[i] = kp_err[d] - kd[d] * (qvel[d] + h * acc[d])
 
 
+@numba.njit(cache=True)
+def _advance(nstep, model, data, controller, cdata, qpos, qvel, ctrl, cqpos, cqvel, ball_qadr, ball_dadr,
+             hinge_qadr, hinge_dadr, target_quat, target_angle, kp, kd, h, motor_dof, bias, kp_err, rhs,
+             acc):  # pragma: no cover - compiled
+    """``nstep`` x (stable-PD torques into ctrl, mj_step2, mj_step1) on the simulation; see StablePD.advance."""
+    for _ in range(nstep):
+        cqpos[:] = qpos
+        cqvel[:] = qvel
+        mjc.mj_kinematics(controller, cdata)
+        mjc.mj_comPos(controller, cdata)
+        mjc.mj_crb(controller, cdata)  # M + armature (= h Kd)
+        mjc.mj_factorM(controller, cdata)
+        mjc.mj_comVel(controller, cdata)
+        mjc.mj_rne(controller, cdata, 0, bias.ctypes.data)  # C: gravity, Coriolis and centrifugal forces
+        _pd_error_torque(cqpos, cqvel, ball_qadr, ball_dadr, hinge_qadr, hinge_dadr, target_quat, target_angle,
+                         kp, kd, bias, h, kp_err, rhs)
+        mjc.mj_solveM(controller, cdata, acc.ctypes.data, rhs.ctypes.data, 1)
+        _pd_torque(kp_err, kd, cqvel, acc, h, motor_dof, ctrl)
+        mjc.mj_step2(model, data)
+        mjc.mj_step1(model, data)
+
+
 def _motor_dofs(model: mujoco.MjModel) -> np.ndarray:
     """The dof each motor drives: its joint's dof, plus the gear axis for ball joints."""
     joints = model.actuator_trnid[:, 0]
@@ -130,6 +155,9 @@ class StablePD:
         self.target_angle = np.zeros(len(hinge))
         self._controller = self._controller_model(model)
         self._cdata = mujoco.MjData(self._controller)
+        self._model_ptr = mjc.model_address(model)
+        self._controller_ptr = mjc.model_address(self._controller)
+        self._cdata_ptr = mjc.data_address(self._cdata)
         self._kp_err = np.zeros(model.nv)
         self._rhs = np.zeros(model.nv)
         self._acc = np.zeros(model.nv)
@@ -154,22 +182,16 @@ class StablePD:
         self._controller.opt.gravity[:] = self._model.opt.gravity
         self._timestep = h
 
-    def apply(self, data: mujoco.MjData) -> None:
-        """Compute the torques for ``data``'s pose and velocity and write them to ``data.ctrl``."""
+    def advance(self, data: mujoco.MjData, nstep: int = 1) -> None:
+        """Advance ``data`` (of the model given at construction) ``nstep`` physics steps under stable PD.
+
+        Each step computes the torques from its own pose and velocity and writes them to ``data.ctrl``, then
+        integrates (``mj_step2``) and computes the next step's positions, velocities and contacts (``mj_step1``),
+        so ``data`` must come in forwarded and leaves forwarded. One compiled call, no Python per step.
+        """
         if self._model.opt.timestep != self._timestep:
             self._sync_timestep()
-        m, d = self._controller, self._cdata
-        d.qpos[:] = data.qpos
-        d.qvel[:] = data.qvel
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        mujoco.mj_crb(m, d)  # M + armature (= h Kd)
-        mujoco.mj_factorM(m, d)
-        mujoco.mj_comVel(m, d)
-        mujoco.mj_rne(m, d, 0, self._bias)  # C: gravity, Coriolis and centrifugal forces
-        h = self._timestep
-        _pd_error_torque(d.qpos, d.qvel, self._ball_qadr, self._ball_dadr, self._hinge_qadr, self._hinge_dadr,
-                         self.target_quat, self.target_angle, self._kp, self._kd, self._bias, h, self._kp_err,
-                         self._rhs)
-        mujoco.mj_solveM(m, d, self._acc.reshape(1, -1), self._rhs.reshape(1, -1))
-        _pd_torque(self._kp_err, self._kd, d.qvel, self._acc, h, self._motor_dof, data.ctrl)
+        _advance(int(nstep), self._model_ptr, mjc.data_address(data), self._controller_ptr, self._cdata_ptr,
+                 data.qpos, data.qvel, data.ctrl, self._cdata.qpos, self._cdata.qvel, self._ball_qadr,
+                 self._ball_dadr, self._hinge_qadr, self._hinge_dadr, self.target_quat, self.target_angle, self._kp,
+                 self._kd, self._timestep, self._motor_dof, self._bias, self._kp_err, self._rhs, self._acc)

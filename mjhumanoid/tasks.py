@@ -138,9 +138,9 @@ class Imitation(base.Task):
         self._wrench = np.zeros(6)
         self.assist_force = self.assist_torque = 0.0
         self.assist_steps = 0
-        qpos = self.clip.qpos(self.start_time)
+        qpos, qvel = self.clip.reference(self.start_time)
         physics.data.qpos[:] = qpos
-        physics.data.qvel[:] = self.clip.qvel(self.start_time)
+        physics.data.qvel[:] = qvel
         physics.set_pd_targets(physics.pd_targets_as_action(qpos))
 
     def _assist_wrench(self, physics: Physics) -> np.ndarray:

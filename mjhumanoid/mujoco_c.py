@@ -1,0 +1,58 @@
+"""MuJoCo's C functions as numba external functions, so a compiled loop can step the physics by itself.
+
+Calling MuJoCo through its Python bindings costs about a microsecond per call, and one stable-PD physics step
+needs ten calls; at 240 Hz that overhead was a third of the step. Declared here, the same C functions are called
+straight from ``numba.njit`` code (see :func:`mjhumanoid.stable_pd.StablePD.advance`), with no Python in between.
+
+The functions are resolved by name in the ``libmujoco`` the ``mujoco`` package ships (the very library its
+bindings use, so ``model_address``/``data_address`` pointers are valid for it). Pointers travel as ``uintp``.
+Compiled code that uses them can be cached: it refers to the symbols by name.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import llvmlite.binding as llvm
+import mujoco
+from numba import types
+
+__all__ = [
+    "model_address", "data_address", "mj_step1", "mj_step2", "mj_kinematics", "mj_comPos", "mj_crb",
+    "mj_factorM", "mj_comVel", "mj_rne", "mj_solveM",
+]
+
+
+def _load_libmujoco() -> None:
+    package = Path(mujoco.__file__).resolve().parent
+    libraries = sorted(package.glob("libmujoco.so*")) + sorted(package.glob("libmujoco*.dylib"))
+    if not libraries:
+        raise ImportError(f"no libmujoco shared library next to the mujoco package in {package}")
+    llvm.load_library_permanently(str(libraries[0]))
+
+
+_load_libmujoco()
+
+_ptr = types.uintp
+_model_data = types.void(_ptr, _ptr)
+mj_step1 = types.ExternalFunction("mj_step1", _model_data)
+mj_step2 = types.ExternalFunction("mj_step2", _model_data)
+mj_kinematics = types.ExternalFunction("mj_kinematics", _model_data)
+mj_comPos = types.ExternalFunction("mj_comPos", _model_data)
+mj_crb = types.ExternalFunction("mj_crb", _model_data)
+mj_factorM = types.ExternalFunction("mj_factorM", _model_data)
+mj_comVel = types.ExternalFunction("mj_comVel", _model_data)
+#: mj_rne(m, d, flg_acc, result): result = M qacc + C if flg_acc else C (bias: gravity, Coriolis, centrifugal).
+mj_rne = types.ExternalFunction("mj_rne", types.void(_ptr, _ptr, types.intc, _ptr))
+#: mj_solveM(m, d, x, y, n): x = M^-1 y for n right-hand sides, from the factorisation of mj_factorM.
+mj_solveM = types.ExternalFunction("mj_solveM", types.void(_ptr, _ptr, _ptr, _ptr, types.intc))
+
+
+def model_address(model: mujoco.MjModel) -> int:
+    """The ``mjModel*`` behind a bindings ``MjModel``."""
+    return int(model._address)
+
+
+def data_address(data: mujoco.MjData) -> int:
+    """The ``mjData*`` behind a bindings ``MjData``."""
+    return int(data._address)
