@@ -3,8 +3,11 @@
 Each policy acts deterministically (its mean action) from the clip's pose at phase 0 (and, with ``--rsi N``,
 from N random start times) for ``--seconds``; pybullet's DeepMimic env runs the same policy from the same start
 in the same process. The target (issue 3): no fall in 10 s and a mean reward of at least 90% of pybullet's.
+``--finetuned`` runs, in mjhumanoid only, the actors fine-tuned there (``scripts/finetune_policy.py``,
+shipped in mjhumanoid/experts/finetuned/) where one exists; pybullet keeps the original, the reference.
 
     python scripts/transfer_policies.py --seconds 10 --rsi 4
+    python scripts/transfer_policies.py --skills walk --rsi 3 --finetuned
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import numpy as np
 import torch
 
 import mjhumanoid
-from mjhumanoid.experts import DeepMimicPolicy
+from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
 from mjhumanoid.motion import clip_path
 from mjhumanoid.pybullet_reference import PybulletDeepMimic
 
@@ -58,6 +61,8 @@ def main() -> None:
     parser.add_argument("--rsi", type=int, default=0, help="extra random start times per skill (seeded)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-pybullet", action="store_true", help="skip the pybullet reference runs")
+    parser.add_argument("--finetuned", action="store_true",
+                        help="in mjhumanoid, run the actor fine-tuned there where one is shipped")
     parser.add_argument("--pybullet-updates", type=int, default=None,
                         help="physics updates per action in pybullet (default: its own 8-or-9 cadence)")
     args = parser.parse_args()
@@ -68,11 +73,13 @@ def main() -> None:
     summary = []
     for skill in args.skills:
         policy = DeepMimicPolicy.from_skill(skill)
+        tuned = args.finetuned and skill in finetuned_skills()
+        mj_policy = DeepMimicPolicy.from_finetuned(skill) if tuned else policy
         cycle = mjhumanoid.load(skill).task.clip.cycle_time
         starts = [0.0] + [float(t) for t in rng.uniform(0.0, cycle, size=args.rsi)]
         for start in starts:
             t0 = time.perf_counter()
-            up, reward = run_mujoco(policy, skill, start, args.seconds)
+            up, reward = run_mujoco(mj_policy, skill, start, args.seconds)
             mj_wall = time.perf_counter() - t0
             fell = up < args.seconds - 1e-6
             if args.no_pybullet:
@@ -83,9 +90,11 @@ def main() -> None:
                 met = not fell and ratio >= TARGET_RATIO
                 pb_text, ratio_text = f"{pb_up:6.2f} {pb_reward:9.3f}", f"{ratio:6.2f}"
             summary.append(met)
-            print(f"{skill:10s} {start:6.2f} {up:6.2f} {reward:9.3f} {pb_text} {ratio_text}  "
+            label = f"{skill}*" if tuned else skill
+            print(f"{label:10s} {start:6.2f} {up:6.2f} {reward:9.3f} {pb_text} {ratio_text}  "
                   f"{'yes' if met else 'NO'}  ({mj_wall:.1f} s wall)", flush=True)
-    print(f"target met in {sum(summary)} of {len(summary)} runs")
+    print(f"target met in {sum(summary)} of {len(summary)} runs" + ("  (*: fine-tuned in mjhumanoid)"
+                                                                    if args.finetuned else ""))
 
 
 if __name__ == "__main__":

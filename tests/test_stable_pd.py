@@ -72,3 +72,20 @@ def test_capsule_inertia_tends_to_the_solid_limits():
     assert across == pytest.approx(0.4 * 2.0 * 0.01) and along == pytest.approx(0.4 * 2.0 * 0.01)
     across, _ = deepmimic_capsule_inertia(2.0, 1e-4, 1.0)
     assert across == pytest.approx(2.0 / 12.0, rel=1e-3)
+
+
+def test_substeps_one_at_a_time_equal_one_compiled_call():
+    # Physics.step runs all substeps in one compiled call, or one call per substep when a root wrench hook is
+    # set (the root assist); with a zero wrench the two must give the same trajectory, bit for bit.
+    def rollout(hook):
+        env = mjhumanoid.load("walk", task_kwargs={"random": 2})
+        env.reset()
+        env.physics.root_wrench = hook
+        rng = np.random.default_rng(0)
+        for _ in range(10):
+            env.step(rng.uniform(ACTION_MIN, ACTION_MAX))
+        return env.physics.data.qpos.copy(), env.physics.data.qvel.copy()
+
+    plain, hooked = rollout(None), rollout(lambda physics: np.zeros(6))
+    np.testing.assert_array_equal(plain[0], hooked[0])
+    np.testing.assert_array_equal(plain[1], hooked[1])

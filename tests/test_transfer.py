@@ -2,7 +2,8 @@
 
 Deterministic (mean action), from phase 0, 10 s: the setting of DESIGN.md, where pybullet's env gives mean
 per-step rewards of walk 0.62, jump 0.55, spinkick 0.21, backflip 0.44. ``scripts/transfer_policies.py`` prints
-the full table against a live pybullet run; here the bar is no fall and at least 80% of those rewards.
+the full table against a live pybullet run; here the bar is no fall and at least 80% of those rewards, and for
+the walking policy fine-tuned in mjhumanoid, issue 3's own bar of 90%.
 """
 
 from __future__ import annotations
@@ -12,20 +13,32 @@ import pytest
 import torch
 
 import mjhumanoid
-from mjhumanoid.experts import DeepMimicPolicy
+from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
 
 PYBULLET_REWARD = {"walk": 0.62, "jump": 0.55, "spinkick": 0.21, "backflip": 0.44}
 
 
-@pytest.mark.parametrize("skill", sorted(PYBULLET_REWARD))
-def test_policy_stays_up_for_10_s(skill):
+def _phase0_run(policy: DeepMimicPolicy, skill: str):
     env = mjhumanoid.load(skill, task_kwargs={"rsi": False}, environment_kwargs={"time_limit": 10.0})
-    policy = DeepMimicPolicy.from_skill(skill)
     ts, rewards = env.reset(), []
     with torch.no_grad():
         while not ts.last():
             ts = env.step(policy(torch.as_tensor(ts.observation["state"], dtype=torch.float32)).double().numpy())
             rewards.append(ts.reward)
+    return env, float(np.mean(rewards))
+
+
+@pytest.mark.parametrize("skill", sorted(PYBULLET_REWARD))
+def test_policy_stays_up_for_10_s(skill):
+    env, reward = _phase0_run(DeepMimicPolicy.from_skill(skill), skill)
     assert not env.task.fallen and not env.task.diverged
     assert env.physics.data.time == pytest.approx(10.0, abs=1e-6)
-    assert np.mean(rewards) >= 0.8 * PYBULLET_REWARD[skill]
+    assert reward >= 0.8 * PYBULLET_REWARD[skill]
+
+
+def test_walk_finetuned_in_mujoco_meets_the_transfer_target():
+    # The shipped PPO fine-tune (scripts/finetune_policy.py) closes walk's gap: issue 3's bar is 90% of pybullet.
+    assert "walk" in finetuned_skills()
+    env, reward = _phase0_run(DeepMimicPolicy.from_finetuned("walk"), "walk")
+    assert not env.task.fallen and env.physics.data.time == pytest.approx(10.0, abs=1e-6)
+    assert reward >= 0.9 * PYBULLET_REWARD["walk"]

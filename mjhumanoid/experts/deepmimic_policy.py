@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from mjhumanoid.experts.tf_checkpoint import CheckpointReader
 
-__all__ = ["EXPLORATION_NOISE", "SKILLS", "DeepMimicPolicy", "skill_checkpoint"]
+__all__ = ["EXPLORATION_NOISE", "FINETUNED_DIR", "SKILLS", "DeepMimicPolicy", "finetuned_skills", "skill_checkpoint"]
 
 SKILLS = ("walk", "jump", "spinkick", "backflip", "walk_COMenabled")
 
@@ -44,6 +44,16 @@ _USED = (
 )
 
 
+#: Actor state dicts fine-tuned in mjhumanoid by ``scripts/finetune_policy.py`` (``<skill>.pt``, with a
+#: ``<skill>.json`` card saying how they were made and what they scored).
+FINETUNED_DIR = Path(__file__).resolve().parent / "finetuned"
+
+
+def finetuned_skills() -> tuple[str, ...]:
+    """Skills whose policy has been fine-tuned in mjhumanoid (see :data:`FINETUNED_DIR`)."""
+    return tuple(sorted(p.stem for p in FINETUNED_DIR.glob("*.pt") if p.stem in SKILLS))
+
+
 def skill_checkpoint(skill: str) -> str:
     """Checkpoint prefix of a skill's policy inside the installed ``pybullet_data``."""
     if skill not in SKILLS:
@@ -51,7 +61,22 @@ def skill_checkpoint(skill: str) -> str:
     return os.fspath(Path(pybullet_data.getDataPath(), "data", "policies", "humanoid3d", f"humanoid3d_{skill}.ckpt"))
 
 
-def _vector(tensors: Mapping[str, np.ndarray], name: str, size: int) -> Tensor:
+def mlp_kernels(tensors: Mapping[str, np.ndarray], layers: tuple[str, ...]) -> list[np.ndarray]:
+    """The kernels (in, out) of a chain of dense layers, checked to chain."""
+    kernels = [tensors[f"{layer}/kernel"] for layer in layers]
+    if any(k.ndim != 2 for k in kernels) or any(a.shape[1] != b.shape[0] for a, b in zip(kernels, kernels[1:])):
+        raise ValueError(f"dense kernels have incompatible shapes {[list(k.shape) for k in kernels]}")
+    return kernels
+
+
+def copy_mlp(tensors: Mapping[str, np.ndarray], layers: tuple[str, ...], modules: tuple[nn.Linear, ...]) -> None:
+    """Copy TensorFlow dense layers (kernel (in, out), bias) into torch ``nn.Linear`` modules."""
+    for module, name, kernel in zip(modules, layers, mlp_kernels(tensors, layers), strict=True):
+        module.weight.copy_(torch.as_tensor(np.asarray(kernel.T, dtype=np.float32)))
+        module.bias.copy_(checkpoint_vector(tensors, f"{name}/bias", kernel.shape[1]))
+
+
+def checkpoint_vector(tensors: Mapping[str, np.ndarray], name: str, size: int) -> Tensor:
     value = tensors[name]
     if value.shape != (size,):
         raise ValueError(f"{name} has shape {list(value.shape)}, expected [{size}]")
@@ -102,6 +127,19 @@ class DeepMimicPolicy(nn.Module):
         return cls.from_checkpoint(skill_checkpoint(skill))
 
     @classmethod
+    def from_finetuned(cls, skill: str, path: str | os.PathLike[str] | None = None) -> DeepMimicPolicy:
+        """A skill's policy after PPO fine-tuning in mjhumanoid: the pre-trained actor with the weights of
+        ``path`` (default: the shipped ``FINETUNED_DIR/<skill>.pt``), a state dict loaded with ``weights_only``."""
+        path = Path(path) if path is not None else FINETUNED_DIR / f"{skill}.pt"
+        if not path.is_file():
+            shipped = ", ".join(finetuned_skills()) or "none"
+            raise FileNotFoundError(f"no fine-tuned weights at {path}; fine-tuned skills: {shipped} "
+                                    "(scripts/finetune_policy.py makes them)")
+        policy = cls.from_skill(skill)
+        policy.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+        return policy
+
+    @classmethod
     def from_checkpoint(cls, prefix: str | os.PathLike[str]) -> DeepMimicPolicy:
         """Load the actor from a DeepMimic TensorFlow checkpoint (path without ``.index``)."""
         reader = CheckpointReader(prefix)
@@ -119,23 +157,15 @@ class DeepMimicPolicy(nn.Module):
             raise ValueError(f"not a DeepMimic actor checkpoint: missing tensors {missing}")
         if tensors[f"{_NORM}/g_norm/mean"].size:
             raise ValueError("goal-conditioned policies (non-empty g_norm) are not supported")
-        kernels = [tensors[f"{layer}/kernel"] for layer in _LAYERS]
-        if any(kernel.ndim != 2 for kernel in kernels) or not (
-            kernels[0].shape[1] == kernels[1].shape[0] and kernels[1].shape[1] == kernels[2].shape[0]
-        ):
-            raise ValueError(f"actor kernels have incompatible shapes {[list(k.shape) for k in kernels]}")
+        kernels = mlp_kernels(tensors, _LAYERS)
         state_size, action_size = kernels[0].shape[0], kernels[2].shape[1]
         policy = cls(state_size, action_size, (kernels[0].shape[1], kernels[1].shape[1]))
         with torch.no_grad():
-            for layer, name, kernel in zip(
-                (policy.hidden0, policy.hidden1, policy.output), _LAYERS, kernels, strict=True
-            ):
-                layer.weight.copy_(torch.as_tensor(np.asarray(kernel.T, dtype=np.float32)))
-                layer.bias.copy_(_vector(tensors, f"{name}/bias", kernel.shape[1]))
-            policy.state_mean.copy_(_vector(tensors, f"{_NORM}/s_norm/mean", state_size))
-            policy.state_std.copy_(_vector(tensors, f"{_NORM}/s_norm/std", state_size))
-            policy.action_mean.copy_(_vector(tensors, f"{_NORM}/a_norm/mean", action_size))
-            policy.action_std.copy_(_vector(tensors, f"{_NORM}/a_norm/std", action_size))
+            copy_mlp(tensors, _LAYERS, (policy.hidden0, policy.hidden1, policy.output))
+            policy.state_mean.copy_(checkpoint_vector(tensors, f"{_NORM}/s_norm/mean", state_size))
+            policy.state_std.copy_(checkpoint_vector(tensors, f"{_NORM}/s_norm/std", state_size))
+            policy.action_mean.copy_(checkpoint_vector(tensors, f"{_NORM}/a_norm/mean", action_size))
+            policy.action_std.copy_(checkpoint_vector(tensors, f"{_NORM}/a_norm/std", action_size))
         if not bool((policy.state_std > 0).all()):
             raise ValueError("s_norm/std has non-positive entries")
         return policy

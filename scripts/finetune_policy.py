@@ -1,0 +1,72 @@
+"""Fine-tune a DeepMimic policy in mjhumanoid with TorchRL's PPO (svae_torchrl/finetune.py); every
+FinetuneConfig field is an option.
+
+    python scripts/finetune_policy.py --skill walk --iterations 40 --out_dir runs/finetune_walk
+    python scripts/finetune_policy.py --skill walk --out_dir runs/finetune_walk --install   # ship the best actor
+    python scripts/finetune_policy.py --install-from runs/finetune_walk                     # ship a finished run's
+
+Writes out_dir/best.pt (the best actor's state dict), log.csv (per iteration: batch reward, falls, losses,
+evaluations) and card.json. ``--install`` copies best.pt and card.json to mjhumanoid/experts/finetuned/<skill>.*,
+where ``DeepMimicPolicy.from_finetuned(skill)`` loads them; it refuses when the run did not beat the pre-trained
+actor. ``--install-from DIR`` does the same for a run already finished in DIR, without training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from mjhumanoid.experts import FINETUNED_DIR
+from svae_torchrl.finetune import FinetuneConfig, finetune
+
+
+def parse_args(argv: list[str]) -> tuple[FinetuneConfig, bool, Path | None]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for f in dataclasses.fields(FinetuneConfig):
+        if f.type in ("bool", bool):
+            parser.add_argument(f"--{f.name}", type=lambda s: s.lower() in ("1", "true", "yes"), default=f.default)
+        else:
+            kind = {"int": int, "float": float, "str": str}[str(f.type)]
+            parser.add_argument(f"--{f.name}", type=kind, default=f.default, help=f"default {f.default!r}")
+    parser.add_argument("--install", action="store_true", help="ship the best actor in mjhumanoid/experts/finetuned")
+    parser.add_argument("--install-from", type=Path, default=None, help="ship the best actor of a finished run")
+    args = vars(parser.parse_args(argv))
+    install, install_from = args.pop("install"), args.pop("install_from")
+    return FinetuneConfig(**args), install, install_from
+
+
+def install_run(run_dir: Path) -> None:
+    """Copy a finished run's best actor and card to mjhumanoid/experts/finetuned/<skill>.pt / .json."""
+    card = json.loads((run_dir / "card.json").read_text())
+    if card["best_iteration"] == 0:
+        sys.exit(f"finetune_policy.py: no iteration of {run_dir} beat the pre-trained actor; nothing installed")
+    skill = card["skill"]
+    FINETUNED_DIR.mkdir(exist_ok=True)
+    shutil.copyfile(run_dir / "best.pt", FINETUNED_DIR / f"{skill}.pt")
+    (FINETUNED_DIR / f"{skill}.json").write_text(json.dumps(card, indent=1) + "\n")
+    print(f"installed {FINETUNED_DIR / skill}.pt (iteration {card['best_iteration']} of {run_dir})")
+
+
+def main(argv: list[str]) -> None:
+    config, install, install_from = parse_args(argv)
+    if install_from is not None:
+        install_run(install_from)
+        return
+    result = finetune(config)
+    for iteration, e in sorted(result.evaluations.items()):
+        print(f"iteration {iteration:4d}: score {e['score']:.4f}  phase-0 reward {e['phase0_reward']:.4f} "
+              f"(up {e['phase0_up']:.2f} s)  shortest run {e['min_up']:.2f} s")
+    print(f"best: iteration {result.best_iteration} -> {result.best_weights}")
+    if install:
+        install_run(Path(config.out_dir))
+
+
+if __name__ == "__main__":
+    try:
+        main(sys.argv[1:])
+    except ValueError as err:
+        sys.exit(f"finetune_policy.py: {err}")

@@ -1,0 +1,294 @@
+"""PPO fine-tuning of DeepMimic's pre-trained policies in mjhumanoid, with TorchRL.
+
+DeepMimic's actors were trained in Bullet; in MuJoCo's contact model the walking policy keeps less of its
+reward than in pybullet (issue 3: 87% of it, against a 90% target). This module continues DeepMimic's own PPO in
+mjhumanoid, from the pre-trained actor and critic:
+
+- episodes under RSI from a ``MultiSyncCollector`` over :func:`svae_torchrl.envs.make_worker_env`, each worker
+  playing its own seeded episodes;
+- DeepMimic's exploration: at each step, with probability ``exploration_rate`` (0.2, DeepMimic's rate at the
+  end of its annealing, which the shipped policies were last trained under), an action sampled from a Gaussian
+  around the actor's mean with the fixed std ``0.05 a_norm.std`` (:data:`mjhumanoid.experts.EXPLORATION_NOISE`),
+  else the mean itself; discount 0.95 and GAE lambda 0.95;
+- TorchRL's ``GAE`` and ``ClipPPOLoss`` (ratio clip 0.2); as in DeepMimic the actor learns from the exploratory
+  steps only, with their advantages normalised and clipped to 4 standard deviations, and the critic from all;
+- Adam, and a few iterations that fit only the critic to the new dynamics before the actor moves.
+
+Every ``eval_interval`` iterations the deterministic (mean) actor is scored on fixed starts, DeepMimic's
+evaluation protocol: from phase 0 (and ``eval_random_starts`` seeded clip times) for ``eval_seconds``, reward
+summed and divided by the full horizon, so a fall costs the reward it forfeits. The best-scoring actor is kept.
+
+    result = finetune(FinetuneConfig(skill="walk", iterations=40, out_dir="runs/finetune_walk"))
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import functools
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import Tensor, nn
+from torchrl.collectors import MultiSyncCollector
+from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+from torchrl.weight_update import SharedMemWeightSyncScheme
+from tqdm import tqdm
+
+import mjhumanoid
+from mjhumanoid.catalogue import load_catalogue
+from mjhumanoid.experts import EXPLORATION_NOISE, DeepMimicCritic, DeepMimicPolicy
+from svae_torchrl import keys
+from svae_torchrl.envs import make_worker_env
+
+__all__ = ["EXPLORATORY", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead", "evaluate_policy",
+           "finetune", "make_actor", "make_critic"]
+
+EXPLORATORY = "exploratory"  # bool [..., 1]: the step's action was sampled, not the mean
+_EVAL_STREAM = 7  # seed stream of the evaluation start times
+_EPISODES_PER_WORKER = 1_000_000  # length of each worker's episode schedule: far more than any run plays
+
+
+@dataclass
+class FinetuneConfig:
+    """Settings of one fine-tuning run. DeepMimic's own PPO values where it has them (ct_agent_humanoid_ppo)."""
+
+    skill: str = "walk"
+    iterations: int = 40
+    frames_per_batch: int = 4096  # DeepMimic's BatchSize
+    workers: int = 2
+    epochs: int = 4
+    minibatch: int = 256  # DeepMimic's MiniBatchSize
+    actor_lr: float = 1e-5
+    critic_lr: float = 1e-4
+    critic_warmup: int = 2  # iterations that update only the critic
+    clip_epsilon: float = 0.2  # DeepMimic's RatioClip
+    gamma: float = 0.95  # DeepMimic's Discount
+    lmbda: float = 0.95  # DeepMimic's TDLambda
+    noise: float = EXPLORATION_NOISE  # exploration std in units of a_norm.std
+    exploration_rate: float = 0.2  # DeepMimic's ExpParamsEnd Rate: fraction of steps that explore
+    advantage_clip: float = 4.0  # DeepMimic's NormAdvClip, in standard deviations
+    time_limit: float = 10.0  # s per training episode
+    eval_interval: int = 2
+    eval_seconds: float = 10.0
+    eval_random_starts: int = 4  # seeded clip times evaluated besides phase 0
+    seed: int = 0
+    out_dir: str = "runs/finetune"
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.skill not in load_catalogue():
+            raise ValueError(f"unknown skill {self.skill!r}")
+        positive = ("iterations", "frames_per_batch", "workers", "epochs", "minibatch", "eval_interval")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.frames_per_batch % self.workers:
+            raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must divide among {self.workers} workers")
+        if not (self.actor_lr >= 0 and self.critic_lr >= 0 and self.noise > 0 and self.time_limit > 0):
+            raise ValueError("learning rates must be non-negative, noise and time_limit positive")
+        if not 0 < self.exploration_rate <= 1:
+            raise ValueError(f"exploration_rate must be in (0, 1], got {self.exploration_rate}")
+
+
+@dataclass
+class FinetuneResult:
+    """What :func:`finetune` did: evaluations by iteration (0 = the pre-trained actor) and the files written."""
+
+    evaluations: dict[int, dict[str, float]] = field(default_factory=dict)
+    best_iteration: int = 0
+    best_weights: Path | None = None
+    last_weights: Path | None = None
+    card: Path | None = None
+
+
+class GaussianHead(nn.Module):
+    """DeepMimic's stochastic policy: ``(loc, scale)`` = (the actor's mean action, a fixed per-dim std)."""
+
+    scale: Tensor
+
+    def __init__(self, policy: DeepMimicPolicy, noise: float = EXPLORATION_NOISE) -> None:
+        super().__init__()
+        self.policy = policy
+        self.register_buffer("scale", noise * policy.action_std.detach().clone())
+
+    def forward(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        loc = self.policy(state)
+        return loc, self.scale.expand_as(loc)
+
+
+class ExplorationGate(nn.Module):
+    """DeepMimic's exploration rate: keeps the sampled action with probability ``rate``, else takes the mean,
+    and says which it did (``EXPLORATORY``)."""
+
+    def __init__(self, rate: float) -> None:
+        super().__init__()
+        self.rate = float(rate)
+
+    def forward(self, loc: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        explore = torch.rand(loc.shape[:-1] + (1,), device=loc.device) < self.rate
+        return torch.where(explore, action, loc), explore
+
+
+def make_actor(policy: DeepMimicPolicy, noise: float = EXPLORATION_NOISE) -> ProbabilisticActor:
+    """The TorchRL actor: samples ``"action"`` ~ N(policy(state), (noise a_norm.std)^2) and its log-prob."""
+    head = TensorDictModule(GaussianHead(policy, noise), in_keys=[keys.STATE], out_keys=["loc", "scale"])
+    return ProbabilisticActor(head, in_keys=["loc", "scale"], out_keys=[keys.ACTION],
+                              distribution_class=IndependentNormal, return_log_prob=True)
+
+
+def make_critic(critic: DeepMimicCritic) -> ValueOperator:
+    """The TorchRL value network: writes ``"state_value"`` from ``"state"``."""
+    return ValueOperator(critic, in_keys=[keys.STATE])
+
+
+def evaluate_policy(policy: DeepMimicPolicy, skill: str, starts: list[float], seconds: float
+                    ) -> list[tuple[float, float]]:
+    """(time up in s, reward summed over the run / steps in ``seconds``) of the mean action from each start."""
+    clip = load_catalogue()[skill].clip
+    out = []
+    for start in starts:
+        env = mjhumanoid.load(clip, task_kwargs={"start_time": float(start)},
+                              environment_kwargs={"time_limit": seconds})
+        ts, total = env.reset(), 0.0
+        with torch.no_grad():
+            while not ts.last():
+                action = policy(torch.as_tensor(ts.observation["state"], dtype=torch.float32))
+                ts = env.step(action.double().numpy())
+                total += ts.reward
+        out.append((float(env.physics.data.time), total / round(seconds / env.control_timestep())))
+    return out
+
+
+def _eval_starts(config: FinetuneConfig) -> list[float]:
+    cycle = mjhumanoid.load(load_catalogue()[config.skill].clip).task.clip.cycle_time
+    rng = np.random.default_rng([config.seed, _EVAL_STREAM])  # not scripts/transfer_policies.py's starts
+    return [0.0] + [float(t) for t in rng.uniform(0.0, cycle, size=config.eval_random_starts)]
+
+
+def _evaluation(policy: DeepMimicPolicy, config: FinetuneConfig, starts: list[float]) -> dict[str, float]:
+    runs = evaluate_policy(policy, config.skill, starts, config.eval_seconds)
+    return {"score": float(np.mean([r for _, r in runs])), "phase0_reward": runs[0][1], "phase0_up": runs[0][0],
+            "min_up": min(up for up, _ in runs)}
+
+
+def _collector(config: FinetuneConfig, actor: ProbabilisticActor) -> MultiSyncCollector:
+    gate = TensorDictModule(ExplorationGate(config.exploration_rate), in_keys=["loc", keys.ACTION],
+                            out_keys=[keys.ACTION, EXPLORATORY])
+    w = config.workers
+    env_fns = [functools.partial(make_worker_env, config.skill, seed=config.seed, rsi=True,
+                                 time_limit=config.time_limit,
+                                 episode_ids=range(i, w * _EPISODES_PER_WORKER, w)) for i in range(w)]
+    collector = MultiSyncCollector(env_fns, TensorDictSequential(actor, gate),
+                                   frames_per_batch=config.frames_per_batch, total_frames=-1, cat_results="stack",
+                                   auto_register_policy_transforms=False,
+                                   # workers see new weights only at update_policy_weights_(), never mid-step
+                                   weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+    collector.set_seed(config.seed)
+    return collector
+
+
+def finetune(config: FinetuneConfig) -> FinetuneResult:
+    """Fine-tune ``config.skill``'s DeepMimic policy; write ``best.pt`` (the best actor's state dict, for
+    :meth:`DeepMimicPolicy.from_finetuned`), ``last.pt`` (the final one), ``log.csv`` and ``card.json`` to
+    ``config.out_dir``."""
+    out = Path(config.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    policy, critic = DeepMimicPolicy.from_skill(config.skill), DeepMimicCritic.from_skill(config.skill)
+    actor, value = make_actor(policy, config.noise), make_critic(critic)
+    advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=value, average_gae=False)
+    loss_fn = ClipPPOLoss(actor, value, clip_epsilon=config.clip_epsilon, entropy_bonus=False,
+                          loss_critic_type="l2", critic_coeff=1.0, reduction="none")
+    optimizer = torch.optim.Adam([{"params": list(policy.parameters()), "lr": config.actor_lr},
+                                  {"params": list(critic.parameters()), "lr": config.critic_lr}])
+    starts = _eval_starts(config)
+    result = FinetuneResult()
+    result.evaluations[0] = _evaluation(policy, config, starts)
+    best_score, best_state = result.evaluations[0]["score"], copy.deepcopy(policy.state_dict())
+    rows = [{"iteration": 0, "frames": 0, **result.evaluations[0]}]
+    collector = _collector(config, actor)
+    bar = tqdm(total=config.iterations, desc=f"PPO {config.skill}", unit="it", disable=not config.progress)
+    started = time.perf_counter()
+    try:
+        for iteration, batch in enumerate(collector, start=1):
+            collect_s = time.perf_counter() - started
+            with torch.no_grad():
+                advantage(batch)
+            flat = batch.reshape(-1)
+            _normalise_advantage(flat, config.advantage_clip)
+            actor_moves = iteration > config.critic_warmup
+            optimizer.param_groups[0]["lr"] = config.actor_lr if actor_moves else 0.0
+            losses = []
+            for _ in range(config.epochs):
+                for idx in torch.randperm(len(flat)).split(config.minibatch):
+                    terms = loss_fn(flat[idx])
+                    explored = flat[idx][EXPLORATORY].reshape(-1).float()
+                    objective = (terms["loss_objective"].reshape(-1) * explored).sum() / explored.sum().clamp(min=1)
+                    critic_loss = terms["loss_critic"].mean()
+                    optimizer.zero_grad()
+                    (critic_loss + (objective if actor_moves else 0.0)).backward()
+                    optimizer.step()
+                    losses.append((objective.item(), critic_loss.item()))
+            collector.update_policy_weights_()
+            row = {"iteration": iteration, "frames": iteration * config.frames_per_batch,
+                   "exploratory": float(flat[EXPLORATORY].float().mean()),
+                   "batch_reward": float(batch[keys.NEXT, "reward"].mean()),
+                   "falls": int(batch[keys.NEXT, "terminated"].sum()),
+                   "loss_objective": float(np.mean([a for a, _ in losses])),
+                   "loss_critic": float(np.mean([c for _, c in losses])), "collect_s": collect_s,
+                   "update_s": time.perf_counter() - started - collect_s}
+            if iteration % config.eval_interval == 0 or iteration == config.iterations:
+                evaluation = _evaluation(policy, config, starts)
+                result.evaluations[iteration] = evaluation
+                row.update(evaluation)
+                if evaluation["score"] > best_score:
+                    best_score, best_state = evaluation["score"], copy.deepcopy(policy.state_dict())
+                    result.best_iteration = iteration
+            rows.append(row)
+            _write_log(out / "log.csv", rows)
+            bar.set_postfix(reward=f"{row['batch_reward']:.3f}", score=f"{best_score:.3f}")
+            bar.update(1)
+            if iteration >= config.iterations:
+                break
+            started = time.perf_counter()
+    finally:
+        bar.close()
+        collector.shutdown()
+    result.best_weights, result.last_weights = out / "best.pt", out / "last.pt"
+    torch.save(best_state, result.best_weights)
+    torch.save(policy.state_dict(), result.last_weights)
+    result.card = out / "card.json"
+    result.card.write_text(json.dumps({
+        "skill": config.skill, "command": "python scripts/finetune_policy.py " + " ".join(
+            f"--{k} {v}" for k, v in asdict(config).items() if v != getattr(FinetuneConfig, k)),
+        "config": asdict(config), "eval_starts": starts,
+        "pretrained": result.evaluations[0], "best_iteration": result.best_iteration,
+        "best": result.evaluations.get(result.best_iteration, result.evaluations[0]),
+        "frames": config.iterations * config.frames_per_batch,
+    }, indent=1))
+    return result
+
+
+def _normalise_advantage(batch: TensorDictBase, clip: float) -> None:
+    """DeepMimic's advantage normalisation: by the mean and std over the exploratory steps, clipped to +-clip."""
+    adv = batch["advantage"]
+    explored = batch[EXPLORATORY].reshape(adv.shape)
+    sample = adv[explored] if bool(explored.any()) else adv
+    batch["advantage"] = ((adv - sample.mean()) / sample.std().clamp(min=1e-8)).clamp(-clip, clip)
+
+
+def _write_log(path: Path, rows: list[dict]) -> None:
+    fields = list(dict.fromkeys(k for row in rows for k in row))
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
