@@ -1,12 +1,18 @@
 """MuJoCo's C functions as numba external functions, so a compiled loop can step the physics by itself.
 
 Calling MuJoCo through its Python bindings costs about a microsecond per call, and one stable-PD physics step
-needs ten calls; at 240 Hz that overhead was a third of the step. Declared here, the same C functions are called
+needs nine calls; at 240 Hz that overhead was a third of the step. Declared here, the same C functions are called
 straight from ``numba.njit`` code (see :func:`mjhumanoid.stable_pd.StablePD.advance`), with no Python in between.
 
 The functions are resolved by name in the ``libmujoco`` the ``mujoco`` package ships (the very library its
 bindings use, so ``model_address``/``data_address`` pointers are valid for it). Pointers travel as ``uintp``.
-Compiled code that uses them can be cached: it refers to the symbols by name.
+Compiled code that uses them can be cached: it refers to the symbols by name (numba's cache is keyed on the
+calling module, so change a signature here and clear ``__pycache__``).
+
+Caveat: the bindings turn MuJoCo's fatal errors (``mju_error``, e.g. an exhausted arena) into a Python
+``mujoco.FatalError`` only around their own calls. Called from compiled code, MuJoCo's default handler prints
+the error and exits the process. Warnings (divergence, contact overflow) are unaffected: they are recorded in
+``mjData.warning`` as always.
 """
 
 from __future__ import annotations

@@ -134,7 +134,8 @@ def _motor_dofs(model: mujoco.MjModel) -> np.ndarray:
 
 
 class StablePD:
-    """Writes DeepMimic's stable-PD torques for the current state into ``data.ctrl``; see the module doc."""
+    """Steps a simulation under DeepMimic's stable PD toward ``target_quat`` / ``target_angle``: each physics
+    step's torques go to ``data.ctrl`` (see the module doc)."""
 
     def __init__(self, model: mujoco.MjModel, layout: Layout) -> None:
         self._model = model
@@ -189,6 +190,9 @@ class StablePD:
         integrates (``mj_step2``) and computes the next step's positions, velocities and contacts (``mj_step1``),
         so ``data`` must come in forwarded and leaves forwarded. One compiled call, no Python per step.
         """
+        if data.qpos.shape[0] != self._model.nq or data.qvel.shape[0] != self._model.nv:
+            raise ValueError(f"data (nq {data.qpos.shape[0]}, nv {data.qvel.shape[0]}) is not of this controller's "
+                             f"model (nq {self._model.nq}, nv {self._model.nv})")
         if self._model.opt.timestep != self._timestep:
             self._sync_timestep()
         _advance(int(nstep), self._model_ptr, mjc.data_address(data), self._controller_ptr, self._cdata_ptr,

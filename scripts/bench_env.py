@@ -6,9 +6,10 @@ in one process, restarting an episode whenever the character falls. Two raw loop
 reach, both over the very states the env goes through (its run is recorded once, untimed):
 
 - ``raw + PD``: ``Physics.step`` (physics with stable PD recomputed every physics step) on the same actions and
-  the same resets, without the dm_control env, state, reward or fall checks: the same trajectory, bit for bit;
-- ``raw mj_step``: ``mj_step`` x 8 from each recorded control-step state, with the recorded torques held: the
-  physics and contacts alone.
+  the same resets, without the dm_control env, state, reward or fall checks: the same trajectory, bit for bit
+  (checked at the end of every run);
+- ``raw mj_step``: ``mj_step`` x 8 from each recorded control-step state, with the torques of the env's last
+  physics step of that control step held over all 8: the physics and contacts alone, from the same states.
 
     python scripts/bench_env.py --clip walk --steps 2000
     python scripts/bench_env.py --noslip-iterations 0   # the model's contact setting traded for speed
@@ -55,6 +56,7 @@ class Recording:
     qvel: np.ndarray
     ctrl: np.ndarray
     reset_after: np.ndarray
+    final_qpos: np.ndarray  # after the last control step
 
 
 def record(clip: str, actions: np.ndarray, noslip: int | None) -> Recording:
@@ -70,7 +72,7 @@ def record(clip: str, actions: np.ndarray, noslip: int | None) -> Recording:
         resets.append(ts.last())
         if ts.last():
             env.reset()
-    return Recording(np.array(qpos), np.array(qvel), np.array(ctrl), np.array(resets))
+    return Recording(np.array(qpos), np.array(qvel), np.array(ctrl), np.array(resets), data.qpos.copy())
 
 
 def bench_mjhumanoid(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording) -> float:
@@ -101,13 +103,18 @@ def bench_raw_pd(clip: str, actions: np.ndarray, noslip: int | None, rec: Record
     env = _load(clip, noslip)
     env.reset()
     phys, start_qpos, start_qvel = env.physics, rec.qpos[0], rec.qvel[0]
+    m, d = phys.model.ptr, phys.data.ptr
     start = time.perf_counter()
     for a, reset in zip(actions, rec.reset_after, strict=True):
         phys.set_pd_targets(a)
         phys.step(8)
         if reset:
+            mujoco.mj_resetData(m, d)  # as the env's reset: zero warm start, time and controls
             phys.set_clip_state(start_qpos, start_qvel)
-    return len(actions) / (time.perf_counter() - start)
+    rate = len(actions) / (time.perf_counter() - start)
+    if not np.array_equal(phys.data.qpos, rec.final_qpos):
+        raise RuntimeError("raw + PD left the env's trajectory: the comparison would not be like for like")
+    return rate
 
 
 def bench_pybullet(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording) -> float:

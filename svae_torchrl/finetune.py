@@ -10,13 +10,16 @@ mjhumanoid, from the pre-trained actor and critic:
   end of its annealing, which the shipped policies were last trained under), an action sampled from a Gaussian
   around the actor's mean with the fixed std ``0.05 a_norm.std`` (:data:`mjhumanoid.experts.EXPLORATION_NOISE`),
   else the mean itself; discount 0.95 and GAE lambda 0.95;
-- TorchRL's ``GAE`` and ``ClipPPOLoss`` (ratio clip 0.2); as in DeepMimic the actor learns from the exploratory
-  steps only, with their advantages normalised and clipped to 4 standard deviations, and the critic from all;
-- Adam, and a few iterations that fit only the critic to the new dynamics before the actor moves.
+- TorchRL's ``GAE`` and ``ClipPPOLoss`` (ratio clip 0.2); as in DeepMimic the actor's minibatches are drawn from
+  the exploratory steps only, with their advantages normalised over those steps and clipped to 4 standard
+  deviations, and the critic's from all steps;
+- unlike DeepMimic (momentum SGD at 2.5e-6 / 0.01, one epoch, actor weight decay), Adam at 1e-5 / 1e-4 for
+  4 epochs, with a few iterations that fit only the critic to the new dynamics before the actor moves.
 
-Every ``eval_interval`` iterations the deterministic (mean) actor is scored on fixed starts, DeepMimic's
-evaluation protocol: from phase 0 (and ``eval_random_starts`` seeded clip times) for ``eval_seconds``, reward
-summed and divided by the full horizon, so a fall costs the reward it forfeits. The best-scoring actor is kept.
+Every ``eval_interval`` iterations the deterministic (mean) actor runs ``eval_seconds`` from phase 0 and from
+``eval_random_starts`` seeded clip times; a run's reward is summed and divided by the full horizon, so a fall
+costs the reward it forfeits. The actor with the best mean over the random starts is kept: phase 0, the setting
+of the transfer target, is logged but held out of the selection.
 
     result = finetune(FinetuneConfig(skill="walk", iterations=40, out_dir="runs/finetune_walk"))
 """
@@ -59,7 +62,8 @@ _EPISODES_PER_WORKER = 1_000_000  # length of each worker's episode schedule: fa
 
 @dataclass
 class FinetuneConfig:
-    """Settings of one fine-tuning run. DeepMimic's own PPO values where it has them (ct_agent_humanoid_ppo)."""
+    """Settings of one fine-tuning run: DeepMimic's (ct_agent_humanoid_ppo.txt) for the batch, minibatch, clip,
+    discount, lambda, exploration and advantage clip; the optimiser's are ours (see the module doc)."""
 
     skill: str = "walk"
     iterations: int = 40
@@ -79,7 +83,7 @@ class FinetuneConfig:
     time_limit: float = 10.0  # s per training episode
     eval_interval: int = 2
     eval_seconds: float = 10.0
-    eval_random_starts: int = 4  # seeded clip times evaluated besides phase 0
+    eval_random_starts: int = 6  # seeded clip times evaluated besides phase 0: the selection score
     seed: int = 0
     out_dir: str = "runs/finetune"
     progress: bool = True
@@ -87,7 +91,8 @@ class FinetuneConfig:
     def __post_init__(self) -> None:
         if self.skill not in load_catalogue():
             raise ValueError(f"unknown skill {self.skill!r}")
-        positive = ("iterations", "frames_per_batch", "workers", "epochs", "minibatch", "eval_interval")
+        positive = ("iterations", "frames_per_batch", "workers", "epochs", "minibatch", "eval_interval",
+                    "eval_random_starts")
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -175,9 +180,10 @@ def _eval_starts(config: FinetuneConfig) -> list[float]:
 
 
 def _evaluation(policy: DeepMimicPolicy, config: FinetuneConfig, starts: list[float]) -> dict[str, float]:
+    """Score (mean over the random starts), phase-0 reward and time up, and the shortest random-start run."""
     runs = evaluate_policy(policy, config.skill, starts, config.eval_seconds)
-    return {"score": float(np.mean([r for _, r in runs])), "phase0_reward": runs[0][1], "phase0_up": runs[0][0],
-            "min_up": min(up for up, _ in runs)}
+    return {"score": float(np.mean([r for _, r in runs[1:]])), "phase0_reward": runs[0][1], "phase0_up": runs[0][0],
+            "min_up": min(up for up, _ in runs[1:])}
 
 
 def _collector(config: FinetuneConfig, actor: ProbabilisticActor) -> MultiSyncCollector:
@@ -206,10 +212,13 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     policy, critic = DeepMimicPolicy.from_skill(config.skill), DeepMimicCritic.from_skill(config.skill)
     actor, value = make_actor(policy, config.noise), make_critic(critic)
     advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=value, average_gae=False)
+    # critic_coeff=None: the forward pass gives the actor's clipped objective only; the critic loss is taken
+    # separately (loss_critic), on other minibatches.
     loss_fn = ClipPPOLoss(actor, value, clip_epsilon=config.clip_epsilon, entropy_bonus=False,
-                          loss_critic_type="l2", critic_coeff=1.0, reduction="none")
-    optimizer = torch.optim.Adam([{"params": list(policy.parameters()), "lr": config.actor_lr},
-                                  {"params": list(critic.parameters()), "lr": config.critic_lr}])
+                          loss_critic_type="l2", critic_coeff=None)
+    actor_opt = torch.optim.Adam(policy.parameters(), lr=config.actor_lr)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=config.critic_lr)
+    pretrained = copy.deepcopy(policy)
     starts = _eval_starts(config)
     result = FinetuneResult()
     result.evaluations[0] = _evaluation(policy, config, starts)
@@ -225,26 +234,37 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                 advantage(batch)
             flat = batch.reshape(-1)
             _normalise_advantage(flat, config.advantage_clip)
+            with torch.no_grad():  # did the workers act with the current weights? how far has the actor moved?
+                states = flat[keys.STATE]
+                policy_lag = float((flat["loc"] - policy(states)).abs().max())
+                drift = float((flat["loc"] - pretrained(states)).abs().max())
+            explored = torch.nonzero(flat[EXPLORATORY].reshape(-1)).reshape(-1)
             actor_moves = iteration > config.critic_warmup
-            optimizer.param_groups[0]["lr"] = config.actor_lr if actor_moves else 0.0
-            losses = []
+            critic_losses, objectives, explained = [], [], []
             for _ in range(config.epochs):
                 for idx in torch.randperm(len(flat)).split(config.minibatch):
-                    terms = loss_fn(flat[idx])
-                    explored = flat[idx][EXPLORATORY].reshape(-1).float()
-                    objective = (terms["loss_objective"].reshape(-1) * explored).sum() / explored.sum().clamp(min=1)
-                    critic_loss = terms["loss_critic"].mean()
-                    optimizer.zero_grad()
-                    (critic_loss + (objective if actor_moves else 0.0)).backward()
-                    optimizer.step()
-                    losses.append((objective.item(), critic_loss.item()))
+                    loss, _, variance = loss_fn.loss_critic(flat[idx])
+                    critic_opt.zero_grad()
+                    loss.mean().backward()
+                    critic_opt.step()
+                    critic_losses.append(loss.mean().item())
+                    explained.append(float(variance.mean()) if variance is not None else float("nan"))
+                if not actor_moves:
+                    continue
+                for idx in explored[torch.randperm(len(explored))].split(config.minibatch):
+                    objective = loss_fn(flat[idx])["loss_objective"]
+                    actor_opt.zero_grad()
+                    objective.backward()
+                    actor_opt.step()
+                    objectives.append(objective.item())
             collector.update_policy_weights_()
             row = {"iteration": iteration, "frames": iteration * config.frames_per_batch,
                    "exploratory": float(flat[EXPLORATORY].float().mean()),
                    "batch_reward": float(batch[keys.NEXT, "reward"].mean()),
                    "falls": int(batch[keys.NEXT, "terminated"].sum()),
-                   "loss_objective": float(np.mean([a for a, _ in losses])),
-                   "loss_critic": float(np.mean([c for _, c in losses])), "collect_s": collect_s,
+                   "loss_objective": float(np.mean(objectives)) if objectives else float("nan"),
+                   "loss_critic": float(np.mean(critic_losses)), "explained_variance": float(np.mean(explained)),
+                   "policy_lag": policy_lag, "drift_from_pretrained": drift, "collect_s": collect_s,
                    "update_s": time.perf_counter() - started - collect_s}
             if iteration % config.eval_interval == 0 or iteration == config.iterations:
                 evaluation = _evaluation(policy, config, starts)

@@ -61,24 +61,34 @@ def test_missing_finetuned_weights_say_how_to_make_them(tmp_path):
         DeepMimicPolicy.from_finetuned("jump", path=tmp_path / "jump.pt")
 
 
-def test_ppo_iterations_on_real_episodes_move_the_actor(tmp_path):
-    config = FinetuneConfig(skill="walk", iterations=2, frames_per_batch=256, workers=2, epochs=1, minibatch=128,
+def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path):
+    config = FinetuneConfig(skill="walk", iterations=3, frames_per_batch=256, workers=2, epochs=1, minibatch=64,
                             critic_warmup=1, actor_lr=1e-4, eval_interval=1, eval_seconds=0.5, eval_random_starts=1,
                             out_dir=str(tmp_path), progress=False)
     result = finetune(config)
-    assert sorted(result.evaluations) == [0, 1, 2]
+    assert sorted(result.evaluations) == [0, 1, 2, 3]
     with (tmp_path / "log.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert [int(r["iteration"]) for r in rows] == [0, 1, 2]  # 0: the pre-trained actor's evaluation
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3]  # 0: the pre-trained actor's evaluation
     for r in rows[1:]:
         assert 0.05 < float(r["exploratory"]) < 0.45  # DeepMimic's rate 0.2 over 256 steps
         assert 0.0 < float(r["batch_reward"]) <= 1.0 and np.isfinite(float(r["loss_critic"]))
-    card = json.loads((tmp_path / "card.json").read_text())
-    assert card["frames"] == 512 and card["pretrained"] == result.evaluations[0]
-    # Only the critic learns in the warm-up iteration (the deterministic evaluation is unchanged); then the actor
-    # moves.
+        # The workers acted with the weights the learner has at collection time (synced every iteration).
+        assert float(r["policy_lag"]) < 1e-4
+    # Only the critic learns in the warm-up iteration: the deterministic evaluation is unchanged, and the
+    # workers' actions in iteration 2 are still the pre-trained actor's. From iteration 2 the actor moves, and
+    # iteration 3's workers act with the moved actor.
     assert result.evaluations[1] == result.evaluations[0]
+    assert float(rows[2]["drift_from_pretrained"]) < 1e-4
+    assert float(rows[3]["drift_from_pretrained"]) > 1e-3
+    assert np.isfinite(float(rows[3]["loss_objective"]))
+    card = json.loads((tmp_path / "card.json").read_text())
+    assert card["frames"] == 768 and card["pretrained"] == result.evaluations[0]
     pretrained = DeepMimicPolicy.from_skill("walk")
     tuned = DeepMimicPolicy.from_finetuned("walk", path=result.last_weights)  # loads with weights_only=True
     assert not torch.equal(tuned.hidden0.weight, pretrained.hidden0.weight)
-    DeepMimicPolicy.from_finetuned("walk", path=result.best_weights)
+    best = DeepMimicPolicy.from_finetuned("walk", path=result.best_weights)
+    if result.best_iteration == 0:  # nothing beat the pre-trained actor: it is what best.pt holds
+        assert torch.equal(best.hidden0.weight, pretrained.hidden0.weight)
+    if result.best_iteration == 3:
+        assert torch.equal(best.hidden0.weight, tuned.hidden0.weight)

@@ -89,3 +89,25 @@ def test_substeps_one_at_a_time_equal_one_compiled_call():
     plain, hooked = rollout(None), rollout(lambda physics: np.zeros(6))
     np.testing.assert_array_equal(plain[0], hooked[0])
     np.testing.assert_array_equal(plain[1], hooked[1])
+
+
+def test_root_wrench_hook_acts_before_every_physics_step():
+    def rise(hook):
+        env = mjhumanoid.load("walk", task_kwargs={"random": 2}, environment_kwargs={"time_limit": 1.0})
+        env.reset()
+        env.physics.root_wrench = hook
+        action = env.physics.pd_targets_as_action(env.physics.data.qpos)
+        for _ in range(3):
+            env.step(action)
+        return env.physics.data.qvel[2]
+
+    times = []
+
+    def lift(physics):
+        times.append(float(physics.data.time))
+        return np.array([0.0, 0.0, 2000.0, 0.0, 0.0, 0.0])  # N, upward, on the root: 4.5x the weight
+
+    lifted, plain = rise(lift), rise(None)
+    np.testing.assert_allclose(np.diff(times), 1 / 240, rtol=1e-6)  # called once per physics step, 24 in all
+    assert len(times) == 24
+    assert lifted - plain > 2.0  # (2000 - 441) N for 0.1 s on the 45 kg character: about 3.5 m/s
