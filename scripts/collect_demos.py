@@ -181,7 +181,7 @@ def main() -> None:
     parser.add_argument("--skills", nargs="*", default=list(skill_names()), help="catalogue skills")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per skill")
     parser.add_argument("--expert", choices=EXPERTS, default="tracking", help="deepmimic: walk, jump, spinkick, "
-                        "backflip only")
+                        "backflip only; deepmimic_finetuned: walk (fine-tuned in mjhumanoid)")
     parser.add_argument("--root-assist", action="store_true", help="apply the labelled root-assist wrench")
     parser.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise (action units)")
     parser.add_argument("--no-rsi", action="store_true", help="start every episode at the clip's first frame")

@@ -24,14 +24,15 @@ from torchrl.envs.libs.dm_control import DMControlWrapper
 import mjhumanoid
 from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
-from mjhumanoid.experts import DeepMimicPolicy, TrackingExpert
+from mjhumanoid.experts import DeepMimicPolicy, TrackingExpert, finetuned_skills
 from svae_torchrl import keys
 
 __all__ = ["EXPERTS", "ActionNoise", "EpisodeSeededDMControl", "episode_seed", "expert_policy", "make_env",
            "make_worker_env", "skill_names"]
 
 DEFAULT_TIME_LIMIT = 10.0  # seconds per demonstration episode (DeepMimic's evaluation horizon)
-EXPERTS = ("tracking", "deepmimic")  # expert names; a dataset's "expert_id" indexes this tuple
+#: Expert names; a dataset's "expert_id" indexes this tuple (append only: ids are stored in datasets).
+EXPERTS = ("tracking", "deepmimic", "deepmimic_finetuned")
 SURPLUS_EPISODE = -1  # id of episodes played past the schedule (collected by a worker, then discarded)
 
 
@@ -138,6 +139,8 @@ def expert_policy(expert: str, skill: str, *, noise_std: float = 0.0, seed: int 
 
     ``"tracking"``: :class:`~mjhumanoid.experts.TrackingExpert` on the skill's clip (any skill).
     ``"deepmimic"``: DeepMimic's pre-trained actor (walk, jump, spinkick, backflip), its mean action.
+    ``"deepmimic_finetuned"``: that actor after PPO fine-tuning in mjhumanoid, where one is shipped
+    (:func:`mjhumanoid.experts.finetuned_skills`: walk).
     """
     catalogue = load_catalogue()
     if skill not in catalogue:
@@ -148,6 +151,10 @@ def expert_policy(expert: str, skill: str, *, noise_std: float = 0.0, seed: int 
         if skill not in DEEPMIMIC_SKILLS:
             raise ValueError(f"no DeepMimic policy for skill {skill!r}; there are: {', '.join(DEEPMIMIC_SKILLS)}")
         policy = DeepMimicPolicy.from_skill(skill).as_tensordict_module(keys.STATE, keys.ACTION)
+    elif expert == "deepmimic_finetuned":
+        if skill not in finetuned_skills():
+            raise ValueError(f"no fine-tuned policy for skill {skill!r}; there are: {', '.join(finetuned_skills())}")
+        policy = DeepMimicPolicy.from_finetuned(skill).as_tensordict_module(keys.STATE, keys.ACTION)
     else:
         raise ValueError(f"unknown expert {expert!r}; choose one of {', '.join(EXPERTS)}")
     if noise_std == 0:

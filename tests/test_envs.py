@@ -6,6 +6,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
+from mjhumanoid.experts import DeepMimicPolicy
 from svae_torchrl import keys
 from svae_torchrl.envs import episode_seed, expert_policy, make_env, skill_names
 
@@ -51,5 +52,18 @@ def test_bad_arguments_are_refused():
         make_env("moonwalk", seed=0)
     with pytest.raises(ValueError, match="no DeepMimic policy"):
         expert_policy("deepmimic", "kick")
+    with pytest.raises(ValueError, match="no fine-tuned policy"):
+        expert_policy("deepmimic_finetuned", "backflip")
     with pytest.raises(ValueError, match="unknown expert"):
         expert_policy("oracle", "walk")
+
+
+def test_finetuned_walk_expert_acts_with_the_shipped_weights():
+    env = make_env("walk", seed=0, rsi=False)
+    td = env.reset()
+    tuned, original = expert_policy("deepmimic_finetuned", "walk"), expert_policy("deepmimic", "walk")
+    a, b = tuned(td.clone())[keys.ACTION], original(td.clone())[keys.ACTION]
+    with torch.no_grad():
+        want = DeepMimicPolicy.from_finetuned("walk")(td[keys.STATE])
+    torch.testing.assert_close(a, want)
+    assert not torch.allclose(a, b)  # the fine-tune moved the actor
