@@ -73,7 +73,11 @@ def _state_kernel(phase, ids, rootid, xpos, xmat, xipos, xquat, cvel, subtree_co
 @numba.njit(cache=True)
 def _targets_kernel(action, ball_action, hinge_action, target_quat, target_angle):  # pragma: no cover - compiled
     """DeepMimic's action -> MuJoCo PD targets: per ball joint, angle and DeepMimic-frame axis -> quaternion
-    (the axis normalised; a zero axis gives identity; y-up axis (x, y, z) -> z-up (x, -z, y)); hinge angles."""
+    (the axis normalised; a zero axis gives identity; y-up axis (x, y, z) -> z-up (x, -z, y)); hinge angles.
+    Returns False, writing nothing, if the action holds a non-finite number."""
+    for x in action:
+        if not math.isfinite(x):
+            return False
     for j in range(ball_action.shape[0]):
         angle = action[ball_action[j, 0]]
         x, y, z = action[ball_action[j, 1]], action[ball_action[j, 2]], action[ball_action[j, 3]]
@@ -86,6 +90,7 @@ def _targets_kernel(action, ball_action, hinge_action, target_quat, target_angle
             target_quat[j, 0], target_quat[j, 1], target_quat[j, 2], target_quat[j, 3] = 1.0, 0.0, 0.0, 0.0
     for j in range(hinge_action.shape[0]):
         target_angle[j] = action[hinge_action[j]]
+    return True
 
 
 @numba.njit(cache=True)
@@ -190,11 +195,10 @@ class Physics(dm_mujoco.Physics):
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_SIZE,):
             raise ValueError(f"action must have shape ({ACTION_SIZE},), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action holds non-finite values: {action}")
         ix = self._index
         pd = self.stable_pd
-        _targets_kernel(action, ix["ball_action"], ix["hinge_action"], pd.target_quat, pd.target_angle)
+        if not _targets_kernel(action, ix["ball_action"], ix["hinge_action"], pd.target_quat, pd.target_angle):
+            raise ValueError(f"action holds non-finite values: {action}")
 
     def pd_targets_as_action(self, qpos: np.ndarray) -> np.ndarray:
         """The 36-D action whose PD targets are the joint positions in a MuJoCo ``qpos`` (e.g. a clip pose)."""

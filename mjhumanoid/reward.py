@@ -22,6 +22,7 @@ import mujoco
 import numba
 import numpy as np
 
+from mjhumanoid import mujoco_c as mjc
 from mjhumanoid.physics import Physics
 
 __all__ = ["ImitationReward", "RewardTerms"]
@@ -49,9 +50,14 @@ def _rotation_angle(qa, a, qb, b):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _reward_kernel(q, v, xmat, xipos, xpos, rq, rv, rxmat, rxipos, rxpos, rb, ends, ball_qadr, ball_dadr, ball_w,
-                   hinge_qadr, hinge_dadr, hinge_w, root_w):  # pragma: no cover - compiled
-    """(reward, pose, velocity, end-effector, root terms) of the simulated state against the reference."""
+def _reward_kernel(q, v, xmat, xipos, xpos, rq, rv, model, ref, ref_qpos, rxmat, rxipos, rxpos, rb, ends, ball_qadr,
+                   ball_dadr, ball_w, hinge_qadr, hinge_dadr, hinge_w, root_w):  # pragma: no cover - compiled
+    """(reward, pose, velocity, end-effector, root terms) of the simulated state against the reference.
+
+    The reference pose ``rq`` is first put through MuJoCo's kinematics on the ``ref`` data (whose ``qpos``,
+    ``xmat``, ``xipos``, ``xpos`` arrays are ``ref_qpos``, ``rxmat``, ``rxipos``, ``rxpos``)."""
+    ref_qpos[:] = rq
+    mjc.mj_kinematics(model, ref)
     root_rot_err = _rotation_angle(q, 3, rq, 3) ** 2
     # Free-joint angular velocity is body-frame in MuJoCo: rotate both to the world frame.
     root_ang_vel_err = 0.0
@@ -93,6 +99,7 @@ class ImitationReward:
     def __init__(self, physics: Physics) -> None:
         self._model = physics.model.ptr
         self._ref = mujoco.MjData(self._model)
+        self._model_ptr, self._ref_ptr = mjc.model_address(self._model), mjc.data_address(self._ref)
         L = physics.layout
         self._ball_dadr = np.array([L.dof_adr[i] for i in L.of_kind("ball")])
         self._ball_w = L.diff_weight[L.of_kind("ball")]
@@ -107,12 +114,10 @@ class ImitationReward:
     def terms(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> RewardTerms:
         """Reward of the physics state against the reference pose ``ref_qpos`` / velocity ``ref_qvel``."""
         data, ref = physics.data, self._ref
-        ref.qpos[:] = ref_qpos
-        mujoco.mj_kinematics(self._model, ref)
         return RewardTerms(*_reward_kernel(
-            data.qpos, data.qvel, data.xmat, data.xipos, data.xpos, ref_qpos, ref_qvel, ref.xmat, ref.xipos, ref.xpos,
-            self._root_body, self._ends, self._ball_qadr, self._ball_dadr, self._ball_w, self._hinge, self._hinge_v,
-            self._hinge_w, self._root_w))
+            data.qpos, data.qvel, data.xmat, data.xipos, data.xpos, ref_qpos, ref_qvel, self._model_ptr,
+            self._ref_ptr, ref.qpos, ref.xmat, ref.xipos, ref.xpos, self._root_body, self._ends, self._ball_qadr,
+            self._ball_dadr, self._ball_w, self._hinge, self._hinge_v, self._hinge_w, self._root_w))
 
     def __call__(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> float:
         return self.terms(physics, ref_qpos, ref_qvel).reward
