@@ -25,7 +25,7 @@ from numba import types
 
 __all__ = [
     "model_address", "data_address", "mj_step1", "mj_step2", "mj_kinematics", "mj_comPos", "mj_crb",
-    "mj_factorM", "mj_comVel", "mj_rne", "mj_solveM",
+    "mj_factorM", "mj_comVel", "mj_rne", "mj_solveM", "mju_copy",
 ]
 
 
@@ -52,6 +52,8 @@ mj_comVel = types.ExternalFunction("mj_comVel", _model_data)
 mj_rne = types.ExternalFunction("mj_rne", types.void(_ptr, _ptr, types.intc, _ptr))
 #: mj_solveM(m, d, x, y, n): x = M^-1 y for n right-hand sides, from the factorisation of mj_factorM.
 mj_solveM = types.ExternalFunction("mj_solveM", types.void(_ptr, _ptr, _ptr, _ptr, types.intc))
+#: mju_copy(res, vec, n): copy n mjtNums.
+mju_copy = types.ExternalFunction("mju_copy", types.void(_ptr, _ptr, types.intc))
 
 
 def model_address(model: mujoco.MjModel) -> int:

@@ -20,9 +20,11 @@ carry DeepMimic's capsule inertia. With it, one physics update away from the flo
 (``tests/test_stable_pd.py``); without it the torques differ by up to 4.3 N m (walk, phase 0, in the air).
 
 The rigid-body quantities come from MuJoCo's own (sparse) routines: ``M + h Kd`` is the controller model's
-mass matrix with ``h Kd`` as joint armature. :meth:`StablePD.advance` runs whole control steps (every physics
-step's PD, ``mj_step2`` and ``mj_step1``) in one numba kernel that calls MuJoCo's C functions directly
-(:mod:`mjhumanoid.mujoco_c`): through the Python bindings the same work cost twice as much.
+mass matrix with ``h Kd`` as joint armature. What does not depend on inertia (the kinematics and the com-based
+velocities) is copied from the simulation, which has just computed it for the same state. :meth:`StablePD.advance`
+runs whole control steps (every physics step's PD, ``mj_step2`` and ``mj_step1``) in one numba kernel that calls
+MuJoCo's C functions directly (:mod:`mjhumanoid.mujoco_c`): through the Python bindings the same work cost twice
+as much.
 """
 
 from __future__ import annotations
@@ -102,24 +104,28 @@ def _pd_torque(kp_err, kd, qvel, acc, h, motor_dof, ctrl):  # pragma: no cover -
         ctrl[i] = kp_err[d] - kd[d] * (qvel[d] + h * acc[d])
 
 
+#: mjData fields the controller takes from the simulation instead of recomputing them: the state, the kinematics
+#: (mj_kinematics) and the com-based velocities (mj_comVel), none of which depends on the inertia.
+_SHARED_FIELDS = ("qpos", "qvel", "xpos", "xquat", "xmat", "xipos", "ximat", "xanchor", "xaxis", "cvel", "cdof_dot")
+
+
 @numba.njit(cache=True)
-def _advance(nstep, model, data, controller, cdata, qpos, qvel, ctrl, cqpos, cqvel, ball_qadr, ball_dadr,
-             hinge_qadr, hinge_dadr, target_quat, target_angle, kp, kd, h, motor_dof, bias, kp_err, rhs,
+def _advance(nstep, model, data, controller, cdata, shared, qpos, qvel, ctrl, ball_qadr, ball_dadr, hinge_qadr,
+             hinge_dadr, target_quat, target_angle, kp, kd, h, motor_dof, bias, kp_err, rhs,
              acc):  # pragma: no cover - compiled
-    """``nstep`` x (stable-PD torques into ctrl, mj_step2, mj_step1) on the simulation; see StablePD.advance."""
+    """``nstep`` x (stable-PD torques into ctrl, mj_step2, mj_step1) on the simulation; see StablePD.advance.
+    ``shared``: rows (controller address, simulation address, count) of the fields copied every step."""
     for _ in range(nstep):
-        cqpos[:] = qpos
-        cqvel[:] = qvel
-        mjc.mj_kinematics(controller, cdata)
+        for k in range(shared.shape[0]):
+            mjc.mju_copy(shared[k, 0], shared[k, 1], shared[k, 2])
         mjc.mj_comPos(controller, cdata)
         mjc.mj_crb(controller, cdata)  # M + armature (= h Kd)
         mjc.mj_factorM(controller, cdata)
-        mjc.mj_comVel(controller, cdata)
         mjc.mj_rne(controller, cdata, 0, bias.ctypes.data)  # C: gravity, Coriolis and centrifugal forces
-        _pd_error_torque(cqpos, cqvel, ball_qadr, ball_dadr, hinge_qadr, hinge_dadr, target_quat, target_angle,
+        _pd_error_torque(qpos, qvel, ball_qadr, ball_dadr, hinge_qadr, hinge_dadr, target_quat, target_angle,
                          kp, kd, bias, h, kp_err, rhs)
         mjc.mj_solveM(controller, cdata, acc.ctypes.data, rhs.ctypes.data, 1)
-        _pd_torque(kp_err, kd, cqvel, acc, h, motor_dof, ctrl)
+        _pd_torque(kp_err, kd, qvel, acc, h, motor_dof, ctrl)
         mjc.mj_step2(model, data)
         mjc.mj_step1(model, data)
 
@@ -159,6 +165,7 @@ class StablePD:
         self._model_ptr = mjc.model_address(model)
         self._controller_ptr = mjc.model_address(self._controller)
         self._cdata_ptr = mjc.data_address(self._cdata)
+        self._shared: tuple[tuple[int, int], np.ndarray] | None = None  # (data addresses, its _shared_fields)
         self._kp_err = np.zeros(model.nv)
         self._rhs = np.zeros(model.nv)
         self._acc = np.zeros(model.nv)
@@ -175,6 +182,14 @@ class StablePD:
                 across, along = deepmimic_capsule_inertia(model.body_mass[b], radius, 2.0 * half_length)
                 controller.body_inertia[b] = (across, across, along)  # the converter puts the axis on z
         return controller
+
+    def _shared_fields(self, data: mujoco.MjData) -> np.ndarray:
+        """(controller address, ``data`` address, count) of each of ``_SHARED_FIELDS``."""
+        rows = []
+        for name in _SHARED_FIELDS:
+            src, dst = getattr(data, name), getattr(self._cdata, name)
+            rows.append((dst.ctypes.data, src.ctypes.data, src.size))
+        return np.array(rows, dtype=np.uint64)
 
     def _sync_timestep(self) -> None:
         """Keep the controller's armature at h Kd for the model's current timestep."""
@@ -195,7 +210,11 @@ class StablePD:
                              f"model (nq {self._model.nq}, nv {self._model.nv})")
         if self._model.opt.timestep != self._timestep:
             self._sync_timestep()
-        _advance(int(nstep), self._model_ptr, mjc.data_address(data), self._controller_ptr, self._cdata_ptr,
-                 data.qpos, data.qvel, data.ctrl, self._cdata.qpos, self._cdata.qvel, self._ball_qadr,
-                 self._ball_dadr, self._hinge_qadr, self._hinge_dadr, self.target_quat, self.target_angle, self._kp,
-                 self._kd, self._timestep, self._motor_dof, self._bias, self._kp_err, self._rhs, self._acc)
+        address, qpos = mjc.data_address(data), data.qpos
+        key = (address, qpos.ctypes.data)  # the struct and its buffer: a new MjData cannot pass for this one
+        if self._shared is None or self._shared[0] != key:
+            self._shared = (key, self._shared_fields(data))
+        _advance(int(nstep), self._model_ptr, address, self._controller_ptr, self._cdata_ptr, self._shared[1],
+                 qpos, data.qvel, data.ctrl, self._ball_qadr, self._ball_dadr, self._hinge_qadr,
+                 self._hinge_dadr, self.target_quat, self.target_angle, self._kp, self._kd, self._timestep,
+                 self._motor_dof, self._bias, self._kp_err, self._rhs, self._acc)
