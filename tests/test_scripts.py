@@ -47,3 +47,16 @@ def test_compare_dynamics_prints_every_link():
     out = _run("scripts/compare_dynamics.py", "--skill", "walk", "--updates", "1", "--clip-pd")
     assert "after 1 update(s)" in out
     assert sum(line.startswith(("root", "left_wrist")) for line in out.splitlines()) == 2
+
+
+def test_finetune_policy_refuses_to_ship_a_run_that_did_not_improve(tmp_path):
+    (tmp_path / "card.json").write_text('{"skill": "walk", "best_iteration": 0}')
+    out = subprocess.run([sys.executable, "scripts/finetune_policy.py", "--install-from", str(tmp_path)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode != 0 and "nothing installed" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_transfer_policies_runs_the_finetuned_walk():
+    out = _run("scripts/transfer_policies.py", "--skills", "walk", "--seconds", "1", "--no-pybullet", "--finetuned")
+    assert out.splitlines()[1].startswith("walk*") and "target met in 1 of 1 runs" in out
