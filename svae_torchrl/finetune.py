@@ -1,8 +1,8 @@
 """PPO fine-tuning of DeepMimic's pre-trained policies in mjhumanoid, with TorchRL.
 
-DeepMimic's actors were trained in Bullet; in MuJoCo's contact model the walking policy keeps less of its
-reward than in pybullet (issue 3: 87% of it, against a 90% target). This module continues DeepMimic's own PPO in
-mjhumanoid, from the pre-trained actor and critic:
+DeepMimic's actors were trained in Bullet; under MuJoCo's contacts the walking policy drifts to the left (45
+degrees of heading in 10 s) and keeps 87% of pybullet's reward, as the reward's world-frame root and end-effector
+terms decay. This module continues DeepMimic's own PPO in mjhumanoid, from the pre-trained actor and critic:
 
 - episodes under RSI from a ``MultiSyncCollector`` over :func:`svae_torchrl.envs.make_worker_env`, each worker
   playing its own seeded episodes;
