@@ -1,7 +1,7 @@
 """MuJoCo's C functions as numba external functions, so a compiled loop can step the physics by itself.
 
 Calling MuJoCo through its Python bindings costs about a microsecond per call, and one stable-PD physics step
-needs nine calls; at 240 Hz that overhead was a third of the step. Declared here, the same C functions are called
+needed nine calls; at 240 Hz that overhead was a third of the step. Declared here, the same C functions are called
 straight from ``numba.njit`` code (see :func:`mjhumanoid.stable_pd.StablePD.advance`), with no Python in between.
 
 The functions are resolved by name in the ``libmujoco`` the ``mujoco`` package ships (the very library its
@@ -25,7 +25,7 @@ from numba import types
 
 __all__ = [
     "model_address", "data_address", "mj_step1", "mj_step2", "mj_kinematics", "mj_comPos", "mj_crb",
-    "mj_factorM", "mj_comVel", "mj_rne", "mj_solveM", "mju_copy",
+    "mj_factorM", "mj_rne", "mj_solveM", "mju_copy",
 ]
 
 
@@ -47,7 +47,6 @@ mj_kinematics = types.ExternalFunction("mj_kinematics", _model_data)
 mj_comPos = types.ExternalFunction("mj_comPos", _model_data)
 mj_crb = types.ExternalFunction("mj_crb", _model_data)
 mj_factorM = types.ExternalFunction("mj_factorM", _model_data)
-mj_comVel = types.ExternalFunction("mj_comVel", _model_data)
 #: mj_rne(m, d, flg_acc, result): result = M qacc + C if flg_acc else C (bias: gravity, Coriolis, centrifugal).
 mj_rne = types.ExternalFunction("mj_rne", types.void(_ptr, _ptr, types.intc, _ptr))
 #: mj_solveM(m, d, x, y, n): x = M^-1 y for n right-hand sides, from the factorisation of mj_factorM.

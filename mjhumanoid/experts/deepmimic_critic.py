@@ -18,8 +18,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from mjhumanoid.experts.deepmimic_policy import checkpoint_vector, copy_mlp, mlp_kernels, skill_checkpoint
-from mjhumanoid.experts.tf_checkpoint import CheckpointReader
+from mjhumanoid.experts.deepmimic_policy import (
+    build_from_checkpoint,
+    checkpoint_vector,
+    copy_mlp,
+    mlp_kernels,
+    require_tensors,
+    skill_checkpoint,
+)
 
 __all__ = ["DeepMimicCritic"]
 
@@ -58,19 +64,12 @@ class DeepMimicCritic(nn.Module):
     @classmethod
     def from_checkpoint(cls, prefix: str | os.PathLike[str]) -> DeepMimicCritic:
         """Load the critic from a DeepMimic TensorFlow checkpoint (path without ``.index``)."""
-        reader = CheckpointReader(prefix)
-        tensors = {name: reader.read(name) for name in _USED if name in reader}
-        try:
-            return cls.from_tensors(tensors)
-        except ValueError as error:
-            raise ValueError(f"{os.fspath(prefix)}: {error}") from None
+        return build_from_checkpoint(prefix, _USED, cls.from_tensors)
 
     @classmethod
     def from_tensors(cls, tensors: Mapping[str, np.ndarray]) -> DeepMimicCritic:
         """Build the critic from DeepMimic's TensorFlow variables, keyed by their checkpoint names."""
-        missing = [name for name in _USED if name not in tensors]
-        if missing:
-            raise ValueError(f"not a DeepMimic critic checkpoint: missing tensors {missing}")
+        require_tensors(tensors, _USED, "critic")
         kernels = mlp_kernels(tensors, _LAYERS)
         if kernels[2].shape[1] != 1:
             raise ValueError(f"critic output has {kernels[2].shape[1]} units, expected 1")

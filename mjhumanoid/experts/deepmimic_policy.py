@@ -15,8 +15,9 @@ action the agent takes when not training (``_enable_stoch_policy`` is false).
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import pybullet_data
@@ -44,6 +45,8 @@ _USED = (
 )
 
 
+T = TypeVar("T")
+
 #: Actor state dicts fine-tuned in mjhumanoid by ``scripts/finetune_policy.py`` (``<skill>.pt``, with a
 #: ``<skill>.json`` card saying how they were made and what they scored).
 FINETUNED_DIR = Path(__file__).resolve().parent / "finetuned"
@@ -59,6 +62,25 @@ def skill_checkpoint(skill: str) -> str:
     if skill not in SKILLS:
         raise ValueError(f"unknown DeepMimic skill {skill!r}; valid skills: {', '.join(SKILLS)}")
     return os.fspath(Path(pybullet_data.getDataPath(), "data", "policies", "humanoid3d", f"humanoid3d_{skill}.ckpt"))
+
+
+def build_from_checkpoint(prefix: str | os.PathLike[str], names: tuple[str, ...],
+                          build: Callable[[Mapping[str, np.ndarray]], T]) -> T:
+    """Read those of ``names`` a DeepMimic TensorFlow checkpoint holds and ``build`` a module from them; a
+    ``ValueError`` from ``build`` is re-raised naming the checkpoint."""
+    reader = CheckpointReader(prefix)
+    tensors = {name: reader.read(name) for name in names if name in reader}
+    try:
+        return build(tensors)
+    except ValueError as error:
+        raise ValueError(f"{os.fspath(prefix)}: {error}") from None
+
+
+def require_tensors(tensors: Mapping[str, np.ndarray], names: tuple[str, ...], what: str) -> None:
+    """Fail with the list of ``names`` missing from ``tensors`` (a DeepMimic ``what`` checkpoint's variables)."""
+    missing = [name for name in names if name not in tensors]
+    if missing:
+        raise ValueError(f"not a DeepMimic {what} checkpoint: missing tensors {missing}")
 
 
 def mlp_kernels(tensors: Mapping[str, np.ndarray], layers: tuple[str, ...]) -> list[np.ndarray]:
@@ -142,19 +164,12 @@ class DeepMimicPolicy(nn.Module):
     @classmethod
     def from_checkpoint(cls, prefix: str | os.PathLike[str]) -> DeepMimicPolicy:
         """Load the actor from a DeepMimic TensorFlow checkpoint (path without ``.index``)."""
-        reader = CheckpointReader(prefix)
-        tensors = {name: reader.read(name) for name in _USED if name in reader}
-        try:
-            return cls.from_tensors(tensors)
-        except ValueError as error:
-            raise ValueError(f"{os.fspath(prefix)}: {error}") from None
+        return build_from_checkpoint(prefix, _USED, cls.from_tensors)
 
     @classmethod
     def from_tensors(cls, tensors: Mapping[str, np.ndarray]) -> DeepMimicPolicy:
         """Build the actor from DeepMimic's TensorFlow variables, keyed by their checkpoint names."""
-        missing = [name for name in _USED if name not in tensors]
-        if missing:
-            raise ValueError(f"not a DeepMimic actor checkpoint: missing tensors {missing}")
+        require_tensors(tensors, _USED, "actor")
         if tensors[f"{_NORM}/g_norm/mean"].size:
             raise ValueError("goal-conditioned policies (non-empty g_norm) are not supported")
         kernels = mlp_kernels(tensors, _LAYERS)
