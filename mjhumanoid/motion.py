@@ -10,7 +10,6 @@ also adds the vertical displacement, which makes its reference drift up or down 
 
 from __future__ import annotations
 
-import bisect
 import json
 import math
 import os
@@ -18,8 +17,10 @@ from pathlib import Path
 
 import numba
 import numpy as np
+from numba.experimental import structref
 
 from mjhumanoid import quaternion as quat
+from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco, vec_to_deepmimic, vec_to_mujoco
 from mjhumanoid.layout import Layout
 
@@ -69,7 +70,6 @@ class Clip:
         self.num_frames = len(frames)
         self.cycle_time = float(self.durations[:-1].sum())
         self._starts = np.concatenate([[0.0], np.cumsum(self.durations[:-1])])
-        self._starts_list = self._starts.tolist()
         offset = frames[-1, 1:4] - frames[0, 1:4]
         offset[1] = 0.0
         self.cycle_offset = offset  # horizontal root displacement per cycle, DeepMimic's y-up frame
@@ -80,6 +80,9 @@ class Clip:
         self._qpos = self._to_qpos(frames[:, 1:])  # (F, nq)
         self._qvel_segments = self._segment_velocities(frames[:, 1:])  # (F-1, nv), root angular in world frame
         self._slerp = self._slerp_tables()
+        self._record = _new_clip_record(self._qpos, self._offset_mj, self._quat_cols, *self._slerp,
+                                        self._qvel_segments, self._starts, self.durations, self.cycle_time,
+                                        loop == "wrap")
 
     @classmethod
     def load(cls, name_or_path: str | os.PathLike, layout: Layout) -> Clip:
@@ -162,19 +165,6 @@ class Clip:
                                qpos, qvel)
         return qpos.reshape(shape + qpos.shape[1:]), qvel.reshape(shape + qvel.shape[1:])
 
-    def _locate_scalar(self, t: float) -> tuple[float, int, float]:
-        """``_locate`` for one time, without array overhead."""
-        if not math.isfinite(t):
-            raise ValueError(f"clip {self.name}: time must be finite, got {t}")
-        if self.loop == "wrap":
-            count = math.floor(t / self.cycle_time)
-            local = t - count * self.cycle_time
-        else:
-            count, local = 0, min(max(t, 0.0), self.cycle_time)
-        seg = min(max(bisect.bisect_right(self._starts_list, local) - 1, 0), self.num_frames - 2)
-        frac = min(max((local - self._starts_list[seg]) / self.durations[seg], 0.0), 1.0)
-        return float(count), seg, frac
-
     def qpos(self, t: float | np.ndarray) -> np.ndarray:
         """MuJoCo qpos (z-up, MuJoCo order) of the clip at time(s) t."""
         return self._evaluate(t)[0]
@@ -189,10 +179,11 @@ class Clip:
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(qpos(t), qvel(t))`` for one time, computed together (the environment's per-step query)."""
-        count, seg, frac = self._locate_scalar(float(t))
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"clip {self.name}: time must be finite, got {t}")
         qpos, qvel = np.empty(self._qpos.shape[1]), np.empty(self._qvel_segments.shape[1])
-        _reference_kernel(self._qpos, self._offset_mj, self._quat_cols, self._slerp[0], self._slerp[1],
-                          self._slerp[2], self._qvel_segments, count, seg, frac, qpos, qvel)
+        _reference_at(self._record, t, qpos, qvel)
         return qpos, qvel
 
     def pose(self, t: float | np.ndarray) -> np.ndarray:
@@ -236,6 +227,36 @@ def _reference_kernel(frames, offset, quat_cols, qa, qb, theta, qvel_segments, c
     qvel[3] = r00 * wx + r10 * wy + r20 * wz
     qvel[4] = r01 * wx + r11 * wy + r21 * wz
     qvel[5] = r02 * wx + r12 * wy + r22 * wz
+
+
+class _ClipRecord(structref.StructRefProxy):
+    """A clip's tables (MuJoCo-layout frames, slerp tables, segment velocities, frame starts and durations), for
+    ``_reference_at``."""
+
+
+_CLIP_FIELDS = ("frames", "offset", "quat_cols", "qa", "qb", "theta", "qvel_segments", "starts", "durations",
+                "cycle_time", "wrap")
+compiled_record(_ClipRecord, _CLIP_FIELDS)
+
+
+@numba.njit(cache=True)
+def _new_clip_record(*fields):  # pragma: no cover - compiled
+    return _ClipRecord(*fields)
+
+
+@numba.njit(cache=True)
+def _reference_at(clip, t, qpos, qvel):  # pragma: no cover - compiled
+    """The clip's qpos and qvel at time ``t`` (finite) into ``qpos`` and ``qvel``: ``Clip._locate`` for one
+    time, then :func:`_reference_kernel`."""
+    if clip.wrap:
+        count = math.floor(t / clip.cycle_time)
+        local = t - count * clip.cycle_time
+    else:
+        count, local = 0.0, min(max(t, 0.0), clip.cycle_time)
+    seg = min(max(np.searchsorted(clip.starts, local, side="right") - 1, 0), clip.frames.shape[0] - 2)
+    frac = min(max((local - clip.starts[seg]) / clip.durations[seg], 0.0), 1.0)
+    _reference_kernel(clip.frames, clip.offset, clip.quat_cols, clip.qa, clip.qb, clip.theta, clip.qvel_segments,
+                      float(count), seg, frac, qpos, qvel)
 
 
 @numba.njit(cache=True)

@@ -9,6 +9,10 @@ bindings use, so ``model_address``/``data_address`` pointers are valid for it). 
 Compiled code that uses them can be cached: it refers to the symbols by name (numba's cache is keyed on the
 calling module, so change a signature here and clear ``__pycache__``).
 
+Compiled code reads an ``mjData`` through :class:`DataViews`: one numba record holding the addresses and the
+array views that the kernels use, built once per ``mjData`` (its buffers never move). Passing one record instead
+of a dozen arrays keeps the per-call cost of a kernel at about half a microsecond.
+
 Caveat: the bindings turn MuJoCo's fatal errors (``mju_error``, e.g. an exhausted arena) into a Python
 ``mujoco.FatalError`` only around their own calls. Called from compiled code, MuJoCo's default handler prints
 the error and exits the process. Warnings (divergence, contact overflow) are unaffected: they are recorded in
@@ -21,11 +25,15 @@ from pathlib import Path
 
 import llvmlite.binding as llvm
 import mujoco
+import numba
 from numba import types
+from numba.experimental import structref
+
+from mjhumanoid.compiled_record import compiled_record
 
 __all__ = [
     "model_address", "data_address", "mj_step1", "mj_step2", "mj_kinematics", "mj_comPos", "mj_crb",
-    "mj_factorM", "mj_rne", "mj_solveM", "mju_copy",
+    "mj_factorM", "mj_rne", "mj_solveM", "mju_copy", "DataViews", "data_views",
 ]
 
 
@@ -63,3 +71,30 @@ def model_address(model: mujoco.MjModel) -> int:
 def data_address(data: mujoco.MjData) -> int:
     """The ``mjData*`` behind a bindings ``MjData``."""
     return int(data._address)
+
+
+class DataViews(structref.StructRefProxy):
+    """What compiled code needs of one ``mjData``: the model and data addresses (for MuJoCo's C functions) and
+    views of the arrays the kernels read or write. Build it with :func:`data_views`; in Python, ``mj_model`` and
+    ``mj_data`` are the bindings' structs it views."""
+
+
+DATA_VIEW_FIELDS = ("model", "data", "qpos", "qvel", "ctrl", "xpos", "xmat", "xipos", "xquat", "cvel", "subtree_com",
+                    "warning_number")
+compiled_record(DataViews, DATA_VIEW_FIELDS)
+
+
+@numba.njit(cache=True)
+def _new_data_views(*fields):  # pragma: no cover - compiled
+    return DataViews(*fields)
+
+
+def data_views(model: mujoco.MjModel, data: mujoco.MjData) -> DataViews:
+    """The :class:`DataViews` of ``data`` (of ``model``); valid as long as both live (they are kept alive)."""
+    if data.qpos.shape[0] != model.nq or data.qvel.shape[0] != model.nv:
+        raise ValueError(f"data (nq {data.qpos.shape[0]}, nv {data.qvel.shape[0]}) is not of this model "
+                         f"(nq {model.nq}, nv {model.nv})")
+    views = _new_data_views(model_address(model), data_address(data), *(getattr(data, name) for name in
+                            DATA_VIEW_FIELDS[2:-1]), data.warning.number)
+    views.mj_model, views.mj_data = model, data  # for Python callers; also keeps the addressed structs alive
+    return views

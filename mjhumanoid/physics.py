@@ -12,6 +12,7 @@ import numba
 import numpy as np
 from dm_control import mujoco as dm_mujoco
 
+from mjhumanoid import mujoco_c as mjc
 from mjhumanoid.layout import Layout
 from mjhumanoid.stable_pd import StablePD
 
@@ -28,8 +29,9 @@ _DIVERGENCE_WARNINGS = np.array([mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWar
 
 
 @numba.njit(cache=True)
-def _state_kernel(phase, ids, rootid, xpos, xmat, xipos, xquat, cvel, subtree_com, out):  # pragma: no cover
-    """Fill ``out`` (197) with DeepMimic's state: see :meth:`Physics.deepmimic_state`."""
+def _state_kernel(phase, sim, ids, rootid, out):  # pragma: no cover - compiled
+    """Fill ``out`` (197) with DeepMimic's state of ``sim`` (DataViews): see :meth:`Physics.deepmimic_state`."""
+    xpos, xmat, xipos, xquat, cvel, subtree_com = sim.xpos, sim.xmat, sim.xipos, sim.xquat, sim.cvel, sim.subtree_com
     root = ids[0]
     heading = math.atan2(xmat[root, 3], xmat[root, 0])  # angle of the root's forward (+x) axis about z
     c, s = math.cos(heading), math.sin(heading)
@@ -129,15 +131,15 @@ def _touches_floor(contact_geoms, floor, geom_body, fall_body):  # pragma: no co
 
 
 @numba.njit(cache=True)
-def _diverged(warning_counts, divergence_warnings, qpos, qvel):  # pragma: no cover - compiled
-    """Whether a divergence warning was raised or the state holds a non-finite number."""
+def _diverged(sim, divergence_warnings):  # pragma: no cover - compiled
+    """Whether a divergence warning was raised or the state of ``sim`` (DataViews) holds a non-finite number."""
     for w in divergence_warnings:
-        if warning_counts[w] > 0:
+        if sim.warning_number[w] > 0:
             return True
-    for x in qpos:
+    for x in sim.qpos:
         if not math.isfinite(x):
             return True
-    for x in qvel:
+    for x in sim.qvel:
         if not math.isfinite(x):
             return True
     return False
@@ -151,6 +153,14 @@ class Physics(dm_mujoco.Physics):
     """
 
     root_wrench: Callable[[Physics], np.ndarray] | None = None
+    _views: tuple[mujoco.MjData, mjc.DataViews] | None = None  # (the mjData, its views), see data_views
+
+    def data_views(self) -> mjc.DataViews:
+        """The current ``mjData`` as compiled kernels read it; rebuilt if dm_control replaced the data."""
+        data = self.data.ptr
+        if self._views is None or self._views[0] is not data:
+            self._views = (data, mjc.data_views(self.model.ptr, data))
+        return self._views[1]
 
     @classmethod
     def from_scene(cls, timestep: float | None = None) -> Physics:
@@ -182,6 +192,8 @@ class Physics(dm_mujoco.Physics):
             "hinge_action": np.array([action[int(i)][0] for i in hinge]),
             "floor": np.array(floor),
             "fall_body": fall,
+            "body_id": np.asarray(L.body_id, dtype=np.int64),
+            "body_rootid": np.asarray(self.model.body_rootid, dtype=np.int64),
         }
 
     @cached_property
@@ -241,10 +253,8 @@ class Physics(dm_mujoco.Physics):
         (w >= 0), then per link linear and angular velocity; everything in the root's heading frame, y-up.
         This is the hot path of every control step, so it is one compiled kernel.
         """
-        data = self.data
         state = np.empty(STATE_SIZE)
-        _state_kernel(float(phase), self.layout.body_id, self.model.body_rootid, data.xpos, data.xmat, data.xipos,
-                      data.xquat, data.cvel, data.subtree_com, state)
+        _state_kernel(float(phase), self.data_views(), self._index["body_id"], self._index["body_rootid"], state)
         return state
 
     # ---- contacts and divergence ------------------------------------------------------------------------------
@@ -267,8 +277,7 @@ class Physics(dm_mujoco.Physics):
 
     def diverged(self) -> bool:
         """Whether MuJoCo flagged an unstable simulation or the state holds non-finite numbers."""
-        data = self.data.ptr
-        return _diverged(data.warning.number, _DIVERGENCE_WARNINGS, data.qpos, data.qvel)
+        return _diverged(self.data_views(), _DIVERGENCE_WARNINGS)
 
     def step(self, nstep: int = 1) -> None:
         """Advance ``nstep`` physics steps under stable PD, then refresh positions, velocities and contacts.
@@ -278,14 +287,14 @@ class Physics(dm_mujoco.Physics):
         forwarded (every step ends with ``mj_step1``; resets and :meth:`set_clip_state` forward). Instability is
         not raised: MuJoCo resets the state and records a warning, which ``diverged`` reports.
         """
-        d = self.data.ptr
+        views = self.data_views()
         if self.root_wrench is None:
-            self.stable_pd.advance(d, nstep)
+            self.stable_pd.advance(views, nstep)
             return
         root = self.layout.body_id[0]
         for _ in range(nstep):
             self.data.xfrc_applied[root] = self.root_wrench(self)
-            self.stable_pd.advance(d, 1)
+            self.stable_pd.advance(views, 1)
 
     def set_clip_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Put the character in a pose and velocity (MuJoCo layout) and recompute derived quantities."""

@@ -21,8 +21,10 @@ from dataclasses import dataclass
 import mujoco
 import numba
 import numpy as np
+from numba.experimental import structref
 
 from mjhumanoid import mujoco_c as mjc
+from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.physics import Physics
 
 __all__ = ["ImitationReward", "RewardTerms"]
@@ -49,15 +51,33 @@ def _rotation_angle(qa, a, qb, b):  # pragma: no cover - compiled
     return 2.0 * math.acos(min(1.0, dot))
 
 
-@numba.njit(cache=True)
-def _reward_kernel(q, v, xmat, xipos, xpos, rq, rv, model, ref, ref_qpos, rxmat, rxipos, rxpos, rb, ends, ball_qadr,
-                   ball_dadr, ball_w, hinge_qadr, hinge_dadr, hinge_w, root_w):  # pragma: no cover - compiled
-    """(reward, pose, velocity, end-effector, root terms) of the simulated state against the reference.
+class _RewardRecord(structref.StructRefProxy):
+    """Index tables and weights of the reward, for ``_reward_kernel``."""
 
-    The reference pose ``rq`` is first put through MuJoCo's kinematics on the ``ref`` data (whose ``qpos``,
-    ``xmat``, ``xipos``, ``xpos`` arrays are ``ref_qpos``, ``rxmat``, ``rxipos``, ``rxpos``)."""
-    ref_qpos[:] = rq
-    mjc.mj_kinematics(model, ref)
+
+_REWARD_FIELDS = ("root_body", "ends", "ball_qadr", "ball_dadr", "ball_w", "hinge_qadr", "hinge_dadr", "hinge_w",
+                  "root_w")
+compiled_record(_RewardRecord, _REWARD_FIELDS)
+
+
+@numba.njit(cache=True)
+def _new_reward_record(*fields):  # pragma: no cover - compiled
+    return _RewardRecord(*fields)
+
+
+@numba.njit(cache=True)
+def _reward_kernel(sim, ref, p, rq, rv):  # pragma: no cover - compiled
+    """(reward, pose, velocity, end-effector, root terms) of the simulated state ``sim`` against the reference
+    pose ``rq`` / velocity ``rv`` (``sim``, ``ref``: DataViews; ``p``: a _RewardRecord).
+
+    The reference pose is first put through MuJoCo's kinematics on the ``ref`` data."""
+    q, v, xmat, xipos, xpos = sim.qpos, sim.qvel, sim.xmat, sim.xipos, sim.xpos
+    rxmat, rxipos, rxpos = ref.xmat, ref.xipos, ref.xpos
+    rb, ends, root_w = p.root_body, p.ends, p.root_w
+    ball_qadr, ball_dadr, ball_w = p.ball_qadr, p.ball_dadr, p.ball_w
+    hinge_qadr, hinge_dadr, hinge_w = p.hinge_qadr, p.hinge_dadr, p.hinge_w
+    ref.qpos[:] = rq
+    mjc.mj_kinematics(ref.model, ref.data)
     root_rot_err = _rotation_angle(q, 3, rq, 3) ** 2
     # Free-joint angular velocity is body-frame in MuJoCo: rotate both to the world frame.
     root_ang_vel_err = 0.0
@@ -97,27 +117,26 @@ class ImitationReward:
     """Compares a Physics with a clip's kinematic pose; keeps its own MjData for the reference character."""
 
     def __init__(self, physics: Physics) -> None:
-        self._model = physics.model.ptr
-        self._ref = mujoco.MjData(self._model)
-        self._model_ptr, self._ref_ptr = mjc.model_address(self._model), mjc.data_address(self._ref)
+        model = physics.model.ptr
+        self._ref = mjc.data_views(model, mujoco.MjData(model))
         L = physics.layout
-        self._ball_dadr = np.array([L.dof_adr[i] for i in L.of_kind("ball")])
-        self._ball_w = L.diff_weight[L.of_kind("ball")]
-        self._hinge = np.array([L.qpos_adr[i] for i in L.of_kind("hinge")])
-        self._hinge_v = np.array([L.dof_adr[i] for i in L.of_kind("hinge")])
-        self._hinge_w = L.diff_weight[L.of_kind("hinge")]
-        self._root_w = float(L.diff_weight[0])
-        self._ends = L.body_id[list(L.end_effectors)]
-        self._root_body = int(L.body_id[0])
-        self._ball_qadr = np.array([L.qpos_adr[i] for i in L.of_kind("ball")])
+
+        def indices(values) -> np.ndarray:
+            return np.array(values, dtype=np.int64)
+
+        ball, hinge = L.of_kind("ball"), L.of_kind("hinge")
+        self._record = _new_reward_record(
+            int(L.body_id[0]), indices(L.body_id[list(L.end_effectors)]), indices([L.qpos_adr[i] for i in ball]),
+            indices([L.dof_adr[i] for i in ball]), np.asarray(L.diff_weight[ball], dtype=np.float64),
+            indices([L.qpos_adr[i] for i in hinge]), indices([L.dof_adr[i] for i in hinge]),
+            np.asarray(L.diff_weight[hinge], dtype=np.float64), float(L.diff_weight[0]))
 
     def terms(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> RewardTerms:
         """Reward of the physics state against the reference pose ``ref_qpos`` / velocity ``ref_qvel``."""
-        data, ref = physics.data, self._ref
-        return RewardTerms(*_reward_kernel(
-            data.qpos, data.qvel, data.xmat, data.xipos, data.xpos, ref_qpos, ref_qvel, self._model_ptr,
-            self._ref_ptr, ref.qpos, ref.xmat, ref.xipos, ref.xpos, self._root_body, self._ends, self._ball_qadr,
-            self._ball_dadr, self._ball_w, self._hinge, self._hinge_v, self._hinge_w, self._root_w))
+        return RewardTerms(*self._kernel(physics, ref_qpos, ref_qvel))
 
     def __call__(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> float:
-        return self.terms(physics, ref_qpos, ref_qvel).reward
+        return self._kernel(physics, ref_qpos, ref_qvel)[0]
+
+    def _kernel(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> tuple[float, ...]:
+        return _reward_kernel(physics.data_views(), self._ref, self._record, ref_qpos, ref_qvel)

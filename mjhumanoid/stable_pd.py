@@ -35,8 +35,10 @@ import math
 import mujoco
 import numba
 import numpy as np
+from numba.experimental import structref
 
 from mjhumanoid import mujoco_c as mjc
+from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.layout import Layout
 
 __all__ = ["StablePD", "deepmimic_capsule_inertia"]
@@ -109,25 +111,38 @@ def _pd_torque(kp_err, kd, qvel, acc, h, motor_dof, ctrl):  # pragma: no cover -
 _SHARED_FIELDS = ("qpos", "qvel", "xpos", "xquat", "xmat", "xipos", "ximat", "xanchor", "xaxis", "cvel", "cdof_dot")
 
 
+class _ControllerRecord(structref.StructRefProxy):
+    """The controller's model and data addresses, index tables, gains, targets and scratch, for ``_advance``."""
+
+
+_CONTROLLER_FIELDS = ("controller", "cdata", "shared", "ball_qadr", "ball_dadr", "hinge_qadr", "hinge_dadr",
+                      "target_quat", "target_angle", "kp", "kd", "h", "motor_dof", "bias", "kp_err", "rhs", "acc")
+compiled_record(_ControllerRecord, _CONTROLLER_FIELDS)
+
+
 @numba.njit(cache=True)
-def _advance(nstep, model, data, controller, cdata, shared, qpos, qvel, ctrl, ball_qadr, ball_dadr, hinge_qadr,
-             hinge_dadr, target_quat, target_angle, kp, kd, h, motor_dof, bias, kp_err, rhs,
-             acc):  # pragma: no cover - compiled
-    """``nstep`` x (stable-PD torques into ctrl, mj_step2, mj_step1) on the simulation; see StablePD.advance.
-    ``shared``: rows (controller address, simulation address, count) of the fields copied every step."""
+def _new_controller_record(*fields):  # pragma: no cover - compiled
+    return _ControllerRecord(*fields)
+
+
+@numba.njit(cache=True)
+def _advance(nstep, sim, pd):  # pragma: no cover - compiled
+    """``nstep`` x (stable-PD torques into ctrl, mj_step2, mj_step1) on the simulation ``sim`` (DataViews); see
+    StablePD.advance. ``pd.shared``: rows (controller address, simulation address, count) of the fields copied
+    every step."""
     for _ in range(nstep):
-        for k in range(shared.shape[0]):
-            mjc.mju_copy(shared[k, 0], shared[k, 1], shared[k, 2])
-        mjc.mj_comPos(controller, cdata)
-        mjc.mj_crb(controller, cdata)  # M + armature (= h Kd)
-        mjc.mj_factorM(controller, cdata)
-        mjc.mj_rne(controller, cdata, 0, bias.ctypes.data)  # C: gravity, Coriolis and centrifugal forces
-        _pd_error_torque(qpos, qvel, ball_qadr, ball_dadr, hinge_qadr, hinge_dadr, target_quat, target_angle,
-                         kp, kd, bias, h, kp_err, rhs)
-        mjc.mj_solveM(controller, cdata, acc.ctypes.data, rhs.ctypes.data, 1)
-        _pd_torque(kp_err, kd, qvel, acc, h, motor_dof, ctrl)
-        mjc.mj_step2(model, data)
-        mjc.mj_step1(model, data)
+        for k in range(pd.shared.shape[0]):
+            mjc.mju_copy(pd.shared[k, 0], pd.shared[k, 1], pd.shared[k, 2])
+        mjc.mj_comPos(pd.controller, pd.cdata)
+        mjc.mj_crb(pd.controller, pd.cdata)  # M + armature (= h Kd)
+        mjc.mj_factorM(pd.controller, pd.cdata)
+        mjc.mj_rne(pd.controller, pd.cdata, 0, pd.bias.ctypes.data)  # C: gravity, Coriolis and centrifugal forces
+        _pd_error_torque(sim.qpos, sim.qvel, pd.ball_qadr, pd.ball_dadr, pd.hinge_qadr, pd.hinge_dadr,
+                         pd.target_quat, pd.target_angle, pd.kp, pd.kd, pd.bias, pd.h, pd.kp_err, pd.rhs)
+        mjc.mj_solveM(pd.controller, pd.cdata, pd.acc.ctypes.data, pd.rhs.ctypes.data, 1)
+        _pd_torque(pd.kp_err, pd.kd, sim.qvel, pd.acc, pd.h, pd.motor_dof, sim.ctrl)
+        mjc.mj_step2(sim.model, sim.data)
+        mjc.mj_step1(sim.model, sim.data)
 
 
 def _motor_dofs(model: mujoco.MjModel) -> np.ndarray:
@@ -158,19 +173,22 @@ class StablePD:
         self._motor_dof = _motor_dofs(model)
         if not np.array_equal(np.sort(self._motor_dof), np.arange(6, model.nv)):  # the free root's 6 are unactuated
             raise ValueError(f"expected one motor per actuated dof (dofs 6-{model.nv - 1}), got {self._motor_dof}")
-        self.target_quat = np.tile([1.0, 0.0, 0.0, 0.0], (len(ball), 1))
-        self.target_angle = np.zeros(len(hinge))
+        self._target_quat = np.tile([1.0, 0.0, 0.0, 0.0], (len(ball), 1))
+        self._target_angle = np.zeros(len(hinge))
         self._controller = self._controller_model(model)
         self._cdata = mujoco.MjData(self._controller)
-        self._model_ptr = mjc.model_address(model)
-        self._controller_ptr = mjc.model_address(self._controller)
-        self._cdata_ptr = mjc.data_address(self._cdata)
-        self._shared: tuple[tuple[int, int], np.ndarray] | None = None  # (data addresses, its _shared_fields)
-        self._kp_err = np.zeros(model.nv)
-        self._rhs = np.zeros(model.nv)
-        self._acc = np.zeros(model.nv)
-        self._bias = np.zeros(model.nv)
-        self._timestep = -1.0
+        self._scratch = tuple(np.zeros(model.nv) for _ in range(4))  # bias, kp_err, rhs, acc
+        self._bound: tuple[mjc.DataViews, float, _ControllerRecord] | None = None  # (sim, timestep, record)
+
+    @property
+    def target_quat(self) -> np.ndarray:
+        """(ball joints, 4) target rotation of each ball joint (w, x, y, z); write into it in place."""
+        return self._target_quat
+
+    @property
+    def target_angle(self) -> np.ndarray:
+        """(hinge joints,) target angle of each hinge; write into it in place."""
+        return self._target_angle
 
     def _controller_model(self, model: mujoco.MjModel) -> mujoco.MjModel:
         """A copy of the model with DeepMimic's capsule inertias, used only to compute M + h Kd and C."""
@@ -191,30 +209,29 @@ class StablePD:
             rows.append((dst.ctypes.data, src.ctypes.data, src.size))
         return np.array(rows, dtype=np.uint64)
 
-    def _sync_timestep(self) -> None:
-        """Keep the controller's armature at h Kd for the model's current timestep."""
+    def _bind(self, sim: mjc.DataViews) -> None:
+        """Build the compiled record for stepping ``sim``, with the armature at h Kd for the current timestep."""
+        if sim.mj_model is not self._model:
+            raise ValueError("the simulation's views are of another model than this controller's")
         h = float(self._model.opt.timestep)
         self._controller.dof_armature[:] = h * self._kd
         self._controller.opt.gravity[:] = self._model.opt.gravity
-        self._timestep = h
+        record = _new_controller_record(
+            mjc.model_address(self._controller), mjc.data_address(self._cdata), self._shared_fields(sim.mj_data),
+            self._ball_qadr, self._ball_dadr, self._hinge_qadr, self._hinge_dadr, self._target_quat,
+            self._target_angle, self._kp, self._kd, h, self._motor_dof, *self._scratch)
+        self._bound = (sim, h, record)
 
-    def advance(self, data: mujoco.MjData, nstep: int = 1) -> None:
-        """Advance ``data`` (of the model given at construction) ``nstep`` physics steps under stable PD.
+    def advance(self, sim: mjc.DataViews, nstep: int = 1) -> None:
+        """Advance the simulation ``sim`` (:func:`~mjhumanoid.mujoco_c.data_views` of an ``mjData`` of the model
+        given at construction) ``nstep`` physics steps under stable PD.
 
-        Each step computes the torques from its own pose and velocity and writes them to ``data.ctrl``, then
+        Each step computes the torques from its own pose and velocity and writes them to ``ctrl``, then
         integrates (``mj_step2``) and computes the next step's positions, velocities and contacts (``mj_step1``),
-        so ``data`` must come in forwarded and leaves forwarded. One compiled call, no Python per step.
+        so the data must come in forwarded and leaves forwarded. One compiled call, no Python per step.
         """
-        if data.qpos.shape[0] != self._model.nq or data.qvel.shape[0] != self._model.nv:
-            raise ValueError(f"data (nq {data.qpos.shape[0]}, nv {data.qvel.shape[0]}) is not of this controller's "
-                             f"model (nq {self._model.nq}, nv {self._model.nv})")
-        if self._model.opt.timestep != self._timestep:
-            self._sync_timestep()
-        address, qpos = mjc.data_address(data), data.qpos
-        key = (address, qpos.ctypes.data)  # the struct and its buffer: a new MjData cannot pass for this one
-        if self._shared is None or self._shared[0] != key:
-            self._shared = (key, self._shared_fields(data))
-        _advance(int(nstep), self._model_ptr, address, self._controller_ptr, self._cdata_ptr, self._shared[1],
-                 qpos, data.qvel, data.ctrl, self._ball_qadr, self._ball_dadr, self._hinge_qadr,
-                 self._hinge_dadr, self.target_quat, self.target_angle, self._kp, self._kd, self._timestep,
-                 self._motor_dof, self._bias, self._kp_err, self._rhs, self._acc)
+        bound = self._bound
+        if bound is None or bound[0] is not sim or bound[1] != self._model.opt.timestep:
+            self._bind(sim)
+            bound = self._bound
+        _advance(int(nstep), sim, bound[2])
