@@ -26,7 +26,11 @@ def compiled_record(proxy: type[structref.StructRefProxy], fields: tuple[str, ..
         def preprocess_fields(self, fields):
             return tuple((name, types.unliteral(typ)) for name, typ in fields)
 
-    RecordType.__name__ = RecordType.__qualname__ = f"{proxy.__name__}Type"
+    # Importable as proxy.record_type: numba's cache pickles the type by reference, and a class pickled by
+    # value would come back as a new, unregistered type whose fields compiled code cannot read.
+    RecordType.__name__ = "record_type"
+    RecordType.__qualname__ = f"{proxy.__qualname__}.record_type"
     RecordType.__module__ = proxy.__module__
+    proxy.record_type = RecordType
     structref.register(RecordType)
     structref.define_proxy(proxy, RecordType, list(fields))

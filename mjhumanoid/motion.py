@@ -24,7 +24,7 @@ from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco, vec_to_deepmimic, vec_to_mujoco
 from mjhumanoid.layout import Layout
 
-__all__ = ["Clip", "MotionFormatError", "clip_path", "available_clips"]
+__all__ = ["Clip", "MotionFormatError", "clip_path", "available_clips", "reference_at"]
 
 LOOP_MODES = ("wrap", "none")
 
@@ -61,6 +61,7 @@ class Clip:
     """One DeepMimic motion clip, answering in MuJoCo's coordinates and qpos/qvel layout.
 
     Frames are converted to MuJoCo's frame and order once, at load; a query interpolates two rows.
+    ``kernel_record`` holds the tables for compiled callers of :func:`reference_at`.
     """
 
     def __init__(self, name: str, path: Path, loop: str, frames: np.ndarray, layout: Layout) -> None:
@@ -80,7 +81,7 @@ class Clip:
         self._qpos = self._to_qpos(frames[:, 1:])  # (F, nq)
         self._qvel_segments = self._segment_velocities(frames[:, 1:])  # (F-1, nv), root angular in world frame
         self._slerp = self._slerp_tables()
-        self._record = _new_clip_record(self._qpos, self._offset_mj, self._quat_cols, *self._slerp,
+        self.kernel_record = _new_clip_record(self._qpos, self._offset_mj, self._quat_cols, *self._slerp,
                                         self._qvel_segments, self._starts, self.durations, self.cycle_time,
                                         loop == "wrap")
 
@@ -183,7 +184,7 @@ class Clip:
         if not math.isfinite(t):
             raise ValueError(f"clip {self.name}: time must be finite, got {t}")
         qpos, qvel = np.empty(self._qpos.shape[1]), np.empty(self._qvel_segments.shape[1])
-        _reference_at(self._record, t, qpos, qvel)
+        reference_at(self.kernel_record, t, qpos, qvel)
         return qpos, qvel
 
     def pose(self, t: float | np.ndarray) -> np.ndarray:
@@ -231,7 +232,7 @@ def _reference_kernel(frames, offset, quat_cols, qa, qb, theta, qvel_segments, c
 
 class _ClipRecord(structref.StructRefProxy):
     """A clip's tables (MuJoCo-layout frames, slerp tables, segment velocities, frame starts and durations), for
-    ``_reference_at``."""
+    :func:`reference_at`."""
 
 
 _CLIP_FIELDS = ("frames", "offset", "quat_cols", "qa", "qb", "theta", "qvel_segments", "starts", "durations",
@@ -245,7 +246,7 @@ def _new_clip_record(*fields):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _reference_at(clip, t, qpos, qvel):  # pragma: no cover - compiled
+def reference_at(clip, t, qpos, qvel):  # pragma: no cover - compiled
     """The clip's qpos and qvel at time ``t`` (finite) into ``qpos`` and ``qvel``: ``Clip._locate`` for one
     time, then :func:`_reference_kernel`."""
     if clip.wrap:

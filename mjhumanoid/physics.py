@@ -11,12 +11,15 @@ import mujoco
 import numba
 import numpy as np
 from dm_control import mujoco as dm_mujoco
+from numba.experimental import structref
 
 from mjhumanoid import mujoco_c as mjc
+from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.layout import Layout
 from mjhumanoid.stable_pd import StablePD
 
-__all__ = ["Physics", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE"]
+__all__ = ["Physics", "PhysicsRecord", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE", "deepmimic_state_kernel",
+           "diverged_kernel", "fall_contact_kernel"]
 
 SCENE_XML = Path(__file__).resolve().parent / "assets" / "scene.xml"
 STATE_SIZE = 197  # phase (1) + root height (1) + 15 links x (pos 3 + quat 4) + 15 links x (lin 3 + ang 3)
@@ -28,10 +31,25 @@ _DIVERGENCE_WARNINGS = np.array([mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWar
                                  mujoco.mjtWarning.mjWARN_BADQVEL], dtype=np.int64)
 
 
+class PhysicsRecord(structref.StructRefProxy):
+    """The index tables compiled code reads a humanoid3d ``mjData`` with (see :attr:`Physics.kernel_record`)."""
+
+
+_PHYSICS_FIELDS = ("body_id", "body_rootid", "divergence_warnings", "floor", "geom_body", "fall_body")
+compiled_record(PhysicsRecord, _PHYSICS_FIELDS)
+
+
 @numba.njit(cache=True)
-def _state_kernel(phase, sim, ids, rootid, out):  # pragma: no cover - compiled
-    """Fill ``out`` (197) with DeepMimic's state of ``sim`` (DataViews): see :meth:`Physics.deepmimic_state`."""
+def _new_physics_record(*fields):  # pragma: no cover - compiled
+    return PhysicsRecord(*fields)
+
+
+@numba.njit(cache=True)
+def deepmimic_state_kernel(phase, sim, rec, out):  # pragma: no cover - compiled
+    """Fill ``out`` (197) with DeepMimic's state of ``sim`` (DataViews; ``rec``: its PhysicsRecord), see
+    :meth:`Physics.deepmimic_state`."""
     xpos, xmat, xipos, xquat, cvel, subtree_com = sim.xpos, sim.xmat, sim.xipos, sim.xquat, sim.cvel, sim.subtree_com
+    ids, rootid = rec.body_id, rec.body_rootid
     root = ids[0]
     heading = math.atan2(xmat[root, 3], xmat[root, 0])  # angle of the root's forward (+x) axis about z
     c, s = math.cos(heading), math.sin(heading)
@@ -120,8 +138,10 @@ def _action_kernel(qpos, ball_qadr, hinge_qadr, ball_action, hinge_action, actio
 
 
 @numba.njit(cache=True)
-def _touches_floor(contact_geoms, floor, geom_body, fall_body):  # pragma: no cover - compiled
-    """Whether any contact pairs the floor with a geom of a fall-contact body."""
+def fall_contact_kernel(contact_geoms, rec):  # pragma: no cover - compiled
+    """Whether any contact (its geom pairs: ``mjData.contact.geom``) pairs the floor with a geom of a
+    fall-contact body (``rec``: a PhysicsRecord)."""
+    floor, geom_body, fall_body = rec.floor, rec.geom_body, rec.fall_body
     for i in range(contact_geoms.shape[0]):
         a, b = contact_geoms[i, 0], contact_geoms[i, 1]
         other = b if a == floor else (a if b == floor else -1)
@@ -131,9 +151,9 @@ def _touches_floor(contact_geoms, floor, geom_body, fall_body):  # pragma: no co
 
 
 @numba.njit(cache=True)
-def _diverged(sim, divergence_warnings):  # pragma: no cover - compiled
+def diverged_kernel(sim, rec):  # pragma: no cover - compiled
     """Whether a divergence warning was raised or the state of ``sim`` (DataViews) holds a non-finite number."""
-    for w in divergence_warnings:
+    for w in rec.divergence_warnings:
         if sim.warning_number[w] > 0:
             return True
     for x in sim.qpos:
@@ -192,9 +212,16 @@ class Physics(dm_mujoco.Physics):
             "hinge_action": np.array([action[int(i)][0] for i in hinge]),
             "floor": np.array(floor),
             "fall_body": fall,
-            "body_id": np.asarray(L.body_id, dtype=np.int64),
-            "body_rootid": np.asarray(self.model.body_rootid, dtype=np.int64),
         }
+
+    @cached_property
+    def kernel_record(self) -> PhysicsRecord:
+        """The index tables compiled kernels read this physics with: each link's body id and tree root (the
+        state), the divergence warnings, the floor geom, each geom's body and the fall-contact body mask."""
+        ix, model = self._index, self.model
+        return _new_physics_record(np.asarray(self.layout.body_id, dtype=np.int64),
+                                   np.asarray(model.body_rootid, dtype=np.int64), _DIVERGENCE_WARNINGS,
+                                   int(ix["floor"]), np.asarray(model.geom_bodyid, dtype=np.int64), ix["fall_body"])
 
     @cached_property
     def stable_pd(self) -> StablePD:
@@ -254,7 +281,7 @@ class Physics(dm_mujoco.Physics):
         This is the hot path of every control step, so it is one compiled kernel.
         """
         state = np.empty(STATE_SIZE)
-        _state_kernel(float(phase), self.data_views(), self._index["body_id"], self._index["body_rootid"], state)
+        deepmimic_state_kernel(float(phase), self.data_views(), self.kernel_record, state)
         return state
 
     # ---- contacts and divergence ------------------------------------------------------------------------------
@@ -265,19 +292,16 @@ class Physics(dm_mujoco.Physics):
             raise ValueError(f"fall contact bodies must be link ids in [0, {len(L.names)}), got {links}")
         mask = np.zeros(self.model.nbody, dtype=bool)
         mask[L.body_id[list(links)]] = True
-        self._index["fall_body"] = mask
+        self._index["fall_body"][:] = mask  # in place: the kernel record holds this array
 
     def fall_contact(self) -> bool:
         """Whether the floor touches a fall-contact link (by default any link but the ankles)."""
         data = self.data.ptr
-        if data.ncon == 0:
-            return False
-        ix = self._index
-        return _touches_floor(data.contact.geom, ix["floor"], self.model.geom_bodyid, ix["fall_body"])
+        return data.ncon > 0 and fall_contact_kernel(data.contact.geom, self.kernel_record)
 
     def diverged(self) -> bool:
         """Whether MuJoCo flagged an unstable simulation or the state holds non-finite numbers."""
-        return _diverged(self.data_views(), _DIVERGENCE_WARNINGS)
+        return diverged_kernel(self.data_views(), self.kernel_record)
 
     def step(self, nstep: int = 1) -> None:
         """Advance ``nstep`` physics steps under stable PD, then refresh positions, velocities and contacts.

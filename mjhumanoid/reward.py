@@ -27,7 +27,7 @@ from mjhumanoid import mujoco_c as mjc
 from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.physics import Physics
 
-__all__ = ["ImitationReward", "RewardTerms"]
+__all__ = ["ImitationReward", "RewardTerms", "reward_terms_kernel"]
 
 POSE_W, VEL_W, END_EFF_W, ROOT_W = 0.5, 0.05, 0.15, 0.2  # DeepMimic's published code, before normalising
 POSE_SCALE, VEL_SCALE, END_EFF_SCALE, ROOT_SCALE = 2.0, 0.1, 40.0, 5.0
@@ -52,7 +52,7 @@ def _rotation_angle(qa, a, qb, b):  # pragma: no cover - compiled
 
 
 class _RewardRecord(structref.StructRefProxy):
-    """Index tables and weights of the reward, for ``_reward_kernel``."""
+    """Index tables and weights of the reward, for :func:`reward_terms_kernel`."""
 
 
 _REWARD_FIELDS = ("root_body", "ends", "ball_qadr", "ball_dadr", "ball_w", "hinge_qadr", "hinge_dadr", "hinge_w",
@@ -66,7 +66,7 @@ def _new_reward_record(*fields):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _reward_kernel(sim, ref, p, rq, rv):  # pragma: no cover - compiled
+def reward_terms_kernel(sim, ref, p, rq, rv):  # pragma: no cover - compiled
     """(reward, pose, velocity, end-effector, root terms) of the simulated state ``sim`` against the reference
     pose ``rq`` / velocity ``rv`` (``sim``, ``ref``: DataViews; ``p``: a _RewardRecord).
 
@@ -114,18 +114,21 @@ def _reward_kernel(sim, ref, p, rq, rv):  # pragma: no cover - compiled
 
 
 class ImitationReward:
-    """Compares a Physics with a clip's kinematic pose; keeps its own MjData for the reference character."""
+    """Compares a Physics with a clip's kinematic pose; keeps its own MjData for the reference character.
+
+    ``reference_views`` (that MjData's DataViews) and ``kernel_record`` are what :func:`reward_terms_kernel`
+    takes besides the simulation's views, for compiled callers."""
 
     def __init__(self, physics: Physics) -> None:
         model = physics.model.ptr
-        self._ref = mjc.data_views(model, mujoco.MjData(model))
+        self.reference_views = mjc.data_views(model, mujoco.MjData(model))  # the clip's pose goes through these
         L = physics.layout
 
         def indices(values) -> np.ndarray:
             return np.array(values, dtype=np.int64)
 
         ball, hinge = L.of_kind("ball"), L.of_kind("hinge")
-        self._record = _new_reward_record(
+        self.kernel_record = _new_reward_record(
             int(L.body_id[0]), indices(L.body_id[list(L.end_effectors)]), indices([L.qpos_adr[i] for i in ball]),
             indices([L.dof_adr[i] for i in ball]), np.asarray(L.diff_weight[ball], dtype=np.float64),
             indices([L.qpos_adr[i] for i in hinge]), indices([L.dof_adr[i] for i in hinge]),
@@ -139,4 +142,4 @@ class ImitationReward:
         return self._kernel(physics, ref_qpos, ref_qvel)[0]
 
     def _kernel(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> tuple[float, ...]:
-        return _reward_kernel(physics.data_views(), self._ref, self._record, ref_qpos, ref_qvel)
+        return reward_terms_kernel(physics.data_views(), self.reference_views, self.kernel_record, ref_qpos, ref_qvel)

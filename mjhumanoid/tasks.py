@@ -14,6 +14,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 from dm_control.rl import control
 from dm_control.suite import base
@@ -21,9 +22,18 @@ from dm_control.utils import containers
 from dm_env import specs
 
 from mjhumanoid import quaternion as quat
-from mjhumanoid.motion import Clip, available_clips
-from mjhumanoid.physics import ACTION_SIZE, DEFAULT_FALL_CONTACT_BODIES, STATE_SIZE, Physics
-from mjhumanoid.reward import ImitationReward
+from mjhumanoid.environment import ImitationEnvironment
+from mjhumanoid.motion import Clip, available_clips, reference_at
+from mjhumanoid.physics import (
+    ACTION_SIZE,
+    DEFAULT_FALL_CONTACT_BODIES,
+    STATE_SIZE,
+    Physics,
+    deepmimic_state_kernel,
+    diverged_kernel,
+    fall_contact_kernel,
+)
+from mjhumanoid.reward import ImitationReward, reward_terms_kernel
 
 __all__ = ["SUITE", "ALL_TASKS", "load", "Imitation", "RootAssist", "CONTROL_TIMESTEP", "DEFAULT_TIME_LIMIT"]
 
@@ -122,6 +132,7 @@ class Imitation(base.Task):
         self.diverged = False
         self.fallen = False
         self._reward = ImitationReward(physics)
+        self._ref_qpos, self._ref_qvel = np.empty(physics.model.nq), np.empty(physics.model.nv)  # step_outcome's
 
     def clip_time(self, physics: Physics) -> float:
         """Time in the clip that the current physics time corresponds to."""
@@ -170,6 +181,26 @@ class Imitation(base.Task):
         self.diverged = self.diverged or physics.diverged()
         self.fallen = self.fallen or physics.fall_contact()
 
+    def step_outcome(self, physics: Physics) -> tuple[float, collections.OrderedDict, float | None]:
+        """``after_step``, then (``get_reward``, ``get_observation``, ``get_termination``), the fall and
+        divergence checks, the clip's reference, the reward and the state computed in one compiled call.
+
+        :class:`~mjhumanoid.environment.ImitationEnvironment` calls this instead of the four; the results are
+        the same, bit for bit (``tests/test_tasks.py``)."""
+        if self._substeps:
+            self._wrench /= self._substeps
+        t = self.clip_time(physics)
+        data = physics.data.ptr
+        state = np.empty(STATE_SIZE)
+        diverged, fallen, reward = _step_outcome(
+            physics.data_views(), physics.kernel_record, data.contact.geom, self.clip.kernel_record, t,
+            self._reward.reference_views, self._reward.kernel_record, self._ref_qpos, self._ref_qvel, state)
+        self.fallen = self.fallen or fallen
+        if diverged or self.diverged:
+            self.diverged = True
+            reward, state = 0.0, np.zeros(STATE_SIZE)
+        return reward, self._observation(state, t), self.get_termination(physics)
+
     def action_spec(self, physics: Physics) -> specs.BoundedArray:
         return specs.BoundedArray((ACTION_SIZE,), np.float64, ACTION_MIN, ACTION_MAX, name="pd_targets")
 
@@ -182,10 +213,11 @@ class Imitation(base.Task):
 
     def get_observation(self, physics: Physics) -> collections.OrderedDict:
         t = self.clip_time(physics)
-        if self.diverged:
-            obs = collections.OrderedDict(state=np.zeros(STATE_SIZE))
-        else:
-            obs = collections.OrderedDict(state=physics.deepmimic_state(t / self.clip.cycle_time % 1.0))
+        state = np.zeros(STATE_SIZE) if self.diverged else physics.deepmimic_state(t / self.clip.cycle_time % 1.0)
+        return self._observation(state, t)
+
+    def _observation(self, state: np.ndarray, t: float) -> collections.OrderedDict:
+        obs = collections.OrderedDict(state=state)
         if self.extra_observations:
             obs["clip_time"] = np.array([t])
             obs["root_assist"] = self._wrench.copy()
@@ -198,6 +230,21 @@ class Imitation(base.Task):
 
     def get_termination(self, physics: Physics) -> float | None:
         return 0.0 if (self.fallen or self.diverged) else None
+
+
+@numba.njit(cache=True)
+def _step_outcome(sim, body, contact_geoms, clip, t, ref, reward, ref_qpos, ref_qvel,
+                  state):  # pragma: no cover - compiled
+    """(diverged, fallen, reward) of the state ``sim`` at clip time ``t``, DeepMimic's state into ``state``
+    (both skipped once diverged): Physics.diverged, Physics.fall_contact, the imitation reward against the clip's
+    reference (written into ref_qpos, ref_qvel) and Physics.deepmimic_state, compiled together."""
+    fallen = fall_contact_kernel(contact_geoms, body)
+    if diverged_kernel(sim, body):
+        return True, fallen, 0.0
+    reference_at(clip, t, ref_qpos, ref_qvel)
+    reward_value = reward_terms_kernel(sim, ref, reward, ref_qpos, ref_qvel)[0]
+    deepmimic_state_kernel(t / clip.cycle_time % 1.0, sim, body, state)
+    return False, fallen, reward_value
 
 
 def deepmimic_fall_contact_bodies(clip_name: str) -> tuple[int, ...]:
@@ -222,7 +269,7 @@ def _make(clip_name: str, time_limit: float = DEFAULT_TIME_LIMIT, random=None, r
     kwargs = dict(environment_kwargs or {})
     kwargs.setdefault("time_limit", time_limit)
     kwargs.setdefault("control_timestep", CONTROL_TIMESTEP)
-    return control.Environment(physics, task, **kwargs)
+    return ImitationEnvironment(physics, task, **kwargs)
 
 
 for _name in available_clips():

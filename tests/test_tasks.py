@@ -115,3 +115,50 @@ def test_bad_actions_fail_clearly(bad):
 def test_unknown_task_lists_the_tasks():
     with pytest.raises(KeyError, match="backflip"):
         mjhumanoid.load("moonwalk")
+
+
+def _plain_dm_control_twin(env):
+    """The same task in dm_control's own ``control.Environment`` (after_step, get_reward, ... one by one)."""
+    from dm_control.rl import control
+
+    from mjhumanoid.environment import ImitationEnvironment
+
+    assert isinstance(env, ImitationEnvironment) and isinstance(env, control.Environment)
+    return control.Environment(env.physics, env.task, time_limit=1.0, control_timestep=1 / 30)
+
+
+def _assert_same_timesteps(a, b):
+    assert a.step_type == b.step_type and a.reward == b.reward and a.discount == b.discount
+    assert list(a.observation) == list(b.observation)
+    for key in a.observation:
+        np.testing.assert_array_equal(a.observation[key], b.observation[key])
+
+
+@pytest.mark.parametrize("task_kwargs", [{"random": 2},
+                                         {"random": 4, "root_assist": True, "extra_observations": True}])
+def test_fused_step_gives_dm_control_timesteps_bit_for_bit(task_kwargs):
+    """ImitationEnvironment.step (one compiled call after the physics) against control.Environment.step on the
+    same actions, over three episodes: clean tracking to the time limit, a fall, and a divergence."""
+    envs = [mjhumanoid.load("walk", task_kwargs=task_kwargs, environment_kwargs={"time_limit": 1.0})
+            for _ in range(2)]
+    fused, plain = envs[0], _plain_dm_control_twin(envs[1])
+    _assert_same_timesteps(fused.reset(), plain.reset())
+    ends, steps = [], 0
+    while len(ends) < 3:
+        task = fused.task
+        action = fused.physics.pd_targets_as_action(task.clip.qpos(task.clip_time(fused.physics) + 1 / 30))
+        steps += 1
+        if len(ends) == 1 and steps == 10:  # drop the character into the floor: its torso lands on it
+            for physics in (fused.physics, plain.physics):
+                physics.data.qpos[2] -= 0.7
+                mujoco.mj_forward(physics.model.ptr, physics.data.ptr)
+        if len(ends) == 2 and steps == 5:
+            fused.physics.data.qvel[:] = plain.physics.data.qvel[:] = 1e12  # blows up the integrator in both
+        a, b = fused.step(action), plain.step(action)
+        _assert_same_timesteps(a, b)
+        np.testing.assert_array_equal(fused.physics.data.qpos, plain.physics.data.qpos)
+        if a.last():
+            ends.append("diverged" if task.diverged else ("fall" if a.discount == 0.0 else "time limit"))
+            _assert_same_timesteps(fused.reset(), plain.reset())
+            steps = 0
+    assert ends == ["time limit", "fall", "diverged"]

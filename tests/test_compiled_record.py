@@ -1,0 +1,47 @@
+"""The kernels' numba records survive numba's on-disk cache: a fresh process that loads the compiled kernels
+from it (instead of compiling them) steps the env exactly as this process does, and code it compiles anew can
+still read the records those cached kernels built."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+import mjhumanoid
+
+_STEP_WALK = """
+import json, numba, numpy as np, mjhumanoid
+from mjhumanoid import stable_pd, tasks
+env = mjhumanoid.load("walk", task_kwargs={"random": 7})
+env.reset()
+for _ in range(20):
+    ts = env.step(env.physics.pd_targets_as_action(env.task.clip.qpos(env.task.clip_time(env.physics) + 1 / 30)))
+hits = [sum(kernel.stats.cache_hits.values()) for kernel in (stable_pd._advance, tasks._step_outcome)]
+# A kernel compiled now must still read a record that a cached constructor built.
+root_height = numba.njit(lambda sim: sim.qpos[2])(env.physics.data_views())
+print(json.dumps({"state": ts.observation["state"].tolist(), "reward": ts.reward, "cache_hits": hits,
+                  "root_height": root_height, "qpos": env.physics.data.qpos[2]}))
+"""
+
+
+def _step_walk_here() -> tuple[np.ndarray, float]:
+    env = mjhumanoid.load("walk", task_kwargs={"random": 7})
+    env.reset()
+    for _ in range(20):
+        ts = env.step(env.physics.pd_targets_as_action(env.task.clip.qpos(env.task.clip_time(env.physics) + 1 / 30)))
+    return ts.observation["state"], ts.reward
+
+
+def test_a_fresh_process_runs_the_cached_kernels_and_matches():
+    state, reward = _step_walk_here()  # compiles (or loads) and so fills the cache
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", _STEP_WALK], capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-3000:]
+        result = json.loads(out.stdout.strip().splitlines()[-1])
+        assert min(result["cache_hits"]) >= 1, "the kernels were compiled, not loaded from numba's cache"
+        np.testing.assert_array_equal(result["state"], state)
+        assert result["reward"] == reward
+        assert result["root_height"] == result["qpos"]
