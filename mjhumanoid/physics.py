@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from functools import cached_property
 from pathlib import Path
 
@@ -319,6 +320,15 @@ class Physics(dm_mujoco.Physics):
         for _ in range(nstep):
             self.data.xfrc_applied[root] = self.root_wrench(self)
             self.stable_pd.advance(views, 1)
+
+    @contextlib.contextmanager
+    def reset_context(self) -> Iterator[Physics]:
+        """dm_control's ``reset_context`` less its forward pass of the zeroed state on entry: the block sets the
+        episode's state and ``after_reset`` forwards it on exit, so that first pass (a third of a reset) is
+        wasted; the state after the block is the same, bit for bit."""
+        mujoco.mj_resetData(self.model.ptr, self.data.ptr)
+        yield self
+        self.after_reset()
 
     def set_clip_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Put the character in a pose and velocity (MuJoCo layout) and recompute derived quantities."""

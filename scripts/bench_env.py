@@ -11,7 +11,12 @@ reach, both over the very states the env goes through (its run is recorded once,
 - ``raw mj_step``: ``mj_step`` x 8 from each recorded control-step state, with the torques of the env's last
   physics step of that control step held over all 8: the physics and contacts alone, from the same states.
 
-    python scripts/bench_env.py --clip walk --steps 2000
+In a round every contender runs the whole action sequence, the four taking turns ``--chunk`` control steps at a
+time (tens of milliseconds), so that a slow spell of a shared machine (they last from a fraction of a second to
+minutes) slows all terms of a ratio alike. Ratios are taken within each round; the median over rounds is
+reported with its range.
+
+    python scripts/bench_env.py --clip walk --steps 2000 --repeats 5
     python scripts/bench_env.py --noslip-iterations 0   # the model's contact setting traded for speed
 
 ``--noslip-iterations`` overrides the model's noslip solver (5; it keeps Bullet's hard friction, see
@@ -22,10 +27,12 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from tqdm import tqdm
 
 import mjhumanoid
 from mjhumanoid.motion import clip_path
@@ -75,88 +82,128 @@ def record(clip: str, actions: np.ndarray, noslip: int | None) -> Recording:
     return Recording(np.array(qpos), np.array(qvel), np.array(ctrl), np.array(resets), data.qpos.copy())
 
 
-def bench_mjhumanoid(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording) -> float:
+def _chunks(n: int, size: int) -> Iterator[range]:
+    for begin in range(0, n, size):
+        yield range(begin, min(begin + size, n))
+
+
+def bench_mjhumanoid(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording,
+                     chunk: int) -> Iterator[float]:
+    """The env (dm_control step: PD physics, fall and divergence checks, reward, state), resets included."""
     env = _load(clip, noslip, time_limit=1e9)
-    ts = env.reset()
-    start = time.perf_counter()
-    for a in actions:
-        ts = env.step(a)
-        if ts.last():
-            ts = env.reset()
-    return len(actions) / (time.perf_counter() - start)
+    env.reset()
+    for steps in _chunks(len(actions), chunk):
+        start = time.perf_counter()
+        for k in steps:
+            if env.step(actions[k]).last():
+                env.reset()
+        yield time.perf_counter() - start
 
 
-def bench_raw(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording) -> float:
+def bench_raw(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording, chunk: int) -> Iterator[float]:
     """Physics only: from each recorded control-step state, 8 x ``mj_step`` with the recorded torques held."""
     phys = _load(clip, noslip).physics
     m, d = phys.model.ptr, phys.data.ptr
-    start = time.perf_counter()
-    for q, v, u in zip(rec.qpos, rec.qvel, rec.ctrl, strict=True):
-        d.qpos[:], d.qvel[:], d.ctrl[:] = q, v, u
-        mujoco.mj_step(m, d, 8)
-    return len(actions) / (time.perf_counter() - start)
+    for steps in _chunks(len(actions), chunk):
+        start = time.perf_counter()
+        for k in steps:
+            d.qpos[:], d.qvel[:], d.ctrl[:] = rec.qpos[k], rec.qvel[k], rec.ctrl[k]
+            mujoco.mj_step(m, d, 8)
+        yield time.perf_counter() - start
 
 
-def bench_raw_pd(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording) -> float:
+def bench_raw_pd(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording,
+                 chunk: int) -> Iterator[float]:
     """Physics and stable PD every substep (``Physics.step``) along the env's trajectory, resets included, with
     no dm_control env, state, reward or fall check."""
     env = _load(clip, noslip)
     env.reset()
     phys, start_qpos, start_qvel = env.physics, rec.qpos[0], rec.qvel[0]
     m, d = phys.model.ptr, phys.data.ptr
-    start = time.perf_counter()
-    for a, reset in zip(actions, rec.reset_after, strict=True):
-        phys.set_pd_targets(a)
-        phys.step(8)
-        if reset:
-            mujoco.mj_resetData(m, d)  # as the env's reset: zero warm start, time and controls
-            phys.set_clip_state(start_qpos, start_qvel)
-    rate = len(actions) / (time.perf_counter() - start)
+    for steps in _chunks(len(actions), chunk):
+        start = time.perf_counter()
+        for k in steps:
+            phys.set_pd_targets(actions[k])
+            phys.step(8)
+            if rec.reset_after[k]:
+                mujoco.mj_resetData(m, d)  # as the env's reset: zero warm start, time and controls
+                phys.set_clip_state(start_qpos, start_qvel)
+        yield time.perf_counter() - start
     if not np.array_equal(phys.data.qpos, rec.final_qpos):
         raise RuntimeError("raw + PD left the env's trajectory: the comparison would not be like for like")
-    return rate
 
 
-def bench_pybullet(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording) -> float:
+def bench_pybullet(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording,
+                   chunk: int) -> Iterator[float]:
     """pybullet's DeepMimic env (its own contact solver: ``noslip`` does not apply)."""
     with PybulletDeepMimic(str(clip_path(clip))) as pb:
         pb.set_time(0.0)
-        start = time.perf_counter()
-        for a in actions:
-            _, _, done = pb.step(a, n_updates=8)
-            if done:
-                pb.set_time(0.0)
-        return len(actions) / (time.perf_counter() - start)
+        for steps in _chunks(len(actions), chunk):
+            start = time.perf_counter()
+            for k in steps:
+                if pb.step(actions[k], n_updates=8)[2]:
+                    pb.set_time(0.0)
+            yield time.perf_counter() - start
+
+
+CONTENDERS = {"pybullet": bench_pybullet, "mjhumanoid": bench_mjhumanoid, "raw mj_step": bench_raw,
+              "raw + PD": bench_raw_pd}
+
+
+def run_round(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording, chunk: int) -> dict[str, float]:
+    """Control steps per second of each contender over the whole action sequence, the contenders taking turns
+    ``chunk`` steps at a time (each keeps its own episode going between turns)."""
+    runs = {name: fn(clip, actions, noslip, rec, chunk) for name, fn in CONTENDERS.items()}
+    seconds = dict.fromkeys(runs, 0.0)
+    while runs:
+        for name, run in list(runs.items()):
+            try:
+                seconds[name] += next(run)
+            except StopIteration:
+                del runs[name]
+    return {name: len(actions) / s for name, s in seconds.items()}
+
+
+#: (label, numerator, denominator, target) of each reported ratio of rates; a target is (">=", x) or ("<", x).
+RATIOS = (
+    ("mjhumanoid / pybullet", "mjhumanoid", "pybullet", (">=", 6.0)),
+    ("raw mj_step / pybullet", "raw mj_step", "pybullet", None),
+    ("raw + PD / pybullet", "raw + PD", "pybullet", None),
+    ("raw mj_step / mjhumanoid", "raw mj_step", "mjhumanoid", ("<", 1.3)),  # the env's overhead over raw physics
+    ("raw + PD / mjhumanoid", "raw + PD", "mjhumanoid", None),
+)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clip", default="walk")
     parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--repeats", type=int, default=3, help="rounds; each contender's best is reported")
+    parser.add_argument("--repeats", type=int, default=5, help="rounds, each running every contender once")
+    parser.add_argument("--chunk", type=int, default=50, help="control steps per turn of a contender")
     parser.add_argument("--noslip-iterations", type=int, default=None, help="override the model's 5")
     args = parser.parse_args()
 
     actions = clip_actions(mjhumanoid.load(args.clip, task_kwargs={"rsi": False}), args.steps)
     rec = record(args.clip, actions, args.noslip_iterations)
-    contenders = (("pybullet", bench_pybullet), ("mjhumanoid", bench_mjhumanoid), ("raw mj_step", bench_raw),
-                  ("raw + PD", bench_raw_pd))
-    runs: dict[str, list[float]] = {name: [] for name, _ in contenders}
-    for _ in range(args.repeats):  # rounds interleave the contenders, so a slow spell of the machine hits all
-        for name, fn in contenders:
-            runs[name].append(fn(args.clip, actions, args.noslip_iterations, rec))
-    rates = {name: max(r) for name, r in runs.items()}
+    runs: dict[str, list[float]] = {name: [] for name in CONTENDERS}
+    for _ in tqdm(range(args.repeats), desc="rounds", leave=False):
+        for name, rate in run_round(args.clip, actions, args.noslip_iterations, rec, args.chunk).items():
+            runs[name].append(rate)
     noslip = "model's" if args.noslip_iterations is None else str(args.noslip_iterations)
-    print(f"clip {args.clip}, {args.steps} control steps (1/30 s, 8 x 1/240 s physics), best of {args.repeats}, "
-          f"noslip iterations: {noslip}, {int(rec.reset_after.sum())} falls")
-    for name, rate in rates.items():
-        print(f"  {name:12s} {rate:8.0f} control steps/s")
-    print(f"  mjhumanoid / pybullet       = {rates['mjhumanoid'] / rates['pybullet']:.2f}x  (target >= 6x)")
-    print(f"  raw mj_step / pybullet      = {rates['raw mj_step'] / rates['pybullet']:.2f}x")
-    print(f"  raw + PD / pybullet         = {rates['raw + PD'] / rates['pybullet']:.2f}x")
-    overhead = rates["raw mj_step"] / rates["mjhumanoid"] - 1
-    print(f"  env overhead over raw mj_step = {overhead:.0%}  (target < 30%)")
-    print(f"  env overhead over raw + PD    = {rates['raw + PD'] / rates['mjhumanoid'] - 1:.0%}")
+    print(f"clip {args.clip}, {args.steps} control steps (1/30 s, 8 x 1/240 s physics) per run, {args.repeats} "
+          f"rounds, turns of {args.chunk} steps, noslip iterations: {noslip}, {int(rec.reset_after.sum())} falls")
+    for name, rates in runs.items():
+        print(f"  {name:12s} {np.median(rates):8.0f} control steps/s (median; best {max(rates):.0f})")
+    print("  ratios within each round, median [min - max] over rounds:")
+    for label, num, den, target in RATIOS:
+        ratios = np.array(runs[num]) / np.array(runs[den])
+        line = f"  {label:26s} {np.median(ratios):5.2f}x [{ratios.min():.2f} - {ratios.max():.2f}]"
+        if target is not None:
+            op, bound = target
+            met = np.median(ratios) >= bound if op == ">=" else np.median(ratios) < bound
+            line += f"  target {op} {bound:g}: {'met' if met else 'NOT met'} in the median, " \
+                    f"in {int(np.sum(ratios >= bound if op == '>=' else ratios < bound))} of {len(ratios)} rounds"
+        print(line)
 
 
 if __name__ == "__main__":

@@ -27,8 +27,12 @@ def test_play_clips_prints_the_table():
 
 
 def test_bench_env_prints_ratios():
-    out = _run("scripts/bench_env.py", "--steps", "30", "--repeats", "1")
-    assert "mjhumanoid / pybullet" in out and "env overhead over raw mj_step" in out
+    out = _run("scripts/bench_env.py", "--steps", "30", "--repeats", "2", "--chunk", "10")
+    ratios = {line.split("x [")[0].rsplit(maxsplit=1)[0].strip(): float(line.split("x [")[0].split()[-1])
+              for line in out.splitlines() if "x [" in line}
+    assert set(ratios) == {"mjhumanoid / pybullet", "raw mj_step / pybullet", "raw + PD / pybullet",
+                           "raw mj_step / mjhumanoid", "raw + PD / mjhumanoid"}
+    assert ratios["mjhumanoid / pybullet"] > 1.0  # 6x in a full run: a margin no noisy machine erases
 
 
 def test_converter_cli_writes_the_committed_model(tmp_path):
