@@ -33,10 +33,11 @@ _DIVERGENCE_WARNINGS = np.array([mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWar
 
 
 class PhysicsRecord(structref.StructRefProxy):
-    """The index tables compiled code reads a humanoid3d ``mjData`` with (see :attr:`Physics.kernel_record`)."""
+    """A humanoid3d ``mjData`` (its DataViews, ``sim``) with the index tables compiled code reads it with (see
+    :meth:`Physics.kernel_record`)."""
 
 
-_PHYSICS_FIELDS = ("body_id", "body_rootid", "divergence_warnings", "floor", "geom_body", "fall_body")
+_PHYSICS_FIELDS = ("sim", "body_id", "body_rootid", "divergence_warnings", "floor", "geom_body", "fall_body")
 compiled_record(PhysicsRecord, _PHYSICS_FIELDS)
 
 
@@ -46,9 +47,9 @@ def _new_physics_record(*fields):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def deepmimic_state_kernel(phase, sim, rec, out):  # pragma: no cover - compiled
-    """Fill ``out`` (197) with DeepMimic's state of ``sim`` (DataViews; ``rec``: its PhysicsRecord), see
-    :meth:`Physics.deepmimic_state`."""
+def deepmimic_state_kernel(phase, rec, out):  # pragma: no cover - compiled
+    """Fill ``out`` (197) with DeepMimic's state of the PhysicsRecord ``rec``, see :meth:`Physics.deepmimic_state`."""
+    sim = rec.sim
     xpos, xmat, xipos, xquat, cvel, subtree_com = sim.xpos, sim.xmat, sim.xipos, sim.xquat, sim.cvel, sim.subtree_com
     ids, rootid = rec.body_id, rec.body_rootid
     root = ids[0]
@@ -152,8 +153,9 @@ def fall_contact_kernel(contact_geoms, rec):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def diverged_kernel(sim, rec):  # pragma: no cover - compiled
-    """Whether a divergence warning was raised or the state of ``sim`` (DataViews) holds a non-finite number."""
+def diverged_kernel(rec):  # pragma: no cover - compiled
+    """Whether a divergence warning was raised or the state (of the PhysicsRecord ``rec``) is not finite."""
+    sim = rec.sim
     for w in rec.divergence_warnings:
         if sim.warning_number[w] > 0:
             return True
@@ -174,14 +176,23 @@ class Physics(dm_mujoco.Physics):
     """
 
     root_wrench: Callable[[Physics], np.ndarray] | None = None
-    _views: tuple[mujoco.MjData, mjc.DataViews] | None = None  # (the mjData, its views), see data_views
+    _record: tuple[mujoco.MjData, PhysicsRecord] | None = None  # (the mjData, its record), see kernel_record
 
-    def data_views(self) -> mjc.DataViews:
-        """The current ``mjData`` as compiled kernels read it; rebuilt if dm_control replaced the data."""
+    def kernel_record(self) -> PhysicsRecord:
+        """The current ``mjData`` as compiled kernels read it (its DataViews, ``sim``) with the index tables they
+        read it with: each link's body id and tree root (the state), the divergence warnings, the floor geom,
+        each geom's body and the fall-contact body mask. Rebuilt if dm_control replaced the data; in Python,
+        ``views`` is its DataViews."""
         data = self.data.ptr
-        if self._views is None or self._views[0] is not data:
-            self._views = (data, mjc.data_views(self.model.ptr, data))
-        return self._views[1]
+        if self._record is None or self._record[0] is not data:
+            model, ix = self.model.ptr, self._index
+            views = mjc.data_views(model, data)
+            ids = [np.asarray(a, dtype=np.int64) for a in (self.layout.body_id, model.body_rootid, model.geom_bodyid)]
+            record = _new_physics_record(views, ids[0], ids[1], _DIVERGENCE_WARNINGS, int(ix["floor"]), ids[2],
+                                         ix["fall_body"])
+            record.views = views  # the same DataViews, for Python callers
+            self._record = (data, record)
+        return self._record[1]
 
     @classmethod
     def from_scene(cls, timestep: float | None = None) -> Physics:
@@ -215,14 +226,6 @@ class Physics(dm_mujoco.Physics):
             "fall_body": fall,
         }
 
-    @cached_property
-    def kernel_record(self) -> PhysicsRecord:
-        """The index tables compiled kernels read this physics with: each link's body id and tree root (the
-        state), the divergence warnings, the floor geom, each geom's body and the fall-contact body mask."""
-        ix, model = self._index, self.model
-        return _new_physics_record(np.asarray(self.layout.body_id, dtype=np.int64),
-                                   np.asarray(model.body_rootid, dtype=np.int64), _DIVERGENCE_WARNINGS,
-                                   int(ix["floor"]), np.asarray(model.geom_bodyid, dtype=np.int64), ix["fall_body"])
 
     @cached_property
     def stable_pd(self) -> StablePD:
@@ -282,7 +285,7 @@ class Physics(dm_mujoco.Physics):
         This is the hot path of every control step, so it is one compiled kernel.
         """
         state = np.empty(STATE_SIZE)
-        deepmimic_state_kernel(float(phase), self.data_views(), self.kernel_record, state)
+        deepmimic_state_kernel(float(phase), self.kernel_record(), state)
         return state
 
     # ---- contacts and divergence ------------------------------------------------------------------------------
@@ -298,11 +301,11 @@ class Physics(dm_mujoco.Physics):
     def fall_contact(self) -> bool:
         """Whether the floor touches a fall-contact link (by default any link but the ankles)."""
         data = self.data.ptr
-        return data.ncon > 0 and fall_contact_kernel(data.contact.geom, self.kernel_record)
+        return data.ncon > 0 and fall_contact_kernel(data.contact.geom, self.kernel_record())
 
     def diverged(self) -> bool:
         """Whether MuJoCo flagged an unstable simulation or the state holds non-finite numbers."""
-        return diverged_kernel(self.data_views(), self.kernel_record)
+        return diverged_kernel(self.kernel_record())
 
     def step(self, nstep: int = 1) -> None:
         """Advance ``nstep`` physics steps under stable PD, then refresh positions, velocities and contacts.
@@ -312,7 +315,7 @@ class Physics(dm_mujoco.Physics):
         forwarded (every step ends with ``mj_step1``; resets and :meth:`set_clip_state` forward). Instability is
         not raised: MuJoCo resets the state and records a warning, which ``diverged`` reports.
         """
-        views = self.data_views()
+        views = self.kernel_record().views
         if self.root_wrench is None:
             self.stable_pd.advance(views, nstep)
             return

@@ -142,4 +142,5 @@ class ImitationReward:
         return self._kernel(physics, ref_qpos, ref_qvel)[0]
 
     def _kernel(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> tuple[float, ...]:
-        return reward_terms_kernel(physics.data_views(), self.reference_views, self.kernel_record, ref_qpos, ref_qvel)
+        return reward_terms_kernel(physics.kernel_record().views, self.reference_views, self.kernel_record, ref_qpos,
+                                   ref_qvel)

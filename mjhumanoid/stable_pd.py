@@ -112,10 +112,11 @@ _SHARED_FIELDS = ("qpos", "qvel", "xpos", "xquat", "xmat", "xipos", "ximat", "xa
 
 
 class _ControllerRecord(structref.StructRefProxy):
-    """The controller's model and data addresses, index tables, gains, targets and scratch, for ``_advance``."""
+    """The simulation's DataViews (``sim``), the controller's model and data addresses, index tables, gains,
+    targets and scratch, for ``_advance``."""
 
 
-_CONTROLLER_FIELDS = ("controller", "cdata", "shared", "ball_qadr", "ball_dadr", "hinge_qadr", "hinge_dadr",
+_CONTROLLER_FIELDS = ("sim", "controller", "cdata", "shared", "ball_qadr", "ball_dadr", "hinge_qadr", "hinge_dadr",
                       "target_quat", "target_angle", "kp", "kd", "h", "motor_dof", "bias", "kp_err", "rhs", "acc")
 compiled_record(_ControllerRecord, _CONTROLLER_FIELDS)
 
@@ -126,10 +127,11 @@ def _new_controller_record(*fields):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _advance(nstep, sim, pd):  # pragma: no cover - compiled
-    """``nstep`` x (stable-PD torques into ctrl, mj_step2, mj_step1) on the simulation ``sim`` (DataViews); see
+def _advance(nstep, pd):  # pragma: no cover - compiled
+    """``nstep`` x (stable-PD torques into ctrl, mj_step2, mj_step1) on the simulation ``pd.sim``; see
     StablePD.advance. ``pd.shared``: rows (controller address, simulation address, count) of the fields copied
     every step."""
+    sim = pd.sim
     for _ in range(nstep):
         for k in range(pd.shared.shape[0]):
             mjc.mju_copy(pd.shared[k, 0], pd.shared[k, 1], pd.shared[k, 2])
@@ -217,7 +219,7 @@ class StablePD:
         self._controller.dof_armature[:] = h * self._kd
         self._controller.opt.gravity[:] = self._model.opt.gravity
         record = _new_controller_record(
-            mjc.model_address(self._controller), mjc.data_address(self._cdata), self._shared_fields(sim.mj_data),
+            sim, mjc.model_address(self._controller), mjc.data_address(self._cdata), self._shared_fields(sim.mj_data),
             self._ball_qadr, self._ball_dadr, self._hinge_qadr, self._hinge_dadr, self._target_quat,
             self._target_angle, self._kp, self._kd, h, self._motor_dof, *self._scratch)
         self._bound = (sim, h, record)
@@ -234,4 +236,4 @@ class StablePD:
         if bound is None or bound[0] is not sim or bound[1] != self._model.opt.timestep:
             self._bind(sim)
             bound = self._bound
-        _advance(int(nstep), sim, bound[2])
+        _advance(int(nstep), bound[2])

@@ -20,8 +20,10 @@ from dm_control.rl import control
 from dm_control.suite import base
 from dm_control.utils import containers
 from dm_env import specs
+from numba.experimental import structref
 
 from mjhumanoid import quaternion as quat
+from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.environment import ImitationEnvironment
 from mjhumanoid.motion import Clip, available_clips, reference_at
 from mjhumanoid.physics import (
@@ -29,6 +31,7 @@ from mjhumanoid.physics import (
     DEFAULT_FALL_CONTACT_BODIES,
     STATE_SIZE,
     Physics,
+    PhysicsRecord,
     deepmimic_state_kernel,
     diverged_kernel,
     fall_contact_kernel,
@@ -132,7 +135,7 @@ class Imitation(base.Task):
         self.diverged = False
         self.fallen = False
         self._reward = ImitationReward(physics)
-        self._ref_qpos, self._ref_qvel = np.empty(physics.model.nq), np.empty(physics.model.nv)  # step_outcome's
+        self._step: tuple[PhysicsRecord, _StepRecord] | None = None  # see _step_record
 
     def clip_time(self, physics: Physics) -> float:
         """Time in the clip that the current physics time corresponds to."""
@@ -190,11 +193,8 @@ class Imitation(base.Task):
         if self._substeps:
             self._wrench /= self._substeps
         t = self.clip_time(physics)
-        data = physics.data.ptr
         state = np.empty(STATE_SIZE)
-        diverged, fallen, reward = _step_outcome(
-            physics.data_views(), physics.kernel_record, data.contact.geom, self.clip.kernel_record, t,
-            self._reward.reference_views, self._reward.kernel_record, self._ref_qpos, self._ref_qvel, state)
+        diverged, fallen, reward = _step_outcome(self._step_record(physics), physics.data.ptr.contact.geom, t, state)
         self.fallen = self.fallen or fallen
         if diverged or self.diverged:
             self.diverged = True
@@ -216,6 +216,16 @@ class Imitation(base.Task):
         state = np.zeros(STATE_SIZE) if self.diverged else physics.deepmimic_state(t / self.clip.cycle_time % 1.0)
         return self._observation(state, t)
 
+    def _step_record(self, physics: Physics) -> _StepRecord:
+        """The _StepRecord of ``physics``'s current record; rebuilt if that changed."""
+        record = physics.kernel_record()
+        if self._step is None or self._step[0] is not record:
+            reward = self._reward
+            self._step = (record, _new_step_record(record, self.clip.kernel_record, reward.reference_views,
+                                                   reward.kernel_record, np.empty(physics.model.nq),
+                                                   np.empty(physics.model.nv)))
+        return self._step[1]
+
     def _observation(self, state: np.ndarray, t: float) -> collections.OrderedDict:
         obs = collections.OrderedDict(state=state)
         if self.extra_observations:
@@ -232,18 +242,33 @@ class Imitation(base.Task):
         return 0.0 if (self.fallen or self.diverged) else None
 
 
+class _StepRecord(structref.StructRefProxy):
+    """What ``_step_outcome`` reads: the PhysicsRecord, the clip's tables, the reward's reference views and
+    record, and scratch for the clip's reference pose and velocity (one record: each argument of a compiled call
+    costs about half a microsecond to pass)."""
+
+
+_STEP_FIELDS = ("physics", "clip", "ref", "reward", "ref_qpos", "ref_qvel")
+compiled_record(_StepRecord, _STEP_FIELDS)
+
+
 @numba.njit(cache=True)
-def _step_outcome(sim, body, contact_geoms, clip, t, ref, reward, ref_qpos, ref_qvel,
-                  state):  # pragma: no cover - compiled
-    """(diverged, fallen, reward) of the state ``sim`` at clip time ``t``, DeepMimic's state into ``state``
+def _new_step_record(*fields):  # pragma: no cover - compiled
+    return _StepRecord(*fields)
+
+
+@numba.njit(cache=True)
+def _step_outcome(rec, contact_geoms, t, state):  # pragma: no cover - compiled
+    """(diverged, fallen, reward) of the physics state at clip time ``t``, DeepMimic's state into ``state``
     (both skipped once diverged): Physics.diverged, Physics.fall_contact, the imitation reward against the clip's
-    reference (written into ref_qpos, ref_qvel) and Physics.deepmimic_state, compiled together."""
-    fallen = fall_contact_kernel(contact_geoms, body)
-    if diverged_kernel(sim, body):
+    reference and Physics.deepmimic_state, compiled together."""
+    physics = rec.physics
+    fallen = fall_contact_kernel(contact_geoms, physics)
+    if diverged_kernel(physics):
         return True, fallen, 0.0
-    reference_at(clip, t, ref_qpos, ref_qvel)
-    reward_value = reward_terms_kernel(sim, ref, reward, ref_qpos, ref_qvel)[0]
-    deepmimic_state_kernel(t / clip.cycle_time % 1.0, sim, body, state)
+    reference_at(rec.clip, t, rec.ref_qpos, rec.ref_qvel)
+    reward_value = reward_terms_kernel(physics.sim, rec.ref, rec.reward, rec.ref_qpos, rec.ref_qvel)[0]
+    deepmimic_state_kernel(t / rec.clip.cycle_time % 1.0, physics, state)
     return False, fallen, reward_value
 
 
