@@ -1,11 +1,12 @@
-"""dm_control's ``control.Environment`` with the task's per-step work after the physics done in one compiled call.
+"""dm_control's ``control.Environment`` with each control step in two compiled calls instead of seven.
 
-dm_control's ``step`` calls the task's ``after_step``, ``get_reward``, ``get_observation`` and
-``get_termination`` one by one; for the imitation task they are the fall and divergence checks, the clip's
-reference, the reward and DeepMimic's state, five compiled kernels with Python in between, which cost about a
-tenth of a control step. :class:`ImitationEnvironment` asks the task for all four at once
-(``Imitation.step_outcome``) and is otherwise dm_control's environment: same reset, specs, time limit and
-TimeSteps, bit for bit (``tests/test_tasks.py``).
+dm_control's ``step`` calls the task's ``before_step``, the physics' ``step``, then the task's ``after_step``,
+``get_reward``, ``get_observation`` and ``get_termination`` one by one. For the imitation task these are the PD
+targets, the stable-PD physics, the fall and divergence checks, the clip's reference, the reward and DeepMimic's
+state: compiled kernels with Python in between, and each call from Python costs a microsecond or more (several
+when the caches are cold after the physics). :class:`ImitationEnvironment` makes the first two one call
+(``Imitation.act``) and the last four another (``Imitation.step_outcome``), and is otherwise dm_control's
+environment: same reset, specs, time limit and TimeSteps, bit for bit (``tests/test_tasks.py``).
 """
 
 from __future__ import annotations
@@ -17,15 +18,16 @@ __all__ = ["ImitationEnvironment"]
 
 
 class ImitationEnvironment(control.Environment):
-    """A ``control.Environment`` whose task has ``step_outcome(physics) -> (reward, observation, termination)``,
-    the results of ``after_step`` then ``get_reward``, ``get_observation`` and ``get_termination``."""
+    """A ``control.Environment`` whose task has ``act(action, physics, nstep)``, ``before_step`` then
+    ``physics.step(nstep)``, and ``step_outcome(physics) -> (reward, observation, termination)``, the results of
+    ``after_step`` then ``get_reward``, ``get_observation`` and ``get_termination``."""
 
     def step(self, action) -> dm_env.TimeStep:
-        """``control.Environment.step``, with the task's four calls after the physics made as one."""
+        """``control.Environment.step``, with the task's calls before the physics and the physics made one call,
+        and the task's four calls after it made one."""
         if self._reset_next_step:
             return self.reset()
-        self._task.before_step(action, self._physics)
-        self._physics.step(self._n_sub_steps)
+        self._task.act(action, self._physics, self._n_sub_steps)  # before_step, then the physics
         reward, observation, termination = self._task.step_outcome(self._physics)
         if self._flat_observation:
             observation = control.flatten_observation(observation)

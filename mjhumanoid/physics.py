@@ -17,7 +17,7 @@ from numba.experimental import structref
 from mjhumanoid import mujoco_c as mjc
 from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.layout import Layout
-from mjhumanoid.stable_pd import StablePD
+from mjhumanoid.stable_pd import StablePD, advance_kernel
 
 __all__ = ["Physics", "PhysicsRecord", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE", "deepmimic_state_kernel",
            "diverged_kernel", "fall_contact_kernel"]
@@ -168,6 +168,30 @@ def diverged_kernel(rec):  # pragma: no cover - compiled
     return False
 
 
+class _ActRecord(structref.StructRefProxy):
+    """The action's index tables and the stable-PD controller's record (whose targets they fill), for
+    ``_act_kernel``."""
+
+
+compiled_record(_ActRecord, ("ball_action", "hinge_action", "pd"))
+
+
+@numba.njit(cache=True)
+def _new_act_record(*fields):  # pragma: no cover - compiled
+    return _ActRecord(*fields)
+
+
+@numba.njit(cache=True)
+def _act_kernel(action, nstep, rec):  # pragma: no cover - compiled
+    """The action as PD targets, then ``nstep`` stable-PD physics steps; False (and nothing done) for an action
+    that is not finite."""
+    pd = rec.pd
+    if not _targets_kernel(action, rec.ball_action, rec.hinge_action, pd.target_quat, pd.target_angle):
+        return False
+    advance_kernel(nstep, pd)
+    return True
+
+
 class Physics(dm_mujoco.Physics):
     """humanoid3d physics with DeepMimic's conventions. Arrays are in DeepMimic joint order.
 
@@ -177,6 +201,7 @@ class Physics(dm_mujoco.Physics):
 
     root_wrench: Callable[[Physics], np.ndarray] | None = None
     _record: tuple[mujoco.MjData, PhysicsRecord] | None = None  # (the mjData, its record), see kernel_record
+    _act: tuple[object, _ActRecord] | None = None  # (the controller's record, the record of act), see _act_record
 
     def kernel_record(self) -> PhysicsRecord:
         """The current ``mjData`` as compiled kernels read it (its DataViews, ``sim``) with the index tables they
@@ -226,7 +251,6 @@ class Physics(dm_mujoco.Physics):
             "fall_body": fall,
         }
 
-
     @cached_property
     def stable_pd(self) -> StablePD:
         """DeepMimic's stable-PD controller; its targets are set by :meth:`set_pd_targets`."""
@@ -242,6 +266,27 @@ class Physics(dm_mujoco.Physics):
         pd = self.stable_pd
         if not _targets_kernel(action, ix["ball_action"], ix["hinge_action"], pd.target_quat, pd.target_angle):
             raise ValueError(f"action holds non-finite values: {action}")
+
+    def act(self, action: np.ndarray, nstep: int) -> None:
+        """``set_pd_targets(action)`` then ``step(nstep)``: one compiled call (the env's hot path) unless a root
+        wrench is set."""
+        if self.root_wrench is not None:
+            self.set_pd_targets(action)
+            self.step(nstep)
+            return
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_SIZE,):
+            raise ValueError(f"action must have shape ({ACTION_SIZE},), got {action.shape}")
+        if not _act_kernel(action, int(nstep), self._act_record()):
+            raise ValueError(f"action holds non-finite values: {action}")
+
+    def _act_record(self) -> _ActRecord:
+        """The _ActRecord of the controller's current record; rebuilt if that changed."""
+        pd = self.stable_pd.record_for(self.kernel_record().views)
+        if self._act is None or self._act[0] is not pd:
+            ix = self._index
+            self._act = (pd, _new_act_record(ix["ball_action"], ix["hinge_action"], pd))
+        return self._act[1]
 
     def pd_targets_as_action(self, qpos: np.ndarray) -> np.ndarray:
         """The 36-D action whose PD targets are the joint positions in a MuJoCo ``qpos`` (e.g. a clip pose)."""

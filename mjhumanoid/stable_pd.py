@@ -41,7 +41,7 @@ from mjhumanoid import mujoco_c as mjc
 from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.layout import Layout
 
-__all__ = ["StablePD", "deepmimic_capsule_inertia"]
+__all__ = ["StablePD", "advance_kernel", "deepmimic_capsule_inertia"]
 
 
 def deepmimic_capsule_inertia(mass: float, radius: float, length: float) -> tuple[float, float]:
@@ -113,7 +113,7 @@ _SHARED_FIELDS = ("qpos", "qvel", "xpos", "xquat", "xmat", "xipos", "ximat", "xa
 
 class _ControllerRecord(structref.StructRefProxy):
     """The simulation's DataViews (``sim``), the controller's model and data addresses, index tables, gains,
-    targets and scratch, for ``_advance``."""
+    targets and scratch, for :func:`advance_kernel`."""
 
 
 _CONTROLLER_FIELDS = ("sim", "controller", "cdata", "shared", "ball_qadr", "ball_dadr", "hinge_qadr", "hinge_dadr",
@@ -127,7 +127,7 @@ def _new_controller_record(*fields):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _advance(nstep, pd):  # pragma: no cover - compiled
+def advance_kernel(nstep, pd):  # pragma: no cover - compiled
     """``nstep`` x (stable-PD torques into ctrl, mj_step2, mj_step1) on the simulation ``pd.sim``; see
     StablePD.advance. ``pd.shared``: rows (controller address, simulation address, count) of the fields copied
     every step."""
@@ -232,8 +232,13 @@ class StablePD:
         integrates (``mj_step2``) and computes the next step's positions, velocities and contacts (``mj_step1``),
         so the data must come in forwarded and leaves forwarded. One compiled call, no Python per step.
         """
+        advance_kernel(int(nstep), self.record_for(sim))
+
+    def record_for(self, sim: mjc.DataViews) -> _ControllerRecord:
+        """The compiled record that :func:`advance_kernel` steps ``sim`` with (rebuilt for another simulation or
+        a changed timestep)."""
         bound = self._bound
         if bound is None or bound[0] is not sim or bound[1] != self._model.opt.timestep:
             self._bind(sim)
             bound = self._bound
-        _advance(int(nstep), bound[2])
+        return bound[2]

@@ -173,6 +173,12 @@ class Imitation(base.Task):
         self._wrench = np.zeros(6)
         self._substeps = 0
 
+    def act(self, action, physics: Physics, nstep: int) -> None:
+        """``before_step`` then ``physics.step(nstep)``, in one compiled call (``Physics.act``)."""
+        self._wrench = np.zeros(6)
+        self._substeps = 0
+        physics.act(action, nstep)
+
     def mean_assist(self) -> tuple[float, float]:
         """Mean root-assist force (N) and torque (N m) magnitude per physics step this episode (0 when off)."""
         steps = max(self.assist_steps, 1)
