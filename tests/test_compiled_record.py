@@ -14,12 +14,12 @@ import mjhumanoid
 
 _STEP_WALK = """
 import json, numba, numpy as np, mjhumanoid
-from mjhumanoid import stable_pd, tasks
+from mjhumanoid import physics, tasks
 env = mjhumanoid.load("walk", task_kwargs={"random": 7})
 env.reset()
 for _ in range(20):
     ts = env.step(env.physics.pd_targets_as_action(env.task.clip.qpos(env.task.clip_time(env.physics) + 1 / 30)))
-hits = [sum(kernel.stats.cache_hits.values()) for kernel in (stable_pd._advance, tasks._step_outcome)]
+hits = [sum(kernel.stats.cache_hits.values()) for kernel in (physics._act_kernel, tasks._step_outcome)]
 # A kernel compiled now must still read a record that a cached constructor built.
 root_height = numba.njit(lambda rec: rec.sim.qpos[2])(env.physics.kernel_record())
 print(json.dumps({"state": ts.observation["state"].tolist(), "reward": ts.reward, "cache_hits": hits,
