@@ -8,8 +8,12 @@
 """
 
 import os
+from pathlib import Path
+
+from mjhumanoid import kernel_cache
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # headless by default; set MUJOCO_GL=egl or glfw to override
+kernel_cache.refresh(Path(__file__).resolve().parent)  # before any kernel module loads its cached code
 
 from mjhumanoid.tasks import ALL_TASKS, SUITE, load  # noqa: E402
 

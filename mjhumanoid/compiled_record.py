@@ -1,9 +1,11 @@
 """Numba records: named bundles of arrays and scalars that compiled kernels take as one argument.
 
-A kernel called with a dozen array arguments spends a microsecond or more unboxing them, on every call; in the
-environment's per-step path that added up to a tenth of the step. A record (numba's ``StructRef``) holding the
-same arrays unboxes in about a quarter of a microsecond, and compiled code reads its fields by name. The arrays
-are shared, not copied: writing into one in place is seen by the kernels, rebinding the Python name is not.
+Each argument of a compiled call is unboxed from Python on every call: measured with ``timeit`` (warm caches,
+this project's 2-core machine), a kernel taking 22 arrays costs 1.5 us per call, one taking a single record
+0.55 us, one taking five records 2.65 us. A record (numba's ``StructRef``) holding the arrays a call site needs,
+records nested in it included, is therefore passed as its only bulky argument. Compiled code reads its fields by
+name. The arrays are shared, not copied: writing into one in place is seen by the kernels, rebinding the Python
+name is not.
 
 Define one with a ``StructRefProxy`` subclass and :func:`compiled_record`, and build instances from compiled
 code (a ``numba.njit(cache=True)`` function returning ``Proxy(*fields)``), so that nothing is recompiled per
@@ -20,7 +22,8 @@ __all__ = ["compiled_record"]
 
 def compiled_record(proxy: type[structref.StructRefProxy], fields: tuple[str, ...]) -> None:
     """Make ``proxy`` the Python face of a numba record type with ``fields`` (read and written in compiled code;
-    Python sees none of them, but may set attributes of its own on an instance)."""
+    Python sees none of them, but may set attributes of its own on an instance). The type is registered as
+    ``proxy.record_type``."""
 
     class RecordType(types.StructRef):
         def preprocess_fields(self, fields):

@@ -3,31 +3,41 @@
 dm_control's ``step`` calls the task's ``before_step``, the physics' ``step``, then the task's ``after_step``,
 ``get_reward``, ``get_observation`` and ``get_termination`` one by one. For the imitation task these are the PD
 targets, the stable-PD physics, the fall and divergence checks, the clip's reference, the reward and DeepMimic's
-state: compiled kernels with Python in between, and each call from Python costs a microsecond or more (several
-when the caches are cold after the physics). :class:`ImitationEnvironment` makes the first two one call
-(``Imitation.act``) and the last four another (``Imitation.step_outcome``), and is otherwise dm_control's
-environment: same reset, specs, time limit and TimeSteps, bit for bit (``tests/test_tasks.py``).
+state: compiled kernels with Python in between, and a call from Python costs 0.2-3 us (more when the caches are
+cold after the physics). :class:`ImitationEnvironment` makes the first two one call (``Imitation.act``) and the
+last four another (``Imitation.step_outcome``), and is otherwise dm_control's environment: same reset, specs,
+time limit and TimeSteps, bit for bit (``tests/test_tasks.py``). With the root assist on, the physics runs per
+substep from Python as before; a task subclass that overrides any of the hooks is stepped as dm_control does.
 """
 
 from __future__ import annotations
 
 import dm_env
+import numpy as np
 from dm_control.rl import control
 
 __all__ = ["ImitationEnvironment"]
 
 
 class ImitationEnvironment(control.Environment):
-    """A ``control.Environment`` whose task has ``act(action, physics, nstep)``, ``before_step`` then
-    ``physics.step(nstep)``, and ``step_outcome(physics) -> (reward, observation, termination)``, the results of
-    ``after_step`` then ``get_reward``, ``get_observation`` and ``get_termination``."""
+    """A ``control.Environment`` for a task with ``act(action, physics, nstep)`` (``before_step``, then
+    ``physics.step(nstep)``), ``step_outcome(physics) -> (reward, observation, termination)`` (``after_step``,
+    then the results of ``get_reward``, ``get_observation`` and ``get_termination``) and ``fuses_its_hooks()``
+    (whether those two stand for the task's hooks). Relies on ``control.Environment``'s private step counters,
+    as of dm-control 1.0.52."""
 
-    def step(self, action) -> dm_env.TimeStep:
-        """``control.Environment.step``, with the task's calls before the physics and the physics made one call,
+    def __init__(self, physics, task, **kwargs) -> None:
+        super().__init__(physics, task, **kwargs)
+        self._fused = task.fuses_its_hooks()
+
+    def step(self, action: np.ndarray) -> dm_env.TimeStep:
+        """``control.Environment.step``, with the task's call before the physics and the physics made one call,
         and the task's four calls after it made one."""
+        if not self._fused:
+            return super().step(action)
         if self._reset_next_step:
             return self.reset()
-        self._task.act(action, self._physics, self._n_sub_steps)  # before_step, then the physics
+        self._task.act(action, self._physics, self._n_sub_steps)
         reward, observation, termination = self._task.step_outcome(self._physics)
         if self._flat_observation:
             observation = control.flatten_observation(observation)

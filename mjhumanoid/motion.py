@@ -81,9 +81,10 @@ class Clip:
         self._qpos = self._to_qpos(frames[:, 1:])  # (F, nq)
         self._qvel_segments = self._segment_velocities(frames[:, 1:])  # (F-1, nv), root angular in world frame
         self._slerp = self._slerp_tables()
+        # cycle_time and the loop mode are copied into the record: a Clip's frames are fixed at load.
         self.kernel_record = _new_clip_record(self._qpos, self._offset_mj, self._quat_cols, *self._slerp,
-                                        self._qvel_segments, self._starts, self.durations, self.cycle_time,
-                                        loop == "wrap")
+                                              self._qvel_segments, self._starts, self.durations, self.cycle_time,
+                                              loop == "wrap")
 
     @classmethod
     def load(cls, name_or_path: str | os.PathLike, layout: Layout) -> Clip:

@@ -9,9 +9,9 @@ bindings use, so ``model_address``/``data_address`` pointers are valid for it). 
 Compiled code that uses them can be cached: it refers to the symbols by name (numba's cache is keyed on the
 calling module, so change a signature here and clear ``__pycache__``).
 
-Compiled code reads an ``mjData`` through :class:`DataViews`: one numba record holding the addresses and the
-array views that the kernels use, built once per ``mjData`` (its buffers never move). Passing one record instead
-of a dozen arrays keeps the per-call cost of a kernel at about half a microsecond.
+Compiled code reads an ``mjData`` through :class:`DataViews`: one numba record (:mod:`mjhumanoid.compiled_record`)
+holding the addresses and the array views that the kernels use, built once per ``mjData`` (its buffers never
+move).
 
 Caveat: the bindings turn MuJoCo's fatal errors (``mju_error``, e.g. an exhausted arena) into a Python
 ``mujoco.FatalError`` only around their own calls. Called from compiled code, MuJoCo's default handler prints

@@ -17,7 +17,7 @@ from numba.experimental import structref
 from mjhumanoid import mujoco_c as mjc
 from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.layout import Layout
-from mjhumanoid.stable_pd import StablePD, advance_kernel
+from mjhumanoid.stable_pd import ControllerRecord, StablePD, advance_kernel
 
 __all__ = ["Physics", "PhysicsRecord", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE", "deepmimic_state_kernel",
            "diverged_kernel", "fall_contact_kernel"]
@@ -201,13 +201,14 @@ class Physics(dm_mujoco.Physics):
 
     root_wrench: Callable[[Physics], np.ndarray] | None = None
     _record: tuple[mujoco.MjData, PhysicsRecord] | None = None  # (the mjData, its record), see kernel_record
-    _act: tuple[object, _ActRecord] | None = None  # (the controller's record, the record of act), see _act_record
+    _act: tuple[ControllerRecord, _ActRecord] | None = None  # (the controller's record, act's), see _act_record
 
+    @property
     def kernel_record(self) -> PhysicsRecord:
         """The current ``mjData`` as compiled kernels read it (its DataViews, ``sim``) with the index tables they
         read it with: each link's body id and tree root (the state), the divergence warnings, the floor geom,
         each geom's body and the fall-contact body mask. Rebuilt if dm_control replaced the data; in Python,
-        ``views`` is its DataViews."""
+        ``views`` is its DataViews. (A property: it checks the data on every access.)"""
         data = self.data.ptr
         if self._record is None or self._record[0] is not data:
             model, ix = self.model.ptr, self._index
@@ -257,11 +258,16 @@ class Physics(dm_mujoco.Physics):
         return StablePD(self.model.ptr, self.layout)
 
     # ---- DeepMimic action -> PD targets --------------------------------------------------------------------
-    def set_pd_targets(self, action: np.ndarray) -> None:
-        """Write DeepMimic's 36-D action (angle-axis per spherical joint, angle per revolute) as PD targets."""
+    @staticmethod
+    def _as_action(action: np.ndarray) -> np.ndarray:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_SIZE,):
             raise ValueError(f"action must have shape ({ACTION_SIZE},), got {action.shape}")
+        return action
+
+    def set_pd_targets(self, action: np.ndarray) -> None:
+        """Write DeepMimic's 36-D action (angle-axis per spherical joint, angle per revolute) as PD targets."""
+        action = self._as_action(action)
         ix = self._index
         pd = self.stable_pd
         if not _targets_kernel(action, ix["ball_action"], ix["hinge_action"], pd.target_quat, pd.target_angle):
@@ -274,15 +280,13 @@ class Physics(dm_mujoco.Physics):
             self.set_pd_targets(action)
             self.step(nstep)
             return
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (ACTION_SIZE,):
-            raise ValueError(f"action must have shape ({ACTION_SIZE},), got {action.shape}")
+        action = self._as_action(action)
         if not _act_kernel(action, int(nstep), self._act_record()):
             raise ValueError(f"action holds non-finite values: {action}")
 
     def _act_record(self) -> _ActRecord:
         """The _ActRecord of the controller's current record; rebuilt if that changed."""
-        pd = self.stable_pd.record_for(self.kernel_record().views)
+        pd = self.stable_pd.record_for(self.kernel_record.views)
         if self._act is None or self._act[0] is not pd:
             ix = self._index
             self._act = (pd, _new_act_record(ix["ball_action"], ix["hinge_action"], pd))
@@ -330,7 +334,7 @@ class Physics(dm_mujoco.Physics):
         This is the hot path of every control step, so it is one compiled kernel.
         """
         state = np.empty(STATE_SIZE)
-        deepmimic_state_kernel(float(phase), self.kernel_record(), state)
+        deepmimic_state_kernel(float(phase), self.kernel_record, state)
         return state
 
     # ---- contacts and divergence ------------------------------------------------------------------------------
@@ -346,11 +350,11 @@ class Physics(dm_mujoco.Physics):
     def fall_contact(self) -> bool:
         """Whether the floor touches a fall-contact link (by default any link but the ankles)."""
         data = self.data.ptr
-        return data.ncon > 0 and fall_contact_kernel(data.contact.geom, self.kernel_record())
+        return data.ncon > 0 and fall_contact_kernel(data.contact.geom, self.kernel_record)
 
     def diverged(self) -> bool:
         """Whether MuJoCo flagged an unstable simulation or the state holds non-finite numbers."""
-        return diverged_kernel(self.kernel_record())
+        return diverged_kernel(self.kernel_record)
 
     def step(self, nstep: int = 1) -> None:
         """Advance ``nstep`` physics steps under stable PD, then refresh positions, velocities and contacts.
@@ -360,7 +364,7 @@ class Physics(dm_mujoco.Physics):
         forwarded (every step ends with ``mj_step1``; resets and :meth:`set_clip_state` forward). Instability is
         not raised: MuJoCo resets the state and records a warning, which ``diverged`` reports.
         """
-        views = self.kernel_record().views
+        views = self.kernel_record.views
         if self.root_wrench is None:
             self.stable_pd.advance(views, nstep)
             return
@@ -371,9 +375,11 @@ class Physics(dm_mujoco.Physics):
 
     @contextlib.contextmanager
     def reset_context(self) -> Iterator[Physics]:
-        """dm_control's ``reset_context`` less its forward pass of the zeroed state on entry: the block sets the
-        episode's state and ``after_reset`` forwards it on exit, so that first pass (a third of a reset) is
-        wasted; the state after the block is the same, bit for bit."""
+        """dm_control's ``reset_context`` less its forward pass on entry: ``mj_resetData`` (qpos0, zero
+        velocity), the block sets the episode's state, and ``after_reset`` forwards it on exit. The state after
+        the block is the same as with dm_control's, bit for bit (``tests/test_tasks.py``), and a reset costs a
+        third less. Inside the block, derived quantities (``xpos``, contacts) are zeros rather than those of
+        qpos0, and ``reset()`` is not called."""
         mujoco.mj_resetData(self.model.ptr, self.data.ptr)
         yield self
         self.after_reset()

@@ -66,16 +66,16 @@ def _new_reward_record(*fields):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def reward_terms_kernel(sim, ref, p, rq, rv):  # pragma: no cover - compiled
+def reward_terms_kernel(sim, ref, weights, rq, rv):  # pragma: no cover - compiled
     """(reward, pose, velocity, end-effector, root terms) of the simulated state ``sim`` against the reference
-    pose ``rq`` / velocity ``rv`` (``sim``, ``ref``: DataViews; ``p``: a _RewardRecord).
+    pose ``rq`` / velocity ``rv`` (``sim``, ``ref``: DataViews; ``weights``: a _RewardRecord).
 
     The reference pose is first put through MuJoCo's kinematics on the ``ref`` data."""
     q, v, xmat, xipos, xpos = sim.qpos, sim.qvel, sim.xmat, sim.xipos, sim.xpos
     rxmat, rxipos, rxpos = ref.xmat, ref.xipos, ref.xpos
-    rb, ends, root_w = p.root_body, p.ends, p.root_w
-    ball_qadr, ball_dadr, ball_w = p.ball_qadr, p.ball_dadr, p.ball_w
-    hinge_qadr, hinge_dadr, hinge_w = p.hinge_qadr, p.hinge_dadr, p.hinge_w
+    rb, ends, root_w = weights.root_body, weights.ends, weights.root_w
+    ball_qadr, ball_dadr, ball_w = weights.ball_qadr, weights.ball_dadr, weights.ball_w
+    hinge_qadr, hinge_dadr, hinge_w = weights.hinge_qadr, weights.hinge_dadr, weights.hinge_w
     ref.qpos[:] = rq
     mjc.mj_kinematics(ref.model, ref.data)
     root_rot_err = _rotation_angle(q, 3, rq, 3) ** 2
@@ -142,5 +142,5 @@ class ImitationReward:
         return self._kernel(physics, ref_qpos, ref_qvel)[0]
 
     def _kernel(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> tuple[float, ...]:
-        return reward_terms_kernel(physics.kernel_record().views, self.reference_views, self.kernel_record, ref_qpos,
+        return reward_terms_kernel(physics.kernel_record.views, self.reference_views, self.kernel_record, ref_qpos,
                                    ref_qvel)

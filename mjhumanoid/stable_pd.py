@@ -41,7 +41,7 @@ from mjhumanoid import mujoco_c as mjc
 from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.layout import Layout
 
-__all__ = ["StablePD", "advance_kernel", "deepmimic_capsule_inertia"]
+__all__ = ["StablePD", "ControllerRecord", "advance_kernel", "deepmimic_capsule_inertia"]
 
 
 def deepmimic_capsule_inertia(mass: float, radius: float, length: float) -> tuple[float, float]:
@@ -111,19 +111,19 @@ def _pd_torque(kp_err, kd, qvel, acc, h, motor_dof, ctrl):  # pragma: no cover -
 _SHARED_FIELDS = ("qpos", "qvel", "xpos", "xquat", "xmat", "xipos", "ximat", "xanchor", "xaxis", "cvel", "cdof_dot")
 
 
-class _ControllerRecord(structref.StructRefProxy):
+class ControllerRecord(structref.StructRefProxy):
     """The simulation's DataViews (``sim``), the controller's model and data addresses, index tables, gains,
     targets and scratch, for :func:`advance_kernel`."""
 
 
 _CONTROLLER_FIELDS = ("sim", "controller", "cdata", "shared", "ball_qadr", "ball_dadr", "hinge_qadr", "hinge_dadr",
                       "target_quat", "target_angle", "kp", "kd", "h", "motor_dof", "bias", "kp_err", "rhs", "acc")
-compiled_record(_ControllerRecord, _CONTROLLER_FIELDS)
+compiled_record(ControllerRecord, _CONTROLLER_FIELDS)
 
 
 @numba.njit(cache=True)
 def _new_controller_record(*fields):  # pragma: no cover - compiled
-    return _ControllerRecord(*fields)
+    return ControllerRecord(*fields)
 
 
 @numba.njit(cache=True)
@@ -179,8 +179,8 @@ class StablePD:
         self._target_angle = np.zeros(len(hinge))
         self._controller = self._controller_model(model)
         self._cdata = mujoco.MjData(self._controller)
-        self._scratch = tuple(np.zeros(model.nv) for _ in range(4))  # bias, kp_err, rhs, acc
-        self._bound: tuple[mjc.DataViews, float, _ControllerRecord] | None = None  # (sim, timestep, record)
+        self._bias, self._kp_err, self._rhs, self._acc = (np.zeros(model.nv) for _ in range(4))  # scratch
+        self._bound: tuple[mjc.DataViews, float, ControllerRecord] | None = None  # (sim, timestep, record)
 
     @property
     def target_quat(self) -> np.ndarray:
@@ -221,7 +221,8 @@ class StablePD:
         record = _new_controller_record(
             sim, mjc.model_address(self._controller), mjc.data_address(self._cdata), self._shared_fields(sim.mj_data),
             self._ball_qadr, self._ball_dadr, self._hinge_qadr, self._hinge_dadr, self._target_quat,
-            self._target_angle, self._kp, self._kd, h, self._motor_dof, *self._scratch)
+            self._target_angle, self._kp, self._kd, h, self._motor_dof, self._bias, self._kp_err, self._rhs,
+            self._acc)
         self._bound = (sim, h, record)
 
     def advance(self, sim: mjc.DataViews, nstep: int = 1) -> None:
@@ -234,7 +235,7 @@ class StablePD:
         """
         advance_kernel(int(nstep), self.record_for(sim))
 
-    def record_for(self, sim: mjc.DataViews) -> _ControllerRecord:
+    def record_for(self, sim: mjc.DataViews) -> ControllerRecord:
         """The compiled record that :func:`advance_kernel` steps ``sim`` with (rebuilt for another simulation or
         a changed timestep)."""
         bound = self._bound

@@ -168,16 +168,23 @@ class Imitation(base.Task):
         self._substeps += 1
         return wrench
 
-    def before_step(self, action, physics: Physics) -> None:
+    def before_step(self, action: np.ndarray, physics: Physics) -> None:
         physics.set_pd_targets(action)
+        self._begin_control_step()
+
+    def act(self, action: np.ndarray, physics: Physics, nstep: int) -> None:
+        """``before_step`` then ``physics.step(nstep)``: one compiled call (``Physics.act``) unless the root
+        assist is on."""
+        self._begin_control_step()
+        physics.act(action, nstep)
+
+    def _begin_control_step(self) -> None:
         self._wrench = np.zeros(6)
         self._substeps = 0
 
-    def act(self, action, physics: Physics, nstep: int) -> None:
-        """``before_step`` then ``physics.step(nstep)``, in one compiled call (``Physics.act``)."""
-        self._wrench = np.zeros(6)
-        self._substeps = 0
-        physics.act(action, nstep)
+    def _end_control_step(self) -> None:
+        if self._substeps:
+            self._wrench /= self._substeps  # the mean root-assist wrench over the control step
 
     def mean_assist(self) -> tuple[float, float]:
         """Mean root-assist force (N) and torque (N m) magnitude per physics step this episode (0 when off)."""
@@ -185,8 +192,7 @@ class Imitation(base.Task):
         return self.assist_force / steps, self.assist_torque / steps
 
     def after_step(self, physics: Physics) -> None:
-        if self._substeps:
-            self._wrench /= self._substeps
+        self._end_control_step()
         self.diverged = self.diverged or physics.diverged()
         self.fallen = self.fallen or physics.fall_contact()
 
@@ -196,8 +202,7 @@ class Imitation(base.Task):
 
         :class:`~mjhumanoid.environment.ImitationEnvironment` calls this instead of the four; the results are
         the same, bit for bit (``tests/test_tasks.py``)."""
-        if self._substeps:
-            self._wrench /= self._substeps
+        self._end_control_step()
         t = self.clip_time(physics)
         state = np.empty(STATE_SIZE)
         diverged, fallen, reward = _step_outcome(self._step_record(physics), physics.data.ptr.contact.geom, t, state)
@@ -206,6 +211,13 @@ class Imitation(base.Task):
             self.diverged = True
             reward, state = 0.0, np.zeros(STATE_SIZE)
         return reward, self._observation(state, t), self.get_termination(physics)
+
+    @classmethod
+    def fuses_its_hooks(cls) -> bool:
+        """Whether ``act`` and ``step_outcome`` stand for this class's hooks: false for a subclass that
+        overrides any of them, for which ImitationEnvironment then steps as dm_control does."""
+        hooks = ("before_step", "after_step", "get_reward", "get_observation", "get_termination")
+        return all(getattr(cls, name) is getattr(Imitation, name) for name in hooks)
 
     def action_spec(self, physics: Physics) -> specs.BoundedArray:
         return specs.BoundedArray((ACTION_SIZE,), np.float64, ACTION_MIN, ACTION_MAX, name="pd_targets")
@@ -224,7 +236,7 @@ class Imitation(base.Task):
 
     def _step_record(self, physics: Physics) -> _StepRecord:
         """The _StepRecord of ``physics``'s current record; rebuilt if that changed."""
-        record = physics.kernel_record()
+        record = physics.kernel_record
         if self._step is None or self._step[0] is not record:
             reward = self._reward
             self._step = (record, _new_step_record(record, self.clip.kernel_record, reward.reference_views,
@@ -250,8 +262,8 @@ class Imitation(base.Task):
 
 class _StepRecord(structref.StructRefProxy):
     """What ``_step_outcome`` reads: the PhysicsRecord, the clip's tables, the reward's reference views and
-    record, and scratch for the clip's reference pose and velocity (one record: each argument of a compiled call
-    costs about half a microsecond to pass)."""
+    record, and scratch for the clip's reference pose and velocity, as one record (see
+    :mod:`mjhumanoid.compiled_record`)."""
 
 
 _STEP_FIELDS = ("physics", "clip", "ref", "reward", "ref_qpos", "ref_qvel")
@@ -293,7 +305,7 @@ def deepmimic_fall_contact_bodies(clip_name: str) -> tuple[int, ...]:
 def _make(clip_name: str, time_limit: float = DEFAULT_TIME_LIMIT, random=None, rsi: bool = True,
           physics_timestep: float | None = None, fall_contact_bodies: tuple[int, ...] | None = None,
           root_assist: RootAssist | dict | bool | None = None, extra_observations: bool = False,
-          start_time: float | None = None, environment_kwargs: dict | None = None) -> control.Environment:
+          start_time: float | None = None, environment_kwargs: dict | None = None) -> ImitationEnvironment:
     physics = Physics.from_scene(timestep=physics_timestep)
     task = Imitation(clip_name, physics, random=random, rsi=rsi, fall_contact_bodies=fall_contact_bodies,
                      root_assist=root_assist, extra_observations=extra_observations, start_time=start_time)

@@ -5,9 +5,9 @@ per 1/30 s action; pybullet is forced to 8 updates per action instead of its usu
 in one process, restarting an episode whenever the character falls. Two raw loops bound what the env could
 reach, both over the very states the env goes through (its run is recorded once, untimed):
 
-- ``raw + PD``: ``Physics.step`` (physics with stable PD recomputed every physics step) on the same actions and
-  the same resets, without the dm_control env, state, reward or fall checks: the same trajectory, bit for bit
-  (checked at the end of every run);
+- ``raw + PD``: ``Physics.act`` (PD targets, then physics with stable PD recomputed every physics step) on the
+  same actions and the same resets, without the dm_control env, state, reward or fall checks: the same
+  trajectory, bit for bit (checked at the end of every run);
 - ``raw mj_step``: ``mj_step`` x 8 from each recorded control-step state, with the torques of the env's last
   physics step of that control step held over all 8: the physics and contacts alone, from the same states.
 
@@ -114,7 +114,7 @@ def bench_raw(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording
 
 def bench_raw_pd(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording,
                  chunk: int) -> Iterator[float]:
-    """Physics and stable PD every substep (``Physics.step``) along the env's trajectory, resets included, with
+    """Physics and stable PD every substep (``Physics.act``) along the env's trajectory, resets included, with
     no dm_control env, state, reward or fall check."""
     env = _load(clip, noslip)
     env.reset()
@@ -123,8 +123,7 @@ def bench_raw_pd(clip: str, actions: np.ndarray, noslip: int | None, rec: Record
     for steps in _chunks(len(actions), chunk):
         start = time.perf_counter()
         for k in steps:
-            phys.set_pd_targets(actions[k])
-            phys.step(8)
+            phys.act(actions[k], 8)  # PD targets and the 8 stable-PD physics steps, one compiled call
             if rec.reset_after[k]:
                 mujoco.mj_resetData(m, d)  # as the env's reset: zero warm start, time and controls
                 phys.set_clip_state(start_qpos, start_qvel)

@@ -14,14 +14,17 @@ import mjhumanoid
 
 _STEP_WALK = """
 import json, numba, numpy as np, mjhumanoid
-from mjhumanoid import physics, tasks
+from mjhumanoid import motion, mujoco_c, physics, reward, stable_pd, tasks
 env = mjhumanoid.load("walk", task_kwargs={"random": 7})
 env.reset()
 for _ in range(20):
     ts = env.step(env.physics.pd_targets_as_action(env.task.clip.qpos(env.task.clip_time(env.physics) + 1 / 30)))
-hits = [sum(kernel.stats.cache_hits.values()) for kernel in (physics._act_kernel, tasks._step_outcome)]
+kernels = (physics._act_kernel, tasks._step_outcome, mujoco_c._new_data_views, physics._new_physics_record,
+           stable_pd._new_controller_record, physics._new_act_record, motion._new_clip_record,
+           reward._new_reward_record, tasks._new_step_record)  # the env's two kernels and every record built
+hits = [sum(kernel.stats.cache_hits.values()) for kernel in kernels]
 # A kernel compiled now must still read a record that a cached constructor built.
-root_height = numba.njit(lambda rec: rec.sim.qpos[2])(env.physics.kernel_record())
+root_height = numba.njit(lambda rec: rec.sim.qpos[2])(env.physics.kernel_record)
 print(json.dumps({"state": ts.observation["state"].tolist(), "reward": ts.reward, "cache_hits": hits,
                   "root_height": root_height, "qpos": env.physics.data.qpos[2]}))
 """
@@ -37,11 +40,10 @@ def _step_walk_here() -> tuple[np.ndarray, float]:
 
 def test_a_fresh_process_runs_the_cached_kernels_and_matches():
     state, reward = _step_walk_here()  # compiles (or loads) and so fills the cache
-    for _ in range(2):
-        out = subprocess.run([sys.executable, "-c", _STEP_WALK], capture_output=True, text=True, timeout=300)
-        assert out.returncode == 0, out.stderr[-3000:]
-        result = json.loads(out.stdout.strip().splitlines()[-1])
-        assert min(result["cache_hits"]) >= 1, "the kernels were compiled, not loaded from numba's cache"
-        np.testing.assert_array_equal(result["state"], state)
-        assert result["reward"] == reward
-        assert result["root_height"] == result["qpos"]
+    out = subprocess.run([sys.executable, "-c", _STEP_WALK], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert min(result["cache_hits"]) >= 1, f"compiled, not loaded from numba's cache: {result['cache_hits']}"
+    np.testing.assert_array_equal(result["state"], state)
+    assert result["reward"] == reward
+    assert result["root_height"] == result["qpos"]

@@ -117,31 +117,36 @@ def test_unknown_task_lists_the_tasks():
         mjhumanoid.load("moonwalk")
 
 
-def _plain_dm_control_twin(env):
+def _plain_dm_control_twin(env, **kwargs):
     """The same task in dm_control's own ``control.Environment`` (after_step, get_reward, ... one by one)."""
     from dm_control.rl import control
 
     from mjhumanoid.environment import ImitationEnvironment
 
     assert isinstance(env, ImitationEnvironment) and isinstance(env, control.Environment)
-    return control.Environment(env.physics, env.task, time_limit=1.0, control_timestep=1 / 30)
+    return control.Environment(env.physics, env.task, time_limit=1.0, control_timestep=1 / 30, **kwargs)
 
 
 def _assert_same_timesteps(a, b):
     assert a.step_type == b.step_type and a.reward == b.reward and a.discount == b.discount
+    if isinstance(a.observation, np.ndarray):  # flat observations
+        np.testing.assert_array_equal(a.observation, b.observation)
+        return
     assert list(a.observation) == list(b.observation)
     for key in a.observation:
         np.testing.assert_array_equal(a.observation[key], b.observation[key])
 
 
-@pytest.mark.parametrize("task_kwargs", [{"random": 2},
-                                         {"random": 4, "root_assist": True, "extra_observations": True}])
-def test_fused_step_gives_dm_control_timesteps_bit_for_bit(task_kwargs):
-    """ImitationEnvironment.step (one compiled call after the physics) against control.Environment.step on the
-    same actions, over three episodes: clean tracking to the time limit, a fall, and a divergence."""
-    envs = [mjhumanoid.load("walk", task_kwargs=task_kwargs, environment_kwargs={"time_limit": 1.0})
-            for _ in range(2)]
-    fused, plain = envs[0], _plain_dm_control_twin(envs[1])
+@pytest.mark.parametrize(("task_kwargs", "flat"), [({"random": 2}, False), ({"random": 2}, True),
+                                                   ({"random": 4, "root_assist": True, "extra_observations": True},
+                                                    False)])
+def test_fused_step_gives_dm_control_timesteps_bit_for_bit(task_kwargs, flat):
+    """ImitationEnvironment.step (two compiled calls) against control.Environment.step on the same actions, over
+    three episodes: clean tracking to the time limit, a fall, and a divergence; the first episode restarts by
+    stepping past its end, as dm_control does."""
+    envs = [mjhumanoid.load("walk", task_kwargs=task_kwargs,
+                            environment_kwargs={"time_limit": 1.0, "flat_observation": flat}) for _ in range(2)]
+    fused, plain = envs[0], _plain_dm_control_twin(envs[1], flat_observation=flat)
     _assert_same_timesteps(fused.reset(), plain.reset())
     ends, steps = [], 0
     while len(ends) < 3:
@@ -159,6 +164,47 @@ def test_fused_step_gives_dm_control_timesteps_bit_for_bit(task_kwargs):
         np.testing.assert_array_equal(fused.physics.data.qpos, plain.physics.data.qpos)
         if a.last():
             ends.append("diverged" if task.diverged else ("fall" if a.discount == 0.0 else "time limit"))
-            _assert_same_timesteps(fused.reset(), plain.reset())
+            restart = (fused.step(action), plain.step(action)) if len(ends) == 1 else (fused.reset(), plain.reset())
+            assert restart[0].first()
+            _assert_same_timesteps(*restart)
             steps = 0
     assert ends == ["time limit", "fall", "diverged"]
+
+
+def test_a_task_subclass_overriding_a_hook_is_stepped_as_dm_control_does():
+    from mjhumanoid.environment import ImitationEnvironment
+    from mjhumanoid.tasks import Imitation
+
+    class HalfReward(Imitation):
+        def get_reward(self, physics):
+            return 0.5 * super().get_reward(physics)
+
+    assert Imitation.fuses_its_hooks() and not HalfReward.fuses_its_hooks()
+    env = mjhumanoid.load("walk", task_kwargs={"rsi": False})
+    halved = ImitationEnvironment(env.physics, HalfReward("walk", env.physics, rsi=False), time_limit=1.0,
+                                  control_timestep=1 / 30)
+    reference = mjhumanoid.load("walk", task_kwargs={"rsi": False})
+    halved.reset()
+    reference.reset()
+    action = _near_clip_actions(reference, np.random.default_rng(0), 1, noise=0.0)[0]
+    assert halved.step(action).reward == pytest.approx(0.5 * reference.step(action).reward, rel=1e-12)
+
+
+def test_reset_context_leaves_the_state_dm_control_leaves():
+    """Physics.reset_context skips dm_control's forward pass on entry; after the block the mjData is the same."""
+    from dm_control.rl import control
+
+    ours, theirs = (mjhumanoid.load("backflip", task_kwargs={"random": 1}) for _ in range(2))
+    for env in (ours, theirs):
+        env.reset()
+        for _ in range(5):
+            env.step(_near_clip_actions(env, np.random.default_rng(0), 1)[0])
+    contexts = (ours.physics.reset_context(), control.Physics.reset_context(theirs.physics))
+    for env, context in zip((ours, theirs), contexts, strict=True):
+        with context:
+            env.task.initialize_episode(env.physics)
+    a, b = ours.physics.data.ptr, theirs.physics.data.ptr
+    for name in ("qpos", "qvel", "qacc", "qacc_warmstart", "ctrl", "xpos", "xquat", "cvel", "qfrc_bias",
+                 "qfrc_constraint", "act", "xfrc_applied", "qfrc_applied"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.time == b.time and a.ncon == b.ncon > 0
