@@ -9,7 +9,8 @@ name is not.
 
 Define one with a ``StructRefProxy`` subclass and :func:`compiled_record`, and build instances from compiled
 code (a ``numba.njit(cache=True)`` function returning ``Proxy(*fields)``), so that nothing is recompiled per
-process.
+process. Records cannot be pickled: classes holding them leave them out (:class:`PicklesWithoutRecords`) and
+rebuild them on first use.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from __future__ import annotations
 from numba.core import types
 from numba.experimental import structref
 
-__all__ = ["compiled_record"]
+__all__ = ["compiled_record", "PicklesWithoutRecords"]
 
 
 def compiled_record(proxy: type[structref.StructRefProxy], fields: tuple[str, ...]) -> None:
@@ -37,3 +38,17 @@ def compiled_record(proxy: type[structref.StructRefProxy], fields: tuple[str, ..
     proxy.record_type = RecordType
     structref.register(RecordType)
     structref.define_proxy(proxy, RecordType, list(fields))
+
+
+class PicklesWithoutRecords:
+    """Mixin for a class holding numba records in the instance attributes named by ``_records``: pickling (and
+    ``copy.deepcopy``) leaves those out, and the class rebuilds them on first use (``cached_property``, or an
+    attribute whose class default is None)."""
+
+    _records: tuple[str, ...] = ()
+
+    def __getstate__(self) -> dict:
+        return {name: value for name, value in self.__dict__.items() if name not in self._records}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from functools import cached_property
 from pathlib import Path
 
 import numba
@@ -20,7 +21,7 @@ import numpy as np
 from numba.experimental import structref
 
 from mjhumanoid import quaternion as quat
-from mjhumanoid.compiled_record import compiled_record
+from mjhumanoid.compiled_record import PicklesWithoutRecords, compiled_record
 from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco, vec_to_deepmimic, vec_to_mujoco
 from mjhumanoid.layout import Layout
 
@@ -57,12 +58,14 @@ def clip_path(name_or_path: str | os.PathLike) -> Path:
     return candidate
 
 
-class Clip:
+class Clip(PicklesWithoutRecords):
     """One DeepMimic motion clip, answering in MuJoCo's coordinates and qpos/qvel layout.
 
     Frames are converted to MuJoCo's frame and order once, at load; a query interpolates two rows.
     ``kernel_record`` holds the tables for compiled callers of :func:`reference_at`.
     """
+
+    _records = ("kernel_record",)
 
     def __init__(self, name: str, path: Path, loop: str, frames: np.ndarray, layout: Layout) -> None:
         self.name, self.path, self.loop, self.layout = name, path, loop, layout
@@ -81,10 +84,13 @@ class Clip:
         self._qpos = self._to_qpos(frames[:, 1:])  # (F, nq)
         self._qvel_segments = self._segment_velocities(frames[:, 1:])  # (F-1, nv), root angular in world frame
         self._slerp = self._slerp_tables()
-        # cycle_time and the loop mode are copied into the record: a Clip's frames are fixed at load.
-        self.kernel_record = _new_clip_record(self._qpos, self._offset_mj, self._quat_cols, *self._slerp,
-                                              self._qvel_segments, self._starts, self.durations, self.cycle_time,
-                                              loop == "wrap")
+
+    @cached_property
+    def kernel_record(self) -> _ClipRecord:
+        """The clip's tables for compiled callers of :func:`reference_at` (cycle time and loop mode copied: a
+        Clip's frames are fixed at load)."""
+        return _new_clip_record(self._qpos, self._offset_mj, self._quat_cols, *self._slerp, self._qvel_segments,
+                                self._starts, self.durations, self.cycle_time, self.loop == "wrap")
 
     @classmethod
     def load(cls, name_or_path: str | os.PathLike, layout: Layout) -> Clip:

@@ -373,6 +373,31 @@ class Physics(dm_mujoco.Physics):
             self.data.xfrc_applied[root] = self.root_wrench(self)
             self.stable_pd.advance(views, 1)
 
+    # ---- pickling and copies: dm_control carries only mjData, so the DeepMimic settings travel alongside ------
+    def _settings(self) -> dict:
+        pd = self.stable_pd
+        return {"fall_body": self._index["fall_body"].copy(), "target_quat": pd.target_quat.copy(),
+                "target_angle": pd.target_angle.copy(), "root_wrench": self.root_wrench}
+
+    def _restore(self, settings: dict) -> None:
+        self._index["fall_body"][:] = settings["fall_body"]
+        self.stable_pd.target_quat[:] = settings["target_quat"]
+        self.stable_pd.target_angle[:] = settings["target_angle"]
+        self.root_wrench = settings["root_wrench"]
+
+    def __getstate__(self) -> dict:
+        return {"data": super().__getstate__(), "settings": self._settings()}
+
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state["data"])
+        self._restore(state["settings"])
+
+    def copy(self, share_model: bool = False) -> Physics:
+        """dm_control's copy, with the fall-contact bodies, PD targets and root-wrench hook carried over."""
+        duplicate = super().copy(share_model=share_model)
+        duplicate._restore(self._settings())
+        return duplicate
+
     @contextlib.contextmanager
     def reset_context(self) -> Iterator[Physics]:
         """dm_control's ``reset_context`` less its forward pass on entry: ``mj_resetData`` (qpos0, zero

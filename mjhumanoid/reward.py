@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import mujoco
 import numba
@@ -24,7 +25,7 @@ import numpy as np
 from numba.experimental import structref
 
 from mjhumanoid import mujoco_c as mjc
-from mjhumanoid.compiled_record import compiled_record
+from mjhumanoid.compiled_record import PicklesWithoutRecords, compiled_record
 from mjhumanoid.physics import Physics
 
 __all__ = ["ImitationReward", "RewardTerms", "reward_terms_kernel"]
@@ -113,26 +114,35 @@ def reward_terms_kernel(sim, ref, weights, rq, rv):  # pragma: no cover - compil
     return reward, pose_r, vel_r, end_r, root_r
 
 
-class ImitationReward:
+class ImitationReward(PicklesWithoutRecords):
     """Compares a Physics with a clip's kinematic pose; keeps its own MjData for the reference character.
 
     ``reference_views`` (that MjData's DataViews) and ``kernel_record`` are what :func:`reward_terms_kernel`
     takes besides the simulation's views, for compiled callers."""
 
+    _records = ("reference_views", "kernel_record")
+
     def __init__(self, physics: Physics) -> None:
-        model = physics.model.ptr
-        self.reference_views = mjc.data_views(model, mujoco.MjData(model))  # the clip's pose goes through these
+        self._reference = mujoco.MjData(physics.model.ptr)  # the clip's pose goes through its kinematics
         L = physics.layout
 
         def indices(values) -> np.ndarray:
             return np.array(values, dtype=np.int64)
 
         ball, hinge = L.of_kind("ball"), L.of_kind("hinge")
-        self.kernel_record = _new_reward_record(
+        self._weights = (
             int(L.body_id[0]), indices(L.body_id[list(L.end_effectors)]), indices([L.qpos_adr[i] for i in ball]),
             indices([L.dof_adr[i] for i in ball]), np.asarray(L.diff_weight[ball], dtype=np.float64),
             indices([L.qpos_adr[i] for i in hinge]), indices([L.dof_adr[i] for i in hinge]),
             np.asarray(L.diff_weight[hinge], dtype=np.float64), float(L.diff_weight[0]))
+
+    @cached_property
+    def reference_views(self) -> mjc.DataViews:
+        return mjc.data_views(self._reference.model, self._reference)
+
+    @cached_property
+    def kernel_record(self) -> _RewardRecord:
+        return _new_reward_record(*self._weights)
 
     def terms(self, physics: Physics, ref_qpos: np.ndarray, ref_qvel: np.ndarray) -> RewardTerms:
         """Reward of the physics state against the reference pose ``ref_qpos`` / velocity ``ref_qvel``."""

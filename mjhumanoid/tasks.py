@@ -23,7 +23,7 @@ from dm_env import specs
 from numba.experimental import structref
 
 from mjhumanoid import quaternion as quat
-from mjhumanoid.compiled_record import compiled_record
+from mjhumanoid.compiled_record import PicklesWithoutRecords, compiled_record
 from mjhumanoid.environment import ImitationEnvironment
 from mjhumanoid.motion import Clip, available_clips, reference_at
 from mjhumanoid.physics import (
@@ -99,7 +99,7 @@ class RootAssist:
         return np.concatenate([force, torque])
 
 
-class Imitation(base.Task):
+class Imitation(PicklesWithoutRecords, base.Task):
     """Track one clip; ``clip`` answers ``qpos(t)``, ``qvel(t)``, ``cycle_time`` and ``phase(t)``.
 
     ``root_assist`` (a :class:`RootAssist`, ``True`` for its default gains; default off) adds a labelled,
@@ -109,6 +109,9 @@ class Imitation(base.Task):
     (zeros when off), so that policies and datasets outside the process can read them. ``start_time`` starts
     every episode at that clip time (overriding RSI).
     """
+
+    _records = ("_step",)
+    _step: tuple[PhysicsRecord, _StepRecord] | None = None  # see _step_record
 
     def __init__(self, clip_name: str, physics: Physics, random=None, rsi: bool = True,
                  fall_contact_bodies: tuple[int, ...] | None = None,
@@ -135,7 +138,6 @@ class Imitation(base.Task):
         self.diverged = False
         self.fallen = False
         self._reward = ImitationReward(physics)
-        self._step: tuple[PhysicsRecord, _StepRecord] | None = None  # see _step_record
 
     def clip_time(self, physics: Physics) -> float:
         """Time in the clip that the current physics time corresponds to."""

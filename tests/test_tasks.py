@@ -208,3 +208,37 @@ def test_reset_context_leaves_the_state_dm_control_leaves():
                  "qfrc_constraint", "act", "xfrc_applied", "qfrc_applied"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     assert a.time == b.time and a.ncon == b.ncon > 0
+
+
+@pytest.mark.parametrize(("task", "task_kwargs"), [("walk", {}), ("getup_facedown", {}),
+                                                   ("spinkick", {"root_assist": True})])
+def test_pickled_and_deep_copied_envs_step_like_the_original(task, task_kwargs):
+    """The numba records are left out and rebuilt; the fall bodies, PD targets and root-assist hook travel."""
+    import copy
+    import pickle
+
+    env = mjhumanoid.load(task, task_kwargs={"random": 3, **task_kwargs})
+    env.reset()
+    for a in _near_clip_actions(env, np.random.default_rng(0), 5, noise=0.0):
+        env.step(a)
+    twins = (pickle.loads(pickle.dumps(env)), copy.deepcopy(env))
+    for twin in twins:
+        np.testing.assert_array_equal(twin.physics.stable_pd.target_quat, env.physics.stable_pd.target_quat)
+        assert twin.task.fall_contact_bodies == env.task.fall_contact_bodies
+    for a in _near_clip_actions(env, np.random.default_rng(1), 20, noise=0.0):
+        expected = env.step(a)
+        for twin in twins:
+            _assert_same_timesteps(twin.step(a), expected)
+    assert all(twin.task.assist_steps == env.task.assist_steps for twin in twins)
+    assert (env.task.assist_steps > 0) == bool(task_kwargs)
+
+
+def test_physics_copy_keeps_the_fall_contact_bodies():
+    env = mjhumanoid.load("walk")
+    env.physics.set_fall_contact_bodies(())
+    duplicate = env.physics.copy()
+    env.reset()
+    duplicate.data.qpos[:] = env.physics.data.qpos
+    duplicate.data.qpos[2] -= 0.7  # the torso onto the floor
+    duplicate.forward()
+    assert duplicate.data.ncon > 0 and not duplicate.fall_contact()
