@@ -206,15 +206,18 @@ class PybulletDeepMimic:
         """``HumanoidStablePD.terminates()``: a fall-contact body touches anything but itself."""
         return bool(self.humanoid.terminates())
 
-    def step(self, action: np.ndarray, n_updates: int | None = None) -> tuple[np.ndarray, float, bool]:
+    def step(self, action: np.ndarray, n_updates: int | None = None,
+             stop_at_contact: bool = True) -> tuple[np.ndarray, float, bool]:
         """One control step as pybullet's DeepMimic RL loop runs it; returns (state, reward, terminated).
 
         ``set_action(action)`` (36-D angle-axis/angle targets), then ``update(time_step)`` until the env's
         ``need_new_action`` fires again: that is 8 updates only when t accumulates exactly; at 1/240 the
         summed time mostly falls just short of ``decision + 1/30`` and 9 updates run. Pass ``n_updates`` to
         run exactly that many instead (the env's clock then restarts at the end). As ``testrl.update_world``
-        does, ``terminates()`` is checked after every update and the step stops at the first contact. State
-        and reward are read at the end, when the agent would read them for its next decision.
+        does, ``terminates()`` is checked after every update and the step stops at the first contact; with
+        ``stop_at_contact=False`` it is checked once, after the last update, as pybullet's gym env
+        (``HumanoidDeepBulletEnv.step``) and mjhumanoid do. State and reward are read at the end, when the agent
+        would read them for its next decision.
         """
         if n_updates is not None and n_updates < 1:
             raise ValueError(f"n_updates must be >= 1, got {n_updates}")
@@ -225,8 +228,8 @@ class PybulletDeepMimic:
         while True:
             env.update(self.time_step)
             count += 1
-            done = self.terminated()
-            if done:
+            if stop_at_contact and self.terminated():
+                done = True
                 break
             if n_updates is None:
                 if env.need_new_action(0):
@@ -234,6 +237,8 @@ class PybulletDeepMimic:
             elif count >= n_updates:
                 env.needs_update_time = env.t + CONTROL_PERIOD
                 break
+        if not stop_at_contact:
+            done = self.terminated()
         self.last_num_updates = count
         return self.state(), self.reward(), done
 

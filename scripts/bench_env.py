@@ -1,8 +1,9 @@
 """Control steps per second: mjhumanoid vs pybullet's DeepMimic env vs raw MuJoCo on the same states, same run.
 
 All drive the same clip with the same actions (the clip's own pose as PD targets, 8 physics steps of 1/240 s
-per 1/30 s action; pybullet is forced to 8 updates per action instead of its usual 8-or-9), one after the other
-in one process, restarting an episode whenever the character falls. Two raw loops bound what the env could
+per 1/30 s action; pybullet is forced to 8 updates per action instead of its usual 8-or-9, and checks for a fall
+once per action, as mjhumanoid does, not after every update as testrl does), in one process, restarting an
+episode whenever the character falls. Two raw loops bound what the env could
 reach, both over the very states the env goes through (its run is recorded once, untimed):
 
 - ``raw + PD``: ``Physics.act`` (PD targets, then physics with stable PD recomputed every physics step) on the
@@ -134,13 +135,14 @@ def bench_raw_pd(clip: str, actions: np.ndarray, noslip: int | None, rec: Record
 
 def bench_pybullet(clip: str, actions: np.ndarray, noslip: int | None, rec: Recording,
                    chunk: int) -> Iterator[float]:
-    """pybullet's DeepMimic env (its own contact solver: ``noslip`` does not apply)."""
+    """pybullet's DeepMimic env, doing per control step what mjhumanoid does (and pybullet's gym env): 8 updates,
+    then one fall check, state and reward (its own contact solver: ``noslip`` does not apply)."""
     with PybulletDeepMimic(str(clip_path(clip))) as pb:
         pb.set_time(0.0)
         for steps in _chunks(len(actions), chunk):
             start = time.perf_counter()
             for k in steps:
-                if pb.step(actions[k], n_updates=8)[2]:
+                if pb.step(actions[k], n_updates=8, stop_at_contact=False)[2]:
                     pb.set_time(0.0)
             yield time.perf_counter() - start
 
