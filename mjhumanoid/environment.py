@@ -20,10 +20,10 @@ __all__ = ["ImitationEnvironment"]
 
 
 class ImitationEnvironment(control.Environment):
-    """A ``control.Environment`` for a task with ``act(action, physics, nstep)`` (``before_step``, then
-    ``physics.step(nstep)``), ``step_outcome(physics) -> (reward, observation, termination)`` (``after_step``,
-    then the results of ``get_reward``, ``get_observation`` and ``get_termination``) and ``fuses_its_hooks()``
-    (whether those two stand for the task's hooks). Relies on ``control.Environment``'s private step counters,
+    """A ``control.Environment`` for a task with ``control_step(action, physics, nstep) -> (reward, observation,
+    termination)`` (``before_step``, ``physics.step(nstep)``, ``after_step``, then the results of ``get_reward``,
+    ``get_observation`` and ``get_termination``) and ``fuses_its_hooks()`` (whether that stands for the task's
+    hooks). Relies on ``control.Environment``'s private step counters,
     as of dm-control 1.0.52."""
 
     def __init__(self, physics, task, **kwargs) -> None:
@@ -37,8 +37,7 @@ class ImitationEnvironment(control.Environment):
             return super().step(action)
         if self._reset_next_step:
             return self.reset()
-        self._task.act(action, self._physics, self._n_sub_steps)
-        reward, observation, termination = self._task.step_outcome(self._physics)
+        reward, observation, termination = self._task.control_step(action, self._physics, self._n_sub_steps)
         if self._flat_observation:
             observation = control.flatten_observation(observation)
         self._step_count += 1

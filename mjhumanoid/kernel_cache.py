@@ -1,7 +1,7 @@
 """numba's on-disk cache of the package's kernels, cleared as a whole when any module that defines one changes.
 
 numba keys a cached function on its own source file only. The kernels here call each other across modules
-(``tasks._step_outcome`` runs physics, motion and reward kernels; ``physics._act_kernel`` runs the stable-PD
+(``tasks._step_outcome`` runs physics, motion and reward kernels; ``physics.act_kernel`` runs the stable-PD
 kernel), so after an edit to one module, a cached caller elsewhere would keep running the old code. On import,
 :func:`refresh` hashes the modules that define kernels and, when the hash differs from the one stored next to the
 cache, deletes the cache files: everything then compiles once, from the current sources.

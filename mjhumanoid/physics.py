@@ -19,8 +19,8 @@ from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.layout import Layout
 from mjhumanoid.stable_pd import ControllerRecord, StablePD, advance_kernel
 
-__all__ = ["Physics", "PhysicsRecord", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE", "deepmimic_state_kernel",
-           "diverged_kernel", "fall_contact_kernel"]
+__all__ = ["Physics", "PhysicsRecord", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE", "act_kernel",
+           "deepmimic_state_kernel", "diverged_kernel", "fall_contact_kernel"]
 
 SCENE_XML = Path(__file__).resolve().parent / "assets" / "scene.xml"
 STATE_SIZE = 197  # phase (1) + root height (1) + 15 links x (pos 3 + quat 4) + 15 links x (lin 3 + ang 3)
@@ -170,7 +170,7 @@ def diverged_kernel(rec):  # pragma: no cover - compiled
 
 class _ActRecord(structref.StructRefProxy):
     """The action's index tables and the stable-PD controller's record (whose targets they fill), for
-    ``_act_kernel``."""
+    :func:`act_kernel`."""
 
 
 compiled_record(_ActRecord, ("ball_action", "hinge_action", "pd"))
@@ -182,7 +182,7 @@ def _new_act_record(*fields):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _act_kernel(action, nstep, rec):  # pragma: no cover - compiled
+def act_kernel(action, nstep, rec):  # pragma: no cover - compiled
     """The action as PD targets, then ``nstep`` stable-PD physics steps; False (and nothing done) for an action
     that is not finite."""
     pd = rec.pd
@@ -201,7 +201,7 @@ class Physics(dm_mujoco.Physics):
 
     root_wrench: Callable[[Physics], np.ndarray] | None = None
     _record: tuple[mujoco.MjData, PhysicsRecord] | None = None  # (the mjData, its record), see kernel_record
-    _act: tuple[ControllerRecord, _ActRecord] | None = None  # (the controller's record, act's), see _act_record
+    _act: tuple[ControllerRecord, _ActRecord] | None = None  # (the controller's record, act's), see act_record
 
     @property
     def kernel_record(self) -> PhysicsRecord:
@@ -259,7 +259,8 @@ class Physics(dm_mujoco.Physics):
 
     # ---- DeepMimic action -> PD targets --------------------------------------------------------------------
     @staticmethod
-    def _as_action(action: np.ndarray) -> np.ndarray:
+    def as_action(action: np.ndarray) -> np.ndarray:
+        """``action`` as a float64 array of DeepMimic's 36-D action shape (else ValueError)."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_SIZE,):
             raise ValueError(f"action must have shape ({ACTION_SIZE},), got {action.shape}")
@@ -267,7 +268,7 @@ class Physics(dm_mujoco.Physics):
 
     def set_pd_targets(self, action: np.ndarray) -> None:
         """Write DeepMimic's 36-D action (angle-axis per spherical joint, angle per revolute) as PD targets."""
-        action = self._as_action(action)
+        action = self.as_action(action)
         ix = self._index
         pd = self.stable_pd
         if not _targets_kernel(action, ix["ball_action"], ix["hinge_action"], pd.target_quat, pd.target_angle):
@@ -280,12 +281,14 @@ class Physics(dm_mujoco.Physics):
             self.set_pd_targets(action)
             self.step(nstep)
             return
-        action = self._as_action(action)
-        if not _act_kernel(action, int(nstep), self._act_record()):
+        action = self.as_action(action)
+        if not act_kernel(action, int(nstep), self.act_record):
             raise ValueError(f"action holds non-finite values: {action}")
 
-    def _act_record(self) -> _ActRecord:
-        """The _ActRecord of the controller's current record; rebuilt if that changed."""
+    @property
+    def act_record(self) -> _ActRecord:
+        """What :func:`act_kernel` takes: the action's index tables and the controller's current record (rebuilt
+        for a new mjData or timestep)."""
         pd = self.stable_pd.record_for(self.kernel_record.views)
         if self._act is None or self._act[0] is not pd:
             ix = self._index

@@ -32,6 +32,7 @@ from mjhumanoid.physics import (
     STATE_SIZE,
     Physics,
     PhysicsRecord,
+    act_kernel,
     deepmimic_state_kernel,
     diverged_kernel,
     fall_contact_kernel,
@@ -198,6 +199,18 @@ class Imitation(PicklesWithoutRecords, base.Task):
         self.diverged = self.diverged or physics.diverged()
         self.fallen = self.fallen or physics.fall_contact()
 
+    def control_step(self, action: np.ndarray, physics: Physics,
+                     nstep: int) -> tuple[float, collections.OrderedDict, float | None]:
+        """``act`` then ``step_outcome``, what ImitationEnvironment.step runs: two compiled calls with as little
+        Python around them as the checks allow. (Without a root wrench, the wrench bookkeeping of
+        ``_begin_control_step`` / ``_end_control_step`` has nothing to do.)"""
+        if physics.root_wrench is not None:  # the root assist, or another hook: Python every physics step
+            self.act(action, physics, nstep)
+            return self.step_outcome(physics)
+        if not act_kernel(physics.as_action(action), nstep, physics.act_record):
+            raise ValueError(f"action holds non-finite values: {action}")
+        return self._outcome(physics)
+
     def step_outcome(self, physics: Physics) -> tuple[float, collections.OrderedDict, float | None]:
         """``after_step``, then (``get_reward``, ``get_observation``, ``get_termination``), the fall and
         divergence checks, the clip's reference, the reward and the state computed in one compiled call.
@@ -205,9 +218,13 @@ class Imitation(PicklesWithoutRecords, base.Task):
         :class:`~mjhumanoid.environment.ImitationEnvironment` calls this instead of the four; the results are
         the same, bit for bit (``tests/test_tasks.py``)."""
         self._end_control_step()
-        t = self.clip_time(physics)
+        return self._outcome(physics)
+
+    def _outcome(self, physics: Physics) -> tuple[float, collections.OrderedDict, float | None]:
+        data = physics.data.ptr
+        t = self.start_time + data.time  # clip_time
         state = np.empty(STATE_SIZE)
-        diverged, fallen, reward = _step_outcome(self._step_record(physics), physics.data.ptr.contact.geom, t, state)
+        diverged, fallen, reward = _step_outcome(self._step_record(physics), data.contact.geom, t, state)
         self.fallen = self.fallen or fallen
         if diverged or self.diverged:
             self.diverged = True
