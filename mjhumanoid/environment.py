@@ -4,10 +4,11 @@ dm_control's ``step`` calls the task's ``before_step``, the physics' ``step``, t
 ``get_reward``, ``get_observation`` and ``get_termination`` one by one. For the imitation task these are the PD
 targets, the stable-PD physics, the fall and divergence checks, the clip's reference, the reward and DeepMimic's
 state: compiled kernels with Python in between, and a call from Python costs 0.2-3 us (more when the caches are
-cold after the physics). :class:`ImitationEnvironment` makes the first two one call (``Imitation.act``) and the
-last four another (``Imitation.step_outcome``), and is otherwise dm_control's environment: same reset, specs,
-time limit and TimeSteps, bit for bit (``tests/test_tasks.py``). With the root assist on, the physics runs per
-substep from Python as before; a task subclass that overrides any of the hooks is stepped as dm_control does.
+cold after the physics). :class:`ImitationEnvironment` hands the whole step to ``Imitation.control_step``, which
+makes the first two one compiled call and the last four another, and is otherwise dm_control's environment: same
+reset, specs, time limit and TimeSteps, bit for bit (``tests/test_tasks.py``). With a root wrench set (the root
+assist), the physics runs per substep from Python as before; a task subclass that overrides any of the hooks is
+stepped as dm_control does.
 """
 
 from __future__ import annotations
