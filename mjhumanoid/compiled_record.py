@@ -49,6 +49,3 @@ class PicklesWithoutRecords:
 
     def __getstate__(self) -> dict:
         return {name: value for name, value in self.__dict__.items() if name not in self._records}
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)

@@ -24,16 +24,14 @@ class ImitationEnvironment(control.Environment):
     """A ``control.Environment`` for a task with ``control_step(action, physics, nstep) -> (reward, observation,
     termination)`` (``before_step``, ``physics.step(nstep)``, ``after_step``, then the results of ``get_reward``,
     ``get_observation`` and ``get_termination``) and ``fuses_its_hooks()`` (whether that stands for the task's
-    hooks). Relies on ``control.Environment``'s private step counters,
-    as of dm-control 1.0.52."""
+    hooks). Relies on ``control.Environment``'s private step counters, as of dm-control 1.0.52."""
 
     def __init__(self, physics, task, **kwargs) -> None:
         super().__init__(physics, task, **kwargs)
         self._fused = task.fuses_its_hooks()
 
     def step(self, action: np.ndarray) -> dm_env.TimeStep:
-        """``control.Environment.step``, with the task's call before the physics and the physics made one call,
-        and the task's four calls after it made one."""
+        """``control.Environment.step``, with the task's hooks and the physics made one ``control_step``."""
         if not self._fused:
             return super().step(action)
         if self._reset_next_step:

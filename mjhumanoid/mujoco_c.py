@@ -6,8 +6,8 @@ straight from ``numba.njit`` code (see :func:`mjhumanoid.stable_pd.StablePD.adva
 
 The functions are resolved by name in the ``libmujoco`` the ``mujoco`` package ships (the very library its
 bindings use, so ``model_address``/``data_address`` pointers are valid for it). Pointers travel as ``uintp``.
-Compiled code that uses them can be cached: it refers to the symbols by name (numba's cache is keyed on the
-calling module, so change a signature here and clear ``__pycache__``).
+Compiled code that uses them can be cached: it refers to the symbols by name (:mod:`mjhumanoid.kernel_cache`
+clears numba's cache when this module, or any other kernel module, changes).
 
 Compiled code reads an ``mjData`` through :class:`DataViews`: one numba record (:mod:`mjhumanoid.compiled_record`)
 holding the addresses and the array views that the kernels use, built once per ``mjData`` (its buffers never
@@ -15,8 +15,9 @@ move).
 
 Caveat: the bindings turn MuJoCo's fatal errors (``mju_error``, e.g. an exhausted arena) into a Python
 ``mujoco.FatalError`` only around their own calls. Called from compiled code, MuJoCo's default handler prints
-the error and exits the process. Warnings (divergence, contact overflow) are unaffected: they are recorded in
-``mjData.warning`` as always.
+the error and exits the process. Warnings (divergence, contact overflow) are recorded in ``mjData.warning`` as
+always; MuJoCo's default handler may also append them to ``MUJOCO_LOG.TXT`` in the working directory (seen once
+in a test run of the divergence checks, hence its line in ``.gitignore``).
 """
 
 from __future__ import annotations

@@ -32,7 +32,6 @@ from mjhumanoid.physics import (
     STATE_SIZE,
     Physics,
     PhysicsRecord,
-    act_kernel,
     deepmimic_state_kernel,
     diverged_kernel,
     fall_contact_kernel,
@@ -207,8 +206,7 @@ class Imitation(PicklesWithoutRecords, base.Task):
         if physics.root_wrench is not None:  # the root assist, or another hook: Python every physics step
             self.act(action, physics, nstep)
             return self.step_outcome(physics)
-        if not act_kernel(physics.as_action(action), nstep, physics.act_record):
-            raise ValueError(f"action holds non-finite values: {action}")
+        physics.act(action, nstep)
         return self._outcome(physics)
 
     def step_outcome(self, physics: Physics) -> tuple[float, collections.OrderedDict, float | None]:
@@ -233,8 +231,8 @@ class Imitation(PicklesWithoutRecords, base.Task):
 
     @classmethod
     def fuses_its_hooks(cls) -> bool:
-        """Whether ``act`` and ``step_outcome`` stand for this class's hooks: false for a subclass that
-        overrides any of them, for which ImitationEnvironment then steps as dm_control does."""
+        """Whether ``control_step`` stands for this class's hooks: false for a subclass that overrides any of
+        them, for which ImitationEnvironment then steps as dm_control does."""
         hooks = ("before_step", "after_step", "get_reward", "get_observation", "get_termination")
         return all(getattr(cls, name) is getattr(Imitation, name) for name in hooks)
 

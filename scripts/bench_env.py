@@ -201,9 +201,10 @@ def main() -> None:
         line = f"  {label:26s} {np.median(ratios):5.2f}x [{ratios.min():.2f} - {ratios.max():.2f}]"
         if target is not None:
             op, bound = target
+            meets = (ratios >= bound) if op == ">=" else (ratios < bound)
             met = np.median(ratios) >= bound if op == ">=" else np.median(ratios) < bound
             line += f"  target {op} {bound:g}: {'met' if met else 'NOT met'} in the median, " \
-                    f"in {int(np.sum(ratios >= bound if op == '>=' else ratios < bound))} of {len(ratios)} rounds"
+                    f"in {int(meets.sum())} of {len(ratios)} rounds"
         print(line)
 
 
