@@ -19,6 +19,8 @@ Choices (each measured or taken from the reference implementation, see mjhumanoi
   foot creep. The creep turned the walking policy's heading by about 6 deg/s against pybullet's 1.5; with the
   noslip pass, 11 of 16 policy runs (4 skills, 4 start times) meet the transfer target instead of 8
   (``scripts/transfer_policies.py --rsi 3``).
+* Constraint islands off (``<flag island="disable"/>``): one character is one island, so finding islands is pure
+  overhead. Off, ``mj_step`` ran 4% faster on the walk benchmark's states, with bit-identical trajectories.
 * Collisions as pybullet's URDF loader sets them: self-collision on, except between a link and its ancestors.
 """
 
@@ -114,8 +116,9 @@ def character_to_mjcf(char: Character, root_height: float = 0.95) -> str:
     """The character MJCF (no floor, no lights: see scene.xml) as a string."""
     mj = ET.Element("mujoco", {"model": "humanoid3d"})
     ET.SubElement(mj, "compiler", {"angle": "radian", "autolimits": "true"})
-    ET.SubElement(mj, "option", {"timestep": _fmt([1 / 240]), "integrator": "Euler", "gravity": "0 0 -9.8",
-                                 "noslip_iterations": "5"})
+    option = ET.SubElement(mj, "option", {"timestep": _fmt([1 / 240]), "integrator": "Euler",
+                                          "gravity": "0 0 -9.8", "noslip_iterations": "5"})
+    ET.SubElement(option, "flag", {"island": "disable"})
     default = ET.SubElement(ET.SubElement(mj, "default"), "default", {"class": "humanoid3d"})
     ET.SubElement(default, "joint", {"armature": "0", "frictionloss": "0", "limited": "false"})
     ET.SubElement(default, "geom", {"friction": _fmt([GROUND_FRICTION, 0.005, 0.0001]), "rgba": RGBA})

@@ -17,7 +17,7 @@ from numba.experimental import structref
 from mjhumanoid import mujoco_c as mjc
 from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.layout import Layout
-from mjhumanoid.stable_pd import ControllerRecord, StablePD, advance_kernel
+from mjhumanoid.stable_pd import StablePD, advance_kernel
 
 __all__ = ["Physics", "PhysicsRecord", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE", "act_kernel",
            "deepmimic_state_kernel", "diverged_kernel", "fall_contact_kernel"]
@@ -201,7 +201,7 @@ class Physics(dm_mujoco.Physics):
 
     root_wrench: Callable[[Physics], np.ndarray] | None = None
     _record: tuple[mujoco.MjData, PhysicsRecord] | None = None  # (the mjData, its record), see kernel_record
-    _act: tuple[ControllerRecord, _ActRecord] | None = None  # (the controller's record, act's), see act_record
+    _act: tuple[mujoco.MjData, mujoco.MjOption, float, _ActRecord] | None = None  # see act_record
 
     @property
     def kernel_record(self) -> PhysicsRecord:
@@ -287,13 +287,15 @@ class Physics(dm_mujoco.Physics):
 
     @property
     def act_record(self) -> _ActRecord:
-        """What :func:`act_kernel` takes: the action's index tables and the controller's current record (rebuilt
-        for a new mjData or timestep)."""
-        pd = self.stable_pd.record_for(self.kernel_record.views)
-        if self._act is None or self._act[0] is not pd:
-            ix = self._index
-            self._act = (pd, _new_act_record(ix["ball_action"], ix["hinge_action"], pd))
-        return self._act[1]
+        """What :func:`act_kernel` takes: the action's index tables and the controller's current record, rebuilt
+        for a new mjData or timestep. (Checked on every control step, so it keeps the model's option struct to
+        read the timestep from: 0.25 us instead of 1.4 through the properties.)"""
+        act, data = self._act, self.data.ptr
+        if act is None or act[0] is not data or act[1].timestep != act[2]:
+            pd = self.stable_pd.record_for(self.kernel_record.views)
+            ix, opt = self._index, self.model.ptr.opt
+            self._act = act = (data, opt, opt.timestep, _new_act_record(ix["ball_action"], ix["hinge_action"], pd))
+        return act[3]
 
     def pd_targets_as_action(self, qpos: np.ndarray) -> np.ndarray:
         """The 36-D action whose PD targets are the joint positions in a MuJoCo ``qpos`` (e.g. a clip pose)."""

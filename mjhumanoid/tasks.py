@@ -14,6 +14,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
 import numba
 import numpy as np
 from dm_control.rl import control
@@ -31,7 +32,6 @@ from mjhumanoid.physics import (
     DEFAULT_FALL_CONTACT_BODIES,
     STATE_SIZE,
     Physics,
-    PhysicsRecord,
     deepmimic_state_kernel,
     diverged_kernel,
     fall_contact_kernel,
@@ -111,7 +111,7 @@ class Imitation(PicklesWithoutRecords, base.Task):
     """
 
     _records = ("_step",)
-    _step: tuple[PhysicsRecord, _StepRecord] | None = None  # see _step_record
+    _step: tuple[mujoco.MjData, _StepRecord] | None = None  # see _step_record
 
     def __init__(self, clip_name: str, physics: Physics, random=None, rsi: bool = True,
                  fall_contact_bodies: tuple[int, ...] | None = None,
@@ -222,7 +222,7 @@ class Imitation(PicklesWithoutRecords, base.Task):
         data = physics.data.ptr
         t = self.start_time + data.time  # clip_time
         state = np.empty(STATE_SIZE)
-        diverged, fallen, reward = _step_outcome(self._step_record(physics), data.contact.geom, t, state)
+        diverged, fallen, reward = _step_outcome(self._step_record(physics, data), data.contact.geom, t, state)
         self.fallen = self.fallen or fallen
         if diverged or self.diverged:
             self.diverged = True
@@ -251,18 +251,19 @@ class Imitation(PicklesWithoutRecords, base.Task):
         state = np.zeros(STATE_SIZE) if self.diverged else physics.deepmimic_state(t / self.clip.cycle_time % 1.0)
         return self._observation(state, t)
 
-    def _step_record(self, physics: Physics) -> _StepRecord:
-        """The _StepRecord of ``physics``'s current record; rebuilt if that changed."""
-        record = physics.kernel_record
-        if self._step is None or self._step[0] is not record:
+    def _step_record(self, physics: Physics, data: mujoco.MjData) -> _StepRecord:
+        """The _StepRecord of ``physics``, whose mjData is ``data``: rebuilt when that changed, as
+        ``physics.kernel_record`` then is (checked here without going through that property)."""
+        step = self._step
+        if step is None or step[0] is not data:
             reward = self._reward
-            self._step = (record, _new_step_record(record, self.clip.kernel_record, reward.reference_views,
-                                                   reward.kernel_record, np.empty(physics.model.nq),
-                                                   np.empty(physics.model.nv)))
-        return self._step[1]
+            self._step = step = (data, _new_step_record(physics.kernel_record, self.clip.kernel_record,
+                                                        reward.reference_views, reward.kernel_record,
+                                                        np.empty(physics.model.nq), np.empty(physics.model.nv)))
+        return step[1]
 
     def _observation(self, state: np.ndarray, t: float) -> collections.OrderedDict:
-        obs = collections.OrderedDict(state=state)
+        obs = collections.OrderedDict((("state", state),))  # a third faster than state=state
         if self.extra_observations:
             obs["clip_time"] = np.array([t])
             obs["root_assist"] = self._wrench.copy()

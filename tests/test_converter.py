@@ -72,3 +72,30 @@ def test_bad_character_file_fails_clearly(tmp_path):
     bad.write_text("{ not json")
     with pytest.raises(CharacterFormatError, match="not valid JSON"):
         load_character(bad, controller)
+
+
+@pytest.mark.parametrize("clip", ["walk", "getup_facedown"])
+def test_islands_off_leaves_trajectories_bit_identical(clip):
+    """The model disables constraint islands for speed (one character is one island): stepping with them on
+    gives the same trajectory, bit for bit, standing (walk) and lying on the floor (getup_facedown)."""
+    import mjhumanoid
+
+    island = int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
+    runs = []
+    for islands_on in (False, True):
+        env = mjhumanoid.load(clip, task_kwargs={"random": 1})
+        opt = env.physics.model.opt
+        assert opt.disableflags & island  # off in the model
+        if islands_on:
+            opt.disableflags &= ~island
+        env.reset()
+        rng = np.random.default_rng(0)
+        qpos = []
+        for _ in range(45):
+            phys = env.physics
+            action = phys.pd_targets_as_action(env.task.clip.qpos(env.task.clip_time(phys) + 1 / 30))
+            if env.step(action + 0.2 * rng.standard_normal(action.shape)).last():
+                env.reset()
+            qpos.append(phys.data.qpos.copy())
+        runs.append(np.array(qpos))
+    np.testing.assert_array_equal(runs[0], runs[1])

@@ -2,7 +2,9 @@
      Generated file: do not edit; run `python -m mjhumanoid.converter` to regenerate. -->
 <mujoco model="humanoid3d">
   <compiler angle="radian" autolimits="true" />
-  <option timestep="0.00416666667" integrator="Euler" gravity="0 0 -9.8" noslip_iterations="5" />
+  <option timestep="0.00416666667" integrator="Euler" gravity="0 0 -9.8" noslip_iterations="5">
+    <flag island="disable" />
+  </option>
   <default>
     <default class="humanoid3d">
       <joint armature="0" frictionloss="0" limited="false" />
