@@ -130,21 +130,26 @@ def _new_controller_record(*fields):  # pragma: no cover - compiled
 def advance_kernel(nstep, pd):  # pragma: no cover - compiled
     """``nstep`` x (stable-PD torques into ctrl, mj_step2, mj_step1) on the simulation ``pd.sim``; see
     StablePD.advance. ``pd.shared``: rows (controller address, simulation address, count) of the fields copied
-    every step."""
-    sim = pd.sim
+    every step. The record's fields are read once, before the loop: each read of an array field costs a
+    reference count, which made up a fifth of the PD error term's time."""
+    sim, shared, controller, cdata, h = pd.sim, pd.shared, pd.controller, pd.cdata, pd.h
+    model, data, qpos, qvel, ctrl = sim.model, sim.data, sim.qpos, sim.qvel, sim.ctrl
+    ball_qadr, ball_dadr, hinge_qadr, hinge_dadr = pd.ball_qadr, pd.ball_dadr, pd.hinge_qadr, pd.hinge_dadr
+    target_quat, target_angle, kp, kd, motor_dof = pd.target_quat, pd.target_angle, pd.kp, pd.kd, pd.motor_dof
+    bias, kp_err, rhs, acc = pd.bias, pd.kp_err, pd.rhs, pd.acc
     for _ in range(nstep):
-        for k in range(pd.shared.shape[0]):
-            mjc.mju_copy(pd.shared[k, 0], pd.shared[k, 1], pd.shared[k, 2])
-        mjc.mj_comPos(pd.controller, pd.cdata)
-        mjc.mj_crb(pd.controller, pd.cdata)  # M + armature (= h Kd)
-        mjc.mj_factorM(pd.controller, pd.cdata)
-        mjc.mj_rne(pd.controller, pd.cdata, 0, pd.bias.ctypes.data)  # C: gravity, Coriolis and centrifugal forces
-        _pd_error_torque(sim.qpos, sim.qvel, pd.ball_qadr, pd.ball_dadr, pd.hinge_qadr, pd.hinge_dadr,
-                         pd.target_quat, pd.target_angle, pd.kp, pd.kd, pd.bias, pd.h, pd.kp_err, pd.rhs)
-        mjc.mj_solveM(pd.controller, pd.cdata, pd.acc.ctypes.data, pd.rhs.ctypes.data, 1)
-        _pd_torque(pd.kp_err, pd.kd, sim.qvel, pd.acc, pd.h, pd.motor_dof, sim.ctrl)
-        mjc.mj_step2(sim.model, sim.data)
-        mjc.mj_step1(sim.model, sim.data)
+        for k in range(shared.shape[0]):
+            mjc.mju_copy(shared[k, 0], shared[k, 1], shared[k, 2])
+        mjc.mj_comPos(controller, cdata)
+        mjc.mj_crb(controller, cdata)  # M + armature (= h Kd)
+        mjc.mj_factorM(controller, cdata)
+        mjc.mj_rne(controller, cdata, 0, bias.ctypes.data)  # C: gravity, Coriolis and centrifugal forces
+        _pd_error_torque(qpos, qvel, ball_qadr, ball_dadr, hinge_qadr, hinge_dadr, target_quat, target_angle,
+                         kp, kd, bias, h, kp_err, rhs)
+        mjc.mj_solveM(controller, cdata, acc.ctypes.data, rhs.ctypes.data, 1)
+        _pd_torque(kp_err, kd, qvel, acc, h, motor_dof, ctrl)
+        mjc.mj_step2(model, data)
+        mjc.mj_step1(model, data)
 
 
 def _motor_dofs(model: mujoco.MjModel) -> np.ndarray:
