@@ -201,10 +201,9 @@ def main() -> None:
         line = f"  {label:26s} {np.median(ratios):5.2f}x [{ratios.min():.2f} - {ratios.max():.2f}]"
         if target is not None:
             op, bound = target
-            meets = (ratios >= bound) if op == ">=" else (ratios < bound)
-            met = np.median(ratios) >= bound if op == ">=" else np.median(ratios) < bound
-            line += f"  target {op} {bound:g}: {'met' if met else 'NOT met'} in the median, " \
-                    f"in {int(meets.sum())} of {len(ratios)} rounds"
+            passes = np.greater_equal if op == ">=" else np.less
+            line += f"  target {op} {bound:g}: {'met' if passes(np.median(ratios), bound) else 'NOT met'} in the " \
+                    f"median, in {int(passes(ratios, bound).sum())} of {len(ratios)} rounds"
         print(line)
 
 
