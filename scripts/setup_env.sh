@@ -9,15 +9,21 @@ STAMP="$VENV/.setup-stamp"
 PYTHON="${PYTHON:-python3.11}"
 command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
 
+# apt as root, or through sudo for a user; `env` carries DEBIAN_FRONTEND either way (a bare assignment after an
+# empty $SUDO would be run as a command).
+as_root() { if [ "$(id -u)" -eq 0 ]; then env DEBIAN_FRONTEND=noninteractive "$@"; else sudo env DEBIAN_FRONTEND=noninteractive "$@"; fi; }
+APT_UPDATED=""
+apt_install() {
+  [ -n "$APT_UPDATED" ] || { as_root apt-get update -qq; APT_UPDATED=1; }
+  as_root apt-get install -y -qq --no-install-recommends "$@" >/dev/null
+}
 if ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then
   echo "[setup] installing libosmesa6 (offscreen rendering)" >&2
-  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
-  $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libosmesa6 >/dev/null
+  apt_install libosmesa6
 fi
 if ! command -v chromium >/dev/null 2>&1; then
   echo "[setup] installing chromium (headless browser: the report test plays its videos)" >&2
-  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
-  $SUDO apt-get update -qq && $SUDO DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+  apt_install chromium
 fi
 
 WANT="$(cat "$ROOT/pyproject.toml" "$ROOT/scripts/setup_env.sh" | sha256sum | cut -d' ' -f1)"
