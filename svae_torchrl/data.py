@@ -1,9 +1,10 @@
 """Demonstration windows: fixed-length runs of consecutive steps of one skill, never crossing an episode.
 
-Reads the datasets ``scripts/collect_demos.py`` writes: ``root/<skill>/`` a torchrl replay buffer over
-``LazyMemmapStorage`` and ``root/card.json``. Windows are drawn by torchrl's ``SliceSampler`` on the episode id
-(``strict_length``: episodes shorter than the window are never drawn), from a seeded generator whose state
-``state_dict()`` / ``load_state_dict()`` save and restore, so a resumed training run draws the same windows.
+Writes (``write_storage``, ``card_entry``, for ``svae_torchrl.collect``) and reads the datasets: ``root/<skill>/``
+a torchrl replay buffer over ``LazyMemmapStorage`` and ``root/card.json``. Windows are drawn by torchrl's
+``SliceSampler`` on the episode id (``strict_length``: episodes shorter than the window are never drawn), from a
+seeded generator whose state ``state_dict()`` / ``load_state_dict()`` save and restore, so a resumed training run
+draws the same windows.
 
 >>> demos = DemoWindows("demos", "walk", window=32, seed=0)  # doctest: +SKIP
 >>> demos.sample(8)["state"].shape  # doctest: +SKIP
@@ -13,15 +14,18 @@ torch.Size([8, 32, 197])
 from __future__ import annotations
 
 import json
+import shutil
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, SliceSampler
 
+from mjhumanoid.tasks import RootAssist
 from svae_torchrl import keys
 
-__all__ = ["DemoWindows", "read_card"]
+__all__ = ["CARD", "DemoWindows", "card_entry", "read_card", "write_storage"]
 
 CARD = "card.json"
 
@@ -30,8 +34,41 @@ def read_card(root: str | Path) -> dict:
     """The dataset card of a collected dataset (per skill: expert, root assist, episodes, lengths, ...)."""
     path = Path(root) / CARD
     if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: {root} is not a dataset written by scripts/collect_demos.py")
+        raise FileNotFoundError(f"{path} not found: {root} is not a dataset written by scripts/collect_demos.py "
+                                "(svae_torchrl.collect)")
     return json.loads(path.read_text())
+
+
+def write_storage(episode_dirs: Sequence[Path], target: Path, scratch: Path) -> TensorDict:
+    """Concatenate memmapped episodes (in the order given) into a LazyMemmapStorage replay buffer dumped at
+    ``target``, built in the ``scratch`` folder; returns the concatenated data."""
+    data = torch.cat([TensorDict.load_memmap(path) for path in episode_dirs])
+    shutil.rmtree(scratch, ignore_errors=True)
+    buffer = ReplayBuffer(storage=LazyMemmapStorage(len(data), scratch_dir=scratch))
+    buffer.extend(data)
+    shutil.rmtree(target, ignore_errors=True)
+    buffer.dumps(target)
+    return data
+
+
+def card_entry(data: TensorDict, config: dict) -> dict:
+    """The dataset card's summary of one skill's data."""
+    ids = data[keys.EPISODE_ID]
+    lengths = torch.bincount(ids).tolist()
+    ends = data[keys.NEXT, "done"].reshape(-1)
+    falls = int(data[keys.NEXT, "terminated"].reshape(-1)[ends].sum())
+    wrench = data[keys.ROOT_ASSIST]
+    return {
+        **config,
+        "root_assist_gains": vars(RootAssist()) if config["root_assist"] else None,
+        "skill_id": int(data[keys.SKILL_ID][0]),
+        "num_steps": len(data),
+        "lengths": lengths,
+        "falls": falls,
+        "mean_reward": float(data[keys.NEXT, "reward"].mean()),
+        "mean_root_assist_force_N": float(wrench[:, :3].norm(dim=-1).mean()),
+        "mean_root_assist_torque_Nm": float(wrench[:, 3:].norm(dim=-1).mean()),
+    }
 
 
 class DemoWindows:

@@ -7,7 +7,9 @@ and resumable exactly (see :mod:`svae_torchrl.checkpoint`).
 
 from __future__ import annotations
 
+import dataclasses
 import random
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -221,3 +223,37 @@ def _truncate_csv_logs(folder: Path, step: int) -> None:
     for csv in folder.rglob("*.csv"):
         rows = csv.read_text().splitlines(keepends=True)
         csv.write_text("".join(r for r in rows if int(r.split(",", 1)[0]) <= step))
+
+
+_USAGE = """Train the trajectory CVAE with one of the paper's objectives (or ours); every config field is an override.
+
+    python scripts/train.py --objective nonvariational_mi --steps 300 --out_dir runs/nvmi
+    python scripts/train.py --out_dir runs/nvmi --steps 600 --resume      # continue exactly where it stopped
+    python scripts/train.py --data demos/ --objective variational_mi      # recorded demonstrations (DemoWindows)
+
+Fields, types and defaults: svae_torchrl/config.py (``--help`` lists them). Writes out_dir/checkpoint.pt and
+TorchRL CSV logs under out_dir/logs/scalars/ (train/*.csv every log_interval, eval/*.csv every eval_interval).
+"""
+
+
+def main(argv: list[str]) -> None:
+    if {"-h", "--help"} & set(argv):
+        print(_USAGE)
+        for f in dataclasses.fields(TrainConfig):
+            print(f"  --{f.name} (default {f.default!r})")
+        return
+    config = TrainConfig.from_args(argv)
+    result = train(config)
+    last = max(result.losses) if result.losses else None
+    if last is not None:
+        print(f"step {last}: loss {result.losses[last]:.6g}")
+    for step, metrics in sorted(result.evaluations.items()):
+        print(f"eval step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()))
+    print(f"checkpoint: {result.checkpoint}")
+
+
+if __name__ == "__main__":
+    try:
+        main(sys.argv[1:])
+    except ValueError as err:
+        sys.exit(f"train: {err}")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -12,10 +11,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from svae_torchrl.collect import collect_skill
+
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("collect_demos", ROOT / "scripts" / "collect_demos.py")
-collect_demos = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(collect_demos)
 
 CONFIG = {"expert": "tracking", "root_assist": False, "noise_std": 0.05, "rsi": True, "time_limit": 0.5,
           "seed": 3, "episodes": 4}
@@ -32,17 +30,17 @@ def _assert_identical(a: TensorDict, b: TensorDict) -> None:
 
 
 def test_interrupted_run_resumes_to_the_same_dataset(tmp_path):
-    whole = collect_demos.collect_skill(tmp_path / "whole", "kick", CONFIG)
+    whole = collect_skill(tmp_path / "whole", "kick", CONFIG)
 
     def interrupt(episode: int) -> None:
         if episode == 1:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        collect_demos.collect_skill(tmp_path / "cut", "kick", CONFIG, on_episode=interrupt)
+        collect_skill(tmp_path / "cut", "kick", CONFIG, on_episode=interrupt)
     kept = sorted(p.name for p in (tmp_path / "cut" / ".partial" / "kick").glob("episode_*"))
     assert kept == ["episode_000000", "episode_000001"]
-    resumed = collect_demos.collect_skill(tmp_path / "cut", "kick", CONFIG)
+    resumed = collect_skill(tmp_path / "cut", "kick", CONFIG)
     _assert_identical(_storage(tmp_path / "whole", "kick"), _storage(tmp_path / "cut", "kick"))
     assert resumed == whole
     assert not (tmp_path / "cut" / ".partial" / "kick").exists()
@@ -55,12 +53,12 @@ def test_interrupted_run_resumes_to_the_same_dataset(tmp_path):
     assert whole["mean_root_assist_force_N"] == 0.0 and whole["root_assist_gains"] is None
 
     with pytest.raises(ValueError, match="use another --out"):
-        collect_demos.collect_skill(tmp_path / "whole", "kick", {**CONFIG, "seed": 4})
+        collect_skill(tmp_path / "whole", "kick", {**CONFIG, "seed": 4})
 
 
 def test_cli_with_two_workers_matches_one_worker_and_writes_the_card(tmp_path):
     config = {**CONFIG, "root_assist": True, "noise_std": 0.0, "time_limit": 0.3, "seed": 1, "episodes": 3}
-    collect_demos.collect_skill(tmp_path / "one", "jump", config)
+    collect_skill(tmp_path / "one", "jump", config)
     args = ["--skills", "jump", "--episodes", "3", "--time-limit", "0.3", "--root-assist", "--seed", "1"]
     out = subprocess.run([sys.executable, "scripts/collect_demos.py", "--out", str(tmp_path / "two"), *args,
                           "--workers", "2"], cwd=ROOT, capture_output=True, text=True, timeout=120)

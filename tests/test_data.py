@@ -2,20 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 import torch
 
 from svae_torchrl import keys
+from svae_torchrl.collect import collect_skill
 from svae_torchrl.data import DemoWindows
 from svae_torchrl.envs import skill_names
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("collect_demos", ROOT / "scripts" / "collect_demos.py")
-collect_demos = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(collect_demos)
 
 WINDOW = 12
 
@@ -26,7 +23,7 @@ def dataset(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("demos")
     config = {"expert": "tracking", "root_assist": False, "noise_std": 0.0, "rsi": True, "time_limit": 2.0,
               "seed": 0, "episodes": 6}
-    collect_demos.collect_skill(root, "spin", config)
+    collect_skill(root, "spin", config)
     return root
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import os
 import subprocess
 import sys
@@ -15,13 +14,11 @@ from clip_windows import COMPLEX, SUBSKILLS, clip_episode
 
 from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.checkpoint import load_checkpoint
+from svae_torchrl.collect import collect_skill
 from svae_torchrl.config import OBJECTIVES, TrainConfig
 from svae_torchrl.training import train
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("collect_demos", ROOT / "scripts" / "collect_demos.py")
-collect_demos = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(collect_demos)
 TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
         "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "6",
         "--subskill_window", "5", "--eval_window", "8", "--eval_demos", "1", "--progress", "false"]
@@ -98,7 +95,7 @@ def demos(tmp_path_factory) -> Path:
     config = {"expert": "tracking", "root_assist": True, "noise_std": 0.0, "rsi": True, "time_limit": 0.5,
               "seed": 0, "episodes": 2}
     for skill in TrainConfig().skills():
-        collect_demos.collect_skill(root, skill, config)
+        collect_skill(root, skill, config)
     return root
 
 

@@ -18,7 +18,7 @@ from svae_torchrl.presets import Preset, parse_expert
 
 __all__ = ["collect", "check_windows", "dataset_notes"]
 
-COLLECT_SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "collect_demos.py"
+COLLECT_MODULE = "svae_torchrl.collect"  # run as python -m, so an installed package needs no checkout
 CONTROL_HZ = 30  # control steps per second of demonstration
 
 
@@ -43,7 +43,7 @@ def collect(root: Path, preset: Preset, env: Mapping[str, str]) -> list[str]:
         groups.setdefault(parse_expert(preset.demos.expert_of(skill)), []).append(skill)
     spec = preset.demos
     for (expert, assist), skills in groups.items():
-        cmd = [sys.executable, str(COLLECT_SCRIPT), "--out", str(root), "--skills", *skills, "--expert", expert,
+        cmd = [sys.executable, "-m", COLLECT_MODULE, "--out", str(root), "--skills", *skills, "--expert", expert,
                "--episodes", str(spec.episodes), "--time-limit", str(spec.time_limit), "--noise", str(spec.noise_std),
                "--seed", str(spec.seed), "--workers", str(spec.workers)]
         cmd += ["--root-assist"] if assist else []

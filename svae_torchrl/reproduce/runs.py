@@ -27,7 +27,7 @@ from svae_torchrl.presets import Preset
 
 __all__ = ["RunSpec", "RunResult", "plan_runs", "base_config", "run_all", "DONE"]
 
-TRAIN_SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "train.py"
+TRAIN_MODULE = "svae_torchrl.training"  # run as python -m, so an installed package needs no checkout
 DONE, LOG, CHECKPOINT = "done.json", "train.log", "checkpoint.pt"
 #: Rough time per step relative to cvae at the default model (measured here): longest runs start first.
 _RELATIVE_STEP_COST = {"cvae": 1.0, "composition_kl": 2.0, "variational_mi": 2.5, "nonvariational_mi": 3.0}
@@ -113,7 +113,7 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
     spec.out_dir.mkdir(parents=True, exist_ok=True)
     (spec.out_dir / DONE).unlink(missing_ok=True)
     resume = ["--resume"] if (spec.out_dir / CHECKPOINT).is_file() else []
-    cmd = [sys.executable, str(TRAIN_SCRIPT), *spec.args, *resume]
+    cmd = [sys.executable, "-m", TRAIN_MODULE, *spec.args, *resume]
     start = time.perf_counter()
     with (spec.out_dir / LOG).open("a") as log:
         offset = log.tell()

@@ -1,0 +1,172 @@
+"""Collect expert demonstrations per skill through TorchRL collectors into replay buffers on disk.
+
+Layout of ``--out``: ``<skill>/`` a torchrl ``ReplayBuffer`` over ``LazyMemmapStorage`` (``ReplayBuffer.dumps``),
+one step per row, episodes contiguous and in id order; ``card.json`` the dataset card (per skill: expert, root
+assist and its mean force, episodes, lengths, falls, mean reward, seed). Each finished episode is saved at once
+under ``.partial/<skill>/``; a rerun with the same ``--out`` keeps them and collects only the missing ones. Every
+episode is seeded from (seed, skill, episode id) alone, so the same seed gives the same dataset bit for bit,
+interrupted or not, with any number of workers.
+
+    python -m svae_torchrl.collect --out demos --skills walk jump --episodes 10 --expert tracking --root-assist
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector, MultiSyncCollector
+from tqdm import tqdm
+
+from svae_torchrl import keys
+from svae_torchrl.data import CARD, card_entry, read_card, write_storage
+from svae_torchrl.envs import DEFAULT_TIME_LIMIT, EXPERTS, expert_policy, make_env, make_worker_env, skill_names
+
+PARTIAL = ".partial"
+FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per worker
+
+
+def episode_record(traj: TensorDict, *, skill_id: int, expert_id: int, seed: int) -> TensorDict:
+    """The stored entries of one trajectory [T]: float32 states and actions, per-step ids, reward and flags."""
+    T = traj.shape[0]
+    ids = {name: torch.full((T,), value, dtype=torch.int64)
+           for name, value in ((keys.SKILL_ID, skill_id), (keys.EXPERT_ID, expert_id), (keys.SEED, seed))}
+    nxt = traj[keys.NEXT]
+    return TensorDict({
+        keys.STATE: traj[keys.STATE].float(),
+        keys.ACTION: traj[keys.ACTION].float(),
+        keys.CLIP_TIME: traj[keys.CLIP_TIME],
+        keys.ROOT_ASSIST: nxt[keys.ROOT_ASSIST],  # the wrench held over step t
+        keys.STEP_COUNT: traj[keys.STEP_COUNT],
+        keys.EPISODE_ID: traj[keys.EPISODE_ID].reshape(T),
+        **ids,
+        keys.NEXT: {key: nxt[key] for key in (keys.STATE, "reward", "done", "terminated", "truncated")},
+    }, batch_size=[T])
+
+
+def _episode_dir(partial: Path, episode: int) -> Path:
+    return partial / f"episode_{episode:06d}"
+
+
+def _make_collector(skill: str, todo: list[int], config: dict, workers: int):
+    env_kwargs = dict(seed=config["seed"], rsi=config["rsi"], time_limit=config["time_limit"],
+                      root_assist=config["root_assist"])
+    policy = functools.partial(expert_policy, config["expert"], skill, noise_std=config["noise_std"],
+                               seed=config["seed"])
+    common = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat", auto_register_policy_transforms=False)
+    if workers == 1:
+        return Collector(make_env(skill, episode_ids=todo, **env_kwargs), policy(),
+                         frames_per_batch=FRAMES_PER_WORKER, **common)
+    env_fns = [functools.partial(make_worker_env, skill, episode_ids=todo[w::workers], **env_kwargs)
+               for w in range(workers)]
+    return MultiSyncCollector(env_fns, policy_factory=policy, frames_per_batch=FRAMES_PER_WORKER * workers,
+                              **common)
+
+
+def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 1,
+                     on_episode: Callable[[int], None] | None = None) -> None:
+    """Play every episode of ``range(config["episodes"])`` not yet saved under ``partial`` and save it there."""
+    partial.mkdir(parents=True, exist_ok=True)
+    todo = [e for e in range(config["episodes"]) if not _episode_dir(partial, e).is_dir()]
+    if not todo:
+        return
+    skill_id, expert_id = skill_names().index(skill), EXPERTS.index(config["expert"])
+    collector = _make_collector(skill, todo, config, workers)
+    remaining = set(todo)
+    try:
+        with tqdm(total=len(todo), desc=f"{skill} episodes", unit="ep") as bar:
+            for batch in collector:
+                for traj in batch.split(_traj_lengths(batch)):
+                    episode = int(traj[keys.EPISODE_ID][0])
+                    if episode not in remaining:
+                        continue  # a surplus episode, or one another worker already finished
+                    record = episode_record(traj, skill_id=skill_id, expert_id=expert_id, seed=config["seed"])
+                    tmp = partial / f".tmp_{episode:06d}"
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    record.memmap_(tmp)
+                    tmp.rename(_episode_dir(partial, episode))
+                    remaining.discard(episode)
+                    bar.update(1)
+                    if on_episode is not None:
+                        on_episode(episode)
+                if not remaining:
+                    break
+    finally:
+        collector.shutdown()
+
+
+def _traj_lengths(batch: TensorDict) -> list[int]:
+    """Lengths of the contiguous trajectories of a flat ("cat") collector batch, from their episode ids."""
+    ids = batch[keys.EPISODE_ID].reshape(-1)
+    starts = torch.nonzero(torch.diff(ids, prepend=ids[:1] - 1)).reshape(-1).tolist() + [len(ids)]
+    return [b - a for a, b in zip(starts[:-1], starts[1:], strict=True)]
+
+
+def _card_or_empty(out: Path) -> dict:
+    return read_card(out) if (out / CARD).is_file() else {"skills": {}}
+
+
+def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1,
+                  on_episode: Callable[[int], None] | None = None) -> dict:
+    """Collect (or finish collecting) one skill's dataset under ``out`` and record it in the card."""
+    if config["expert"] not in EXPERTS:
+        raise ValueError(f"unknown expert {config['expert']!r}; choose one of {', '.join(EXPERTS)}")
+    card = _card_or_empty(out)
+    previous = card["skills"].get(skill)
+    if previous is not None:
+        before = {k: previous.get(k) for k in config}
+        if before != config:
+            raise ValueError(f"{out}: {skill!r} was collected with {before}, not {config}; use another --out")
+        return previous
+    partial = out / PARTIAL / skill
+    settings = partial / "config.json"
+    if settings.is_file() and json.loads(settings.read_text()) != config:
+        raise ValueError(f"{partial} holds episodes collected with {settings.read_text()}, not {config}")
+    partial.mkdir(parents=True, exist_ok=True)
+    settings.write_text(json.dumps(config))
+    collect_episodes(partial, skill, config, workers=workers, on_episode=on_episode)
+    episode_dirs = [_episode_dir(partial, e) for e in range(config["episodes"])]
+    entry = card_entry(write_storage(episode_dirs, out / skill, partial / "scratch"), config)
+    card = _card_or_empty(out)
+    card["skills"][skill] = entry
+    (out / CARD).write_text(json.dumps(card, indent=1))
+    shutil.rmtree(partial)
+    return entry
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="dataset folder (rerun to resume)")
+    parser.add_argument("--skills", nargs="*", default=list(skill_names()), help="catalogue skills")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per skill")
+    parser.add_argument("--expert", choices=EXPERTS, default="tracking", help="deepmimic: walk, jump, spinkick, "
+                        "backflip only; deepmimic_finetuned: walk (fine-tuned in mjhumanoid)")
+    parser.add_argument("--root-assist", action="store_true", help="apply the labelled root-assist wrench")
+    parser.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise (action units)")
+    parser.add_argument("--no-rsi", action="store_true", help="start every episode at the clip's first frame")
+    parser.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT, help="seconds per episode")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1, help="collector processes (MultiSyncCollector if > 1)")
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.workers < 1:
+        parser.error("--episodes and --workers must be at least 1")
+    args.out.mkdir(parents=True, exist_ok=True)
+    config = {"expert": args.expert, "root_assist": args.root_assist, "noise_std": args.noise,
+              "rsi": not args.no_rsi, "time_limit": args.time_limit, "seed": args.seed, "episodes": args.episodes}
+    start = time.perf_counter()
+    for skill in args.skills:
+        entry = collect_skill(args.out, skill, config, workers=args.workers)
+        print(f"{skill:10s} {entry['num_steps']:6d} steps  falls {entry['falls']:3d}/{args.episodes}  "
+              f"mean reward {entry['mean_reward']:.3f}  root assist {entry['mean_root_assist_force_N']:.0f} N")
+    print(f"collected {len(args.skills)} skill(s) in {time.perf_counter() - start:.1f} s -> {args.out}")
+
+
+if __name__ == "__main__":
+    main()
