@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 from mjhumanoid.catalogue import load_catalogue
 from svae_torchrl.modules import EncoderConfig, PolicyConfig, WaveNetConfig
+from svae_torchrl.objectives._composition import TAU_SOURCES
 
 OBJECTIVES = ("cvae", "variational_mi", "nonvariational_mi", "composition_kl")
-TAU_SOURCES = ("complex", "V")
 LOGGERS = ("csv", "tensorboard")
 _TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
 
@@ -33,7 +33,8 @@ class TrainConfig:
     reconstruct: tuple[str, ...] = ("complex", "subskills")  # window groups eq. 1 reconstructs
     lmbda: float = 0.1  # the paper's lambda: weight of the shaping term (MI bound or composition KL)
     beta: float = 1.0  # weight of eq. 1's KL(q(z|s) || N(0, I)); 1 is the paper's CVAE
-    tau_source: str = "complex"  # latent tau~ is generated from (MI objectives): "complex" posterior or "V"
+    tau_source: str = "subskill_sum"  # MI objectives: tau~ generated from V ("subskill_sum") or from the complex
+    # window's posterior ("complex_posterior", the paper's text; I(V; tau~) = 0 then: see TrajectoryMILoss)
     num_samples: int = 1  # N draws of (z_1:M, V, tau~) per row in the MI bound
 
     # Data.
@@ -45,6 +46,18 @@ class TrainConfig:
     batch_size: int = 16  # rows per composition batch (one complex + M subskill windows each)
     normalize_states: bool = True  # networks read states less the training data's per-dim mean, over its std
     state_std_floor: float = 0.05  # floor of that std (state units), for dims nearly constant in the data
+
+    # The decoder trained the way it is used (svae_torchrl/objectives/cvae.py, modules/wavenet.py, issue 12).
+    rollout_weight: float = 1.0  # weight of the free-running term: MSE (state stds) of the decoder's own cached
+    # rollout over each reconstructed window, from its first state under its z; 0 = teacher forcing only (paper)
+    rollout_noise: float = 0.05  # std of the Gaussian noise added to every fed-back state of that rollout (state
+    # stds): the decoder learns to steer back from states off the demonstrations
+    normalize_deltas: bool = True  # the decoder predicts (s_t+1 - s_t - mean) / std with the deltas' own mean and
+    # std, fitted once to the training demonstrations like the state normaliser (false: deltas over the state std)
+    delta_std_floor: float = 1e-3  # floor of that std (state units), for entries that barely move per step
+    valid_states: bool = True  # generated states are projected onto valid DeepMimic states in every rollout
+    # (training, tau~, evaluation): unit link quaternions with w >= 0, predicted phase wrapped to [0, 1), phase
+    # deltas wrapped to [-0.5, 0.5); needs the 197-D state (false for other data: no projection)
 
     # Model sizes.
     latent_dim: int = 16  # dimension of z
@@ -100,8 +113,12 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0 (0 disables), got {getattr(self, name)}")
         if self.complex_window < 2 and self.objective in ("variational_mi", "nonvariational_mi"):
             raise ValueError("the MI objectives need complex_window >= 2 to generate tau~")
-        if self.state_std_floor <= 0:
-            raise ValueError(f"state_std_floor must be > 0, got {self.state_std_floor}")
+        if self.state_std_floor <= 0 or self.delta_std_floor <= 0:
+            raise ValueError(f"state_std_floor and delta_std_floor must be > 0, got {self.state_std_floor}, "
+                             f"{self.delta_std_floor}")
+        if self.rollout_weight < 0 or self.rollout_noise < 0:
+            raise ValueError(f"rollout_weight and rollout_noise must be >= 0, got {self.rollout_weight}, "
+                             f"{self.rollout_noise}")
         if self.lr <= 0 or self.lmbda < 0 or self.beta < 0:
             raise ValueError(f"need lr > 0, lmbda >= 0, beta >= 0; got {self.lr}, {self.lmbda}, {self.beta}")
         if not self.wavenet_dilations or min(self.wavenet_dilations) < 1 or not self.policy_hidden:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
@@ -25,6 +26,7 @@ from svae_torchrl.checkpoint import global_rng_state, load_checkpoint, save_chec
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.evaluate import DEEPMIMIC_ACTION_DIM, DEEPMIMIC_STATE_DIM, EvalSet, evaluate
 from svae_torchrl.modules import (
+    StateLayout,
     make_encoder_network,
     make_policy_network,
     make_state_decoder_network,
@@ -54,16 +56,31 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
-def build_loss(config: TrainConfig, state_dim: int, action_dim: int, normalizer: StateNormalizer | None = None
-               ) -> CVAELoss:
+def state_layout(config: TrainConfig, state_dim: int) -> StateLayout | None:
+    """DeepMimic's valid-state layout when ``config.valid_states`` (which needs 197-D states), else None."""
+    if not config.valid_states:
+        return None
+    if state_dim != DEEPMIMIC_STATE_DIM:
+        raise ValueError(f"valid_states projects DeepMimic's {DEEPMIMIC_STATE_DIM}-D states, but the data's states "
+                         f"are {state_dim}-D; pass --valid_states false")
+    return StateLayout.deepmimic()
+
+
+def build_loss(config: TrainConfig, state_dim: int, action_dim: int, normalizer: StateNormalizer | None = None,
+               delta_normalizer: StateNormalizer | None = None) -> CVAELoss:
     """The objective ``config.objective`` over freshly initialised networks of the configured sizes, all sharing
-    ``normalizer`` (default: an identity one, so a checkpoint's fitted statistics always have a place to load)."""
+    ``normalizer``; the state decoder also gets ``delta_normalizer`` (when ``config.normalize_deltas``) and the
+    valid-state layout (when ``config.valid_states``). Normalisers default to identity ones, so a checkpoint's
+    fitted statistics always have a place to load."""
     latent = config.latent_dim
     norm = {"normalizer": StateNormalizer(state_dim) if normalizer is None else normalizer}
-    nets = (make_encoder_network(state_dim, latent, config.encoder_config(), **norm),
-            make_state_decoder_network(state_dim, latent, config.wavenet_config(), **norm),
+    deltas = (delta_normalizer or StateNormalizer(state_dim)) if config.normalize_deltas else None
+    decoder = make_state_decoder_network(state_dim, latent, config.wavenet_config(), **norm,
+                                         delta_normalizer=deltas, layout=state_layout(config, state_dim))
+    nets = (make_encoder_network(state_dim, latent, config.encoder_config(), **norm), decoder,
             make_policy_network(state_dim, latent, action_dim, config.policy_config(), **norm))
-    common = {"beta": config.beta, "reconstruct": config.reconstruct}
+    common = {"beta": config.beta, "reconstruct": config.reconstruct, "rollout_weight": config.rollout_weight,
+              "rollout_noise": config.rollout_noise}
     mi = {"lmbda": config.lmbda, "tau_source": config.tau_source, "num_samples": config.num_samples, **common}
     if config.objective == "cvae":
         return CVAELoss(*nets, **common)
@@ -75,12 +92,28 @@ def build_loss(config: TrainConfig, state_dim: int, action_dim: int, normalizer:
     return CompositionKLLoss(*nets, lmbda=config.lmbda, **common)
 
 
+def encoder_grad_shares(out: TensorDictBase, loss: CVAELoss) -> dict[str, float]:
+    """Each ``loss_*`` term's share of the encoder's gradient: ||d term / d encoder|| over the sum of those
+    norms (terms that do not reach the encoder get 0), keyed by the term's name without ``loss_``. Tells
+    whether a weight means anything: a shaping term with a share of 0.3% does not act."""
+    params = [p for p in loss.encoder_network.parameters() if p.requires_grad]
+    norms = {}
+    for key, value in out.items():
+        if key.startswith("loss_"):
+            grads = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True) \
+                if value.requires_grad else ()
+            norms[key[len("loss_"):]] = float(sum((g.pow(2).sum() for g in grads if g is not None),
+                                                  torch.zeros(())).sqrt())
+    total = sum(norms.values())
+    return {name: norm / total if total > 0 else 0.0 for name, norm in norms.items()}
+
+
 def load_trained(checkpoint: str | Path, state_dim: int, action_dim: int) -> tuple[CVAELoss, TrainConfig]:
     """The objective (networks and normaliser) of a training checkpoint, in eval mode, and its config."""
     state = load_checkpoint(Path(checkpoint))
     config = TrainConfig.from_dict(state["config"])
     loss = build_loss(config, state_dim, action_dim)
-    loss.load_state_dict(state["model"])
+    loss.load_state_dict(state["model"])  # the fitted normalisers are buffers of the model
     return loss.eval(), config
 
 
@@ -120,6 +153,21 @@ def fit_normalizer(config: TrainConfig, batches: CompositionBatches) -> StateNor
     return normalizer.fit_(states, min_std=config.state_std_floor)
 
 
+def fit_delta_normalizer(config: TrainConfig, batches: CompositionBatches) -> StateNormalizer | None:
+    """Per-dimension mean and std (floored at ``delta_std_floor``) of the deltas s_t+1 - s_t of every training
+    transition (phase deltas wrapped when ``valid_states``), or None when ``config.normalize_deltas`` is off."""
+    if not config.normalize_deltas:
+        return None
+    sources = (batches.complex_source, *batches.subskill_sources)
+    if not all(callable(getattr(s, "episodes", None)) for s in sources):
+        raise ValueError("normalize_deltas needs sources with episodes(); pass --normalize_deltas false")
+    layout = state_layout(config, batches.state_dim)
+    episodes = [e for s in sources for e in s.episodes()]
+    states, next_states = (torch.cat([e.get(key) for e in episodes]) for key in (keys.STATE, keys.NEXT_STATE))
+    deltas = next_states - states if layout is None else layout.difference(next_states, states)
+    return StateNormalizer(batches.state_dim).fit_(deltas, min_std=config.delta_std_floor)
+
+
 def make_eval_set(config: TrainConfig, batches: CompositionBatches) -> EvalSet:
     """The first ``eval_demos`` episodes of each skill (the sources' ``episodes()``), and the physics demo."""
     sources = (batches.complex_source, *batches.subskill_sources)
@@ -155,7 +203,8 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
     """
     seed_everything(config.seed)
     batches = batches or make_batches(config)
-    loss = build_loss(config, batches.state_dim, batches.action_dim, fit_normalizer(config, batches))
+    loss = build_loss(config, batches.state_dim, batches.action_dim, fit_normalizer(config, batches),
+                      fit_delta_normalizer(config, batches))
     optimiser = torch.optim.Adam(loss.parameters(), lr=config.lr)
     eval_set = make_eval_set(config, batches) if config.eval_interval else None
     path = Path(config.out_dir) / CHECKPOINT
@@ -176,6 +225,8 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
     for step in progress:
         out = loss(batches.sample(config.batch_size))
         total = sum(value for key, value in out.items() if key.startswith("loss_"))
+        logging = bool(config.log_interval) and step % config.log_interval == 0
+        shares = encoder_grad_shares(out, loss) if logging else {}  # no draws: resumes stay exact
         optimiser.zero_grad()
         total.backward()
         if config.max_grad_norm:
@@ -183,10 +234,12 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
         optimiser.step()
         result.losses[step] = total.item()
 
-        if config.log_interval and step % config.log_interval == 0:
+        if logging:
             logger.log_scalar("train/loss", result.losses[step], step=step)
             for name, value in out.items():
                 logger.log_scalar(f"train/{name}", value.item(), step=step)
+            for name, share in shares.items():
+                logger.log_scalar(f"train/grad_share/{name}", share, step=step)
             progress.set_postfix(loss=f"{result.losses[step]:.4g}")
         if eval_set is not None and step % config.eval_interval == 0:
             evaluate_and_log(step)

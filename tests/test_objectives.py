@@ -78,15 +78,17 @@ def test_forward_gives_finite_losses_and_detached_diagnostics(kind, data):
         assert value.requires_grad == key.startswith("loss_"), key
 
 
-def test_cvae_kl_term_is_beta_times_the_analytic_kl(data):
+def test_cvae_kl_term_is_beta_times_the_analytic_kl_per_state_entry(data):
+    """loss_kl = beta * KL / (T x D): the KL over the number of state entries the window's state term averages."""
     loss = make_loss("cvae", beta=0.25)
     out = loss(data)
     kl = torch.cat([kl_to_standard_normal(*loss.posterior(data[keys.COMPLEX])).flatten(),
                     kl_to_standard_normal(*loss.posterior(data[keys.SUBSKILLS])).flatten()]).mean()
+    entries = data[keys.COMPLEX].batch_size[-1] * STATE_DIM  # both groups' windows have 8 steps here
     torch.testing.assert_close(out["kl"], kl.detach())
-    torch.testing.assert_close(out["loss_kl"], 0.25 * kl)
+    torch.testing.assert_close(out["loss_kl"], 0.25 * kl / entries)
     loss.beta = 0.5  # schedulable
-    torch.testing.assert_close(loss(data)["loss_kl"], 0.5 * kl)
+    torch.testing.assert_close(loss(data)["loss_kl"], 0.5 * kl / entries)
 
 
 def test_cvae_reconstructs_a_plain_window_batch():
@@ -96,12 +98,12 @@ def test_cvae_reconstructs_a_plain_window_batch():
 
 
 @pytest.mark.parametrize("kind", MI_KINDS)
-@pytest.mark.parametrize("source", ["complex", "V"])
+@pytest.mark.parametrize("source", ["subskill_sum", "complex_posterior"])
 def test_a_gradient_step_on_the_mi_term_raises_its_bound(kind, source, data):
-    """The sign check: the paper's "+ lambda L_I" would lower the bound; our loss_mi = -lambda * bound raises it."""
+    """The sign check: the paper's "+ lambda L_I" would lower the bound; our loss_mi = -lambda * bound / L raises it."""
     loss = make_loss(kind, lmbda=2.0, tau_source=source)
     before = seeded(loss, data)
-    torch.testing.assert_close(before["loss_mi"].detach(), -2.0 * before["mi_bound"])
+    torch.testing.assert_close(before["loss_mi"].detach(), -2.0 * before["mi_bound"] / LATENT)
     before["loss_mi"].backward()
     with torch.no_grad():
         for p in loss.parameters():
@@ -137,16 +139,17 @@ def test_each_loss_decreases_over_a_few_dozen_steps_on_real_windows(kind, data):
 
 @pytest.mark.parametrize("kind", MI_KINDS)
 def test_both_tau_sources_generate_tau_and_train_the_decoders(kind, data):
-    """With tau_source="V" the bound ignores the complex window beyond its first state; with "complex" it
+    """With tau_source="subskill_sum" the bound ignores the complex window beyond its first state; with
+    "complex_posterior" it
     depends on it (through q(z | complex)). Either way the bound's gradient reaches the state decoder through
     tau~, and the policy where the bound reads tau~'s actions (Q_alpha of eq. 6; eq. 7's q(z | s_1:T) does not)."""
     later_changed = data.clone()
     later_changed[keys.COMPLEX, keys.STATE][:, 1:] += 0.5
-    for source in ("complex", "V"):
+    for source in ("subskill_sum", "complex_posterior"):
         loss = make_loss(kind, tau_source=source, num_samples=2)
         out = seeded(loss, data)
         depends = not torch.isclose(out["mi_bound"], seeded(loss, later_changed)["mi_bound"])
-        assert depends == (source == "complex"), source
+        assert depends == (source == "complex_posterior"), source
         out["loss_mi"].backward()
         for net, reached in ((loss.state_decoder_network, True), (loss.policy_network, kind == "variational")):
             assert reached == any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters()), source

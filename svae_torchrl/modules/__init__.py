@@ -9,6 +9,7 @@ from svae_torchrl.modules.networks import (
     make_variational_network,
 )
 from svae_torchrl.modules.policy import GaussianPolicy, PolicyConfig
+from svae_torchrl.modules.state_layout import StateLayout
 from svae_torchrl.modules.wavenet import ConditionalWaveNet, WaveNetCache, WaveNetConfig
 
 __all__ = [
@@ -17,6 +18,7 @@ __all__ = [
     "EncoderConfig",
     "GaussianPolicy",
     "PolicyConfig",
+    "StateLayout",
     "TrajectoryEncoder",
     "WaveNetCache",
     "WaveNetConfig",

@@ -12,6 +12,7 @@ from tensordict.nn import TensorDictModule
 from svae_torchrl import keys
 from svae_torchrl.modules.encoder import EncoderConfig, TrajectoryEncoder
 from svae_torchrl.modules.policy import GaussianPolicy, PolicyConfig
+from svae_torchrl.modules.state_layout import StateLayout
 from svae_torchrl.modules.wavenet import ConditionalWaveNet, WaveNetConfig
 from svae_torchrl.normalizer import StateNormalizer
 
@@ -26,12 +27,16 @@ def make_encoder_network(state_dim: int, latent_dim: int, config: EncoderConfig 
 
 def make_state_decoder_network(state_dim: int, latent_dim: int,
                                config: WaveNetConfig | None = None, *,
-                               normalizer: StateNormalizer | None = None) -> TensorDictModule:
+                               normalizer: StateNormalizer | None = None,
+                               delta_normalizer: StateNormalizer | None = None,
+                               layout: StateLayout | None = None) -> TensorDictModule:
     """P(s_t+1 | s_1:t, z): reads "state" [..., T, D] and "z" [..., T, L]; writes "next_state_loc",
     "next_state_scale" [..., T, K, D] and "next_state_logits" [..., T, K]. Its ``.module`` is the
-    :class:`ConditionalWaveNet`, whose ``rollout`` generates with the cache."""
-    return TensorDictModule(ConditionalWaveNet(state_dim, latent_dim, config or WaveNetConfig(), normalizer),
-                            in_keys=[keys.STATE, keys.Z],
+    :class:`ConditionalWaveNet`, whose ``rollout`` generates with the cache; ``delta_normalizer`` and
+    ``layout`` as there (deltas in their own std; valid generated states)."""
+    wavenet = ConditionalWaveNet(state_dim, latent_dim, config or WaveNetConfig(), normalizer,
+                                 delta_normalizer=delta_normalizer, layout=layout)
+    return TensorDictModule(wavenet, in_keys=[keys.STATE, keys.Z],
                             out_keys=[keys.NEXT_STATE_LOC, keys.NEXT_STATE_SCALE, keys.NEXT_STATE_LOGITS])
 
 

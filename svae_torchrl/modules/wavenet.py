@@ -10,7 +10,9 @@ The one-step update (fast-wavenet style, Paine et al., 2016) pushes each new inp
 pre-activations of the times ahead (:class:`WaveNetCache`), with the same weights rearranged once per rollout
 (state normaliser and biases folded in) so that a step is a few small ``addmm`` calls per layer: the two
 paths agree to rounding, and generation costs O(1) per step instead of re-running the stack over the prefix.
-States are raw on both sides; the network normalises its inputs and maps its outputs back.
+States are raw on both sides; the network normalises its inputs and maps its outputs back. Predicted deltas
+s_t+1 - s_t are in units of their own std over the data (a second normaliser, fitted to the deltas), and every
+generated state is projected onto valid states (:class:`~svae_torchrl.modules.state_layout.StateLayout`).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from torch import Tensor, nn
 
 from svae_torchrl.modules._checks import check_input
 from svae_torchrl.modules.distributions import DiagGaussianMixture
+from svae_torchrl.modules.state_layout import StateLayout
 from svae_torchrl.normalizer import StateNormalizer
 
 RolloutMode = Literal["mean", "sample"]
@@ -130,10 +133,16 @@ class ConditionalWaveNet(nn.Module):
         config: layer sizes and output options.
         normalizer: the network reads normalised states and predicts in normalised units, mapped back to raw
             units on output (None: the identity); shared with the other networks.
+        delta_normalizer: (mean, std) of the deltas s_t+1 - s_t over the data (predict_delta only): the head
+            predicts (delta - mean) / std, so every entry's target is O(1) however little it moves per step
+            (None: deltas in units of the state std, as before deltas had their own).
+        layout: keeps generated states valid (unit quaternions, phase wrapped; :class:`StateLayout`) and wraps
+            phase deltas (None: states are unconstrained).
     """
 
     def __init__(self, state_dim: int, latent_dim: int, config: WaveNetConfig = WaveNetConfig(),
-                 normalizer: StateNormalizer | None = None) -> None:
+                 normalizer: StateNormalizer | None = None, *, delta_normalizer: StateNormalizer | None = None,
+                 layout: StateLayout | None = None) -> None:
         super().__init__()
         if state_dim < 1 or latent_dim < 1:
             raise ValueError(f"state_dim and latent_dim must be positive, got {state_dim}, {latent_dim}")
@@ -141,9 +150,13 @@ class ConditionalWaveNet(nn.Module):
             raise ValueError(f"need kernel_size >= 2, positive dilations and num_stacks >= 1, got {config}")
         if config.num_mixtures < 1:
             raise ValueError(f"num_mixtures must be >= 1, got {config.num_mixtures}")
-        if normalizer is not None and normalizer.dim != state_dim:
-            raise ValueError(f"the normaliser is for {normalizer.dim}-D states, not {state_dim}-D")
+        for name, module in (("normaliser", normalizer), ("delta normaliser", delta_normalizer), ("layout", layout)):
+            if module is not None and module.dim != state_dim:
+                raise ValueError(f"the {name} is for {module.dim}-D states, not {state_dim}-D")
+        if delta_normalizer is not None and not config.predict_delta:
+            raise ValueError("a delta normaliser needs WaveNetConfig(predict_delta=True)")
         self.state_dim, self.latent_dim, self.config, self.normalizer = state_dim, latent_dim, config, normalizer
+        self.delta_normalizer, self.layout = delta_normalizer, layout
         channels, skip = config.residual_channels, config.skip_channels
         self.input = nn.Linear(state_dim, channels)
         self.layers = nn.ModuleList(
@@ -167,20 +180,55 @@ class ConditionalWaveNet(nn.Module):
             return weight.new_zeros(self.state_dim), weight.new_ones(self.state_dim)
         return self.normalizer.loc, self.normalizer.scale
 
+    def _output_affine(self) -> tuple[Tensor, Tensor]:
+        """(shift, unit) of the head's output: a predicted mean m means s_t + shift + unit * m (predict_delta)
+        or shift + unit * m. Deltas: the delta normaliser's (mean, std) of s_t+1 - s_t, else (0, the state
+        std); states: the state normaliser's (mean, std)."""
+        if self.config.predict_delta and self.delta_normalizer is not None:
+            return self.delta_normalizer.loc, self.delta_normalizer.scale
+        mean, std = self._state_affine()
+        return (torch.zeros_like(mean) if self.config.predict_delta else mean), std
+
     def _mixture_params(self, skip_sum: Tensor, state: Tensor) -> MixtureParams:
         """Head output for skip sums [..., S] at raw states [..., D] -> (loc, scale, logits), raw units."""
         k, d = self.config.num_mixtures, self.state_dim
         out = self.head(skip_sum)
         logits = out[..., :k]
         loc, log_std = out[..., k:].unflatten(-1, (2, k, d)).unbind(-3)
-        scale = log_std.clamp(self.config.min_log_std, self.config.max_log_std).exp()
-        if self.normalizer is not None:
-            loc, scale = self.normalizer.scale * loc, self.normalizer.scale * scale
-            if not self.config.predict_delta:
-                loc = loc + self.normalizer.loc
+        shift, unit = self._output_affine()
+        loc = shift + unit * loc
+        scale = unit * log_std.clamp(self.config.min_log_std, self.config.max_log_std).exp()
         if self.config.predict_delta:
             loc = loc + state.unsqueeze(-2)
         return loc, scale, logits
+
+    def step_nll(self, params: MixtureParams, state: Tensor, next_state: Tensor) -> Tensor:
+        """-log P(s_t+1 | s_1:t, z) per step, averaged over the D state entries, [...], in the units the head
+        predicts in: deltas s_t+1 - s_t (phase wrapped, see :class:`StateLayout`) less their mean, over their
+        std (predict_delta), or normalised states. A per-dimension mean, so its size does not grow with D.
+
+        Args:
+            params: the decoder's output for s_t (loc, scale [..., K, D], logits [..., K]).
+            state, next_state: s_t and s_t+1, raw, [..., D].
+        """
+        loc, scale, logits = params
+        shift, unit = self._output_affine()
+        if self.config.predict_delta:
+            delta = next_state - state if self.layout is None else self.layout.difference(next_state, state)
+            target, loc = (delta - shift) / unit, (loc - state.unsqueeze(-2) - shift) / unit
+        else:
+            target, loc = (next_state - shift) / unit, (loc - shift) / unit
+        return -DiagGaussianMixture(loc, scale / unit, logits).log_prob(target) / self.state_dim
+
+    def state_error(self, state: Tensor, reference: Tensor) -> Tensor:
+        """(state - reference) / the state std per entry, [..., D]: the phase difference wrapped (layout)."""
+        delta = state - reference if self.layout is None else self.layout.difference(state, reference)
+        return delta / self._state_affine()[1]
+
+    def valid(self, state: Tensor) -> Tensor:
+        """state [..., D] projected onto valid states by the layout (unit quaternions, phase in [0, 1));
+        unchanged without a layout."""
+        return state if self.layout is None else self.layout.project(state)
 
     def forward(self, state: Tensor, z: Tensor) -> MixtureParams:
         """Teacher-forced pass: output t parametrises P(s_t+1 | s_1:t, z).
@@ -286,11 +334,11 @@ class ConditionalWaveNet(nn.Module):
         """The head's weights for the mean of a single Gaussian only, in raw units: (W1, b1, W_loc), with the
         hidden layer given one more unit that is always 1 and carries the output bias (one ``addmm`` less)."""
         d = self.state_dim
-        mean, std = self._state_affine()
+        shift, unit = self._output_affine()
         hidden, out = self.head[1], self.head[3]
-        loc_bias = std * out.bias[1: 1 + d] + (0.0 if self.config.predict_delta else mean)
+        loc_bias = unit * out.bias[1: 1 + d] + shift
         hidden_weight = torch.cat([hidden.weight.t(), hidden.weight.new_zeros(hidden.in_features, 1)], dim=1)
-        loc_weight = torch.cat([(std[:, None] * out.weight[1: 1 + d]).t(), loc_bias[None]])
+        loc_weight = torch.cat([(unit[:, None] * out.weight[1: 1 + d]).t(), loc_bias[None]])
         return hidden_weight, torch.cat([hidden.bias, hidden.bias.new_ones(1)]), loc_weight
 
     @staticmethod
@@ -309,35 +357,46 @@ class ConditionalWaveNet(nn.Module):
         if mode not in ("mean", "sample"):
             raise ValueError(f"mode must be 'mean' or 'sample', got {mode!r}")
 
-    def rollout(self, first_state: Tensor, z: Tensor, steps: int, *, mode: RolloutMode = "mean") -> Tensor:
+    def rollout(self, first_state: Tensor, z: Tensor, steps: int, *, mode: RolloutMode = "mean",
+                noise_std: float = 0.0) -> Tensor:
         """Generate s_2:steps+1 from s_1 = first_state [N, D] under z [N, L], with the per-layer cache.
 
         mode "mean" feeds back each predicted mean; "sample" a reparameterised sample (see
-        :meth:`DiagGaussianMixture.sample`). Differentiable in the parameters, first_state and z.
-        Returns the trajectory including the first state, [N, steps + 1, D].
+        :meth:`DiagGaussianMixture.sample`). Every generated state is made valid (:meth:`valid`) before it is
+        returned and fed back. ``noise_std`` > 0 (training): what is fed back is the generated state plus
+        Gaussian noise of that many state stds (the state normaliser's; made valid again), so the decoder
+        learns to steer back from states off the demonstrations; the returned states are the predictions.
+        Differentiable in the parameters, first_state and z. Returns [N, steps + 1, D], s_1 included.
+
+        This is the one rollout of the package: training's free-running loss, tau~ and evaluation use it.
         """
         self._check_rollout(first_state, z, steps, mode)
-        cache, state, states = self.init_cache(z), first_state, [first_state]
-        if mode == "mean" and cache.weights.mean_head is not None:  # only the mean is needed: no scale, logits
+        if noise_std < 0:
+            raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+        cache, fed, states = self.init_cache(z), first_state, [first_state]
+        fast = mode == "mean" and cache.weights.mean_head is not None  # only the mean is needed: no scale, logits
+        if fast:
             hidden_weight, hidden_bias, loc_weight = cache.weights.mean_head
-            for _ in range(steps):
-                hidden = F.relu(torch.addmm(hidden_bias, F.relu(self._advance(state, cache)), hidden_weight))
-                state = torch.addmm(state, hidden, loc_weight) if self.config.predict_delta else hidden @ loc_weight
-                states.append(state)
-        else:
-            for _ in range(steps):
-                params, cache = self.step(state, cache)
+        noise_scale = noise_std * self._state_affine()[1]
+        for _ in range(steps):
+            if fast:
+                hidden = F.relu(torch.addmm(hidden_bias, F.relu(self._advance(fed, cache)), hidden_weight))
+                state = torch.addmm(fed, hidden, loc_weight) if self.config.predict_delta else hidden @ loc_weight
+            else:
+                params, cache = self.step(fed, cache)
                 state = self._draw(params, mode)
-                states.append(state)
+            state = self.valid(state)
+            states.append(state)
+            fed = self.valid(state + noise_scale * torch.randn_like(state)) if noise_std else state
         return torch.stack(states, dim=-2)
 
     def rollout_naive(self, first_state: Tensor, z: Tensor, steps: int, *, mode: RolloutMode = "mean") -> Tensor:
-        """Same as :meth:`rollout` but re-runs the full stack over the whole prefix at every step (O(T^2));
-        kept as the reference for tests and benchmarks."""
+        """Same as :meth:`rollout` (without noise) but re-runs the full stack over the whole prefix at every
+        step (O(T^2)); kept as the reference for tests and benchmarks."""
         self._check_rollout(first_state, z, steps, mode)
         states = first_state.unsqueeze(-2)
         for _ in range(steps):
             loc, scale, logits = self._teacher_forced(states, z.unsqueeze(-2))
-            state = self._draw((loc[:, -1], scale[:, -1], logits[:, -1]), mode)
+            state = self.valid(self._draw((loc[:, -1], scale[:, -1], logits[:, -1]), mode))
             states = torch.cat([states, state.unsqueeze(-2)], dim=-2)
         return states

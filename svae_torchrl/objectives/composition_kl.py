@@ -8,25 +8,26 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from svae_torchrl.modules.distributions import kl_diag_gaussians
-from svae_torchrl.objectives._composition import CompositionLoss
+from svae_torchrl.objectives._composition import CompositionLoss, bound_dim
 from svae_torchrl.objectives.cvae import Group, Posterior
 
 
 class CompositionKLLoss(CompositionLoss):
     """Our composition objective (not in the paper)::
 
-        L = eq. 1 + lmbda * KL( q(z | complex window) || N(sum_i loc_i, sum_i scale_i^2) )
+        L = eq. 1 + lmbda * KL( q(z | complex window) || N(sum_i loc_i, sum_i scale_i^2) ) / L_z
 
     where loc_i, scale_i parametrise q(z | subskill i window) (rows of the batch pair a complex window with
     one window of each subskill; layout in :mod:`svae_torchrl.keys`). N(sum loc_i, sum scale_i^2) is the law
     of V = z_1 + ... + z_M, so the term asks the complex skill's embedding to be distributed as the sum of
     its subskills' embeddings: the paper's goal z_A = z_a + ... + z_d (section 3), imposed directly, with no
-    generated trajectory. Gradients reach both sides (the complex and the subskill posteriors).
+    generated trajectory. Gradients reach both sides (the complex and the subskill posteriors). The KL (nats)
+    is divided by the latent size L_z: per dimension, like eq. 1's rescaled terms (:class:`CVAELoss`).
 
     Args, keyword args: the networks, ``beta`` and ``reconstruct`` as for :class:`CVAELoss`; ``lmbda``: weight
     of the KL (schedulable). Default 1.0.
 
-    Returns: eq. 1's entries (see :class:`CVAELoss`), ``loss_composition`` = lmbda * mean KL, and detached
+    Returns: eq. 1's entries (see :class:`CVAELoss`), ``loss_composition`` = lmbda * mean KL / L_z, and detached
     ``composition_kl`` (unweighted) and ``additivity_error`` (mean ||loc_complex - sum_i loc_i||).
 
     Examples:
@@ -60,4 +61,4 @@ class CompositionKLLoss(CompositionLoss):
     def _composition_terms(self, windows: Mapping[Group, TensorDictBase],
                            posteriors: Mapping[Group, Posterior]) -> dict[str, Tensor]:
         kl = self.loss_composition(posteriors).mean()
-        return {"loss_composition": self.lmbda * kl, "composition_kl": kl.detach()}
+        return {"loss_composition": self.lmbda * kl / bound_dim(posteriors), "composition_kl": kl.detach()}

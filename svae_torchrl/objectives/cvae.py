@@ -29,6 +29,22 @@ class CVAELoss(LossModule):
     per window, averaged over windows. The expectation uses one reparameterised sample of z per window; the
     KL is analytic. ``beta = 1`` is the paper's objective (beta != 1 is the beta-CVAE of its section 5).
 
+    Scale (so that weights mean something): summed over T x 197 entries eq. 1 is thousands of nats a window,
+    which drowns any term added to it. Here each reconstruction term is a per-step, per-dimension mean (the
+    state term in the decoder's units, deltas over their own std: :meth:`ConditionalWaveNet.step_nll`), and
+    the KL is divided by T x D, the number of state entries its window's state term averages over, so
+    ``beta = 1`` keeps eq. 1's balance between the KL and the state term (the action term, a per-dimension
+    mean too, weighs as much as the state term instead of A/D as much).
+
+    Free running (``rollout_weight`` > 0, beyond the paper): the decoder is evaluated free-running but eq. 1
+    trains it teacher-forced, and the two differ (the first reproduction: one-step MSE 2.4, 32-step rollouts
+    5.8 -> 31.9). ``loss_rollout`` = rollout_weight x the mean squared error, over the window's steps and
+    the state entries in units of the state std (phase wrapped), between the decoder's own rollout from the
+    window's first state under the same z (:meth:`ConditionalWaveNet.rollout`, valid states, fed back with
+    ``rollout_noise`` state stds of Gaussian noise) and the window's states s_2:T+1. It is the free-running
+    Gaussian NLL of the demonstration at unit variance in those units, less its constant, times 2; the
+    gradient reaches the decoder and, through z, the encoder.
+
     Input: a composition batch (layout in :mod:`svae_torchrl.keys`): the windows of every group named in
     ``reconstruct`` are reconstructed, all windows weighted equally. A plain window batch ``w`` [B, T] is
     ``TensorDict({"complex": w}, batch_size=w.batch_size[:1])`` with ``reconstruct=("complex",)``. Windows
@@ -42,10 +58,13 @@ class CVAELoss(LossModule):
     Keyword Args:
         beta: weight of the KL term (schedulable: ``loss.beta = 0.1``). Default 1.0.
         reconstruct: which groups of the batch eq. 1 is applied to. Default ``("complex", "subskills")``.
+        rollout_weight: weight of the free-running term (0: eq. 1 alone, the paper's). Default 0.
+        rollout_noise: std of the noise fed back in that rollout, in state stds. Default 0.
 
-    Returns (from ``forward``): ``loss_action``, ``loss_state``, ``loss_kl`` (beta * KL), whose sum is eq. 1,
-    and detached diagnostics ``kl`` (unweighted, per window), ``action_mse`` and ``state_mse`` (one-step,
-    teacher-forced, of the predicted means).
+    Returns (from ``forward``): ``loss_action``, ``loss_state``, ``loss_kl`` (beta * KL / (T x D)), whose sum is
+    eq. 1 rescaled, and detached diagnostics ``kl`` (unweighted, nats per window), ``action_mse`` and
+    ``state_mse`` (one-step, teacher-forced, of the predicted means, raw units); with ``rollout_weight`` > 0
+    also ``loss_rollout`` and detached ``rollout_mse`` (unweighted).
 
     Examples:
         >>> import torch
@@ -110,6 +129,8 @@ class CVAELoss(LossModule):
         *,
         beta: float = 1.0,
         reconstruct: Iterable[Group] = GROUPS,
+        rollout_weight: float = 0.0,
+        rollout_noise: float = 0.0,
     ) -> None:
         super().__init__()
         self.encoder_network = encoder_network
@@ -119,6 +140,15 @@ class CVAELoss(LossModule):
         self.reconstruct: tuple[Group, ...] = tuple(reconstruct)
         if not self.reconstruct or any(g not in GROUPS for g in self.reconstruct):
             raise ValueError(f"reconstruct must name one or more of {GROUPS}, got {self.reconstruct}")
+        if rollout_weight < 0 or rollout_noise < 0:
+            raise ValueError(f"rollout_weight and rollout_noise must be >= 0, got {rollout_weight}, {rollout_noise}")
+        decoder = getattr(state_decoder_network, "module", None)
+        if not all(callable(getattr(decoder, name, None)) for name in ("step_nll", "rollout", "state_error")):
+            raise ValueError("state_decoder_network.module must provide step_nll, rollout and state_error, "
+                             "e.g. make_state_decoder_network(...)")
+        self.rollout_weight, self.rollout_noise = float(rollout_weight), float(rollout_noise)
+        if self.rollout_weight > 0:
+            self.out_keys = [*type(self).out_keys, "loss_rollout", "rollout_mse"]
 
     @property
     def functional(self) -> bool:
@@ -181,23 +211,37 @@ class CVAELoss(LossModule):
         return self.state_decoder_network(self.policy_network(decoded))
 
     def loss_action(self, decoded: TensorDictBase) -> Tensor:
-        """-sum_t log pi(a_t | s_t, z) per window."""
+        """-log pi(a_t | s_t, z) per step and action entry, averaged over both: one per window."""
         k = self.tensor_keys
         action = decoded.get(k.action)
         loc = decoded.get(k.action_loc)
         _check_same_shape(action, loc, "action")
-        return -diag_gaussian_log_prob(action, loc, decoded.get(k.action_scale)).sum(-1)
+        return -diag_gaussian_log_prob(action, loc, decoded.get(k.action_scale)).mean(-1) / action.shape[-1]
 
     def loss_state(self, decoded: TensorDictBase) -> Tensor:
-        """-sum_t log P(s_t+1 | s_1:t, z) per window."""
-        next_state = decoded.get(self.tensor_keys.next_state)
-        mixture = self._next_state_mixture(decoded)
-        _check_same_shape(next_state, mixture.mean, "next state")
-        return -mixture.log_prob(next_state).sum(-1)
+        """-log P(s_t+1 | s_1:t, z) per step and state entry (:meth:`ConditionalWaveNet.step_nll`), averaged
+        over both: one per window."""
+        k = self.tensor_keys
+        next_state, state = decoded.get(k.next_state), decoded.get(k.state)
+        params = (decoded.get(k.next_state_loc), decoded.get(k.next_state_scale), decoded.get(k.next_state_logits))
+        _check_same_shape(next_state, params[0][..., 0, :], "next state")
+        return self.state_decoder_network.module.step_nll(params, state, next_state).mean(-1)
 
     def loss_kl(self, posterior: Posterior) -> Tensor:
-        """KL(q(z | s_1:T) || N(0, I)) per window (unweighted)."""
+        """KL(q(z | s_1:T) || N(0, I)) per window (unweighted, nats)."""
         return kl_to_standard_normal(*posterior)
+
+    def rollout_error(self, windows: TensorDictBase, z: Tensor) -> Tensor:
+        """Mean squared error per window of the decoder's free-running rollout (noise ``rollout_noise``) from
+        each window's first state under z [..., L] against its s_2:T+1, in state stds (phase wrapped)."""
+        k = self.tensor_keys
+        decoder = self.state_decoder_network.module
+        states, next_states = windows.get(k.state), windows.get(k.next_state)
+        lead, steps, dim = states.shape[:-2], states.shape[-2], states.shape[-1]
+        generated = decoder.rollout(states[..., 0, :].reshape(-1, dim), z.reshape(-1, z.shape[-1]), steps,
+                                    noise_std=self.rollout_noise)[:, 1:]
+        error = decoder.state_error(generated, next_states.reshape(-1, steps, dim))
+        return error.pow(2).mean(dim=(-2, -1)).reshape(lead)
 
     def _next_state_mixture(self, decoded: TensorDictBase) -> DiagGaussianMixture:
         k = self.tensor_keys
@@ -206,27 +250,36 @@ class CVAELoss(LossModule):
 
     def _reconstruction_terms(self, windows: Mapping[Group, TensorDictBase],
                               posteriors: Mapping[Group, Posterior]) -> dict[str, Tensor]:
-        """Eq. 1 over the windows of the reconstructed groups, each window weighted equally."""
+        """Eq. 1 (rescaled, see the class) over the windows of the reconstructed groups, each window weighted
+        equally; and the free-running term when ``rollout_weight`` > 0."""
         k = self.tensor_keys
-        action_nll, state_nll, kl, action_se, state_se = [], [], [], [], []
+        action_nll, state_nll, kl, scaled_kl, action_se, state_se, rollout = [], [], [], [], [], [], []
         for group in self.reconstruct:
             loc, scale = posteriors[group]
-            decoded = self.decode(windows[group], loc + scale * torch.randn_like(loc))
+            z = loc + scale * torch.randn_like(loc)
+            decoded = self.decode(windows[group], z)
             action_nll.append(self.loss_action(decoded).flatten())
             state_nll.append(self.loss_state(decoded).flatten())
-            kl.append(self.loss_kl(posteriors[group]).flatten())
+            window_kl = self.loss_kl(posteriors[group]).flatten()
+            kl.append(window_kl)
+            scaled_kl.append(window_kl / (windows[group].batch_size[-1] * decoded.get(k.state).shape[-1]))
+            if self.rollout_weight > 0:
+                rollout.append(self.rollout_error(windows[group], z).flatten())
             with torch.no_grad():
                 action_se.append((decoded.get(k.action_loc) - decoded.get(k.action)).pow(2).flatten())
                 state_se.append((self._next_state_mixture(decoded).mean - decoded.get(k.next_state)).pow(2).flatten())
-        kl_mean = torch.cat(kl).mean()
-        return {
+        out = {
             "loss_action": torch.cat(action_nll).mean(),
             "loss_state": torch.cat(state_nll).mean(),
-            "loss_kl": self.beta * kl_mean,
-            "kl": kl_mean.detach(),
+            "loss_kl": self.beta * torch.cat(scaled_kl).mean(),
+            "kl": torch.cat(kl).mean().detach(),
             "action_mse": torch.cat(action_se).mean(),
             "state_mse": torch.cat(state_se).mean(),
         }
+        if rollout:
+            rollout_mse = torch.cat(rollout).mean()
+            out.update(loss_rollout=self.rollout_weight * rollout_mse, rollout_mse=rollout_mse.detach())
+        return out
 
     def _shaping_terms(self, windows: Mapping[Group, TensorDictBase],
                        posteriors: Mapping[Group, Posterior]) -> dict[str, Tensor]:

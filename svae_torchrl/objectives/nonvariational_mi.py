@@ -26,9 +26,9 @@ class NonVariationalMILoss(TrajectoryMILoss):
     involve the subskills at all; we read them as notation for the expectation, not as a sampler.
 
     Args, keyword args: as :class:`TrajectoryMILoss` (``lmbda``, ``beta``, ``reconstruct``, ``tau_source``,
-    ``tau_mode``, ``num_samples``); the networks as for :class:`CVAELoss`.
+    ``tau_mode``, ``num_samples``, ``rollout_weight``, ``rollout_noise``); the networks as for :class:`CVAELoss`.
 
-    Returns: eq. 1's entries (see :class:`CVAELoss`), ``loss_mi`` = -lmbda * mean bound, and detached
+    Returns: eq. 1's entries (see :class:`CVAELoss`), ``loss_mi`` = -lmbda * mean bound / L, and detached
     ``mi_bound``, ``entropy_v`` (H(V)), ``log_q`` ((1/N) sum_n sum_i log q(z_n,i | tau~_n)), ``additivity_error``.
 
     Examples:
@@ -42,7 +42,7 @@ class NonVariationalMILoss(TrajectoryMILoss):
         ...     make_encoder_network(state_dim, latent_dim, EncoderConfig(hidden_size=8, attention_size=8)),
         ...     make_state_decoder_network(state_dim, latent_dim, WaveNetConfig(8, 8, dilations=(1, 2))),
         ...     make_policy_network(state_dim, latent_dim, action_dim, PolicyConfig(hidden_sizes=(16,))),
-        ...     lmbda=0.1, tau_source="V", num_samples=2)
+        ...     lmbda=0.1, tau_source="subskill_sum", num_samples=2)
         >>> def windows(*batch):
         ...     return TensorDict({"state": torch.randn(*batch, state_dim), "action": torch.randn(*batch, action_dim),
         ...                        ("next", "state"): torch.randn(*batch, state_dim)}, batch_size=batch)

@@ -35,11 +35,13 @@ class VariationalMILoss(TrajectoryMILoss):
         lmbda: the paper's lambda > 0, weight of the bound (schedulable). Default 1.0.
         beta: weight of eq. 1's KL term. Default 1.0.
         reconstruct: groups eq. 1 is applied to. Default ``("complex", "subskills")``.
-        tau_source: ``"complex"`` (default, the paper's reading) or ``"V"``: the latent tau~ is generated from.
+        tau_source: ``"subskill_sum"`` (default: V) or ``"complex_posterior"`` (the paper's reading): the latent
+            tau~ is generated from (see :class:`TrajectoryMILoss`).
         tau_mode: ``"mean"`` (default) or ``"sample"``: how the rollout feeds back its predictions.
         num_samples: N draws of (z_1:M, V, tau~) per row. Default 1.
+        rollout_weight, rollout_noise: the free-running term, as for :class:`CVAELoss`. Default 0 (off).
 
-    Returns: eq. 1's entries (see :class:`CVAELoss`), ``loss_mi`` = -lmbda * mean bound, and detached
+    Returns: eq. 1's entries (see :class:`CVAELoss`), ``loss_mi`` = -lmbda * mean bound / L, and detached
     ``mi_bound``, ``entropy_v`` (H(V)), ``log_q`` (E log Q_alpha(V|tau~)), ``additivity_error``.
 
     Examples:
@@ -55,7 +57,7 @@ class VariationalMILoss(TrajectoryMILoss):
         ...     make_state_decoder_network(state_dim, latent_dim, WaveNetConfig(8, 8, dilations=(1, 2))),
         ...     make_policy_network(state_dim, latent_dim, action_dim, PolicyConfig(hidden_sizes=(16,))),
         ...     make_variational_network(state_dim, latent_dim, action_dim, small),
-        ...     lmbda=0.1, tau_source="complex")
+        ...     lmbda=0.1, tau_source="complex_posterior")
         >>> def windows(*batch):
         ...     return TensorDict({"state": torch.randn(*batch, state_dim), "action": torch.randn(*batch, action_dim),
         ...                        ("next", "state"): torch.randn(*batch, state_dim)}, batch_size=batch)
@@ -86,12 +88,15 @@ class VariationalMILoss(TrajectoryMILoss):
         lmbda: float = 1.0,
         beta: float = 1.0,
         reconstruct: Iterable[Group] = GROUPS,
-        tau_source: TauSource = "complex",
+        tau_source: TauSource = "subskill_sum",
         tau_mode: TauMode = "mean",
         num_samples: int = 1,
+        rollout_weight: float = 0.0,
+        rollout_noise: float = 0.0,
     ) -> None:
         super().__init__(encoder_network, state_decoder_network, policy_network, lmbda=lmbda, beta=beta,
-                         reconstruct=reconstruct, tau_source=tau_source, tau_mode=tau_mode, num_samples=num_samples)
+                         reconstruct=reconstruct, tau_source=tau_source, tau_mode=tau_mode, num_samples=num_samples,
+                         rollout_weight=rollout_weight, rollout_noise=rollout_noise)
         self.variational_network = variational_network
 
     def log_q(self, tau: TensorDictBase, subskill_z: Tensor, v: Tensor) -> Tensor:
