@@ -17,6 +17,7 @@ from svae_torchrl.modules import (
     EncoderConfig,
     GaussianPolicy,
     PolicyConfig,
+    StateLayout,
     TrajectoryEncoder,
     WaveNetConfig,
     make_encoder_network,
@@ -240,3 +241,103 @@ def test_memoised_rollout_weights_follow_parameter_and_normaliser_updates():
         after, reference = net.rollout(first, z, 6), net.rollout_naive(first, z, 6)
     assert not torch.allclose(after, before)
     torch.testing.assert_close(after, reference, atol=1e-5, rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def deepmimic_states() -> torch.Tensor:
+    """Real 197-D states: the spin kick's clip poses at reference-state-initialised resets in mjhumanoid."""
+    import mjhumanoid
+
+    states = []
+    for seed in range(4):
+        env = mjhumanoid.load("spinkick", task_kwargs={"random": seed, "rsi": True})
+        states.append(torch.as_tensor(env.reset().observation["state"], dtype=torch.float32))
+        env.close()
+    return torch.stack(states)
+
+
+def test_the_deepmimic_layout_leaves_real_states_as_they_are_and_makes_others_valid(deepmimic_states):
+    layout = StateLayout.deepmimic()
+    torch.testing.assert_close(layout.project(deepmimic_states), deepmimic_states)
+    torch.manual_seed(0)
+    drifted = deepmimic_states + 0.5 * torch.randn_like(deepmimic_states)
+    drifted[:, 0] = torch.tensor([-0.25, 0.5, 1.25, 2.0])
+    valid = layout.project(drifted)
+    quaternions = valid[:, layout.quaternion_index]  # [N, 15, 4]
+    torch.testing.assert_close(quaternions.norm(dim=-1), torch.ones(4, 15))
+    assert (quaternions[..., 0] >= 0).all()
+    torch.testing.assert_close(valid[:, 0], torch.tensor([0.75, 0.5, 0.25, 0.0]))
+    others = torch.ones(197, dtype=torch.bool)
+    others[layout.quaternion_index.flatten()] = others[0] = False
+    torch.testing.assert_close(valid[:, others], drifted[:, others])  # heights, positions, velocities untouched
+    # A quaternion and its negation are one orientation: the projection gives the same state for both.
+    flipped = drifted.clone()
+    flipped[:, layout.quaternion_index] *= -1
+    torch.testing.assert_close(layout.project(flipped), valid)
+
+
+def test_phase_differences_wrap_across_the_end_of_a_cycle():
+    layout = StateLayout.deepmimic()
+    state, reference = torch.zeros(3, 197), torch.zeros(3, 197)
+    state[:, 0], reference[:, 0] = torch.tensor([0.01, 0.99, 0.6]), torch.tensor([0.99, 0.01, 0.5])
+    state[:, 5] = 2.0
+    delta = layout.difference(state, reference)
+    torch.testing.assert_close(delta[:, 0], torch.tensor([0.02, -0.02, 0.1]))
+    torch.testing.assert_close(delta[:, 5], torch.full((3,), 2.0))
+
+
+def deepmimic_decoder(states: torch.Tensor, mixtures: int = 1) -> ConditionalWaveNet:
+    """A WaveNet over 197-D states with fitted state and delta normalisers and the valid-state layout."""
+    torch.manual_seed(0)
+    layout = StateLayout.deepmimic()
+    normalizer = StateNormalizer(197).fit_(states)
+    deltas = StateNormalizer(197).fit_(0.05 * torch.randn(64, 197), min_std=1e-3)
+    return ConditionalWaveNet(197, LATENT, WaveNetConfig(16, 16, dilations=(1, 2), num_mixtures=mixtures),
+                              normalizer, delta_normalizer=deltas, layout=layout)
+
+
+@pytest.mark.parametrize(("mode", "mixtures"), [("mean", 1), ("mean", 2), ("sample", 1)])
+def test_rollouts_generate_valid_states_and_the_cached_path_still_equals_the_naive_one(deepmimic_states, mode,
+                                                                                    mixtures):
+    net = deepmimic_decoder(deepmimic_states, mixtures)
+    z = torch.randn(4, LATENT, requires_grad=True)
+    outputs, grads = [], []
+    for rollout in (net.rollout, net.rollout_naive):
+        torch.manual_seed(1)
+        states = rollout(deepmimic_states, z, 12, mode=mode)
+        outputs.append(states)
+        grads.append(torch.autograd.grad(states.pow(2).sum(), z)[0])
+    torch.testing.assert_close(outputs[0], outputs[1], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-3, rtol=1e-3)  # float32 rounding over 12 x 197 entries
+    generated = outputs[0][:, 1:]
+    quaternions = generated[..., net.layout.quaternion_index]
+    torch.testing.assert_close(quaternions.norm(dim=-1), torch.ones(4, 12, 15))
+    assert (quaternions[..., 0] >= 0).all() and (generated[..., 0] >= 0).all() and (generated[..., 0] < 1).all()
+
+
+def test_noise_is_fed_back_but_not_returned_and_off_by_default(deepmimic_states):
+    net = deepmimic_decoder(deepmimic_states)
+    z = torch.randn(4, LATENT)
+    clean = net.rollout(deepmimic_states, z, 6)
+    torch.manual_seed(3)
+    noisy = net.rollout(deepmimic_states, z, 6, noise_std=0.1)
+    torch.testing.assert_close(noisy[:, :2], clean[:, :2])  # s_2 is predicted from the demo's s_1: no noise yet
+    assert not torch.allclose(noisy[:, 2:], clean[:, 2:])
+    assert net.layout.project(noisy).sub(noisy).abs().max() < 1e-6  # what is returned is valid
+    with pytest.raises(ValueError, match="noise_std"):
+        net.rollout(deepmimic_states, z, 6, noise_std=-1.0)
+
+
+def test_step_nll_is_the_raw_nll_in_units_of_the_delta_std_per_entry(deepmimic_states):
+    """-log P in raw units = D x step_nll + sum_d log std_d (the change of variables to normalised deltas), and
+    a phase step across the end of the cycle scores as the small step it is."""
+    net = deepmimic_decoder(deepmimic_states)
+    z = torch.randn(4, LATENT)
+    state = deepmimic_states
+    loc, scale, logits = (p[:, 0] for p in net(state.unsqueeze(1), z))
+    next_state = loc[:, 0] + 0.3 * scale[:, 0] * torch.randn_like(state)
+    next_state[:, 0] = torch.remainder(next_state[:, 0], 1.0)
+    nll = net.step_nll((loc, scale, logits), state, next_state)
+    raw = -diag_gaussian_log_prob(next_state + torch.floor(loc[:, 0, 0:1]) * (torch.arange(197) == 0), loc[:, 0],
+                                  scale[:, 0])
+    torch.testing.assert_close(197 * nll + net.delta_normalizer.scale.log().sum(), raw, atol=1e-3, rtol=1e-4)

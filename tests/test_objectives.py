@@ -19,7 +19,7 @@ from svae_torchrl.modules import (
     make_state_decoder_network,
     make_variational_network,
 )
-from svae_torchrl.modules.distributions import kl_to_standard_normal
+from svae_torchrl.modules.distributions import diag_gaussian_log_prob, kl_to_standard_normal
 from svae_torchrl.objectives import (
     CompositionKLLoss,
     CVAELoss,
@@ -89,6 +89,62 @@ def test_cvae_kl_term_is_beta_times_the_analytic_kl_per_state_entry(data):
     torch.testing.assert_close(out["loss_kl"], 0.25 * kl / entries)
     loss.beta = 0.5  # schedulable
     torch.testing.assert_close(loss(data)["loss_kl"], 0.5 * kl / entries)
+
+
+def test_reconstruction_terms_are_per_step_per_entry_means(data):
+    """loss_action is -log pi averaged over steps and action entries; loss_state the decoder's step_nll averaged
+    over steps: neither grows with the window length or the state width."""
+    loss = make_loss("cvae", reconstruct=("complex",))
+    windows = data[keys.COMPLEX]
+    torch.manual_seed(5)
+    out = loss(TensorDict({keys.COMPLEX: windows}, batch_size=[6]))
+    torch.manual_seed(5)
+    loc, scale = loss.posterior(windows)
+    decoded = loss.decode(windows, loc + scale * torch.randn_like(loc))
+    action_nll = -diag_gaussian_log_prob(windows[keys.ACTION], decoded[keys.ACTION_LOC], decoded[keys.ACTION_SCALE])
+    torch.testing.assert_close(out["loss_action"], action_nll.mean() / ACTION_DIM)
+    decoder = loss.state_decoder_network.module
+    params = (decoded[keys.NEXT_STATE_LOC], decoded[keys.NEXT_STATE_SCALE], decoded[keys.NEXT_STATE_LOGITS])
+    torch.testing.assert_close(out["loss_state"],
+                               decoder.step_nll(params, windows[keys.STATE], windows[keys.NEXT_STATE]).mean())
+
+
+def test_the_rollout_term_is_the_free_running_error_and_trains_the_encoder_through_z(data):
+    """loss_rollout = rollout_weight x MSE (state stds) of the decoder's own rollout from each window's first
+    state under that window's z; its gradient reaches the encoder, which teacher forcing barely asks for."""
+    loss = make_loss("cvae", rollout_weight=2.0)
+    assert {"loss_rollout", "rollout_mse"} <= set(loss.out_keys)
+    torch.manual_seed(7)
+    out = loss(data)
+    torch.manual_seed(7)
+    groups = []
+    for key in (keys.COMPLEX, keys.SUBSKILLS):
+        loc, scale = loss.posterior(data[key])
+        z = loc + scale * torch.randn_like(loc)
+        groups.append((data[key], z))
+    decoder = loss.state_decoder_network.module
+    expected = []
+    for windows, z in groups:
+        states = windows[keys.STATE].reshape(-1, 8, STATE_DIM)
+        generated = decoder.rollout(states[:, 0], z.reshape(-1, LATENT), 8)[:, 1:]
+        target = windows[keys.NEXT_STATE].reshape(-1, 8, STATE_DIM)
+        expected.append(decoder.state_error(generated, target).pow(2).mean(dim=(1, 2)))
+    torch.testing.assert_close(out["rollout_mse"], torch.cat(expected).mean())
+    torch.testing.assert_close(out["loss_rollout"].detach(), 2.0 * out["rollout_mse"])
+    out["loss_rollout"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in loss.encoder_network.parameters())
+    assert "loss_rollout" not in make_loss("cvae")(data).keys()  # off by default: eq. 1 alone
+
+
+def test_a_few_steps_on_the_rollout_term_lower_the_free_running_error(data):
+    loss = make_loss("cvae", rollout_weight=1.0, rollout_noise=0.05)
+    optimiser = torch.optim.Adam(loss.parameters(), lr=3e-3)
+    before = seeded(loss, data)["rollout_mse"]
+    for step in range(15):
+        optimiser.zero_grad()
+        seeded(loss, data, seed=step)["loss_rollout"].backward()
+        optimiser.step()
+    assert seeded(loss, data)["rollout_mse"] < 0.7 * before
 
 
 def test_cvae_reconstructs_a_plain_window_batch():

@@ -148,7 +148,7 @@ class CVAELoss(LossModule):
                              "e.g. make_state_decoder_network(...)")
         self.rollout_weight, self.rollout_noise = float(rollout_weight), float(rollout_noise)
         if self.rollout_weight > 0:
-            self.out_keys = [*type(self).out_keys, "loss_rollout", "rollout_mse"]
+            self.out_keys = [*self.out_keys, "loss_rollout", "rollout_mse"]
 
     @property
     def functional(self) -> bool:
@@ -231,17 +231,25 @@ class CVAELoss(LossModule):
         """KL(q(z | s_1:T) || N(0, I)) per window (unweighted, nats)."""
         return kl_to_standard_normal(*posterior)
 
-    def rollout_error(self, windows: TensorDictBase, z: Tensor) -> Tensor:
+    def rollout_error(self, groups: Iterable[tuple[TensorDictBase, Tensor]]) -> Tensor:
         """Mean squared error per window of the decoder's free-running rollout (noise ``rollout_noise``) from
-        each window's first state under z [..., L] against its s_2:T+1, in state stds (phase wrapped)."""
+        each window's first state under its z against its s_2:T+1, in state stds (phase wrapped), for (windows
+        [..., T], z [..., L]) pairs; concatenated, [N]. Windows of one length share one rollout call (a rollout
+        costs per step, hardly per row)."""
         k = self.tensor_keys
         decoder = self.state_decoder_network.module
-        states, next_states = windows.get(k.state), windows.get(k.next_state)
-        lead, steps, dim = states.shape[:-2], states.shape[-2], states.shape[-1]
-        generated = decoder.rollout(states[..., 0, :].reshape(-1, dim), z.reshape(-1, z.shape[-1]), steps,
-                                    noise_std=self.rollout_noise)[:, 1:]
-        error = decoder.state_error(generated, next_states.reshape(-1, steps, dim))
-        return error.pow(2).mean(dim=(-2, -1)).reshape(lead)
+        by_length: dict[int, list[tuple[Tensor, Tensor, Tensor]]] = {}
+        for windows, z in groups:
+            states, next_states = windows.get(k.state), windows.get(k.next_state)
+            steps, dim = states.shape[-2:]
+            by_length.setdefault(steps, []).append((states.reshape(-1, steps, dim),
+                                                    next_states.reshape(-1, steps, dim), z.reshape(-1, z.shape[-1])))
+        errors = []
+        for steps, parts in by_length.items():
+            states, next_states, z = (torch.cat(p) for p in zip(*parts, strict=True))
+            generated = decoder.rollout(states[:, 0], z, steps, noise_std=self.rollout_noise)[:, 1:]
+            errors.append(decoder.state_error(generated, next_states).pow(2).mean(dim=(-2, -1)))
+        return torch.cat(errors)
 
     def _next_state_mixture(self, decoded: TensorDictBase) -> DiagGaussianMixture:
         k = self.tensor_keys
@@ -253,7 +261,7 @@ class CVAELoss(LossModule):
         """Eq. 1 (rescaled, see the class) over the windows of the reconstructed groups, each window weighted
         equally; and the free-running term when ``rollout_weight`` > 0."""
         k = self.tensor_keys
-        action_nll, state_nll, kl, scaled_kl, action_se, state_se, rollout = [], [], [], [], [], [], []
+        action_nll, state_nll, kl, scaled_kl, action_se, state_se, latents = [], [], [], [], [], [], []
         for group in self.reconstruct:
             loc, scale = posteriors[group]
             z = loc + scale * torch.randn_like(loc)
@@ -263,8 +271,7 @@ class CVAELoss(LossModule):
             window_kl = self.loss_kl(posteriors[group]).flatten()
             kl.append(window_kl)
             scaled_kl.append(window_kl / (windows[group].batch_size[-1] * decoded.get(k.state).shape[-1]))
-            if self.rollout_weight > 0:
-                rollout.append(self.rollout_error(windows[group], z).flatten())
+            latents.append((windows[group], z))
             with torch.no_grad():
                 action_se.append((decoded.get(k.action_loc) - decoded.get(k.action)).pow(2).flatten())
                 state_se.append((self._next_state_mixture(decoded).mean - decoded.get(k.next_state)).pow(2).flatten())
@@ -276,8 +283,8 @@ class CVAELoss(LossModule):
             "action_mse": torch.cat(action_se).mean(),
             "state_mse": torch.cat(state_se).mean(),
         }
-        if rollout:
-            rollout_mse = torch.cat(rollout).mean()
+        if self.rollout_weight > 0:
+            rollout_mse = self.rollout_error(latents).mean()
             out.update(loss_rollout=self.rollout_weight * rollout_mse, rollout_mse=rollout_mse.detach())
         return out
 
