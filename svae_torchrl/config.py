@@ -48,7 +48,7 @@ class TrainConfig:
     state_std_floor: float = 0.05  # floor of that std (state units), for dims nearly constant in the data
 
     # The decoder trained the way it is used (svae_torchrl/objectives/cvae.py, modules/wavenet.py, issue 12).
-    rollout_weight: float = 1.0  # weight of the free-running term: MSE (state stds) of the decoder's own cached
+    rollout_weight: float = 10.0  # weight of the free-running term: MSE (state stds) of the decoder's own cached
     # rollout over each reconstructed window, from its first state under its z; 0 = teacher forcing only (paper)
     rollout_noise: float = 0.05  # std of the Gaussian noise added to every fed-back state of that rollout (state
     # stds): the decoder learns to steer back from states off the demonstrations

@@ -169,6 +169,26 @@ def test_a_gradient_step_on_the_mi_term_raises_its_bound(kind, source, data):
     assert after["mi_bound"] > before["mi_bound"] + 1e-4
 
 
+def test_with_tau_generated_from_V_training_makes_the_variational_bound_positive_on_real_windows():
+    """Eq. 6 with tau~ decoded from V: Q_alpha learns to read V back from tau~, so the bound on I(V; tau~)
+    rises above 0. From the complex window's posterior, which the batch draws independently of the subskill
+    windows, I(V; tau~) = 0 and the bound stays near 0."""
+    late_bounds = {}
+    for source in ("subskill_sum", "complex_posterior"):
+        loss = make_loss("variational", lmbda=5.0, tau_source=source)
+        optimiser = torch.optim.Adam(loss.parameters(), lr=3e-3)
+        bounds = []
+        for step in range(60):
+            out = seeded(loss, composite_batch(8, 8, seed=step), seed=step)
+            optimiser.zero_grad()
+            total(out).backward()
+            optimiser.step()
+            bounds.append(out["mi_bound"].item())
+        late_bounds[source] = sum(bounds[-15:]) / 15
+    assert late_bounds["subskill_sum"] > 0.5, late_bounds
+    assert late_bounds["subskill_sum"] > late_bounds["complex_posterior"] + 0.5, late_bounds
+
+
 def test_a_gradient_step_on_the_composition_term_lowers_its_kl(data):
     loss = make_loss("composition", lmbda=2.0)
     before = seeded(loss, data)
