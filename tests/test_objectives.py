@@ -6,7 +6,7 @@ import doctest
 
 import pytest
 import torch
-from clip_windows import ACTION_DIM, STATE_DIM, composite_batch
+from clip_windows import ACTION_DIM, STATE_DIM, SUBSKILLS, composite_batch
 from tensordict import TensorDict
 
 from svae_torchrl import keys
@@ -156,10 +156,11 @@ def test_cvae_reconstructs_a_plain_window_batch():
 @pytest.mark.parametrize("kind", MI_KINDS)
 @pytest.mark.parametrize("source", ["subskill_sum", "complex_posterior"])
 def test_a_gradient_step_on_the_mi_term_raises_its_bound(kind, source, data):
-    """The sign check: the paper's "+ lambda L_I" would lower the bound; our loss_mi = -lambda * bound / L raises it."""
+    """The sign check: the paper's "+ lambda L_I" would lower the bound; -lambda * bound / entries raises it."""
     loss = make_loss(kind, lmbda=2.0, tau_source=source)
     before = seeded(loss, data)
-    torch.testing.assert_close(before["loss_mi"].detach(), -2.0 * before["mi_bound"] / LATENT)
+    entries = LATENT * (len(SUBSKILLS) if kind == "nonvariational" else 1)  # eq. 7 scores M x L entries
+    torch.testing.assert_close(before["loss_mi"].detach(), -2.0 * before["mi_bound"] / entries)
     before["loss_mi"].backward()
     with torch.no_grad():
         for p in loss.parameters():

@@ -113,7 +113,8 @@ class TrajectoryMILoss(CompositionLoss):
     The loss is eq. 1 + ``loss_mi`` with ``loss_mi = -lmbda * bound / L``: the paper writes "+ lambda L_I" in
     eqs. 6 and 7, a loss it minimises, while its text maximises the bound (section 3: "we aim to maximize the
     mutual information"); the minus sign is the one that does that. The bound (nats) is divided by the
-    latent size L, a per-dimension figure like the reconstruction terms' (:class:`CVAELoss`), so lambda
+    number of latent entries it scores (:meth:`bound_entries`: V's L in eq. 6, the M subskill embeddings'
+    M x L in eq. 7), a per-entry figure like the reconstruction terms' (:class:`CVAELoss`), so one lambda
     weighs terms of comparable size; ``mi_bound`` is logged in nats.
     """
 
@@ -168,6 +169,10 @@ class TrajectoryMILoss(CompositionLoss):
         tau.set(k.action, loc if self.tau_mode == "mean" else loc + scale * torch.randn_like(loc))
         return tau
 
+    def bound_entries(self, posteriors: Mapping[Group, Posterior]) -> int:
+        """How many latent entries the bound scores (it is divided by this in ``loss_mi``): V's L."""
+        return bound_dim(posteriors)
+
     @abc.abstractmethod
     def log_q(self, tau: TensorDictBase, subskill_z: Tensor, v: Tensor) -> Tensor:
         """The bound's second term per draw, [N, B]: eq. 6 log Q_alpha(V | tau~), eq. 7 sum_i log q(z_i | tau~)."""
@@ -194,7 +199,7 @@ class TrajectoryMILoss(CompositionLoss):
                            posteriors: Mapping[Group, Posterior]) -> dict[str, Tensor]:
         bound, entropy, second = self.mutual_information_bound(windows, posteriors)
         return {
-            "loss_mi": -self.lmbda * bound.mean() / bound_dim(posteriors),
+            "loss_mi": -self.lmbda * bound.mean() / self.bound_entries(posteriors),
             "mi_bound": bound.mean().detach(),
             "entropy_v": entropy.mean().detach(),
             "log_q": second.mean().detach(),

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 from tensordict import TensorDictBase
 from torch import Tensor
 
 from svae_torchrl.modules.distributions import diag_gaussian_log_prob
 from svae_torchrl.objectives._composition import TrajectoryMILoss
+from svae_torchrl.objectives.cvae import Group, Posterior
 
 
 class NonVariationalMILoss(TrajectoryMILoss):
@@ -28,7 +31,7 @@ class NonVariationalMILoss(TrajectoryMILoss):
     Args, keyword args: as :class:`TrajectoryMILoss` (``lmbda``, ``beta``, ``reconstruct``, ``tau_source``,
     ``tau_mode``, ``num_samples``, ``rollout_weight``, ``rollout_noise``); the networks as for :class:`CVAELoss`.
 
-    Returns: eq. 1's entries (see :class:`CVAELoss`), ``loss_mi`` = -lmbda * mean bound / L, and detached
+    Returns: eq. 1's entries (see :class:`CVAELoss`), ``loss_mi`` = -lmbda * mean bound / (M x L), and detached
     ``mi_bound``, ``entropy_v`` (H(V)), ``log_q`` ((1/N) sum_n sum_i log q(z_n,i | tau~_n)), ``additivity_error``.
 
     Examples:
@@ -52,6 +55,10 @@ class NonVariationalMILoss(TrajectoryMILoss):
         True
         >>> sum(v for k, v in out.items() if k.startswith("loss_")).backward()
     """
+
+    def bound_entries(self, posteriors: Mapping[Group, Posterior]) -> int:
+        """M x L: the bound's second term sums log q over the M subskill embeddings' L entries each."""
+        return posteriors["subskills"][0].shape[-2] * posteriors["subskills"][0].shape[-1]
 
     def log_q(self, tau: TensorDictBase, subskill_z: Tensor, v: Tensor) -> Tensor:
         """sum_i log q(z_n,i | tau~_n), [N, B]."""
