@@ -70,11 +70,14 @@ def build_loss(config: TrainConfig, state_dim: int, action_dim: int, normalizer:
                delta_normalizer: StateNormalizer | None = None) -> CVAELoss:
     """The objective ``config.objective`` over freshly initialised networks of the configured sizes, all sharing
     ``normalizer``; the state decoder also gets ``delta_normalizer`` (when ``config.normalize_deltas``) and the
-    valid-state layout (when ``config.valid_states``). Normalisers default to identity ones, so a checkpoint's
-    fitted statistics always have a place to load."""
+    valid-state layout (when ``config.valid_states``). The state normaliser defaults to the identity and the
+    delta normaliser to (0, the state normaliser's std), so a checkpoint's fitted statistics always have a
+    place to load (``fit_normalizer``, ``fit_delta_normalizer`` fit them)."""
     latent = config.latent_dim
     norm = {"normalizer": StateNormalizer(state_dim) if normalizer is None else normalizer}
-    deltas = (delta_normalizer or StateNormalizer(state_dim)) if config.normalize_deltas else None
+    deltas = None
+    if config.normalize_deltas:  # unfitted: deltas in state stds (mean 0), as without a delta normaliser
+        deltas = delta_normalizer or _zero_mean_copy(norm["normalizer"])
     decoder = make_state_decoder_network(state_dim, latent, config.wavenet_config(), **norm,
                                          delta_normalizer=deltas, layout=state_layout(config, state_dim))
     nets = (make_encoder_network(state_dim, latent, config.encoder_config(), **norm), decoder,
@@ -90,6 +93,12 @@ def build_loss(config: TrainConfig, state_dim: int, action_dim: int, normalizer:
     if config.objective == "nonvariational_mi":
         return NonVariationalMILoss(*nets, **mi)
     return CompositionKLLoss(*nets, lmbda=config.lmbda, **common)
+
+
+def _zero_mean_copy(normalizer: StateNormalizer) -> StateNormalizer:
+    copy = StateNormalizer(normalizer.dim)
+    copy.scale.copy_(normalizer.scale)
+    return copy
 
 
 def encoder_grad_shares(out: TensorDictBase, loss: CVAELoss) -> dict[str, float]:
