@@ -66,7 +66,10 @@ def main() -> None:
                         help='config overrides timed against the others, e.g. teacher_forced "--rollout_weight 0"')
     parser.add_argument("--data", default="", help="collected demonstrations (default: clip-tracking rollouts)")
     parser.add_argument("--grad-shares", action="store_true", help="also compute the encoder gradient shares")
+    parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     base = TrainConfig(data=args.data)
     contenders = [(name, TrainConfig.from_args(shlex.split(text), base)) for name, text in
                   (args.contender or [("default", "")])]

@@ -1,5 +1,6 @@
 """Cached (incremental) vs naive WaveNet generation, same process: a 40-step rollout of the default model
-(the training defaults of svae_torchrl/config.py: latent size and WaveNet sizes).
+(the training defaults of svae_torchrl/config.py: latent size and WaveNet sizes; 197-D states are projected onto
+valid DeepMimic states at every step, as in training and evaluation).
 
 The naive rollout re-runs the whole stack over the growing prefix at every step (O(T^2) work); the cached
 one feeds one state per step through the per-layer queues (O(T)). Both start from the same first state and
@@ -21,7 +22,8 @@ from collections.abc import Callable
 import torch
 
 from svae_torchrl.config import TrainConfig
-from svae_torchrl.modules import ConditionalWaveNet
+from svae_torchrl.modules import ConditionalWaveNet, StateLayout
+from svae_torchrl.modules.state_layout import DEEPMIMIC_STATE_DIM
 
 
 def median_seconds(fns: tuple[Callable[[], torch.Tensor], ...], repeats: int) -> list[float]:
@@ -52,7 +54,8 @@ def main() -> None:
 
     torch.manual_seed(args.seed)
     config = TrainConfig().wavenet_config()
-    net = ConditionalWaveNet(args.state_dim, args.latent_dim, config).eval()
+    layout = StateLayout.deepmimic() if args.state_dim == DEEPMIMIC_STATE_DIM else None  # valid states, as trained
+    net = ConditionalWaveNet(args.state_dim, args.latent_dim, config, layout=layout).eval()
     print(f"WaveNet {config}, receptive field {net.receptive_field}, {sum(p.numel() for p in net.parameters())} "
           f"parameters; {args.steps}-step rollouts; torch {torch.__version__}, {torch.get_num_threads()} threads")
     print(f"load average (1, 5, 15 min): {os.getloadavg()}")
