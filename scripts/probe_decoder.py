@@ -23,7 +23,7 @@ import torch
 
 from svae_torchrl import keys
 from svae_torchrl.data import DemoWindows
-from svae_torchrl.modules import StateLayout
+from svae_torchrl.modules import DiagGaussianMixture, StateLayout
 from svae_torchrl.training import load_trained
 
 HORIZONS = (1, 4, 8)
@@ -32,19 +32,20 @@ HORIZONS = (1, 4, 8)
 def heldout_windows(root: str, skill: str, window: int) -> dict[str, torch.Tensor]:
     """States [N, window + 1, D] and actions of every non-overlapping window of every episode of ``skill``."""
     episodes = DemoWindows(root, skill, window).episodes()
-    states, first_actions = [], []
+    states, actions = [], []
     for episode in episodes:
         s = torch.cat([episode[keys.STATE], episode[keys.NEXT_STATE][-1:]])
         for start in range(0, episode.batch_size[0] - window + 1, window):
             states.append(s[start: start + window + 1])
-            first_actions.append(episode[keys.ACTION][start: start + window])
+            actions.append(episode[keys.ACTION][start: start + window])
     if not states:
         raise ValueError(f"{root}: no {skill} episode has {window} steps")
-    return {"states": torch.stack(states), "actions": torch.stack(first_actions)}
+    return {"states": torch.stack(states), "actions": torch.stack(actions)}
 
 
 @torch.no_grad()
 def probe(checkpoint: str, windows: dict[str, torch.Tensor], layout: StateLayout) -> dict[str, float]:
+    """Every measure of the module docstring for one checkpoint on the held-out windows."""
     states = windows["states"]
     loss, _ = load_trained(checkpoint, states.shape[-1], windows["actions"].shape[-1])
     decoder, encoder = loss.state_decoder_network.module, loss.encoder_network.module
@@ -57,7 +58,6 @@ def probe(checkpoint: str, windows: dict[str, torch.Tensor], layout: StateLayout
     own = encoder.encode(states[:, :steps])[0]
     target = states[:, 1:]
     loc, scale, logits = decoder(states[:, :steps], own)
-    from svae_torchrl.modules import DiagGaussianMixture
     out = {"teacher-forced": float(nmse(DiagGaussianMixture(loc, scale, logits).mean, target).mean())}
     for name, z in (("own z", own), ("zero z", torch.zeros_like(own)), ("other z", own.roll(1, 0))):
         generated = decoder.rollout(states[:, 0], z, steps)[:, 1:]
