@@ -1,8 +1,8 @@
-"""Collect expert demonstrations per skill through TorchRL collectors into replay buffers on disk.
+"""Collect expert demonstrations per skill through TorchRL collectors into verified datasets on disk.
 
-Layout of ``--out``: ``<skill>/`` a torchrl ``ReplayBuffer`` over ``LazyMemmapStorage`` (``ReplayBuffer.dumps``),
+Layout of ``--out`` (:mod:`svae_torchrl.data`, ``docs/data.md``): ``<skill>/`` one raw tensor file per entry,
 one step per row, episodes contiguous and in id order; ``card.json`` the dataset card (per skill: expert, root
-assist and its mean force, episodes, lengths, falls, mean reward, seed). Each finished episode is saved at once
+assist and its mean force, episodes, lengths, falls, mean reward, seed, and every file's size and SHA-256). Each finished episode is saved at once
 under ``.partial/<skill>/``; a rerun with the same ``--out`` keeps them and collects only the missing ones. Every
 episode is seeded from (seed, skill, episode id) alone, so the same seed gives the same dataset bit for bit,
 interrupted or not, with any number of workers.
@@ -26,7 +26,8 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from tqdm import tqdm
 
 from svae_torchrl import keys
-from svae_torchrl.data import CARD, card_entry, read_card, write_storage
+from svae_torchrl.data import CARD, card_entry, read_card, save_episode, write_card, write_storage
+from svae_torchrl.safe_files import atomic_write_json
 from svae_torchrl.envs import DEFAULT_TIME_LIMIT, EXPERTS, expert_policy, make_env, make_worker_env, skill_names
 
 PARTIAL = ".partial"
@@ -90,7 +91,7 @@ def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 
                     record = episode_record(traj, skill_id=skill_id, expert_id=expert_id, seed=config["seed"])
                     tmp = partial / f".tmp_{episode:06d}"
                     shutil.rmtree(tmp, ignore_errors=True)
-                    record.memmap_(tmp)
+                    save_episode(record, tmp)
                     tmp.rename(_episode_dir(partial, episode))
                     remaining.discard(episode)
                     bar.update(1)
@@ -113,11 +114,30 @@ def _card_or_empty(out: Path) -> dict:
     return read_card(out) if (out / CARD).is_file() else {"skills": {}}
 
 
+def _claim_partial(partial: Path, config: dict) -> None:
+    """Record ``config`` as the settings of ``partial``; refuse if episodes saved there used other settings
+    (settings with no saved episode yet, e.g. of a call that failed at once, are simply replaced)."""
+    settings = partial / "config.json"
+    if settings.is_file():
+        try:
+            before = json.loads(settings.read_text())
+        except json.JSONDecodeError:
+            before = None  # cut by a crash while written before writes were atomic: nothing to trust
+        saved = any(partial.glob("episode_*"))
+        if before != config and saved:
+            raise ValueError(f"{partial} holds episodes collected with {before}, not {config}; rerun with those "
+                             f"settings to finish them, or delete {partial} to start over")
+    partial.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(settings, config)
+
+
 def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1,
                   on_episode: Callable[[int], None] | None = None) -> dict:
     """Collect (or finish collecting) one skill's dataset under ``out`` and record it in the card."""
     if config["expert"] not in EXPERTS:
         raise ValueError(f"unknown expert {config['expert']!r}; choose one of {', '.join(EXPERTS)}")
+    if skill not in skill_names():
+        raise ValueError(f"unknown skill {skill!r}; choose from {', '.join(skill_names())}")
     card = _card_or_empty(out)
     previous = card["skills"].get(skill)
     if previous is not None:
@@ -126,18 +146,17 @@ def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1,
             raise ValueError(f"{out}: {skill!r} was collected with {before}, not {config}; use another --out")
         return previous
     partial = out / PARTIAL / skill
-    settings = partial / "config.json"
-    if settings.is_file() and json.loads(settings.read_text()) != config:
-        raise ValueError(f"{partial} holds episodes collected with {settings.read_text()}, not {config}")
-    partial.mkdir(parents=True, exist_ok=True)
-    settings.write_text(json.dumps(config))
+    _claim_partial(partial, config)
     collect_episodes(partial, skill, config, workers=workers, on_episode=on_episode)
     episode_dirs = [_episode_dir(partial, e) for e in range(config["episodes"])]
-    entry = card_entry(write_storage(episode_dirs, out / skill, partial / "scratch"), config)
+    data, storage = write_storage(episode_dirs, out / skill, partial / "scratch")
+    entry = card_entry(data, config, storage)
     card = _card_or_empty(out)
     card["skills"][skill] = entry
-    (out / CARD).write_text(json.dumps(card, indent=1))
+    write_card(out, card)
     shutil.rmtree(partial)
+    if not any((out / PARTIAL).iterdir()):
+        (out / PARTIAL).rmdir()
     return entry
 
 
