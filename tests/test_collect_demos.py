@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict
 
 from svae_torchrl.collect import collect_skill
+from svae_torchrl.data import load_skill
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -20,7 +21,7 @@ CONFIG = {"expert": "tracking", "root_assist": False, "noise_std": 0.05, "rsi": 
 
 
 def _storage(out: Path, skill: str) -> TensorDict:
-    return TensorDict.load_memmap(out / skill / "storage")
+    return load_skill(out, skill)[0]
 
 
 def _assert_identical(a: TensorDict, b: TensorDict) -> None:
