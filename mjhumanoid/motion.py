@@ -30,6 +30,11 @@ __all__ = ["Clip", "MotionFormatError", "clip_path", "available_clips", "referen
 LOOP_MODES = ("wrap", "none")
 
 
+#: Plausible bounds of a clip's entries: frame durations (s), and root positions (m), quaternion entries and joint
+#: angles (rad), beyond which derived velocities and observations stop being finite or meaningful.
+MIN_FRAME_DURATION, MAX_FRAME_DURATION, MAX_POSE_ENTRY = 1e-4, 60.0, 1e4
+
+
 class MotionFormatError(ValueError):
     """A motion file that is not a valid DeepMimic clip; the message names the file and the frame."""
 
@@ -297,6 +302,12 @@ def _validate(data: object, path: Path, layout: Layout) -> np.ndarray:
         frames[k] = frame
         if frames[k, 0] < 0 or (k < len(raw) - 1 and frames[k, 0] == 0):
             raise MotionFormatError(f"{path}: frame {k} has duration {frames[k, 0]}; durations must be positive")
+        if not (k == len(raw) - 1 or MIN_FRAME_DURATION <= frames[k, 0]) or frames[k, 0] > MAX_FRAME_DURATION:
+            raise MotionFormatError(f"{path}: frame {k} has duration {frames[k, 0]} s; plausible frame durations "
+                                    f"are {MIN_FRAME_DURATION}-{MAX_FRAME_DURATION} s")
+        if np.abs(frames[k, 1:]).max() > MAX_POSE_ENTRY:
+            raise MotionFormatError(f"{path}: frame {k} holds {np.abs(frames[k, 1:]).max():.3g}; root positions (m) "
+                                    f"and joint angles (rad) beyond {MAX_POSE_ENTRY:g} are not a motion")
     quat_blocks = [np.arange(4, 8)] + [layout.dm_pose[i] + 1 for i in layout.of_kind("ball")]
     for idx in quat_blocks:
         norms = np.linalg.norm(frames[:, idx], axis=1)

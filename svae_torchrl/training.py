@@ -21,7 +21,13 @@ from tqdm import tqdm
 from mjhumanoid.catalogue import load_catalogue
 from svae_torchrl import keys
 from svae_torchrl.batches import CompositionBatches, EpisodeWindows, tracking_episodes
-from svae_torchrl.checkpoint import global_rng_state, load_checkpoint, save_checkpoint, set_global_rng_state
+from svae_torchrl.checkpoint import (
+    check_finite,
+    global_rng_state,
+    load_checkpoint,
+    save_checkpoint,
+    set_global_rng_state,
+)
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.evaluate import DEEPMIMIC_ACTION_DIM, DEEPMIMIC_STATE_DIM, EvalSet, evaluate
 from svae_torchrl.modules import (
@@ -78,6 +84,7 @@ def build_loss(config: TrainConfig, state_dim: int, action_dim: int, normalizer:
 def load_trained(checkpoint: str | Path, state_dim: int, action_dim: int) -> tuple[CVAELoss, TrainConfig]:
     """The objective (networks and normaliser) of a training checkpoint, in eval mode, and its config."""
     state = load_checkpoint(Path(checkpoint))
+    check_finite(state["model"], str(checkpoint))
     config = TrainConfig.from_dict(state["config"])
     loss = build_loss(config, state_dim, action_dim)
     loss.load_state_dict(state["model"])
@@ -208,8 +215,10 @@ def _restore(path: Path, config: TrainConfig, loss: CVAELoss, optimiser: torch.o
     if changed:
         raise ValueError(f"{path} was written with a different config: {sorted(changed)} differ "
                          f"({', '.join(f'{k}={saved.to_dict()[k]!r}' for k in sorted(changed))})")
-    if state["step"] > config.steps:
-        raise ValueError(f"{path} is at step {state['step']}, beyond --steps {config.steps}")
+    step = state["step"]
+    if not isinstance(step, int) or isinstance(step, bool) or not 0 <= step <= config.steps:
+        raise ValueError(f"{path} is at step {step!r}: a resumable step is an integer in 0..--steps {config.steps}")
+    check_finite(state["model"], str(path))
     loss.load_state_dict(state["model"])
     optimiser.load_state_dict(state["optimiser"])
     set_global_rng_state(state["rng"])

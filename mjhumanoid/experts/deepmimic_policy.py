@@ -158,7 +158,13 @@ class DeepMimicPolicy(nn.Module):
             raise FileNotFoundError(f"no fine-tuned weights at {path}; fine-tuned skills: {shipped} "
                                     "(scripts/finetune_policy.py makes them)")
         policy = cls.from_skill(skill)
-        policy.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(state, Mapping) or not all(isinstance(v, Tensor) for v in state.values()):
+            raise ValueError(f"{path} is not a state dict of tensors")
+        bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+        if bad:
+            raise ValueError(f"{path}: fine-tuned weights {bad} hold NaN or inf; rerun scripts/finetune_policy.py")
+        policy.load_state_dict(state)
         return policy
 
     @classmethod
