@@ -2,10 +2,11 @@
 
 Layout of ``--out`` (:mod:`svae_torchrl.data`, ``docs/data.md``): ``<skill>/`` one raw tensor file per entry,
 one step per row, episodes contiguous and in id order; ``card.json`` the dataset card (per skill: expert, root
-assist and its mean force, episodes, lengths, falls, mean reward, seed, and every file's size and SHA-256). Each finished episode is saved at once
-under ``.partial/<skill>/``; a rerun with the same ``--out`` keeps them and collects only the missing ones. Every
-episode is seeded from (seed, skill, episode id) alone, so the same seed gives the same dataset bit for bit,
-interrupted or not, with any number of workers.
+assist and its mean force, episodes, lengths, falls, mean reward, seed, and every file's size and SHA-256).
+Each finished episode is saved at once under ``.partial/<skill>/``; a rerun with the same ``--out`` keeps them and
+collects only the missing ones. Every episode is seeded from (seed, skill, episode id) alone, so the same seed
+gives the same dataset bit for bit, interrupted or not, with any number of workers. ``--out`` is locked while a
+collection writes into it.
 
     python -m svae_torchrl.collect --out demos --skills walk jump --episodes 10 --expert tracking --root-assist
 """
@@ -27,8 +28,9 @@ from tqdm import tqdm
 
 from svae_torchrl import keys
 from svae_torchrl.data import CARD, card_entry, read_card, save_episode, write_card, write_storage
-from svae_torchrl.safe_files import atomic_write_json
 from svae_torchrl.envs import DEFAULT_TIME_LIMIT, EXPERTS, expert_policy, make_env, make_worker_env, skill_names
+from svae_torchrl.run_folder import lock_folder
+from svae_torchrl.safe_files import atomic_write_json
 
 PARTIAL = ".partial"
 FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per worker
@@ -138,6 +140,12 @@ def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1,
         raise ValueError(f"unknown expert {config['expert']!r}; choose one of {', '.join(EXPERTS)}")
     if skill not in skill_names():
         raise ValueError(f"unknown skill {skill!r}; choose from {', '.join(skill_names())}")
+    with lock_folder(out):
+        return _collect_skill(out, skill, config, workers=workers, on_episode=on_episode)
+
+
+def _collect_skill(out: Path, skill: str, config: dict, *, workers: int,
+                   on_episode: Callable[[int], None] | None) -> dict:
     card = _card_or_empty(out)
     previous = card["skills"].get(skill)
     if previous is not None:

@@ -72,6 +72,7 @@ class TrainConfig:
     logger: str = "csv"  # "csv" (torchrl CSVLogger) or "tensorboard" (needs the tensorboard package)
     progress: bool = True  # tqdm progress bar
     resume: bool = False  # continue from out_dir/checkpoint.pt (config must match, steps may grow)
+    overwrite: bool = False  # start afresh in an out_dir holding an earlier run (its checkpoint and logs go)
 
     def __post_init__(self) -> None:
         catalogue = load_catalogue()

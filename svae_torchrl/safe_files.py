@@ -95,8 +95,8 @@ def write_tensors(td: TensorDictBase, folder: str | os.PathLike) -> dict:
     folder = Path(folder)
     folder.mkdir(parents=True)
     fields = {}
-    for key in sorted(td.keys(include_nested=True, leaves_only=True), key=lambda k: (k,) if isinstance(k, str) else k):
-        key = (key,) if isinstance(key, str) else tuple(key)
+    leaves = [(k,) if isinstance(k, str) else tuple(k) for k in td.keys(include_nested=True, leaves_only=True)]
+    for key in sorted(leaves):
         tensor = td.get(key).detach().cpu().contiguous()
         if tensor.dtype not in _NAMES:
             raise TypeError(f"{'/'.join(key)}: dtype {tensor.dtype} cannot be stored; use one of {sorted(_DTYPES)}")

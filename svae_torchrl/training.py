@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import random
+import shutil
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,10 +39,15 @@ from svae_torchrl.modules import (
 )
 from svae_torchrl.normalizer import StateNormalizer
 from svae_torchrl.objectives import CompositionKLLoss, CVAELoss, NonVariationalMILoss, VariationalMILoss
+from svae_torchrl.run_folder import FolderLockedError, dataset_fingerprint, lock_folder, used_output
+from svae_torchrl.safe_files import DiskFullError, atomic_write_text
 
 CHECKPOINT = "checkpoint.pt"
 # Fields a resumed run may change: they do not alter what is computed at a given step.
-_RESUMABLE_CHANGES = frozenset({"steps", "resume", "progress", "log_interval", "checkpoint_interval", "logger"})
+# out_dir and data are where the run and its dataset lie, not what they are (the dataset is compared by content).
+_RESUMABLE_CHANGES = frozenset({"steps", "resume", "progress", "log_interval", "checkpoint_interval", "logger",
+                                "overwrite", "out_dir", "data"})
+_EARLIER_RUN = (CHECKPOINT, "logs")  # what a run leaves in out_dir
 
 
 @dataclass
@@ -158,17 +164,31 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
     """Train ``config.objective`` up to ``config.steps`` optimiser steps (from the checkpoint if ``config.resume``).
 
     ``batches``: the composition sampler (default :func:`make_batches`); ``stop_after``: return after that
-    step as if killed there (for tests), without the final checkpoint.
+    step as if killed there (for tests), without the final checkpoint. Holds ``out_dir``'s lock throughout; an
+    ``out_dir`` holding an earlier run needs ``resume`` or ``overwrite``.
     """
+    with lock_folder(config.out_dir):
+        earlier = used_output(config.out_dir, _EARLIER_RUN)
+        if earlier and not (config.resume or config.overwrite):
+            raise ValueError(f"{config.out_dir} holds an earlier run ({', '.join(earlier)}); pass --resume to "
+                             "continue it or --overwrite to start afresh (deletes them), or use another --out_dir")
+        return _train(config, batches, stop_after=stop_after)
+
+
+def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_after: int | None) -> TrainResult:
     seed_everything(config.seed)
     batches = batches or make_batches(config)
     loss = build_loss(config, batches.state_dim, batches.action_dim, fit_normalizer(config, batches))
     optimiser = torch.optim.Adam(loss.parameters(), lr=config.lr)
     eval_set = make_eval_set(config, batches) if config.eval_interval else None
     path = Path(config.out_dir) / CHECKPOINT
-    start = _restore(path, config, loss, optimiser, batches) if config.resume else 0
+    data_id = dataset_fingerprint(config.data, config.skills()) if config.data else ""
+    start = _restore(path, config, loss, optimiser, batches, data_id) if config.resume else 0
     if config.resume:
         _truncate_csv_logs(Path(config.out_dir) / "logs" / "scalars", start)
+    elif config.overwrite:  # only now, with the config and the data checked
+        path.unlink(missing_ok=True)
+        shutil.rmtree(Path(config.out_dir) / "logs", ignore_errors=True)
     logger, result = make_logger(config), TrainResult(checkpoint=path)
 
     def evaluate_and_log(step: int) -> None:
@@ -202,14 +222,17 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
         if (config.checkpoint_interval and step % config.checkpoint_interval == 0) or step == config.steps:
             save_checkpoint(path, {"step": step, "config": config.to_dict(), "model": loss.state_dict(),
                                    "optimiser": optimiser.state_dict(), "rng": global_rng_state(),
-                                   "sampler": batches.state_dict()})
+                                   "sampler": batches.state_dict(), "data_fingerprint": data_id})
     return result
 
 
 def _restore(path: Path, config: TrainConfig, loss: CVAELoss, optimiser: torch.optim.Optimizer,
-             batches: CompositionBatches) -> int:
+             batches: CompositionBatches, data_id: str) -> int:
     """Load the checkpoint into the model, optimiser, generators and sampler; returns its step."""
     state = load_checkpoint(path)
+    if state.get("data_fingerprint") != data_id:
+        raise ValueError(f"{path} was trained on another dataset than --data {config.data!r} (its files' checksums "
+                         "differ); resume with the dataset it was trained on")
     saved = TrainConfig.from_dict(state["config"])
     changed = {k for k, v in config.to_dict().items() if saved.to_dict()[k] != v} - _RESUMABLE_CHANGES
     if changed:
@@ -230,8 +253,9 @@ def _truncate_csv_logs(folder: Path, step: int) -> None:
     """Drop CSV rows logged after ``step`` (written by a run killed after its last checkpoint): the resumed
     run logs those steps again."""
     for csv in folder.rglob("*.csv"):
-        rows = csv.read_text().splitlines(keepends=True)
-        csv.write_text("".join(r for r in rows if int(r.split(",", 1)[0]) <= step))
+        rows = csv.read_text(errors="replace").splitlines(keepends=True)
+        whole = [r for r in rows if r.endswith("\n") and r.split(",", 1)[0].isdigit()]  # a cut last line goes
+        atomic_write_text(csv, "".join(r for r in whole if int(r.split(",", 1)[0]) <= step))
 
 
 _USAGE = """Train the trajectory CVAE with one of the paper's objectives (or ours); every config field is an override.
@@ -264,5 +288,5 @@ def main(argv: list[str]) -> None:
 if __name__ == "__main__":
     try:
         main(sys.argv[1:])
-    except ValueError as err:
+    except (ValueError, FolderLockedError, DiskFullError) as err:
         sys.exit(f"train: {err}")

@@ -22,6 +22,7 @@ from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
 from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_figure
 from svae_torchrl.reproduce.runs import CHECKPOINT, RunResult, base_config, plan_runs, run_all
 from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
+from svae_torchrl.run_folder import lock_folder
 
 __all__ = ["reproduce", "child_env"]
 
@@ -137,9 +138,13 @@ def _video_note(preset: Preset) -> str:
 
 def reproduce(preset: Preset, out: Path, *, demos: Path | None = None, overrides: Sequence[tuple[str, str]] = ()
               ) -> int:
-    """Run every stage of ``preset`` under ``out``; returns the number of crashed training runs."""
+    """Run every stage of ``preset`` under ``out`` (holding its lock); returns the number of crashed training runs."""
+    with lock_folder(out):
+        return _reproduce(preset, Path(out), demos=demos, overrides=overrides)
+
+
+def _reproduce(preset: Preset, out: Path, *, demos: Path | None, overrides: Sequence[tuple[str, str]]) -> int:
     start = time.perf_counter()
-    out = Path(out)
     demos = Path(demos) if demos is not None else out / "demos"
     configs = {task: base_config(preset, task, demos) for task in preset.tasks}  # checks train_args up front
     out.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,8 @@ from tqdm import tqdm
 from mjhumanoid.catalogue import load_catalogue
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.presets import Preset
+from svae_torchrl.run_folder import portable_args
+from svae_torchrl.safe_files import atomic_write_json
 
 __all__ = ["RunSpec", "RunResult", "plan_runs", "base_config", "run_all", "DONE"]
 
@@ -90,11 +92,14 @@ def plan_runs(preset: Preset, out: Path, demos: Path, overrides: Sequence[tuple[
 
 
 def _finished_before(spec: RunSpec) -> dict | None:
+    """The run's ``done.json`` if it records these arguments (paths compared relative to the run folder)."""
     path = spec.out_dir / DONE
-    if not path.is_file():
-        return None
-    done = json.loads(path.read_text())
-    return done if done.get("args") == list(spec.args) else None
+    try:
+        done = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None  # absent or cut: not finished
+    same = portable_args(done.get("args", []), spec.out_dir, stored=True) == portable_args(spec.args, spec.out_dir)
+    return done if same else None
 
 
 def _tail(path: Path, offset: int) -> str:
@@ -110,9 +115,8 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
     done = _finished_before(spec)
     if done is not None:
         return RunResult(spec, "skipped", float(done["wall_s"]))
-    spec.out_dir.mkdir(parents=True, exist_ok=True)
-    (spec.out_dir / DONE).unlink(missing_ok=True)
-    resume = ["--resume"] if (spec.out_dir / CHECKPOINT).is_file() else []
+    spec.out_dir.mkdir(parents=True, exist_ok=True)  # a stale done.json stays until this run replaces it
+    resume = ["--resume"] if (spec.out_dir / CHECKPOINT).is_file() else ["--overwrite"]
     cmd = [sys.executable, "-m", TRAIN_MODULE, *spec.args, *resume]
     start = time.perf_counter()
     with (spec.out_dir / LOG).open("a") as log:
@@ -123,7 +127,8 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
     wall = time.perf_counter() - start
     if code:
         return RunResult(spec, "failed", wall, code, _tail(spec.out_dir / LOG, offset))
-    (spec.out_dir / DONE).write_text(json.dumps({"args": list(spec.args), "wall_s": wall, "resumed": bool(resume)}))
+    done = {"args": portable_args(spec.args, spec.out_dir), "wall_s": wall, "resumed": resume == ["--resume"]}
+    atomic_write_json(spec.out_dir / DONE, done)
     return RunResult(spec, "done", wall)
 
 

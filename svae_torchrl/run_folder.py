@@ -1,0 +1,98 @@
+"""Output folders that one writer owns and that still work after a move or under another spelling.
+
+* :func:`lock_folder`: an exclusive ``flock`` on ``<folder>/.lock`` for as long as the ``with`` block runs; a
+  second writer is refused at once with :class:`FolderLockedError` naming the holder (pid, host, command, start).
+  The kernel drops the lock when its process dies, even by ``kill -9``, so a dead writer's lock never blocks a
+  rerun (the file's old contents are just overwritten by the next holder).
+* :func:`portable_args`: command-line arguments with the paths of ``--out_dir`` and ``--data`` written relative to
+  the run folder, so a run recorded as ``--out /abs/dir`` is the same run as ``--out dir`` from the parent, and a
+  moved output folder (with its dataset inside) is still the same run.
+* :func:`dataset_fingerprint`: what identifies a dataset independently of where it lies: the SHA-256s its card
+  records for the skills used.
+* :func:`used_output`: what a previous run left in a training folder (checkpoint, logs).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import socket
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+from svae_torchrl.data import read_card
+
+__all__ = ["FolderLockedError", "LOCK", "dataset_fingerprint", "lock_folder", "portable_args", "used_output"]
+
+LOCK = ".lock"
+_PATH_ARGS = ("--out_dir", "--data")
+
+
+class FolderLockedError(RuntimeError):
+    """Another live process is writing into the folder."""
+
+
+def _holder(path: Path) -> str:
+    try:
+        info = json.loads(path.read_text() or "{}")
+    except (OSError, json.JSONDecodeError):
+        info = {}
+    if not info:
+        return "another process (it has not written its name yet)"
+    return (f"pid {info.get('pid')} on host {info.get('host')} since {info.get('started')} "
+            f"({info.get('command', '?')})")
+
+
+@contextmanager
+def lock_folder(folder: str | os.PathLike) -> Iterator[Path]:
+    """Hold ``folder``'s write lock (creating the folder); raise :class:`FolderLockedError` if a live process
+    holds it."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise FolderLockedError(f"{folder} is in use by {_holder(path)}; wait for it to finish or stop it "
+                                    "(a lock of a process that died is released by itself), or use another "
+                                    "output folder") from None
+        info = {"pid": os.getpid(), "host": socket.gethostname(),
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": " ".join(sys.argv)[:300]}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        yield folder
+    finally:
+        os.close(fd)  # closing drops the flock
+
+
+def portable_args(args: Sequence[str], run_dir: str | os.PathLike, *, stored: bool = False) -> list[str]:
+    """``args`` with the values of ``--out_dir`` and ``--data`` as paths relative to ``run_dir``, so two
+    spellings or a moved folder compare equal. Relative values are read from the current directory, or from
+    ``run_dir`` when ``stored`` (arguments that this function wrote before)."""
+    base = Path(run_dir).resolve()
+    out = list(args)
+    for i, token in enumerate(out[:-1]):
+        if token in _PATH_ARGS and out[i + 1]:
+            value = base / out[i + 1] if stored else Path(out[i + 1])
+            out[i + 1] = os.path.relpath(value.resolve(), base)
+    return out
+
+
+def dataset_fingerprint(root: str | os.PathLike, skills: Sequence[str]) -> str:
+    """The dataset's identity for ``skills``: SHA-256 over the checksums its card records (not its path)."""
+    card = read_card(root)["skills"]
+    record = {s: sorted((k, f["sha256"]) for k, f in card[s]["storage"]["fields"].items())
+              for s in skills if s in card and "storage" in card[s]}
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+
+
+def used_output(folder: str | os.PathLike, names: Sequence[str]) -> list[str]:
+    """Which of ``names`` (files or folders) exist in ``folder``."""
+    return [n for n in names if (Path(folder) / n).exists()]
