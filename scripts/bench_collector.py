@@ -17,6 +17,7 @@ import time
 
 from torchrl.collectors import Collector, MultiSyncCollector
 
+from svae_torchrl.arg_types import positive_int
 from svae_torchrl.envs import expert_policy, make_env, make_worker_env
 
 FRAMES_PER_BATCH = 200  # per worker
@@ -50,7 +51,7 @@ def timed(collector, frames: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skill", default="walk")
-    parser.add_argument("--frames", type=int, default=3000, help="timed frames per measurement")
+    parser.add_argument("--frames", type=positive_int, default=3000, help="timed frames per measurement")
     args = parser.parse_args()
     make = functools.partial(make_env, args.skill, seed=0, root_assist=True)
     make_worker = functools.partial(make_worker_env, args.skill, seed=0, root_assist=True)

@@ -38,6 +38,7 @@ from tqdm import tqdm
 import mjhumanoid
 from mjhumanoid.motion import clip_path
 from mjhumanoid.pybullet_reference import PybulletDeepMimic
+from svae_torchrl.arg_types import non_negative_int, positive_int
 
 CONTROL_DT = 1 / 30
 
@@ -178,10 +179,10 @@ RATIOS = (
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clip", default="walk")
-    parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--repeats", type=int, default=5, help="rounds, each running every contender once")
-    parser.add_argument("--chunk", type=int, default=50, help="control steps per turn of a contender")
-    parser.add_argument("--noslip-iterations", type=int, default=None, help="override the model's 5")
+    parser.add_argument("--steps", type=positive_int, default=2000)
+    parser.add_argument("--repeats", type=positive_int, default=5, help="rounds, each running every contender once")
+    parser.add_argument("--chunk", type=positive_int, default=50, help="control steps per turn of a contender")
+    parser.add_argument("--noslip-iterations", type=non_negative_int, default=None, help="override the model's 5")
     args = parser.parse_args()
 
     actions = clip_actions(mjhumanoid.load(args.clip, task_kwargs={"rsi": False}), args.steps)

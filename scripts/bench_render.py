@@ -20,19 +20,18 @@ import numpy as np  # noqa: E402
 
 from mjhumanoid.motion import Clip  # noqa: E402
 from mjhumanoid.physics import Physics  # noqa: E402
+from svae_torchrl.arg_types import positive_int  # noqa: E402
 from svae_torchrl.render import DEFAULT_HEIGHT, DEFAULT_WIDTH, FPS, HumanoidRenderer, video_format, write_video  # noqa: E402
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clip", default="spinkick", help="pybullet_data clip name")
-    parser.add_argument("--frames", type=int, default=90, help="frames per repeat (1/30 s apart)")
-    parser.add_argument("--repeats", type=int, default=3, help="timed repeats; the best is reported")
-    parser.add_argument("--width", type=int, default=DEFAULT_WIDTH, help="panel width (pixels)")
-    parser.add_argument("--height", type=int, default=DEFAULT_HEIGHT, help="panel height (pixels)")
+    parser.add_argument("--frames", type=positive_int, default=90, help="frames per repeat (1/30 s apart)")
+    parser.add_argument("--repeats", type=positive_int, default=3, help="timed repeats; the best is reported")
+    parser.add_argument("--width", type=positive_int, default=DEFAULT_WIDTH, help="panel width (pixels)")
+    parser.add_argument("--height", type=positive_int, default=DEFAULT_HEIGHT, help="panel height (pixels)")
     args = parser.parse_args()
-    if args.frames < 1 or args.repeats < 1:
-        parser.error("--frames and --repeats must be at least 1")
 
     clip = Clip.load(args.clip, Physics.from_scene().layout)
     qpos = clip.qpos(np.arange(args.frames) / FPS)

@@ -18,6 +18,7 @@ import time
 
 import torch
 
+from svae_torchrl.arg_types import non_negative_int, positive_int
 from svae_torchrl.config import OBJECTIVES, TrainConfig
 from svae_torchrl.training import build_loss, fit_normalizer, make_batches, seed_everything
 
@@ -43,8 +44,8 @@ def step_seconds(config: TrainConfig, batches, steps: int, warmup: int) -> list[
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=20, help="timed steps per objective")
-    parser.add_argument("--warmup", type=int, default=3, help="untimed steps first")
+    parser.add_argument("--steps", type=positive_int, default=20, help="timed steps per objective")
+    parser.add_argument("--warmup", type=non_negative_int, default=3, help="untimed steps first")
     parser.add_argument("--objectives", nargs="+", default=list(OBJECTIVES), choices=OBJECTIVES)
     args = parser.parse_args()
     base = TrainConfig()

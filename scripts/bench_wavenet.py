@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 import torch
 
+from svae_torchrl.arg_types import non_negative_int, positive_int
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.modules import ConditionalWaveNet
 
@@ -39,13 +40,15 @@ def median_seconds(fns: tuple[Callable[[], torch.Tensor], ...], repeats: int) ->
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=40, help="generated states per rollout")
-    parser.add_argument("--batch", type=int, nargs="+", default=[1, 32, 64], help="rollouts run together")
-    parser.add_argument("--repeats", type=int, default=10, help="timed runs per measurement (median reported)")
-    parser.add_argument("--state-dim", type=int, default=197, help="DeepMimic's state width")
-    parser.add_argument("--latent-dim", type=int, default=TrainConfig().latent_dim, help="width of z")
-    parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=positive_int, default=40, help="generated states per rollout")
+    parser.add_argument("--batch", type=positive_int, nargs="+", default=[1, 32, 64], help="rollouts run together")
+    parser.add_argument("--repeats", type=positive_int, default=10,
+                        help="timed runs per measurement (median reported)")
+    parser.add_argument("--state-dim", type=positive_int, default=197, help="DeepMimic's state width")
+    parser.add_argument("--latent-dim", type=positive_int, default=TrainConfig().latent_dim, help="width of z")
+    parser.add_argument("--threads", type=non_negative_int, default=0,
+                        help="torch intra-op threads (0: torch's default)")
+    parser.add_argument("--seed", type=non_negative_int, default=0)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -19,13 +19,14 @@ import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy
 from mjhumanoid.motion import clip_path
 from mjhumanoid.pybullet_reference import PybulletDeepMimic
+from svae_torchrl.arg_types import non_negative_float, positive_int
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skill", default="walk")
-    parser.add_argument("--time", type=float, default=0.0)
-    parser.add_argument("--updates", type=int, default=1)
+    parser.add_argument("--time", type=non_negative_float, default=0.0)
+    parser.add_argument("--updates", type=positive_int, default=1)
     parser.add_argument("--clip-pd", action="store_true", help="act with the clip's pose instead of the policy")
     args = parser.parse_args()
 

@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from mjhumanoid.experts import FINETUNED_DIR
+from svae_torchrl.arg_types import finite_float, strict_bool
 from svae_torchrl.finetune import FinetuneConfig, finetune
 
 
@@ -28,15 +29,18 @@ def parse_args(argv: list[str]) -> tuple[FinetuneConfig, bool, Path | None]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     for f in dataclasses.fields(FinetuneConfig):
         if f.type in ("bool", bool):
-            parser.add_argument(f"--{f.name}", type=lambda s: s.lower() in ("1", "true", "yes"), default=f.default)
+            parser.add_argument(f"--{f.name}", type=strict_bool, default=f.default)
         else:
-            kind = {"int": int, "float": float, "str": str}[str(f.type)]
+            kind = {"int": int, "float": finite_float, "str": str}[str(f.type)]
             parser.add_argument(f"--{f.name}", type=kind, default=f.default, help=f"default {f.default!r}")
     parser.add_argument("--install", action="store_true", help="ship the best actor in mjhumanoid/experts/finetuned")
     parser.add_argument("--install-from", type=Path, default=None, help="ship the best actor of a finished run")
     args = vars(parser.parse_args(argv))
     install, install_from = args.pop("install"), args.pop("install_from")
-    return FinetuneConfig(**args), install, install_from
+    try:
+        return FinetuneConfig(**args), install, install_from
+    except ValueError as err:  # values valid one by one but not together (e.g. batch vs workers)
+        parser.error(str(err))
 
 
 def install_run(run_dir: Path) -> None:

@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 import mjhumanoid
 from mjhumanoid.tasks import CONTROL_TIMESTEP
+from svae_torchrl.arg_types import one_of, positive_float
 
 
 def play_kinematic(env, seconds: float) -> float:
@@ -45,8 +46,9 @@ def play_physics(env) -> tuple[float, float, bool]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--clips", nargs="*", default=list(mjhumanoid.ALL_TASKS))
-    parser.add_argument("--seconds", type=float, default=10.0, help="time limit of each physics run")
+    parser.add_argument("--clips", nargs="*", type=one_of(mjhumanoid.ALL_TASKS, "clip"),
+                        default=list(mjhumanoid.ALL_TASKS))
+    parser.add_argument("--seconds", type=positive_float, default=10.0, help="time limit of each physics run")
     args = parser.parse_args()
 
     rows = []

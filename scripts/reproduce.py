@@ -19,6 +19,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
+from svae_torchrl.arg_types import positive_int  # noqa: E402
 from svae_torchrl.presets import EXPERT_SPECS, PRESETS  # noqa: E402
 from svae_torchrl.reproduce import reproduce  # noqa: E402
 
@@ -37,9 +38,10 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--demos", type=Path, help="dataset folder to reuse or fill (default OUT/demos)")
     parser.add_argument("--tasks", nargs="+", help="composite skills (default: the preset's)")
     parser.add_argument("--objectives", nargs="+", help="objectives (default: the preset's)")
-    parser.add_argument("--seeds", type=int, help="number of seeds, 0..N-1 (default: the preset's)")
-    parser.add_argument("--steps", type=int, help="optimiser steps per run (a multiple of the eval interval)")
-    parser.add_argument("--workers", type=int, help="training runs in parallel (default: the preset's)")
+    parser.add_argument("--seeds", type=positive_int, help="number of seeds, 0..N-1 (default: the preset's)")
+    parser.add_argument("--steps", type=positive_int,
+                        help="optimiser steps per run (a multiple of the eval interval)")
+    parser.add_argument("--workers", type=positive_int, help="training runs in parallel (default: the preset's)")
     parser.add_argument("--expert", type=_expert, action="append", default=[], metavar="SKILL=EXPERT",
                         help=f"expert of a skill's demonstrations: {', '.join(EXPERT_SPECS)}")
     parser.add_argument("--train-arg", action="append", default=[], metavar="'--key value'",

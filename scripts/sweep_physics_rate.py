@@ -17,6 +17,7 @@ import torch
 
 import mjhumanoid
 from mjhumanoid.experts import SKILLS, DeepMimicPolicy
+from svae_torchrl.arg_types import one_of, positive_float
 
 
 def play(clip: str, rate: float, seconds: float, policy: DeepMimicPolicy | None) -> tuple[float, float, float]:
@@ -39,9 +40,10 @@ def play(clip: str, rate: float, seconds: float, policy: DeepMimicPolicy | None)
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rates", type=float, nargs="*", default=[120, 240, 480, 960])
-    parser.add_argument("--clips", nargs="*", default=["walk", "jump", "spinkick", "backflip"])
-    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--rates", type=positive_float, nargs="*", default=[120, 240, 480, 960])
+    parser.add_argument("--clips", nargs="*", type=one_of(SKILLS, "skill with a policy"),
+                        default=["walk", "jump", "spinkick", "backflip"])
+    parser.add_argument("--seconds", type=positive_float, default=10.0)
     args = parser.parse_args()
     print(f"{'rate (Hz)':>9s} {'clip':10s} {'controller':10s} {'time up (s)':>11s} {'reward':>7s} {'steps/s':>8s}")
     for rate in args.rates:

@@ -18,6 +18,7 @@ from tqdm import tqdm
 import mjhumanoid
 from mjhumanoid import quaternion as quat
 from mjhumanoid.experts import TrackingExpert
+from svae_torchrl.arg_types import one_of, positive_float
 
 
 def joint_angle_error(layout, qpos: np.ndarray, reference: np.ndarray) -> float:
@@ -54,8 +55,9 @@ def track(clip: str, seconds: float, root_assist: bool) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--clips", nargs="*", default=list(mjhumanoid.ALL_TASKS))
-    parser.add_argument("--seconds", type=float, default=10.0, help="cap on each episode (s)")
+    parser.add_argument("--clips", nargs="*", type=one_of(mjhumanoid.ALL_TASKS, "clip"),
+                        default=list(mjhumanoid.ALL_TASKS))
+    parser.add_argument("--seconds", type=positive_float, default=10.0, help="cap on each episode (s)")
     args = parser.parse_args()
 
     rows = [(clip, assist, track(clip, args.seconds, assist))

@@ -22,6 +22,7 @@ import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
 from mjhumanoid.motion import clip_path
 from mjhumanoid.pybullet_reference import PybulletDeepMimic
+from svae_torchrl.arg_types import non_negative_int, positive_float, positive_int
 
 SKILLS = ("walk", "jump", "spinkick", "backflip")
 TARGET_RATIO = 0.9
@@ -57,13 +58,13 @@ def run_pybullet(policy: DeepMimicPolicy, skill: str, start: float, seconds: flo
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skills", nargs="+", default=list(SKILLS), choices=SKILLS)
-    parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--rsi", type=int, default=0, help="extra random start times per skill (seeded)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seconds", type=positive_float, default=10.0)
+    parser.add_argument("--rsi", type=non_negative_int, default=0, help="extra random start times per skill (seeded)")
+    parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--no-pybullet", action="store_true", help="skip the pybullet reference runs")
     parser.add_argument("--finetuned", action="store_true",
                         help="in mjhumanoid, run the actor fine-tuned there where one is shipped")
-    parser.add_argument("--pybullet-updates", type=int, default=None,
+    parser.add_argument("--pybullet-updates", type=positive_int, default=None,
                         help="physics updates per action in pybullet (default: its own 8-or-9 cadence)")
     args = parser.parse_args()
 

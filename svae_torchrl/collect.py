@@ -27,6 +27,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from tqdm import tqdm
 
 from svae_torchrl import keys
+from svae_torchrl.arg_types import non_negative_float, non_negative_int, one_of, positive_float, positive_int
 from svae_torchrl.data import CARD, card_entry, read_card, save_episode, write_card, write_storage
 from svae_torchrl.envs import DEFAULT_TIME_LIMIT, EXPERTS, expert_policy, make_env, make_worker_env, skill_names
 from svae_torchrl.run_folder import lock_folder
@@ -171,19 +172,20 @@ def _collect_skill(out: Path, skill: str, config: dict, *, workers: int,
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="dataset folder (rerun to resume)")
-    parser.add_argument("--skills", nargs="*", default=list(skill_names()), help="catalogue skills")
-    parser.add_argument("--episodes", type=int, default=10, help="episodes per skill")
+    parser.add_argument("--skills", nargs="*", type=one_of(skill_names(), "skill"), default=list(skill_names()),
+                        help="catalogue skills")
+    parser.add_argument("--episodes", type=positive_int, default=10, help="episodes per skill")
     parser.add_argument("--expert", choices=EXPERTS, default="tracking", help="deepmimic: walk, jump, spinkick, "
                         "backflip only; deepmimic_finetuned: walk (fine-tuned in mjhumanoid)")
     parser.add_argument("--root-assist", action="store_true", help="apply the labelled root-assist wrench")
-    parser.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise (action units)")
+    parser.add_argument("--noise", type=non_negative_float, default=0.0,
+                        help="std of Gaussian action noise (action units)")
     parser.add_argument("--no-rsi", action="store_true", help="start every episode at the clip's first frame")
-    parser.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT, help="seconds per episode")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=1, help="collector processes (MultiSyncCollector if > 1)")
+    parser.add_argument("--time-limit", type=positive_float, default=DEFAULT_TIME_LIMIT, help="seconds per episode")
+    parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument("--workers", type=positive_int, default=1,
+                        help="collector processes (MultiSyncCollector if > 1)")
     args = parser.parse_args(argv)
-    if args.episodes < 1 or args.workers < 1:
-        parser.error("--episodes and --workers must be at least 1")
     args.out.mkdir(parents=True, exist_ok=True)
     config = {"expert": args.expert, "root_assist": args.root_assist, "noise_std": args.noise,
               "rsi": not args.no_rsi, "time_limit": args.time_limit, "seed": args.seed, "episodes": args.episodes}

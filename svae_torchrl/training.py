@@ -275,7 +275,12 @@ def main(argv: list[str]) -> None:
         for f in dataclasses.fields(TrainConfig):
             print(f"  --{f.name} (default {f.default!r})")
         return
-    config = TrainConfig.from_args(argv)
+    try:
+        config = TrainConfig.from_args(argv)
+    except ValueError as err:  # a usage error, as argparse reports one
+        print(f"usage: python -m svae_torchrl.training [--key value ...] (--help lists the keys)\n"
+              f"train: error: {err}", file=sys.stderr)
+        sys.exit(2)
     result = train(config)
     last = max(result.losses) if result.losses else None
     if last is not None:

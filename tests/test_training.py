@@ -121,7 +121,7 @@ def test_checkpoints_are_plain_and_resuming_with_another_config_fails(tmp_path):
     train(config, clip_batches(config))
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert state["step"] == 2 and TrainConfig.from_dict(state["config"]) == config
-    assert set(state) == {"step", "config", "model", "optimiser", "rng", "sampler"}
+    assert set(state) == {"step", "config", "model", "optimiser", "rng", "sampler", "data_fingerprint", "sha256"}
     assert not list(tmp_path.glob(".checkpoint.pt.*"))  # no temporary file left behind
     changed = dataclasses.replace(config, lr=1e-2, resume=True)
     with pytest.raises(ValueError, match=r"different config: \['lr'\] differ"):
