@@ -22,6 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 from svae_torchrl.arg_types import positive_int  # noqa: E402
 from svae_torchrl.presets import EXPERT_SPECS, PRESETS  # noqa: E402
 from svae_torchrl.reproduce import reproduce  # noqa: E402
+from svae_torchrl.run_folder import FolderLockedError  # noqa: E402
 
 
 def _expert(text: str) -> tuple[str, str]:
@@ -68,7 +69,7 @@ def main(argv: list[str]) -> int:
     try:
         preset = preset.replace(**changes)
         return 1 if reproduce(preset, args.out, demos=args.demos, overrides=[tuple(o) for o in args.override]) else 0
-    except (ValueError, KeyError, FileNotFoundError) as err:
+    except (ValueError, KeyError, FileNotFoundError, FolderLockedError) as err:
         print(f"reproduce.py: {err}", file=sys.stderr)
         return 2
 

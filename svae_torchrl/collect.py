@@ -17,6 +17,7 @@ import argparse
 import functools
 import json
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,8 +31,8 @@ from svae_torchrl import keys
 from svae_torchrl.arg_types import non_negative_float, non_negative_int, one_of, positive_float, positive_int
 from svae_torchrl.data import CARD, card_entry, read_card, save_episode, write_card, write_storage
 from svae_torchrl.envs import DEFAULT_TIME_LIMIT, EXPERTS, expert_policy, make_env, make_worker_env, skill_names
-from svae_torchrl.run_folder import lock_folder
-from svae_torchrl.safe_files import atomic_write_json
+from svae_torchrl.run_folder import FolderLockedError, lock_folder
+from svae_torchrl.safe_files import DiskFullError, atomic_write_json
 
 PARTIAL = ".partial"
 FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per worker
@@ -191,7 +192,10 @@ def main(argv: list[str] | None = None) -> None:
               "rsi": not args.no_rsi, "time_limit": args.time_limit, "seed": args.seed, "episodes": args.episodes}
     start = time.perf_counter()
     for skill in args.skills:
-        entry = collect_skill(args.out, skill, config, workers=args.workers)
+        try:
+            entry = collect_skill(args.out, skill, config, workers=args.workers)
+        except (DiskFullError, FolderLockedError) as err:
+            sys.exit(f"collect: {err}")
         print(f"{skill:10s} {entry['num_steps']:6d} steps  falls {entry['falls']:3d}/{args.episodes}  "
               f"mean reward {entry['mean_reward']:.3f}  root assist {entry['mean_root_assist_force_N']:.0f} N")
     print(f"collected {len(args.skills)} skill(s) in {time.perf_counter() - start:.1f} s -> {args.out}")

@@ -8,6 +8,7 @@ and resumable exactly (see :mod:`svae_torchrl.checkpoint`).
 from __future__ import annotations
 
 import dataclasses
+import errno
 import random
 import shutil
 import sys
@@ -295,3 +296,7 @@ if __name__ == "__main__":
         main(sys.argv[1:])
     except (ValueError, FolderLockedError, DiskFullError) as err:
         sys.exit(f"train: {err}")
+    except OSError as err:  # e.g. the CSV logger's own write on a full disk
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        sys.exit(f"train: no space left on the device ({err}); free some space and rerun with --resume")

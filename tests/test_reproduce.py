@@ -108,3 +108,26 @@ def test_a_rerun_skips_what_finished(first):
     assert [k for k, v in runs.items() if v["skipped"]] == ["backflip/cvae/seed0", "backflip/composition_kl/seed0"]
     assert runs[BROKEN]["status"] == "failed"
     assert (out / "report.html").is_file()
+
+
+def test_a_rerun_spelled_relative_from_the_parent_keeps_every_finished_run(first):
+    """``--out /abs/dir`` then ``--out dir`` from its parent: the same runs, skipped, none deleted or crashed."""
+    out, _ = first
+    env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), *ARGS, "--out", out.name],
+                          cwd=out.parent, capture_output=True, text=True, env=env, timeout=120)
+    log = proc.stdout + proc.stderr
+    assert "[train] skip backflip/cvae/seed0" in log and "[train] skip backflip/composition_kl/seed0" in log, log
+    for objective in ("cvae", "composition_kl"):
+        assert (out / "runs" / "backflip" / objective / "seed0" / "done.json").is_file()
+    assert "| backflip | cvae | 1 |" in (out / "summary.md").read_text()
+
+
+def test_a_second_writer_on_the_same_out_is_refused(first):
+    from svae_torchrl.run_folder import lock_folder
+
+    out, _ = first
+    with lock_folder(out):
+        proc = _reproduce(out)
+    assert proc.returncode == 2 and f"pid {os.getpid()}" in proc.stderr and "is in use by" in proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr[-2000:]

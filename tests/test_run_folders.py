@@ -1,0 +1,132 @@
+"""Run folders: one writer at a time (a dead one's lock recovers), a used folder needs --resume or --overwrite,
+moved folders and other spellings of a path still resume or skip, and nothing is deleted before a rerun is valid."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from clip_windows import COMPLEX, SUBSKILLS, clip_episode
+
+from svae_torchrl.batches import CompositionBatches, EpisodeWindows
+from svae_torchrl.collect import collect_skill
+from svae_torchrl.config import TrainConfig
+from svae_torchrl.reproduce.runs import DONE, RunSpec, _finished_before, execute
+from svae_torchrl.run_folder import FolderLockedError, lock_folder, portable_args
+from svae_torchrl.training import train
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
+        "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "6",
+        "--subskill_window", "5", "--eval_interval", "0", "--progress", "false", "--log_interval", "1",
+        "--checkpoint_interval", "2"]
+DEMOS = {"expert": "tracking", "root_assist": True, "noise_std": 0.0, "rsi": True, "time_limit": 0.5, "episodes": 2}
+
+
+def _clip_batches(config: TrainConfig) -> CompositionBatches:
+    sources = [EpisodeWindows([clip_episode(name)], window, skill=name, seed=config.seed + i)
+               for i, (name, window) in enumerate(zip((COMPLEX, *SUBSKILLS), (6, *[5] * len(SUBSKILLS)),
+                                                      strict=True))]
+    return CompositionBatches(sources[0], sources[1:])
+
+
+def _holder(folder: Path) -> subprocess.Popen:
+    """Another process holding ``folder``'s lock until killed."""
+    code = ("import sys, time; from svae_torchrl.run_folder import lock_folder\n"
+            f"with lock_folder({str(folder)!r}):\n    print('held', flush=True); time.sleep(120)")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def test_a_second_writer_is_refused_naming_the_holder_and_a_dead_holder_releases(tmp_path):
+    holder = _holder(tmp_path)
+    try:
+        with pytest.raises(FolderLockedError, match=rf"in use by pid {holder.pid} on host \S+ since"):
+            with lock_folder(tmp_path):
+                pass
+        config = TrainConfig.from_args([*TINY, "--steps", "1", "--out_dir", str(tmp_path)])
+        with pytest.raises(FolderLockedError, match=f"pid {holder.pid}"):
+            train(config, _clip_batches(config))
+        assert not (tmp_path / "logs").exists()  # refused before writing anything
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    with lock_folder(tmp_path):  # the lock of a process killed with -9 is free again
+        assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
+
+
+def test_a_used_out_dir_needs_resume_or_overwrite(tmp_path):
+    config = TrainConfig.from_args([*TINY, "--steps", "2", "--out_dir", str(tmp_path)])
+    first = train(config, _clip_batches(config))
+    before = (tmp_path / "logs" / "scalars" / "train" / "loss.csv").read_text()
+    with pytest.raises(ValueError, match=r"holds an earlier run \(checkpoint.pt, logs\); pass --resume"):
+        train(config, _clip_batches(config))
+    assert (tmp_path / "logs" / "scalars" / "train" / "loss.csv").read_text() == before  # nothing appended
+    again = train(dataclasses.replace(config, overwrite=True), _clip_batches(config))
+    assert again.losses == first.losses
+    assert (tmp_path / "logs" / "scalars" / "train" / "loss.csv").read_text() == before  # rewritten, not doubled
+
+
+@pytest.fixture(scope="module")
+def two_datasets(tmp_path_factory) -> tuple[Path, Path]:
+    roots = tmp_path_factory.mktemp("a"), tmp_path_factory.mktemp("b")
+    for seed, root in enumerate(roots):
+        for skill in ("kick", "spin"):
+            collect_skill(root / "demos", skill, {**DEMOS, "seed": seed})
+    return roots
+
+
+def test_a_moved_run_and_dataset_resume_and_another_dataset_is_refused(two_datasets, tmp_path, monkeypatch):
+    a, b = two_datasets
+    args = [*TINY, "--complex_skill", "kick", "--subskills", "spin"]
+    whole = train(TrainConfig.from_args([*args, "--steps", "4", "--data", str(a / "demos"),
+                                         "--out_dir", str(tmp_path / "whole")]))
+    config = TrainConfig.from_args([*args, "--steps", "4", "--data", str(a / "demos"),
+                                    "--out_dir", str(tmp_path / "old" / "run")])
+    train(config, stop_after=3)  # checkpoint at 2
+    moved = tmp_path / "new"
+    shutil.copytree(a / "demos", moved / "demos")
+    shutil.move(tmp_path / "old" / "run", moved / "run")
+    monkeypatch.chdir(moved)
+    resumed = train(dataclasses.replace(config, data="demos", out_dir="run", resume=True))
+    assert resumed.losses == {s: whole.losses[s] for s in (3, 4)}
+    other = dataclasses.replace(config, data=str(b / "demos"), out_dir="run", resume=True, steps=5)
+    with pytest.raises(ValueError, match="trained on another dataset"):
+        train(other)
+
+
+def test_done_records_compare_paths_relative_to_the_run(tmp_path, monkeypatch):
+    run = tmp_path / "out" / "runs" / "kick" / "cvae" / "seed0"
+    run.mkdir(parents=True)
+    absolute = RunSpec("kick", "cvae", 0, run, ("--data", str(tmp_path / "out" / "demos"), "--out_dir", str(run)))
+    (run / DONE).write_text(json.dumps({"args": portable_args(absolute.args, run), "wall_s": 1.5}))
+    monkeypatch.chdir(tmp_path)
+    relative = RunSpec("kick", "cvae", 0, Path("out/runs/kick/cvae/seed0"),
+                       ("--data", "out/demos", "--out_dir", "out/runs/kick/cvae/seed0"))
+    assert _finished_before(relative)["wall_s"] == 1.5
+    (run / DONE).write_text(json.dumps({"args": list(absolute.args), "wall_s": 2.5}))  # an older, absolute record
+    assert _finished_before(relative)["wall_s"] == 2.5
+    other = dataclasses.replace(relative, args=("--data", "elsewhere", "--out_dir", "out/runs/kick/cvae/seed0"))
+    assert _finished_before(other) is None
+
+
+def test_a_rerun_that_fails_validation_deletes_nothing(tmp_path):
+    """A run whose new arguments are refused keeps the finished run's done.json, checkpoint and logs."""
+    run = tmp_path / "run"
+    config = TrainConfig.from_args([*TINY, "--steps", "2", "--out_dir", str(run)])
+    train(config, _clip_batches(config))
+    (run / DONE).write_text(json.dumps({"args": ["--steps", "2"], "wall_s": 1.0}))
+    kept = {p: p.read_bytes() for p in run.rglob("*") if p.is_file() and p.name != "train.log"}
+    spec = RunSpec("kick", "cvae", 0, run, (*TINY, "--steps", "-3", "--out_dir", str(run)))
+    result = execute(spec, {**os.environ, "PYTHONPATH": str(ROOT)})
+    assert result.status == "failed" and "steps must be >= 1" in result.tail
+    assert {p: p.read_bytes() for p in kept} == kept
