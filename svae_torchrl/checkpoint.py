@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import io
 import os
 import random
 import tempfile
@@ -83,11 +84,12 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
     ``os.replace``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {**payload, DIGEST: payload_digest(payload)}
+    buffer = io.BytesIO()  # serialised first: torch.save turns a write error into a bare RuntimeError
+    torch.save({**payload, DIGEST: payload_digest(payload)}, buffer)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
+            f.write(buffer.getbuffer())
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
