@@ -118,6 +118,7 @@ def test_a_rerun_spelled_relative_from_the_parent_keeps_every_finished_run(first
                           cwd=out.parent, capture_output=True, text=True, env=env, timeout=120)
     log = proc.stdout + proc.stderr
     assert "[train] skip backflip/cvae/seed0" in log and "[train] skip backflip/composition_kl/seed0" in log, log
+    assert "[videos] skip backflip_composition_kl" in log
     for objective in ("cvae", "composition_kl"):
         assert (out / "runs" / "backflip" / objective / "seed0" / "done.json").is_file()
     assert "| backflip | cvae | 1 |" in (out / "summary.md").read_text()

@@ -22,7 +22,7 @@ from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
 from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_figure
 from svae_torchrl.reproduce.runs import CHECKPOINT, RunResult, base_config, plan_runs, run_all
 from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
-from svae_torchrl.run_folder import lock_folder
+from svae_torchrl.run_folder import lock_folder, portable_args
 
 __all__ = ["reproduce", "child_env"]
 
@@ -74,8 +74,8 @@ def _videos(preset: Preset, out: Path, demos: Path, results: Sequence[RunResult]
                 notes.append(f"No video of {task} / {objective}: none of its runs finished.")
                 continue
             name, seed = f"{task}_{objective}", run.spec.seed
-            key = {"args": list(run.spec.args), "video": [preset.video_steps, list(preset.video_size),
-                                                          preset.interpolation_points]}
+            key = {"args": portable_args(run.spec.args, run.spec.out_dir),
+                   "video": [preset.video_steps, list(preset.video_size), preset.interpolation_points]}
             with_interpolation = objective == interpolated
             files = manifest.get(name, {}).get("files", [])
             if manifest.get(name, {}).get("key") == key and all((folder / f).is_file() for f in files):
