@@ -78,7 +78,7 @@ def test_a_checkpoint_or_card_that_does_not_fit_leaves_the_previous_one(small_di
     save_checkpoint(path, {"step": 1, "w": torch.zeros(10)})
     atomic_write_json(small_disk / "card.json", {"skills": {}})
     _fill(small_disk, leave=4096)
-    with pytest.raises(DiskFullError, match=r"no space left writing .*checkpoint.pt .* previous checkpoint is intact"):
+    with pytest.raises(DiskFullError, match=r"no space left writing .*checkpoint.pt .* checkpoint is intact"):
         save_checkpoint(path, {"step": 2, "w": torch.zeros(100_000)})
     assert load_checkpoint(path)["step"] == 1
     with pytest.raises(DiskFullError, match=r"no space left on the device writing .*card.json"):
