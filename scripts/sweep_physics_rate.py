@@ -41,7 +41,7 @@ def play(clip: str, rate: float, seconds: float, policy: DeepMimicPolicy | None)
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rates", type=positive_float, nargs="*", default=[120, 240, 480, 960])
-    parser.add_argument("--clips", nargs="*", type=one_of(SKILLS, "skill with a policy"),
+    parser.add_argument("--clips", nargs="*", type=one_of(mjhumanoid.ALL_TASKS, "clip"),
                         default=["walk", "jump", "spinkick", "backflip"])
     parser.add_argument("--seconds", type=positive_float, default=10.0)
     args = parser.parse_args()
