@@ -32,6 +32,7 @@ from tensordict import TensorDict
 from torchrl.data import ImmutableDatasetWriter, SliceSampler, TensorStorage
 from torchrl.data.datasets.common import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers.samplers import Sampler
+from torchrl.envs import Transform
 
 from mjhumanoid.tasks import RootAssist
 from svae_torchrl import keys
@@ -201,7 +202,7 @@ class DemosExperienceReplay(BaseDatasetExperienceReplay):
 
     def __init__(self, root: str | Path, skill: str, batch_size: int | None = None, *,
                  sampler: Sampler | None = None, collate_fn: Callable | None = None, pin_memory: bool = False,
-                 prefetch: int | None = None, transform=None) -> None:
+                 prefetch: int | None = None, transform: Transform | None = None) -> None:
         self.root, self.skill = Path(root), skill
         self.data, self.metadata = load_skill(self.root, skill)
         super().__init__(storage=TensorStorage(_ted(self.data)), sampler=sampler, writer=ImmutableDatasetWriter(),
