@@ -8,7 +8,7 @@ from pathlib import Path
 
 __all__ = ["Skill", "load_catalogue", "CATALOGUE"]
 
-CATALOGUE = Path(__file__).resolve().parents[1] / "motions" / "catalogue.json"
+CATALOGUE = Path(__file__).resolve().parent / "motions" / "catalogue.json"  # mjhumanoid/motions -> ../motions
 
 
 @dataclass(frozen=True)

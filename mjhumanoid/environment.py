@@ -17,6 +17,8 @@ import dm_env
 import numpy as np
 from dm_control.rl import control
 
+from mjhumanoid.reward_colour import colour_by_reward
+
 __all__ = ["ImitationEnvironment"]
 
 
@@ -30,13 +32,25 @@ class ImitationEnvironment(control.Environment):
         super().__init__(physics, task, **kwargs)
         self._fused = task.fuses_its_hooks()
 
+    def reset(self) -> dm_env.TimeStep:
+        """``control.Environment.reset``; with the task's ``visualize_reward`` on, the character's own colours."""
+        time_step = super().reset()
+        if self._task.visualize_reward:
+            colour_by_reward(self._physics, 0.0)
+        return time_step
+
     def step(self, action: np.ndarray) -> dm_env.TimeStep:
         """``control.Environment.step``, with the task's hooks and the physics made one ``control_step``."""
         if not self._fused:
-            return super().step(action)
+            time_step = super().step(action)
+            if self._task.visualize_reward and time_step.reward is not None:
+                colour_by_reward(self._physics, time_step.reward)
+            return time_step
         if self._reset_next_step:
             return self.reset()
         reward, observation, termination = self._task.control_step(action, self._physics, self._n_sub_steps)
+        if self._task.visualize_reward:
+            colour_by_reward(self._physics, reward)
         if self._flat_observation:
             observation = control.flatten_observation(observation)
         self._step_count += 1

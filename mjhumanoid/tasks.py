@@ -354,5 +354,5 @@ def load(task_name: str, task_kwargs: dict | None = None, environment_kwargs: di
     (seconds, default 20) and anything else ``control.Environment`` takes.
     """
     if task_name not in SUITE:
-        raise KeyError(f"unknown task {task_name!r}; available: {', '.join(ALL_TASKS)}")
+        raise ValueError(f"unknown task {task_name!r}; available: {', '.join(ALL_TASKS)}")
     return SUITE[task_name](**(task_kwargs or {}), environment_kwargs=environment_kwargs)

@@ -1,6 +1,6 @@
 """Rendering speed: frames per second of the offscreen renderer at the default panel size, and of the encoder.
 
-Renders a clip's poses (MUJOCO_GL=osmesa unless set) with ``svae_torchrl.render.HumanoidRenderer``, best of
+Renders a clip's poses (MUJOCO_GL=osmesa unless set) with ``mjhumanoid.render.HumanoidRenderer``, best of
 ``--repeats``, then encodes the frames with ``write_video`` and prints the file's codec and size.
 
     python scripts/bench_render.py --clip spinkick --frames 90
@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from mjhumanoid.motion import Clip  # noqa: E402
 from mjhumanoid.physics import Physics  # noqa: E402
-from svae_torchrl.render import DEFAULT_HEIGHT, DEFAULT_WIDTH, FPS, HumanoidRenderer, video_format, write_video  # noqa: E402
+from mjhumanoid.render import DEFAULT_HEIGHT, DEFAULT_WIDTH, FPS, HumanoidRenderer, video_format, write_video  # noqa: E402
 
 
 def main() -> None:

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Idempotent set-up on a fresh Debian machine with Python 3.11: libosmesa6 and chromium (apt, when missing), a
-# .venv in the repo root with torch 2.13.0 (CPU) installed first, then this package with its dev extras. Sourced by
-# scripts/run.sh and scripts/test.sh; a rerun with nothing changed takes well under a second.
+# Idempotent set-up on a fresh Debian machine with Python 3.11, as root or as a user with sudo: libosmesa6, xvfb +
+# xdotool and chromium (apt, when missing), a .venv in the repo root with torch 2.13.0 (CPU) installed first, then
+# this package with its dev extras. Sourced by scripts/run.sh and scripts/test.sh; a rerun with nothing changed
+# takes well under a second.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
@@ -20,6 +21,11 @@ apt_install() {
 if ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then
   echo "[setup] installing libosmesa6 (offscreen rendering)" >&2
   apt_install libosmesa6
+fi
+if ! command -v Xvfb >/dev/null 2>&1 || ! command -v xdotool >/dev/null 2>&1 \
+    || ! ldconfig -p 2>/dev/null | grep -q libGLX_mesa; then
+  echo "[setup] installing xvfb, xdotool and Mesa's GLX (the viewer test opens dm_control's viewer on a virtual display)" >&2
+  apt_install xvfb xdotool libgl1-mesa-dri libglx-mesa0
 fi
 if ! command -v chromium >/dev/null 2>&1; then
   echo "[setup] installing chromium (headless browser: the report test plays its videos)" >&2

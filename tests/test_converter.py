@@ -5,6 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+from shared_data import requires_deepmimic
 
 from mjhumanoid.character import CharacterFormatError, load_character
 from mjhumanoid.converter import ASSETS, character_to_mjcf, default_sources
@@ -19,6 +20,7 @@ def pybullet_walk():
         yield pb
 
 
+@requires_deepmimic
 def test_committed_mjcf_is_regenerated_exactly():
     generated = character_to_mjcf(load_character(*default_sources()))
     assert generated == (ASSETS / "humanoid3d.xml").read_text()
@@ -63,6 +65,7 @@ def test_link_frames_and_centres_of_mass_equal_pybullet(physics, layout, pybulle
     np.testing.assert_allclose(vec_to_deepmimic(physics.link_com()), links[:, 0:3], atol=1e-5)
 
 
+@requires_deepmimic
 def test_bad_character_file_fails_clearly(tmp_path):
     character, controller = default_sources()
     bad = tmp_path / "bad.txt"

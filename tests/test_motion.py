@@ -11,17 +11,12 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from shared_data import DEEPMIMIC, requires_deepmimic
 
 from mjhumanoid.motion import Clip, MotionFormatError, available_clips, clip_path
 
-SHARED_MOTIONS = Path(__file__).resolve().parents[2] / "shared" / "deepmimic" / "motions"
 
-
-def test_every_shipped_and_shared_clip_loads(layout):
-    names = available_clips()
-    assert {"walk", "jump", "spinkick", "backflip", "kick", "spin"} <= set(names)
-    paths = [clip_path(n) for n in names] + sorted(SHARED_MOTIONS.glob("humanoid3d_*.txt"))
-    assert len(paths) >= 30
+def _check_clips_load(paths, layout) -> None:
     for path in paths:
         clip = Clip.load(path, layout)
         assert clip.cycle_time == pytest.approx(clip.durations[:-1].sum())
@@ -29,6 +24,20 @@ def test_every_shipped_and_shared_clip_loads(layout):
         assert np.all(np.isfinite(q))
         for adr in [3] + [layout.qpos_adr[i] for i in layout.of_kind("ball")]:
             np.testing.assert_allclose(np.linalg.norm(q[:, adr : adr + 4], axis=1), 1.0, atol=1e-12)
+
+
+def test_every_shipped_clip_loads(layout):
+    names = available_clips()
+    assert {"walk", "jump", "spinkick", "backflip", "kick", "spin"} <= set(names)
+    assert len(names) >= 13
+    _check_clips_load([clip_path(n) for n in names], layout)
+
+
+@requires_deepmimic
+def test_every_shared_clip_loads(layout):
+    paths = sorted((DEEPMIMIC / "motions").glob("humanoid3d_*.txt"))
+    assert len(paths) >= 15
+    _check_clips_load(paths, layout)
 
 
 def test_frames_are_reproduced_at_their_times(layout):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mjhumanoid.motion import Clip
-from svae_torchrl.render import (
+from mjhumanoid.render import (
     HumanoidRenderer,
     grid,
     label_frames,
@@ -111,7 +111,7 @@ def test_interpreter_exit_is_clean():
     """A renderer left open and one closed twice: nothing on stderr when the interpreter exits."""
     script = (
         "import numpy as np\n"
-        "from svae_torchrl.render import HumanoidRenderer\n"
+        "from mjhumanoid.render import HumanoidRenderer\n"
         "open_one = HumanoidRenderer(64, 48)\n"
         "frame = open_one.render_frame(open_one.data.qpos.copy())\n"
         "with HumanoidRenderer(64, 48) as closed:\n"

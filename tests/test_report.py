@@ -17,6 +17,7 @@ from matplotlib.image import imread
 from torchrl.record.loggers import CSVLogger
 
 from mjhumanoid.motion import Clip
+from mjhumanoid.render import render_comparison
 from svae_torchrl.figures import (
     EvalRecord,
     Stat,
@@ -25,7 +26,6 @@ from svae_torchrl.figures import (
     records_from_scalar_logs,
     summarize,
 )
-from svae_torchrl.render import render_comparison
 from svae_torchrl.report import write_report
 
 #: (objective, seed) -> MSE at iterations 0, 100, 200 on one task.

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from shared_data import requires_deepmimic
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,6 +36,7 @@ def test_bench_env_prints_ratios():
     assert ratios["mjhumanoid / pybullet"] > 1.0  # 6x in a full run: a margin no noisy machine erases
 
 
+@requires_deepmimic
 def test_converter_cli_writes_the_committed_model(tmp_path):
     target = tmp_path / "humanoid3d.xml"
     _run("-m", "mjhumanoid.converter", "--out", str(target))

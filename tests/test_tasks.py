@@ -113,7 +113,7 @@ def test_bad_actions_fail_clearly(bad):
 
 
 def test_unknown_task_lists_the_tasks():
-    with pytest.raises(KeyError, match="backflip"):
+    with pytest.raises(ValueError, match="backflip"):
         mjhumanoid.load("moonwalk")
 
 

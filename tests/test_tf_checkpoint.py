@@ -19,6 +19,7 @@ import pybullet_data
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from shared_data import REFERENCE, requires_reference
 
 from mjhumanoid.experts import tf_checkpoint
 from mjhumanoid.experts.tf_checkpoint import (
@@ -30,7 +31,7 @@ from mjhumanoid.experts.tf_checkpoint import (
 )
 
 POLICIES = Path(pybullet_data.getDataPath(), "data", "policies", "humanoid3d")
-DIGEST = Path(__file__).resolve().parents[2] / "shared" / "reference" / "deepmimic_checkpoints_digest.json"
+DIGEST = REFERENCE / "deepmimic_checkpoints_digest.json"
 CHECKPOINTS = ["backflip", "jump", "spinkick", "walk", "walk_COMenabled"]
 MAGIC = struct.pack("<Q", 0xDB4775248B80FB57)
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -195,6 +196,7 @@ def digest() -> dict:
     return json.loads(DIGEST.read_text())["checkpoints"]
 
 
+@requires_reference
 @pytest.mark.parametrize("skill", CHECKPOINTS)
 def test_matches_tensorflow_digest(skill: str, digest: dict) -> None:
     expected = digest[f"humanoid3d_{skill}.ckpt"]

@@ -17,13 +17,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mjhumanoid.render import FPS, HumanoidRenderer, grid, side_by_side, write_video
 from mjhumanoid.state_pose import StatePose
 from svae_torchrl import keys
 from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.data import DemoWindows
 from svae_torchrl.evaluate import EvalSet, encode, generate, skill_embedding
-from svae_torchrl.render import FPS, HumanoidRenderer, grid, side_by_side, write_video
 from svae_torchrl.training import load_trained
 
 __all__ = ["Decoded", "decode", "RenderStats", "render_decoded"]

@@ -1,5 +1,9 @@
 """Offscreen videos of the humanoid: qpos sequences -> labelled side-by-side panels -> an mp4 browsers play.
 
+As a command, a video of an expert playing a task (``--help`` lists the options)::
+
+    python -m mjhumanoid.render backflip --expert deepmimic --out backflip.mp4 --seconds 5
+
 Rendering is MuJoCo's own (``MUJOCO_GL=osmesa`` on a machine without a display). The camera tracks the root
 horizontally at a fixed look-at height, so the floor stays still and a flip stays in view. Videos are written
 with OpenCV as VP9 in mp4, which Chromium and Firefox decode (OpenCV's default mp4v does not play in browsers);
@@ -8,6 +12,7 @@ when this OpenCV build cannot encode VP9, VP8 in webm is the fallback, and nothi
 
 from __future__ import annotations
 
+import argparse
 import functools
 import os
 import tempfile
@@ -33,6 +38,7 @@ __all__ = [
     "write_video",
     "render_comparison",
     "render_interpolation",
+    "play_expert",
 ]
 
 FPS = 30  # control rate of the environment: one frame per state
@@ -292,3 +298,57 @@ def render_interpolation(
     columns = columns or (n if n <= 4 else int(np.ceil(np.sqrt(n))))
     frames = _render_all(list(sequences), width, height, camera, progress)
     return write_video(path, grid(frames, [_weight_label(w) for w in weights], columns), fps, progress=progress)
+
+
+def play_expert(task: str, expert: str, *, seconds: float, seed: int = 0, rsi: bool = False) -> np.ndarray:
+    """qpos ``(T, nq)`` of ``expert`` playing ``task`` for ``seconds`` (or until it falls), the reset state
+    first; from the clip's first frame unless ``rsi``."""
+    import mjhumanoid
+    from mjhumanoid.experts.acting import dm_control_policy
+
+    env = mjhumanoid.load(task, task_kwargs={"random": seed, "rsi": rsi}, environment_kwargs={"time_limit": seconds})
+    policy = dm_control_policy(expert, env)
+    time_step = env.reset()
+    qpos = [env.physics.data.qpos.copy()]
+    while not time_step.last():
+        time_step = env.step(policy(time_step))
+        qpos.append(env.physics.data.qpos.copy())
+    return np.stack(qpos)
+
+
+def _positive(kind: type) -> object:
+    def parse(text: str) -> object:
+        value = kind(text)
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+        return value
+    return parse
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    from mjhumanoid.experts.acting import EXPERTS
+    from mjhumanoid.tasks import ALL_TASKS
+
+    parser = argparse.ArgumentParser(prog="python -m mjhumanoid.render",
+                                     description="Write a video of an expert playing an mjhumanoid task.")
+    parser.add_argument("task", choices=ALL_TASKS, metavar="TASK", help=f"one of: {', '.join(ALL_TASKS)}")
+    parser.add_argument("--expert", choices=EXPERTS, default="deepmimic", help="who acts (default: deepmimic)")
+    parser.add_argument("--out", type=Path, required=True, help="video path (.mp4: VP9, plays in browsers)")
+    parser.add_argument("--seconds", type=_positive(float), default=5.0, help="length, unless it falls first")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episode (with --rsi: its start phase)")
+    parser.add_argument("--rsi", action="store_true", help="start at a random phase of the clip")
+    parser.add_argument("--width", type=_positive(int), default=640)
+    parser.add_argument("--height", type=_positive(int), default=480)
+    args = parser.parse_args(argv)
+    try:
+        qpos = play_expert(args.task, args.expert, seconds=args.seconds, seed=args.seed, rsi=args.rsi)
+    except ValueError as err:
+        parser.error(str(err))
+    label = f"{args.task}: {args.expert}"
+    path = render_comparison(args.out, {label: qpos}, width=args.width, height=args.height)
+    print(f"{len(qpos)} frames ({(len(qpos) - 1) / FPS:.2f} s) -> {path}")
+    return path
+
+
+if __name__ == "__main__":
+    main()
