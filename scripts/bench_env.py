@@ -27,9 +27,11 @@ mjhumanoid/assets/README.md) in the mjhumanoid and raw loops, to measure what it
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -37,7 +39,9 @@ from tqdm import tqdm
 
 import mjhumanoid
 from mjhumanoid.motion import clip_path
-from mjhumanoid.pybullet_reference import PybulletDeepMimic
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's pybullet_reference
+from pybullet_reference import PybulletDeepMimic  # noqa: E402
 
 CONTROL_DT = 1 / 30
 

@@ -11,6 +11,8 @@ it is the PD controller and the dynamics.
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -18,7 +20,9 @@ import torch
 import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy
 from mjhumanoid.motion import clip_path
-from mjhumanoid.pybullet_reference import PybulletDeepMimic
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's pybullet_reference
+from pybullet_reference import PybulletDeepMimic  # noqa: E402
 
 
 def main() -> None:

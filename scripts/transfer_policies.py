@@ -13,7 +13,9 @@ shipped in mjhumanoid/experts/finetuned/) where one exists; pybullet keeps the o
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,7 +23,9 @@ import torch
 import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
 from mjhumanoid.motion import clip_path
-from mjhumanoid.pybullet_reference import PybulletDeepMimic
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's pybullet_reference
+from pybullet_reference import PybulletDeepMimic  # noqa: E402
 
 SKILLS = ("walk", "jump", "spinkick", "backflip")
 TARGET_RATIO = 0.9

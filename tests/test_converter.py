@@ -11,7 +11,7 @@ from mjhumanoid.character import CharacterFormatError, load_character
 from mjhumanoid.converter import ASSETS, character_to_mjcf, default_sources
 from mjhumanoid.frames import vec_to_deepmimic
 from mjhumanoid.motion import clip_path
-from mjhumanoid.pybullet_reference import PybulletDeepMimic
+from pybullet_reference import PybulletDeepMimic
 
 
 @pytest.fixture(scope="module")

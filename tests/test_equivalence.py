@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 from mjhumanoid.motion import Clip, available_clips, clip_path
-from mjhumanoid.pybullet_reference import PybulletDeepMimic
 from mjhumanoid.reward import ImitationReward
+from pybullet_reference import PybulletDeepMimic
 from tests.pybullet_bridge import mujoco_state
 
 POSE_TOL, VEL_TOL = 1e-5, 2e-4

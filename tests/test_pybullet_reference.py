@@ -11,7 +11,7 @@ import numpy as np
 import pybullet_data
 import pytest
 
-from mjhumanoid.pybullet_reference import FALL_CONTACT_BODIES, PybulletDeepMimic, load_reference_modules
+from pybullet_reference import FALL_CONTACT_BODIES, PybulletDeepMimic, load_reference_modules
 
 WALK = Path(pybullet_data.getDataPath()) / "data" / "motions" / "humanoid3d_walk.txt"
 #: DeepMimic's 12 non-fixed joints in clip order: 4 = quaternion (w, x, y, z in the clip), 1 = angle.

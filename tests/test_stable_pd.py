@@ -15,9 +15,9 @@ from pybullet_bridge import mujoco_state
 import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy
 from mjhumanoid.motion import clip_path
-from mjhumanoid.pybullet_reference import PybulletDeepMimic
 from mjhumanoid.stable_pd import deepmimic_capsule_inertia
 from mjhumanoid.tasks import ACTION_MAX, ACTION_MIN
+from pybullet_reference import PybulletDeepMimic
 
 LIFT = 1.0  # m, clear of the floor
 
