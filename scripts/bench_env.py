@@ -27,9 +27,11 @@ mjhumanoid/assets/README.md) in the mjhumanoid and raw loops, to measure what it
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -37,7 +39,10 @@ from tqdm import tqdm
 
 import mjhumanoid
 from mjhumanoid.motion import clip_path
-from mjhumanoid.pybullet_reference import PybulletDeepMimic
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's pybullet_reference
+from pybullet_reference import PybulletDeepMimic  # noqa: E402
+from svae_torchrl.arg_types import non_negative_int, positive_int  # noqa: E402
 
 CONTROL_DT = 1 / 30
 
@@ -178,10 +183,10 @@ RATIOS = (
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clip", default="walk")
-    parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--repeats", type=int, default=5, help="rounds, each running every contender once")
-    parser.add_argument("--chunk", type=int, default=50, help="control steps per turn of a contender")
-    parser.add_argument("--noslip-iterations", type=int, default=None, help="override the model's 5")
+    parser.add_argument("--steps", type=positive_int, default=2000)
+    parser.add_argument("--repeats", type=positive_int, default=5, help="rounds, each running every contender once")
+    parser.add_argument("--chunk", type=positive_int, default=50, help="control steps per turn of a contender")
+    parser.add_argument("--noslip-iterations", type=non_negative_int, default=None, help="override the model's 5")
     args = parser.parse_args()
 
     actions = clip_actions(mjhumanoid.load(args.clip, task_kwargs={"rsi": False}), args.steps)

@@ -23,6 +23,7 @@ import time
 
 import torch
 
+from svae_torchrl.arg_types import non_negative_int, positive_int
 from svae_torchrl.config import OBJECTIVES, TrainConfig
 from svae_torchrl.training import (
     build_loss,
@@ -59,14 +60,14 @@ class TimedRun:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=20, help="timed steps per objective and contender")
-    parser.add_argument("--warmup", type=int, default=3, help="untimed steps first")
+    parser.add_argument("--steps", type=positive_int, default=20, help="timed steps per objective and contender")
+    parser.add_argument("--warmup", type=non_negative_int, default=3, help="untimed steps first")
     parser.add_argument("--objectives", nargs="+", default=list(OBJECTIVES), choices=OBJECTIVES)
     parser.add_argument("--contender", nargs=2, action="append", metavar=("NAME", "OVERRIDES"),
                         help='config overrides timed against the others, e.g. teacher_forced "--rollout_weight 0"')
     parser.add_argument("--data", default="", help="collected demonstrations (default: clip-tracking rollouts)")
     parser.add_argument("--grad-shares", action="store_true", help="also compute the encoder gradient shares")
-    parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    parser.add_argument("--threads", type=non_negative_int, default=0, help="torch intra-op threads (0: torch's default)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -11,6 +11,8 @@ it is the PD controller and the dynamics.
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -18,14 +20,17 @@ import torch
 import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy
 from mjhumanoid.motion import clip_path
-from mjhumanoid.pybullet_reference import PybulletDeepMimic
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's pybullet_reference
+from pybullet_reference import PybulletDeepMimic  # noqa: E402
+from svae_torchrl.arg_types import non_negative_float, positive_int  # noqa: E402
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skill", default="walk")
-    parser.add_argument("--time", type=float, default=0.0)
-    parser.add_argument("--updates", type=int, default=1)
+    parser.add_argument("--time", type=non_negative_float, default=0.0)
+    parser.add_argument("--updates", type=positive_int, default=1)
     parser.add_argument("--clip-pd", action="store_true", help="act with the clip's pose instead of the policy")
     args = parser.parse_args()
 

@@ -1,11 +1,12 @@
-"""Collect expert demonstrations per skill through TorchRL collectors into replay buffers on disk.
+"""Collect expert demonstrations per skill through TorchRL collectors into verified datasets on disk.
 
-Layout of ``--out``: ``<skill>/`` a torchrl ``ReplayBuffer`` over ``LazyMemmapStorage`` (``ReplayBuffer.dumps``),
+Layout of ``--out`` (:mod:`svae_torchrl.data`, ``docs/data.md``): ``<skill>/`` one raw tensor file per entry,
 one step per row, episodes contiguous and in id order; ``card.json`` the dataset card (per skill: expert, root
-assist and its mean force, episodes, lengths, falls, mean reward, seed). Each finished episode is saved at once
-under ``.partial/<skill>/``; a rerun with the same ``--out`` keeps them and collects only the missing ones. Every
-episode is seeded from (seed, skill, episode id) alone, so the same seed gives the same dataset bit for bit,
-interrupted or not, with any number of workers.
+assist and its mean force, episodes, lengths, falls, mean reward, seed, and every file's size and SHA-256).
+Each finished episode is saved at once under ``.partial/<skill>/``; a rerun with the same ``--out`` keeps them and
+collects only the missing ones. Every episode is seeded from (seed, skill, episode id) alone, so the same seed
+gives the same dataset bit for bit, interrupted or not, with any number of workers. ``--out`` is locked while a
+collection writes into it.
 
     python -m svae_torchrl.collect --out demos --skills walk jump --episodes 10 --expert tracking --root-assist
 """
@@ -16,6 +17,7 @@ import argparse
 import functools
 import json
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,8 +28,11 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from tqdm import tqdm
 
 from svae_torchrl import keys
-from svae_torchrl.data import CARD, card_entry, read_card, write_storage
+from svae_torchrl.arg_types import non_negative_float, non_negative_int, one_of, positive_float, positive_int
+from svae_torchrl.data import CARD, card_entry, read_card, save_episode, write_card, write_storage
 from svae_torchrl.envs import DEFAULT_TIME_LIMIT, EXPERTS, expert_policy, make_env, make_worker_env, skill_names
+from svae_torchrl.run_folder import FolderLockedError, lock_folder
+from svae_torchrl.safe_files import DiskFullError, atomic_write_json
 
 PARTIAL = ".partial"
 FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per worker
@@ -90,7 +95,7 @@ def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 
                     record = episode_record(traj, skill_id=skill_id, expert_id=expert_id, seed=config["seed"])
                     tmp = partial / f".tmp_{episode:06d}"
                     shutil.rmtree(tmp, ignore_errors=True)
-                    record.memmap_(tmp)
+                    save_episode(record, tmp)
                     tmp.rename(_episode_dir(partial, episode))
                     remaining.discard(episode)
                     bar.update(1)
@@ -113,11 +118,36 @@ def _card_or_empty(out: Path) -> dict:
     return read_card(out) if (out / CARD).is_file() else {"skills": {}}
 
 
+def _claim_partial(partial: Path, config: dict) -> None:
+    """Record ``config`` as the settings of ``partial``; refuse if episodes saved there used other settings
+    (settings with no saved episode yet, e.g. of a call that failed at once, are simply replaced)."""
+    settings = partial / "config.json"
+    if settings.is_file():
+        try:
+            before = json.loads(settings.read_text())
+        except json.JSONDecodeError:
+            before = None  # cut by a crash while written before writes were atomic: nothing to trust
+        saved = any(partial.glob("episode_*"))
+        if before != config and saved:
+            raise ValueError(f"{partial} holds episodes collected with {before}, not {config}; rerun with those "
+                             f"settings to finish them, or delete {partial} to start over")
+    partial.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(settings, config)
+
+
 def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1,
                   on_episode: Callable[[int], None] | None = None) -> dict:
     """Collect (or finish collecting) one skill's dataset under ``out`` and record it in the card."""
     if config["expert"] not in EXPERTS:
         raise ValueError(f"unknown expert {config['expert']!r}; choose one of {', '.join(EXPERTS)}")
+    if skill not in skill_names():
+        raise ValueError(f"unknown skill {skill!r}; choose from {', '.join(skill_names())}")
+    with lock_folder(out):
+        return _collect_skill(out, skill, config, workers=workers, on_episode=on_episode)
+
+
+def _collect_skill(out: Path, skill: str, config: dict, *, workers: int,
+                   on_episode: Callable[[int], None] | None) -> dict:
     card = _card_or_empty(out)
     previous = card["skills"].get(skill)
     if previous is not None:
@@ -126,43 +156,46 @@ def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1,
             raise ValueError(f"{out}: {skill!r} was collected with {before}, not {config}; use another --out")
         return previous
     partial = out / PARTIAL / skill
-    settings = partial / "config.json"
-    if settings.is_file() and json.loads(settings.read_text()) != config:
-        raise ValueError(f"{partial} holds episodes collected with {settings.read_text()}, not {config}")
-    partial.mkdir(parents=True, exist_ok=True)
-    settings.write_text(json.dumps(config))
+    _claim_partial(partial, config)
     collect_episodes(partial, skill, config, workers=workers, on_episode=on_episode)
     episode_dirs = [_episode_dir(partial, e) for e in range(config["episodes"])]
-    entry = card_entry(write_storage(episode_dirs, out / skill, partial / "scratch"), config)
+    data, storage = write_storage(episode_dirs, out / skill, partial / "scratch")
+    entry = card_entry(data, config, storage)
     card = _card_or_empty(out)
     card["skills"][skill] = entry
-    (out / CARD).write_text(json.dumps(card, indent=1))
+    write_card(out, card)
     shutil.rmtree(partial)
+    if not any((out / PARTIAL).iterdir()):
+        (out / PARTIAL).rmdir()
     return entry
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="dataset folder (rerun to resume)")
-    parser.add_argument("--skills", nargs="*", default=list(skill_names()), help="catalogue skills")
-    parser.add_argument("--episodes", type=int, default=10, help="episodes per skill")
+    parser.add_argument("--skills", nargs="*", type=one_of(skill_names(), "skill"), default=list(skill_names()),
+                        help="catalogue skills")
+    parser.add_argument("--episodes", type=positive_int, default=10, help="episodes per skill")
     parser.add_argument("--expert", choices=EXPERTS, default="tracking", help="deepmimic: walk, jump, spinkick, "
                         "backflip only; deepmimic_finetuned: walk (fine-tuned in mjhumanoid)")
     parser.add_argument("--root-assist", action="store_true", help="apply the labelled root-assist wrench")
-    parser.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise (action units)")
+    parser.add_argument("--noise", type=non_negative_float, default=0.0,
+                        help="std of Gaussian action noise (action units)")
     parser.add_argument("--no-rsi", action="store_true", help="start every episode at the clip's first frame")
-    parser.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT, help="seconds per episode")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=1, help="collector processes (MultiSyncCollector if > 1)")
+    parser.add_argument("--time-limit", type=positive_float, default=DEFAULT_TIME_LIMIT, help="seconds per episode")
+    parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument("--workers", type=positive_int, default=1,
+                        help="collector processes (MultiSyncCollector if > 1)")
     args = parser.parse_args(argv)
-    if args.episodes < 1 or args.workers < 1:
-        parser.error("--episodes and --workers must be at least 1")
     args.out.mkdir(parents=True, exist_ok=True)
     config = {"expert": args.expert, "root_assist": args.root_assist, "noise_std": args.noise,
               "rsi": not args.no_rsi, "time_limit": args.time_limit, "seed": args.seed, "episodes": args.episodes}
     start = time.perf_counter()
     for skill in args.skills:
-        entry = collect_skill(args.out, skill, config, workers=args.workers)
+        try:
+            entry = collect_skill(args.out, skill, config, workers=args.workers)
+        except (DiskFullError, FolderLockedError) as err:
+            sys.exit(f"collect: {err}")
         print(f"{skill:10s} {entry['num_steps']:6d} steps  falls {entry['falls']:3d}/{args.episodes}  "
               f"mean reward {entry['mean_reward']:.3f}  root assist {entry['mean_root_assist_force_N']:.0f} N")
     print(f"collected {len(args.skills)} skill(s) in {time.perf_counter() - start:.1f} s -> {args.out}")
