@@ -67,7 +67,7 @@ def main() -> None:
                         help='config overrides timed against the others, e.g. teacher_forced "--rollout_weight 0"')
     parser.add_argument("--data", default="", help="collected demonstrations (default: clip-tracking rollouts)")
     parser.add_argument("--grad-shares", action="store_true", help="also compute the encoder gradient shares")
-    parser.add_argument("--threads", type=non_negative_int, default=0, help="torch intra-op threads (0: torch's default)")
+    parser.add_argument("--threads", type=non_negative_int, default=0, help="torch threads (0: torch's default)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
