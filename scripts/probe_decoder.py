@@ -6,9 +6,9 @@ MSE (each state entry's squared error over its variance across those windows' st
 wrapped) of
 
 - ``teacher-forced``: the one-step predicted means given the demonstration's own prefix;
-- ``free own z``: the decoder's mean rollout from the window's first state under that window's posterior mean,
-  at steps 1, 4, 8 and over the whole window; ``free zero z`` (z = 0) and ``free other z`` (another window's
-  posterior mean) beside it: how much z matters;
+- ``free own z``: the decoder's mean rollout from the window's first state under that window's posterior
+  mean, at steps 1, 4, 8 (those inside the window) and over the whole window; ``free zero z`` (z = 0) and
+  ``free other z`` (another window's posterior mean) beside it: how much z matters;
 - the trivial baselines over the same windows: holding the first state, predicting the states' mean;
 - the largest deviation of a generated link quaternion's norm from 1 (0 when rollouts keep states valid).
 
@@ -62,7 +62,7 @@ def probe(checkpoint: str, windows: dict[str, torch.Tensor], layout: StateLayout
     for name, z in (("own z", own), ("zero z", torch.zeros_like(own)), ("other z", own.roll(1, 0))):
         generated = decoder.rollout(states[:, 0], z, steps)[:, 1:]
         errors = nmse(generated, target).mean(-1)  # [N, T]
-        for h in HORIZONS:
+        for h in (h for h in HORIZONS if h < steps):
             out[f"free {name} @{h}"] = float(errors[:, h - 1].mean())
         out[f"free {name} @{steps}"] = float(errors.mean())
         if name == "own z":

@@ -178,3 +178,16 @@ def test_missing_data_module_or_folder_fails_clearly(tmp_path):
     config = tiny(tmp_path, "--data", str(tmp_path / "nowhere"))
     with pytest.raises((RuntimeError, FileNotFoundError, ValueError), match="DemoWindows|nowhere"):
         train(config)
+
+
+def test_probe_decoder_script_scores_a_checkpoint_on_demos(demos, tmp_path):
+    """scripts/probe_decoder.py end to end: teacher-forced and free-running MSE, z variants, baselines."""
+    train(tiny(tmp_path, "--data", str(demos), "--steps", "1", "--eval_interval", "0"))
+    env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}
+    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "probe_decoder.py"), "--data", str(demos),
+                          "--window", "4", str(tmp_path / "checkpoint.pt")], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    for row in ("teacher-forced", "free own z @4", "free other z @4", "max |quat norm - 1|", "hold first state"):
+        assert row in run.stdout
+    assert float(run.stdout.split("max |quat norm - 1|")[1].split()[0]) < 1e-5  # rollouts keep states valid
