@@ -1,14 +1,14 @@
-"""dm_control's ``control.Environment`` with each control step in two compiled calls instead of seven.
+"""dm_control's ``control.Environment`` with each control step in one compiled call instead of seven.
 
 dm_control's ``step`` calls the task's ``before_step``, the physics' ``step``, then the task's ``after_step``,
 ``get_reward``, ``get_observation`` and ``get_termination`` one by one. For the imitation task these are the PD
 targets, the stable-PD physics, the fall and divergence checks, the clip's reference, the reward and DeepMimic's
 state: compiled kernels with Python in between, and a call from Python costs 0.2-3 us (more when the caches are
-cold after the physics). :class:`ImitationEnvironment` hands the whole step to ``Imitation.control_step``, which
-makes the first two one compiled call and the last four another, and is otherwise dm_control's environment: same
-reset, specs, time limit and TimeSteps, bit for bit (``tests/test_tasks.py``). With a root wrench set (the root
-assist), the physics runs per substep from Python as before; a task subclass that overrides any of the hooks is
-stepped as dm_control does.
+cold after the physics). :class:`ImitationEnvironment` hands the whole step to ``Imitation.control_step``, the
+compiled control step of :mod:`mjhumanoid.control_step` that the vector env runs too, and is otherwise
+dm_control's environment: same reset, specs, time limit and TimeSteps, bit for bit (``tests/test_tasks.py``).
+With a root wrench set (the root assist, Python before every physics step), or for a task subclass that
+overrides any of the hooks, it steps as dm_control does.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ class ImitationEnvironment(control.Environment):
 
     def __init__(self, physics, task, **kwargs) -> None:
         super().__init__(physics, task, **kwargs)
-        self._fused = task.fuses_its_hooks()
+        self._fused = task.fuses_its_hooks() and physics.root_wrench is None
 
     def step(self, action: np.ndarray) -> dm_env.TimeStep:
         """``control.Environment.step``, with the task's hooks and the physics made one ``control_step``."""

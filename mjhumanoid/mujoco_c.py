@@ -11,7 +11,12 @@ clears numba's cache when this module, or any other kernel module, changes).
 
 Compiled code reads an ``mjData`` through :class:`DataViews`: one numba record (:mod:`mjhumanoid.compiled_record`)
 holding the addresses and the array views that the kernels use, built once per ``mjData`` (its buffers never
-move).
+move). The bindings give no array views of three things a whole control step needs: the simulation time, the
+number of contacts and the contacts' geom pairs. :func:`data_views` views them in place, at addresses it finds in
+the ``mjData`` struct (the time by a sentinel value, ``ncon`` after the timer statistics, the contacts at the
+start of the arena, whose pointer precedes ``qpos``'s) and checks against the bindings
+(:func:`_check_contact_views`, once per model), so that one compiled call can run a control step from the
+physics to the fall check.
 
 Caveat: the bindings turn MuJoCo's fatal errors (``mju_error``, e.g. an exhausted arena) into a Python
 ``mujoco.FatalError`` only around their own calls. Called from compiled code, MuJoCo's default handler prints
@@ -24,9 +29,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import ctypes
+
 import llvmlite.binding as llvm
 import mujoco
 import numba
+import numpy as np
 from numba import types
 from numba.experimental import structref
 
@@ -81,7 +89,7 @@ class DataViews(structref.StructRefProxy):
 
 
 DATA_VIEW_FIELDS = ("model", "data", "qpos", "qvel", "ctrl", "xpos", "xmat", "xipos", "xquat", "cvel", "subtree_com",
-                    "warning_number")
+                    "warning_number", "time", "ncon", "contact_geom")
 compiled_record(DataViews, DATA_VIEW_FIELDS)
 
 
@@ -90,12 +98,61 @@ def _new_data_views(*fields):  # pragma: no cover - compiled
     return DataViews(*fields)
 
 
+_HEADER_SCAN = 512  # bytes after ncon searched for the time and the qpos pointer (both within the struct)
+_CONTACT_SIZE = 608  # bytes of an mjContact in MuJoCo 4.0 (checked against the bindings' strides)
+_CONTACT_GEOM = 564  # offset of mjContact.geom in it
+_checked_models: set[int] = set()
+
+
+def _view(address: int, dtype: type, count: int) -> np.ndarray:
+    return np.frombuffer((ctypes.c_char * (count * np.dtype(dtype).itemsize)).from_address(address), dtype=dtype)
+
+
+def _header_views(data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """In-place views of ``data``'s time (1,), ncon (1,) and contacts' geom pairs (room for the arena's, 2)."""
+    timer = data.timer.duration  # mjTimerStat's first field, one row per timer
+    ncon_address = timer.ctypes.data + timer.strides[0] * timer.shape[0]  # ncon follows timer[mjNTIMER]
+    header = _view(ncon_address, np.uint64, _HEADER_SCAN // 8)
+    saved, sentinel = data.time, 1234567.890625
+    data.time = sentinel
+    times = np.flatnonzero(header.view(np.float64) == sentinel)
+    data.time = saved
+    qpos_field = np.flatnonzero(header == data.qpos.ctypes.data)  # also void* buffer's value: qpos starts it
+    if len(times) != 1 or not 1 <= len(qpos_field) <= 2:
+        raise RuntimeError(f"mjData's layout in MuJoCo {mujoco.__version__} is not the one mjhumanoid/mujoco_c.py "
+                           "reads (time and qpos pointer not found after ncon)")
+    arena = int(header[qpos_field[-1] - 1])  # void* arena precedes mjtNum* qpos; contacts start the arena
+    rows = (data.model.narena - _CONTACT_GEOM - 8) // _CONTACT_SIZE
+    geoms = np.lib.stride_tricks.as_strided(_view(arena + _CONTACT_GEOM, np.int32, 2), shape=(rows, 2),
+                                            strides=(_CONTACT_SIZE, 4), writeable=False)
+    return (_view(ncon_address + 8 * int(times[0]), np.float64, 1), _view(ncon_address, np.int32, 1), geoms)
+
+
+def _check_contact_views(model: mujoco.MjModel) -> None:
+    """Check the in-place views against the bindings on a scratch mjData of ``model`` put into the floor."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = 0.0  # every body at the origin: through the floor, or overlapping
+    mujoco.mj_forward(model, data)
+    time, ncon, geoms = _header_views(data)
+    data.time = 0.5
+    contacts = data.contact
+    ok = (ncon[0] == data.ncon and time[0] == 0.5 and np.array_equal(geoms[:data.ncon], contacts.geom)
+          and (data.ncon == 0 or (contacts.geom.strides[0] == _CONTACT_SIZE
+                                  and contacts.geom.ctypes.data - contacts.dist.ctypes.data == _CONTACT_GEOM)))
+    if not ok:
+        raise RuntimeError(f"mjData's contacts in MuJoCo {mujoco.__version__} are not laid out as "
+                           "mjhumanoid/mujoco_c.py reads them (ncon, time or contact geoms differ from the bindings')")
+
+
 def data_views(model: mujoco.MjModel, data: mujoco.MjData) -> DataViews:
     """The :class:`DataViews` of ``data`` (of ``model``); valid as long as both live (they are kept alive)."""
     if data.qpos.shape[0] != model.nq or data.qvel.shape[0] != model.nv:
         raise ValueError(f"data (nq {data.qpos.shape[0]}, nv {data.qvel.shape[0]}) is not of this model "
                          f"(nq {model.nq}, nv {model.nv})")
+    if model_address(model) not in _checked_models:
+        _check_contact_views(model)
+        _checked_models.add(model_address(model))
     views = _new_data_views(model_address(model), data_address(data), *(getattr(data, name) for name in
-                            DATA_VIEW_FIELDS[2:-1]), data.warning.number)
+                            DATA_VIEW_FIELDS[2:-4]), data.warning.number, *_header_views(data))
     views.mj_model, views.mj_data = model, data  # for Python callers; also keeps the addressed structs alive
     return views

@@ -140,11 +140,11 @@ def _action_kernel(qpos, ball_qadr, hinge_qadr, ball_action, hinge_action, actio
 
 
 @numba.njit(cache=True)
-def fall_contact_kernel(contact_geoms, rec):  # pragma: no cover - compiled
-    """Whether any contact (its geom pairs: ``mjData.contact.geom``) pairs the floor with a geom of a
-    fall-contact body (``rec``: a PhysicsRecord)."""
+def fall_contact_kernel(rec):  # pragma: no cover - compiled
+    """Whether any contact of the PhysicsRecord ``rec``'s data pairs the floor with a geom of a fall-contact body."""
     floor, geom_body, fall_body = rec.floor, rec.geom_body, rec.fall_body
-    for i in range(contact_geoms.shape[0]):
+    contact_geoms = rec.sim.contact_geom
+    for i in range(rec.sim.ncon[0]):
         a, b = contact_geoms[i, 0], contact_geoms[i, 1]
         other = b if a == floor else (a if b == floor else -1)
         if other >= 0 and fall_body[geom_body[other]]:
@@ -354,8 +354,7 @@ class Physics(dm_mujoco.Physics):
 
     def fall_contact(self) -> bool:
         """Whether the floor touches a fall-contact link (by default any link but the ankles)."""
-        data = self.data.ptr
-        return data.ncon > 0 and fall_contact_kernel(data.contact.geom, self.kernel_record)
+        return fall_contact_kernel(self.kernel_record)
 
     def diverged(self) -> bool:
         """Whether MuJoCo flagged an unstable simulation or the state holds non-finite numbers."""

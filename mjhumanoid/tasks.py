@@ -15,28 +15,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
-import numba
 import numpy as np
 from dm_control.rl import control
 from dm_control.suite import base
 from dm_control.utils import containers
 from dm_env import specs
-from numba.experimental import structref
 
 from mjhumanoid import quaternion as quat
-from mjhumanoid.compiled_record import PicklesWithoutRecords, compiled_record
+from mjhumanoid.compiled_record import PicklesWithoutRecords
+from mjhumanoid.control_step import StepRecord, control_step_kernel, new_step_record
 from mjhumanoid.environment import ImitationEnvironment
-from mjhumanoid.motion import Clip, available_clips, reference_at
-from mjhumanoid.physics import (
-    ACTION_SIZE,
-    DEFAULT_FALL_CONTACT_BODIES,
-    STATE_SIZE,
-    Physics,
-    deepmimic_state_kernel,
-    diverged_kernel,
-    fall_contact_kernel,
-)
-from mjhumanoid.reward import ImitationReward, reward_terms_kernel
+from mjhumanoid.motion import Clip, available_clips
+from mjhumanoid.physics import ACTION_SIZE, DEFAULT_FALL_CONTACT_BODIES, STATE_SIZE, Physics
+from mjhumanoid.reward import ImitationReward
 
 __all__ = ["SUITE", "ALL_TASKS", "load", "Imitation", "RootAssist", "CONTROL_TIMESTEP", "DEFAULT_TIME_LIMIT"]
 
@@ -111,7 +102,7 @@ class Imitation(PicklesWithoutRecords, base.Task):
     """
 
     _records = ("_step",)
-    _step: tuple[mujoco.MjData, _StepRecord] | None = None  # see _step_record
+    _step: tuple[mujoco.MjData, mujoco.MjOption, float, StepRecord] | None = None  # see step_record
 
     def __init__(self, clip_name: str, physics: Physics, random=None, rsi: bool = True,
                  fall_contact_bodies: tuple[int, ...] | None = None,
@@ -172,21 +163,8 @@ class Imitation(PicklesWithoutRecords, base.Task):
 
     def before_step(self, action: np.ndarray, physics: Physics) -> None:
         physics.set_pd_targets(action)
-        self._begin_control_step()
-
-    def act(self, action: np.ndarray, physics: Physics, nstep: int) -> None:
-        """``before_step`` then ``physics.step(nstep)``: one compiled call (``Physics.act``) unless the root
-        assist is on."""
-        self._begin_control_step()
-        physics.act(action, nstep)
-
-    def _begin_control_step(self) -> None:
         self._wrench = np.zeros(6)
         self._substeps = 0
-
-    def _end_control_step(self) -> None:
-        if self._substeps:
-            self._wrench /= self._substeps  # the mean root-assist wrench over the control step
 
     def mean_assist(self) -> tuple[float, float]:
         """Mean root-assist force (N) and torque (N m) magnitude per physics step this episode (0 when off)."""
@@ -194,40 +172,41 @@ class Imitation(PicklesWithoutRecords, base.Task):
         return self.assist_force / steps, self.assist_torque / steps
 
     def after_step(self, physics: Physics) -> None:
-        self._end_control_step()
+        if self._substeps:
+            self._wrench /= self._substeps  # the mean root-assist wrench over the control step
         self.diverged = self.diverged or physics.diverged()
         self.fallen = self.fallen or physics.fall_contact()
 
     def control_step(self, action: np.ndarray, physics: Physics,
                      nstep: int) -> tuple[float, collections.OrderedDict, float | None]:
-        """``act`` then ``step_outcome``, what ImitationEnvironment.step runs: two compiled calls with as little
-        Python around them as the checks allow. (Without a root wrench, the wrench bookkeeping of
-        ``_begin_control_step`` / ``_end_control_step`` has nothing to do.)"""
-        if physics.root_wrench is not None:  # the root assist, or another hook: Python every physics step
-            self.act(action, physics, nstep)
-            return self.step_outcome(physics)
-        physics.act(action, nstep)
-        return self._outcome(physics)
-
-    def step_outcome(self, physics: Physics) -> tuple[float, collections.OrderedDict, float | None]:
-        """``after_step``, then (``get_reward``, ``get_observation``, ``get_termination``), the fall and
-        divergence checks, the clip's reference, the reward and the state computed in one compiled call.
-
-        :class:`~mjhumanoid.environment.ImitationEnvironment` calls this instead of the four; the results are
-        the same, bit for bit (``tests/test_tasks.py``)."""
-        self._end_control_step()
-        return self._outcome(physics)
-
-    def _outcome(self, physics: Physics) -> tuple[float, collections.OrderedDict, float | None]:
-        data = physics.data.ptr
-        t = self.start_time + data.time  # clip_time
+        """dm_control's ``before_step``, ``physics.step(nstep)``, ``after_step`` and the results of
+        ``get_reward``, ``get_observation`` and ``get_termination``, as one compiled call
+        (:func:`mjhumanoid.control_step.control_step_kernel`), bit for bit (``tests/test_tasks.py``). Only for a
+        physics without a root wrench (whose hook runs Python every physics step)."""
+        action = physics.as_action(action)
         state = np.empty(STATE_SIZE)
-        diverged, fallen, reward = _step_outcome(self._step_record(physics, data), data.contact.geom, t, state)
+        valid, diverged, fallen, reward = control_step_kernel(action, nstep, self.step_record(physics),
+                                                              self.start_time, state)
+        if not valid:
+            raise ValueError(f"action holds non-finite values: {action}")
         self.fallen = self.fallen or fallen
         if diverged or self.diverged:
             self.diverged = True
             reward, state = 0.0, np.zeros(STATE_SIZE)
-        return reward, self._observation(state, t), self.get_termination(physics)
+        return reward, self._observation(state, self.start_time + physics.data.ptr.time), \
+            self.get_termination(physics)
+
+    def step_record(self, physics: Physics) -> StepRecord:
+        """The StepRecord the control step of ``physics`` reads, rebuilt for a new mjData or timestep (checked
+        through the model's option struct: cheaper than dm_control's properties)."""
+        step, data = self._step, physics.data.ptr
+        if step is None or step[0] is not data or step[1].timestep != step[2]:
+            reward, opt = self._reward, physics.model.ptr.opt
+            record = new_step_record(physics.kernel_record, physics.act_record, self.clip.kernel_record,
+                                     reward.reference_views, reward.kernel_record, np.empty(physics.model.nq),
+                                     np.empty(physics.model.nv))
+            self._step = step = (data, opt, opt.timestep, record)
+        return step[3]
 
     @classmethod
     def fuses_its_hooks(cls) -> bool:
@@ -251,17 +230,6 @@ class Imitation(PicklesWithoutRecords, base.Task):
         state = np.zeros(STATE_SIZE) if self.diverged else physics.deepmimic_state(t / self.clip.cycle_time % 1.0)
         return self._observation(state, t)
 
-    def _step_record(self, physics: Physics, data: mujoco.MjData) -> _StepRecord:
-        """The _StepRecord of ``physics``, whose mjData is ``data``: rebuilt when that changed, as
-        ``physics.kernel_record`` then is (checked here without going through that property)."""
-        step = self._step
-        if step is None or step[0] is not data:
-            reward = self._reward
-            self._step = step = (data, _new_step_record(physics.kernel_record, self.clip.kernel_record,
-                                                        reward.reference_views, reward.kernel_record,
-                                                        np.empty(physics.model.nq), np.empty(physics.model.nv)))
-        return step[1]
-
     def _observation(self, state: np.ndarray, t: float) -> collections.OrderedDict:
         obs = collections.OrderedDict((("state", state),))  # a third faster than state=state
         if self.extra_observations:
@@ -276,36 +244,6 @@ class Imitation(PicklesWithoutRecords, base.Task):
 
     def get_termination(self, physics: Physics) -> float | None:
         return 0.0 if (self.fallen or self.diverged) else None
-
-
-class _StepRecord(structref.StructRefProxy):
-    """What ``_step_outcome`` reads: the PhysicsRecord, the clip's tables, the reward's reference views and
-    record, and scratch for the clip's reference pose and velocity, as one record (see
-    :mod:`mjhumanoid.compiled_record`)."""
-
-
-_STEP_FIELDS = ("physics", "clip", "ref", "reward", "ref_qpos", "ref_qvel")
-compiled_record(_StepRecord, _STEP_FIELDS)
-
-
-@numba.njit(cache=True)
-def _new_step_record(*fields):  # pragma: no cover - compiled
-    return _StepRecord(*fields)
-
-
-@numba.njit(cache=True)
-def _step_outcome(rec, contact_geoms, t, state):  # pragma: no cover - compiled
-    """(diverged, fallen, reward) of the physics state at clip time ``t``, DeepMimic's state into ``state``
-    (both skipped once diverged): Physics.diverged, Physics.fall_contact, the imitation reward against the clip's
-    reference and Physics.deepmimic_state, compiled together."""
-    physics = rec.physics
-    fallen = fall_contact_kernel(contact_geoms, physics)
-    if diverged_kernel(physics):
-        return True, fallen, 0.0
-    reference_at(rec.clip, t, rec.ref_qpos, rec.ref_qvel)
-    reward_value = reward_terms_kernel(physics.sim, rec.ref, rec.reward, rec.ref_qpos, rec.ref_qvel)[0]
-    deepmimic_state_kernel(t / rec.clip.cycle_time % 1.0, physics, state)
-    return False, fallen, reward_value
 
 
 def deepmimic_fall_contact_bodies(clip_name: str) -> tuple[int, ...]:

@@ -1,0 +1,119 @@
+"""N humanoids imitating one clip, stepped together: one compiled call per control step for all of them.
+
+:class:`VectorImitation` holds N imitation envs (``mjhumanoid.load``), each with its own physics, and steps them
+all with :func:`mjhumanoid.control_step.batch_control_step_kernel`: PD targets, stable-PD physics, fall and
+divergence checks, reward and DeepMimic's state for every env in one call from Python. Resets go through each
+env's own ``reset`` (a reset per episode; the steps are the hot path). Env ``i``'s trajectory is the dm_control
+env's, bit for bit, for the same seed and actions (``tests/test_vector.py``): the same kernels step it.
+
+Per env, ``step`` leaves ``state`` (N, 197), ``reward``, ``discount``, ``terminated`` (a fall or divergence;
+``discount`` 0), ``truncated`` (the time limit, which takes precedence as in dm_control; ``discount`` 1),
+``clip_time`` and ``step_count`` in the env's arrays (float64 and bool; written in place, so copy what you keep).
+``reset(mask, seeds)`` restarts the selected envs, each from its own seed (RSI draws from it), and
+``step(actions, auto_reset=True)`` restarts the envs whose episode ended, keeping their last state in
+``final_state``. With the root assist on (a Python hook every physics step), each env steps on its own, through
+its dm_control env.
+
+>>> from mjhumanoid.vector import VectorImitation
+>>> envs = VectorImitation("walk", 4, seeds=[0, 1, 2, 3])
+>>> envs.state.shape
+(4, 197)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numba.typed import List
+
+from mjhumanoid.control_step import batch_control_step_kernel
+from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
+from mjhumanoid.tasks import DEFAULT_TIME_LIMIT, load
+
+__all__ = ["VectorImitation"]
+
+
+class VectorImitation:
+    """``num_envs`` envs of ``mjhumanoid.load(clip, task_kwargs=..., environment_kwargs={"time_limit": ...})``,
+    stepped together and reset one by one; ``seeds`` (one per env) starts their first episodes."""
+
+    def __init__(self, clip: str, num_envs: int, *, seeds: Sequence[int], time_limit: float = DEFAULT_TIME_LIMIT,
+                 task_kwargs: dict | None = None) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        if len(seeds) != num_envs:
+            raise ValueError(f"need one seed per env: {num_envs} envs, {len(seeds)} seeds")
+        if "random" in (task_kwargs or {}):
+            raise ValueError("task_kwargs['random'] is set per episode by reset(seeds=...); leave it out")
+        kwargs = {**(task_kwargs or {}), "extra_observations": True}
+        self.envs = [load(clip, task_kwargs=kwargs, environment_kwargs={"time_limit": time_limit})
+                     for _ in range(num_envs)]
+        first = self.envs[0]
+        self.num_envs = num_envs
+        self._nstep = first._n_sub_steps
+        self._step_limit = first._step_limit  # dm_control's: time_limit / control_timestep (float, inf if none)
+        self._fused = first.physics.root_wrench is None
+        self.state = np.zeros((num_envs, STATE_SIZE))
+        self.final_state = np.zeros((num_envs, STATE_SIZE))
+        self.root_assist = np.zeros((num_envs, 6))
+        self.reward, self.discount, self.clip_time, self.start_time = (np.zeros(num_envs) for _ in range(4))
+        self.terminated, self.truncated, self.diverged, self.fallen = (np.zeros(num_envs, bool) for _ in range(4))
+        self.step_count = np.zeros(num_envs, np.int64)
+        self.reset(seeds=seeds)
+        self._records = List([env.task.step_record(env.physics) for env in self.envs]) if self._fused else None
+
+    @property
+    def done(self) -> np.ndarray:
+        """(N,) bool: the last step ended the env's episode."""
+        return self.terminated | self.truncated
+
+    def reset(self, mask: np.ndarray | None = None, seeds: Sequence[int] | None = None) -> None:
+        """Restart the envs selected by ``mask`` (N bools; default all), each env ``i`` from ``seeds[i]`` if given
+        (one entry per env, read for the selected ones), else continuing its random stream."""
+        for i in range(self.num_envs) if mask is None else np.flatnonzero(mask):
+            env = self.envs[i]
+            if seeds is not None:
+                env.task._random = np.random.RandomState(int(seeds[i]))
+            observation = env.reset().observation
+            self.state[i] = observation["state"]
+            self.clip_time[i] = observation["clip_time"][0]
+            self.root_assist[i] = 0.0
+            self.start_time[i] = env.task.start_time
+            self.step_count[i] = 0
+            self.reward[i], self.discount[i] = 0.0, 1.0
+            self.terminated[i] = self.truncated[i] = False
+
+    def step(self, actions: np.ndarray, *, auto_reset: bool = False, seeds: Sequence[int] | None = None) -> None:
+        """One control step of every env with ``actions`` (N, 36); with ``auto_reset``, the envs whose episode
+        ended restart (from ``seeds`` as in :meth:`reset`), their last state kept in ``final_state``."""
+        actions = np.ascontiguousarray(actions, dtype=np.float64)
+        if actions.shape != (self.num_envs, ACTION_SIZE):
+            raise ValueError(f"actions must have shape ({self.num_envs}, {ACTION_SIZE}), got {actions.shape}")
+        if self._fused:
+            bad = batch_control_step_kernel(actions, self._nstep, self._records, self.start_time, self.state,
+                                            self.clip_time, self.reward, self.diverged, self.fallen)
+            if bad >= 0:
+                raise ValueError(f"env {bad}'s action holds non-finite values: {actions[bad]}")
+        else:
+            self._step_each(actions)
+        self.step_count += 1
+        self.truncated[:] = self.step_count >= self._step_limit
+        self.terminated[:] = (self.diverged | self.fallen) & ~self.truncated
+        self.discount[:] = np.where(self.terminated, 0.0, 1.0)
+        done = self.done
+        if auto_reset and done.any():
+            outcome = [a.copy() for a in (self.reward, self.discount, self.terminated, self.truncated)]
+            self.final_state[done] = self.state[done]
+            self.reset(done, seeds)
+            self.reward[:], self.discount[:], self.terminated[:], self.truncated[:] = outcome
+
+    def _step_each(self, actions: np.ndarray) -> None:
+        """The root-assist path: each env's dm_control step, whose hook runs every physics step."""
+        for i, env in enumerate(self.envs):
+            ts = env.step(actions[i])
+            self.state[i] = ts.observation["state"]
+            self.clip_time[i] = ts.observation["clip_time"][0]
+            self.root_assist[i] = ts.observation["root_assist"]
+            self.reward[i] = ts.reward
+            self.diverged[i], self.fallen[i] = env.task.diverged, env.task.fallen
