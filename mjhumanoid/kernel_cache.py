@@ -1,29 +1,36 @@
 """numba's on-disk cache of the package's kernels, cleared as a whole when any module that defines one changes.
 
 numba keys a cached function on its own source file only. The kernels here call each other across modules
-(``tasks._step_outcome`` runs physics, motion and reward kernels; ``physics.act_kernel`` runs the stable-PD
-kernel), so after an edit to one module, a cached caller elsewhere would keep running the old code. On import,
-:func:`refresh` hashes the modules that define kernels and, when the hash differs from the one stored next to the
-cache, deletes the cache files: everything then compiles once, from the current sources.
+(``control_step.control_step_kernel`` runs physics, stable-PD, motion and reward kernels), so after an edit to one
+module, a cached caller elsewhere would keep running the old code. On import, :func:`refresh` hashes every module
+of the package that uses numba (:func:`kernel_modules`: found by reading the sources, so a new kernel module is
+covered without a list to keep) and, when the hash differs from the one stored next to the cache, deletes the
+cache files: everything then compiles once, from the current sources.
 """
 
 from __future__ import annotations
 
 import hashlib
+import re
 from pathlib import Path
 
-__all__ = ["KERNEL_MODULES", "refresh"]
+__all__ = ["kernel_modules", "refresh", "sources_digest"]
 
-#: The package's modules that define numba kernels.
-KERNEL_MODULES = ("compiled_record", "mujoco_c", "stable_pd", "physics", "motion", "reward", "tasks")
 _STAMP = "numba-kernels.sha256"
 
 
+def kernel_modules(package: Path) -> tuple[str, ...]:
+    """The package's top-level modules that import numba (all that can define or type compiled code), sorted."""
+    return tuple(sorted(path.stem for path in package.glob("*.py")
+                        if path.stem != "kernel_cache" and re.search(rb"^\s*(import|from) numba", path.read_bytes(),
+                                                                     re.MULTILINE)))
+
+
 def sources_digest(package: Path) -> str:
-    """SHA-256 over the sources of :data:`KERNEL_MODULES`, in that order."""
+    """SHA-256 over the names and sources of :func:`kernel_modules`."""
     digest = hashlib.sha256()
-    for name in KERNEL_MODULES:
-        digest.update((package / f"{name}.py").read_bytes())
+    for name in kernel_modules(package):
+        digest.update(name.encode() + b"\0" + (package / f"{name}.py").read_bytes())
     return digest.hexdigest()
 
 

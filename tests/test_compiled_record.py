@@ -14,14 +14,14 @@ import mjhumanoid
 
 _STEP_WALK = """
 import json, numba, numpy as np, mjhumanoid
-from mjhumanoid import motion, mujoco_c, physics, reward, stable_pd, tasks
+from mjhumanoid import control_step, motion, mujoco_c, physics, reward, stable_pd
 env = mjhumanoid.load("walk", task_kwargs={"random": 7})
 env.reset()
 for _ in range(20):
     ts = env.step(env.physics.pd_targets_as_action(env.task.clip.qpos(env.task.clip_time(env.physics) + 1 / 30)))
-kernels = (physics.act_kernel, tasks._step_outcome, mujoco_c._new_data_views, physics._new_physics_record,
+kernels = (control_step.control_step_kernel, mujoco_c._new_data_views, physics._new_physics_record,
            stable_pd._new_controller_record, physics._new_act_record, motion._new_clip_record,
-           reward._new_reward_record, tasks._new_step_record)  # the env's two kernels and every record built
+           reward._new_reward_record, control_step.new_step_record)  # the env's kernel and every record built
 hits = [sum(kernel.stats.cache_hits.values()) for kernel in kernels]
 # A kernel compiled now must still read a record that a cached constructor built.
 root_height = numba.njit(lambda rec: rec.sim.qpos[2])(env.physics.kernel_record)

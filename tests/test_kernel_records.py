@@ -69,18 +69,36 @@ def _package_copy(tmp_path: Path) -> Path:
     package = Path(mjhumanoid.__file__).resolve().parent
     copy = tmp_path / "pkg"
     (copy / "__pycache__").mkdir(parents=True)
-    for name in kernel_cache.KERNEL_MODULES:
-        shutil.copy(package / f"{name}.py", copy / f"{name}.py")
+    for path in package.glob("*.py"):
+        shutil.copy(path, copy / path.name)
     return copy
 
 
-def test_the_kernel_cache_is_cleared_when_a_kernel_module_changes(tmp_path):
+def test_every_module_that_compiles_is_covered_by_the_kernel_cache():
+    package = Path(mjhumanoid.__file__).resolve().parent
+    compiled = {path.stem for path in package.glob("*.py") if "numba.njit" in path.read_text()
+                or "numba.experimental" in path.read_text()}
+    assert compiled <= set(kernel_cache.kernel_modules(package))
+    assert {"control_step", "physics", "stable_pd", "motion", "reward", "mujoco_c", "compiled_record"} <= compiled
+
+
+@pytest.mark.parametrize("module", ["compiled_record", "control_step", "motion", "mujoco_c", "physics", "reward",
+                                    "stable_pd"])
+def test_the_kernel_cache_is_cleared_when_any_kernel_module_changes(tmp_path, module):
     package = _package_copy(tmp_path)
-    cached = package / "__pycache__" / "physics._act_kernel-190.py311.nbi"
+    cached = package / "__pycache__" / "control_step.control_step_kernel-60.py311.nbi"
     cached.write_bytes(b"index")
     assert kernel_cache.refresh(package) and not cached.exists()  # no stamp yet: cleared
     cached.write_bytes(b"index")
     assert not kernel_cache.refresh(package) and cached.exists()  # sources unchanged: kept
-    stable_pd = package / "stable_pd.py"
-    stable_pd.write_text(stable_pd.read_text() + "\n# an edit\n")
+    source = package / f"{module}.py"
+    source.write_text(source.read_text() + "\n# an edit\n")
     assert kernel_cache.refresh(package) and not cached.exists()  # a callee changed: cleared
+
+
+def test_a_new_kernel_module_is_covered_without_being_listed(tmp_path):
+    package = _package_copy(tmp_path)
+    kernel_cache.refresh(package)
+    (package / "new_kernels.py").write_text("import numba\n\n\n@numba.njit(cache=True)\ndef f(x):\n    return x\n")
+    assert "new_kernels" in kernel_cache.kernel_modules(package)
+    assert kernel_cache.refresh(package)

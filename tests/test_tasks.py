@@ -141,7 +141,7 @@ def _assert_same_timesteps(a, b):
                                                    ({"random": 4, "root_assist": True, "extra_observations": True},
                                                     False)])
 def test_fused_step_gives_dm_control_timesteps_bit_for_bit(task_kwargs, flat):
-    """ImitationEnvironment.step (two compiled calls) against control.Environment.step on the same actions, over
+    """ImitationEnvironment.step (one compiled call) against control.Environment.step on the same actions, over
     three episodes: clean tracking to the time limit, a fall, and a divergence; the first episode restarts by
     stepping past its end, as dm_control does."""
     envs = [mjhumanoid.load("walk", task_kwargs=task_kwargs,

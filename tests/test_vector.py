@@ -1,0 +1,75 @@
+"""The vector env steps each of its humanoids exactly as the dm_control env steps one: same seeds and actions give
+the same states, rewards, discounts and ends, bit for bit, across falls, time limits and resets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import mjhumanoid
+from mjhumanoid.vector import VectorImitation
+
+
+def _twins(clip: str, seeds: list[int], time_limit: float, **task_kwargs):
+    kwargs = {**task_kwargs, "extra_observations": True}
+    return [mjhumanoid.load(clip, task_kwargs={**kwargs, "random": s}, environment_kwargs={"time_limit": time_limit})
+            for s in seeds]
+
+
+def _near_clip(envs, rng: np.random.Generator, noise: float) -> np.ndarray:
+    actions = [e.physics.pd_targets_as_action(e.task.clip.qpos(e.task.clip_time(e.physics) + 1 / 30)) for e in envs]
+    return np.stack(actions) + rng.normal(0.0, noise, (len(envs), 36))
+
+
+@pytest.mark.parametrize(("clip", "task_kwargs", "steps"), [("walk", {}, 120), ("jump", {"root_assist": True}, 25)])
+def test_each_env_follows_the_dm_control_env_bit_for_bit_across_resets(clip, task_kwargs, steps):
+    seeds, rng = [3, 4, 5], np.random.default_rng(1)
+    vec = VectorImitation(clip, 3, seeds=seeds, time_limit=1.0, task_kwargs=task_kwargs)
+    twins = _twins(clip, seeds, 1.0, **task_kwargs)
+    for i, ts in enumerate(t.reset() for t in twins):
+        np.testing.assert_array_equal(vec.state[i], ts.observation["state"])
+    ends = {"fall": 0, "time limit": 0}
+    for step in range(steps):
+        actions = _near_clip(twins, rng, noise=0.4 if step % 40 > 20 else 0.0)  # noisy spells make falls
+        next_seeds = rng.integers(0, 2**31, size=3)
+        vec.step(actions, auto_reset=True, seeds=next_seeds)
+        for i, twin in enumerate(twins):
+            ts = twin.step(actions[i])
+            assert (vec.reward[i], vec.discount[i], vec.done[i]) == (ts.reward, ts.discount, ts.last())
+            assert vec.terminated[i] == (ts.last() and ts.discount == 0.0)
+            assert vec.truncated[i] == (ts.last() and ts.discount == 1.0)
+            kept = vec.final_state[i] if ts.last() else vec.state[i]
+            assert np.array_equal(kept, ts.observation["state"]), (step, i)
+            assert vec.clip_time[i] == ts.observation["clip_time"][0] or ts.last()
+            if task_kwargs.get("root_assist") and not ts.last():
+                np.testing.assert_array_equal(vec.root_assist[i], ts.observation["root_assist"])
+            if ts.last():
+                ends["fall" if ts.discount == 0.0 else "time limit"] += 1
+                twin.task._random = np.random.RandomState(next_seeds[i])
+                np.testing.assert_array_equal(vec.state[i], twin.reset().observation["state"])
+                assert vec.step_count[i] == 0
+    if not task_kwargs:
+        assert ends["fall"] >= 1 and ends["time limit"] >= 1, ends
+
+
+def test_reset_restarts_only_the_selected_envs_from_their_seeds():
+    vec = VectorImitation("walk", 3, seeds=[0, 1, 2])
+    before = vec.state.copy()
+    vec.reset(np.array([False, True, False]), seeds=[9, 9, 9])
+    np.testing.assert_array_equal(vec.state[[0, 2]], before[[0, 2]])
+    assert not np.array_equal(vec.state[1], before[1])
+    np.testing.assert_array_equal(vec.state[1], VectorImitation("walk", 1, seeds=[9]).state[0])
+
+
+def test_bad_arguments_fail_clearly():
+    with pytest.raises(ValueError, match="one seed per env"):
+        VectorImitation("walk", 2, seeds=[0])
+    vec = VectorImitation("walk", 2, seeds=[0, 1])
+    with pytest.raises(ValueError, match="shape"):
+        vec.step(np.zeros((3, 36)))
+    actions = np.zeros((2, 36))
+    actions[1, 4] = np.nan
+    state = vec.state.copy()
+    with pytest.raises(ValueError, match="env 1"):
+        vec.step(actions)
+    np.testing.assert_array_equal(vec.state, state)  # nothing stepped
