@@ -5,7 +5,8 @@ one step per row, episodes contiguous and in id order; ``card.json`` the dataset
 assist and its mean force, episodes, lengths, falls, mean reward, seed). Each finished episode is saved at once
 under ``.partial/<skill>/``; a rerun with the same ``--out`` keeps them and collects only the missing ones. Every
 episode is seeded from (seed, skill, episode id) alone, so the same seed gives the same dataset bit for bit,
-interrupted or not, with any number of workers.
+interrupted or not, with any number of workers and of humanoids per worker (``--envs``, stepped together as one
+batched env).
 
     python -m svae_torchrl.collect --out demos --skills walk jump --episodes 10 --expert tracking --root-assist
 """
@@ -27,10 +28,18 @@ from tqdm import tqdm
 
 from svae_torchrl import keys
 from svae_torchrl.data import CARD, card_entry, read_card, write_storage
-from svae_torchrl.envs import DEFAULT_TIME_LIMIT, EXPERTS, expert_policy, make_env, make_worker_env, skill_names
+from svae_torchrl.envs import (
+    DEFAULT_TIME_LIMIT,
+    EXPERTS,
+    expert_policy,
+    make_batched_env,
+    make_worker_env,
+    skill_names,
+)
 
 PARTIAL = ".partial"
-FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per worker
+FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per humanoid
+DEFAULT_NUM_ENVS = 4  # humanoids per collecting process
 
 
 def episode_record(traj: TensorDict, *, skill_id: int, expert_id: int, seed: int) -> TensorDict:
@@ -55,22 +64,25 @@ def _episode_dir(partial: Path, episode: int) -> Path:
     return partial / f"episode_{episode:06d}"
 
 
-def _make_collector(skill: str, todo: list[int], config: dict, workers: int):
+def _make_collector(skill: str, todo: list[int], config: dict, workers: int, num_envs: int):
+    """A collector of whole episodes: ``workers`` processes (one: this process), each stepping ``num_envs``
+    humanoids as one batched env over its shard of the episode ids. The experts run row by row, so an episode's
+    actions are the single env's, whatever the batch (:class:`~svae_torchrl.envs.RowByRow`)."""
     env_kwargs = dict(seed=config["seed"], rsi=config["rsi"], time_limit=config["time_limit"],
-                      root_assist=config["root_assist"])
+                      root_assist=config["root_assist"], num_envs=num_envs)
     policy = functools.partial(expert_policy, config["expert"], skill, noise_std=config["noise_std"],
-                               seed=config["seed"])
+                               seed=config["seed"], row_by_row=True)
     common = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat", auto_register_policy_transforms=False)
     if workers == 1:
-        return Collector(make_env(skill, episode_ids=todo, **env_kwargs), policy(),
-                         frames_per_batch=FRAMES_PER_WORKER, **common)
+        env = make_batched_env(skill, episode_ids=todo, **env_kwargs)
+        return Collector(env, policy(), frames_per_batch=FRAMES_PER_WORKER * num_envs, **common)
     env_fns = [functools.partial(make_worker_env, skill, episode_ids=todo[w::workers], **env_kwargs)
                for w in range(workers)]
-    return MultiSyncCollector(env_fns, policy_factory=policy, frames_per_batch=FRAMES_PER_WORKER * workers,
+    return MultiSyncCollector(env_fns, policy_factory=policy, frames_per_batch=FRAMES_PER_WORKER * num_envs * workers,
                               **common)
 
 
-def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 1,
+def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 1, num_envs: int = DEFAULT_NUM_ENVS,
                      on_episode: Callable[[int], None] | None = None) -> None:
     """Play every episode of ``range(config["episodes"])`` not yet saved under ``partial`` and save it there."""
     partial.mkdir(parents=True, exist_ok=True)
@@ -78,7 +90,7 @@ def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 
     if not todo:
         return
     skill_id, expert_id = skill_names().index(skill), EXPERTS.index(config["expert"])
-    collector = _make_collector(skill, todo, config, workers)
+    collector = _make_collector(skill, todo, config, workers, num_envs)
     remaining = set(todo)
     try:
         with tqdm(total=len(todo), desc=f"{skill} episodes", unit="ep") as bar:
@@ -113,7 +125,7 @@ def _card_or_empty(out: Path) -> dict:
     return read_card(out) if (out / CARD).is_file() else {"skills": {}}
 
 
-def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1,
+def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1, num_envs: int = DEFAULT_NUM_ENVS,
                   on_episode: Callable[[int], None] | None = None) -> dict:
     """Collect (or finish collecting) one skill's dataset under ``out`` and record it in the card."""
     if config["expert"] not in EXPERTS:
@@ -131,7 +143,7 @@ def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1,
         raise ValueError(f"{partial} holds episodes collected with {settings.read_text()}, not {config}")
     partial.mkdir(parents=True, exist_ok=True)
     settings.write_text(json.dumps(config))
-    collect_episodes(partial, skill, config, workers=workers, on_episode=on_episode)
+    collect_episodes(partial, skill, config, workers=workers, num_envs=num_envs, on_episode=on_episode)
     episode_dirs = [_episode_dir(partial, e) for e in range(config["episodes"])]
     entry = card_entry(write_storage(episode_dirs, out / skill, partial / "scratch"), config)
     card = _card_or_empty(out)
@@ -154,15 +166,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT, help="seconds per episode")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1, help="collector processes (MultiSyncCollector if > 1)")
+    parser.add_argument("--envs", type=int, default=DEFAULT_NUM_ENVS,
+                        help="humanoids each process steps together (one batched env; the data do not depend on it)")
     args = parser.parse_args(argv)
-    if args.episodes < 1 or args.workers < 1:
-        parser.error("--episodes and --workers must be at least 1")
+    if args.episodes < 1 or args.workers < 1 or args.envs < 1:
+        parser.error("--episodes, --workers and --envs must be at least 1")
     args.out.mkdir(parents=True, exist_ok=True)
     config = {"expert": args.expert, "root_assist": args.root_assist, "noise_std": args.noise,
               "rsi": not args.no_rsi, "time_limit": args.time_limit, "seed": args.seed, "episodes": args.episodes}
     start = time.perf_counter()
     for skill in args.skills:
-        entry = collect_skill(args.out, skill, config, workers=args.workers)
+        entry = collect_skill(args.out, skill, config, workers=args.workers, num_envs=args.envs)
         print(f"{skill:10s} {entry['num_steps']:6d} steps  falls {entry['falls']:3d}/{args.episodes}  "
               f"mean reward {entry['mean_reward']:.3f}  root assist {entry['mean_root_assist_force_N']:.0f} N")
     print(f"collected {len(args.skills)} skill(s) in {time.perf_counter() - start:.1f} s -> {args.out}")

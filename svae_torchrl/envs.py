@@ -1,10 +1,17 @@
 """TorchRL environments over mjhumanoid and the expert policies that produce demonstrations.
 
-``make_env(skill, seed=...)`` wraps ``mjhumanoid.load`` in torchrl's ``DMControlWrapper`` with float32 entries
-(``DoubleToFloat``) and a ``StepCounter``. Every episode is seeded from ``(seed, skill, episode id)`` alone, so an
-episode can be re-collected on its own (after an interruption, or by another worker) and come out the same: the
-env plays the episode ids of its ``episode_ids`` schedule in order, writes the current one as ``"episode_id"``
-and, past the schedule, plays surplus episodes with id -1.
+``make_batched_env(skill, num_envs, seed=...)`` is a native ``EnvBase`` with ``batch_size=[num_envs]`` over
+:class:`mjhumanoid.vector.VectorImitation`: all its humanoids step in one compiled call, and the float32 entries
+and step counts come out of the env itself (no transforms). ``make_env(skill, seed=...)`` is the single env: it
+wraps ``mjhumanoid.load`` in torchrl's ``DMControlWrapper`` with float32 entries (``DoubleToFloat``) and a
+``StepCounter``. Both give the same entries, and each of the batched env's rows the single env's values, bit for
+bit (``tests/test_envs.py``).
+
+Every episode is seeded from ``(seed, skill, episode id)`` alone, so an episode can be re-collected on its own
+(after an interruption, by another worker or in another row of a batch) and come out the same: the env plays the
+episode ids of its ``episode_ids`` schedule in order (a batched env hands the next id to whichever row resets,
+rows in order), writes the current one as ``"episode_id"`` and, past the schedule, plays surplus episodes with id
+-1.
 """
 
 from __future__ import annotations
@@ -16,19 +23,23 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
-from torchrl.data import Unbounded
-from torchrl.envs import Compose, DoubleToFloat, StepCounter, TransformedEnv
+from torch import Tensor, nn
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import Compose, DoubleToFloat, EnvBase, StepCounter, TransformedEnv
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
 import mjhumanoid
 from mjhumanoid.catalogue import load_catalogue
+from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
+from mjhumanoid.tasks import ACTION_MAX, ACTION_MIN
+from mjhumanoid.vector import VectorImitation
 from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
 from mjhumanoid.experts import DeepMimicPolicy, TrackingExpert, finetuned_skills
 from svae_torchrl import keys
 
-__all__ = ["EXPERTS", "ActionNoise", "EpisodeSeededDMControl", "episode_seed", "expert_policy", "make_env",
-           "make_worker_env", "skill_names"]
+__all__ = ["EXPERTS", "ActionNoise", "BatchedImitationEnv", "EpisodeSeededDMControl", "RowByRow", "episode_seed",
+           "expert_policy", "make_batched_env", "make_env", "make_worker_env", "skill_names"]
 
 DEFAULT_TIME_LIMIT = 10.0  # seconds per demonstration episode (DeepMimic's evaluation horizon)
 #: Expert names; a dataset's "expert_id" indexes this tuple (append only: ids are stored in datasets).
@@ -47,13 +58,35 @@ def episode_seed(seed: int, skill: str, episode: int) -> int:
     return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
 
+class _EpisodeSchedule:
+    """The episode ids successive resets play: ``episode_ids`` in order, then surplus (-1); or 0, 1, 2, ..."""
+
+    def __init__(self, episode_ids: Sequence[int] | None) -> None:
+        self._ids = list(episode_ids) if episode_ids is not None else None
+        self._next = 0
+
+    def take(self) -> int:
+        k, self._next = self._next, self._next + 1
+        if self._ids is None:
+            return k
+        return self._ids[k] if k < len(self._ids) else SURPLUS_EPISODE
+
+
+def _clip_of(skill: str, time_limit: float) -> str:
+    catalogue = load_catalogue()
+    if skill not in catalogue:
+        raise KeyError(f"unknown skill {skill!r}; the catalogue has: {', '.join(catalogue)}")
+    if not time_limit > 0:
+        raise ValueError(f"time_limit must be positive, got {time_limit}")
+    return catalogue[skill].clip
+
+
 class EpisodeSeededDMControl(DMControlWrapper):
     """``DMControlWrapper`` that reseeds the task at every reset from the next id of an episode schedule."""
 
     def __init__(self, env, *, skill: str, seed: int, episode_ids: Sequence[int] | None, **kwargs) -> None:
         self._skill, self._seed = skill, int(seed)
-        self._schedule = list(episode_ids) if episode_ids is not None else None
-        self._next = 0
+        self._schedule = _EpisodeSchedule(episode_ids)
         self._episode = SURPLUS_EPISODE
         super().__init__(env, **kwargs)
 
@@ -66,14 +99,8 @@ class EpisodeSeededDMControl(DMControlWrapper):
         """Observations under their dm_control names (torchrl's reader would rename ``"state"``)."""
         return {key: self.observation_spec[key].encode(val, ignore_device=True) for key, val in observations.items()}
 
-    def _next_episode(self) -> int:
-        if self._schedule is None:
-            return self._next
-        return self._schedule[self._next] if self._next < len(self._schedule) else SURPLUS_EPISODE
-
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        self._episode = self._next_episode()
-        self._next += 1
+        self._episode = self._schedule.take()
         self._env.task._random = np.random.RandomState(episode_seed(self._seed, self._skill, self._episode))
         out = super()._reset(tensordict, **kwargs)
         out[keys.EPISODE_ID] = torch.tensor([self._episode], device=self.device)
@@ -83,6 +110,87 @@ class EpisodeSeededDMControl(DMControlWrapper):
         out = super()._step(tensordict)
         out[keys.EPISODE_ID] = torch.tensor([self._episode], device=self.device)
         return out
+
+
+class BatchedImitationEnv(EnvBase):
+    """``num_envs`` humanoids imitating ``skill``'s clip as one TorchRL env of ``batch_size=[num_envs]`` (see
+    :func:`make_batched_env`). Rows reset where ``"_reset"`` says (all on a plain ``reset()``), each row's next
+    episode taken from the schedule; the step runs every row, one compiled call."""
+
+    def __init__(self, skill: str, num_envs: int, *, seed: int, rsi: bool = True,
+                 time_limit: float = DEFAULT_TIME_LIMIT, root_assist: bool | dict = False,
+                 episode_ids: Sequence[int] | None = None, device: str | torch.device = "cpu") -> None:
+        clip = _clip_of(skill, time_limit)
+        super().__init__(batch_size=torch.Size([num_envs]), device=device)
+        self._skill, self._seed = skill, int(seed)
+        self._schedule = _EpisodeSchedule(episode_ids)
+        self._episode = np.full(num_envs, SURPLUS_EPISODE, dtype=np.int64)
+        self._vec = VectorImitation(clip, num_envs, seeds=[0] * num_envs, time_limit=time_limit,
+                                    task_kwargs={"rsi": rsi, "root_assist": root_assist})
+        n, f32 = (num_envs,), torch.float32
+        self.observation_spec = Composite(
+            {keys.STATE: Unbounded((*n, STATE_SIZE), dtype=f32), keys.CLIP_TIME: Unbounded((*n, 1), dtype=f32),
+             keys.ROOT_ASSIST: Unbounded((*n, 6), dtype=f32), keys.EPISODE_ID: Unbounded((*n, 1), dtype=torch.int64),
+             keys.STEP_COUNT: Unbounded((*n, 1), dtype=torch.int64)}, shape=n, device=self.device)
+        self.action_spec = Bounded(torch.as_tensor(ACTION_MIN, dtype=f32).expand(*n, ACTION_SIZE),
+                                   torch.as_tensor(ACTION_MAX, dtype=f32).expand(*n, ACTION_SIZE),
+                                   shape=(*n, ACTION_SIZE), dtype=f32, device=self.device)
+        self.reward_spec = Unbounded((*n, 1), dtype=f32, device=self.device)
+        self.done_spec = Composite({name: Categorical(2, (*n, 1), dtype=torch.bool)
+                                    for name in ("done", "terminated", "truncated")}, shape=n, device=self.device)
+
+    @property
+    def vector_env(self) -> VectorImitation:
+        """The numpy vector env underneath (its arrays are the rows' current values, float64)."""
+        return self._vec
+
+    def _observation(self) -> dict[str, torch.Tensor]:
+        vec = self._vec
+        return {keys.STATE: torch.from_numpy(vec.state).to(torch.float32),
+                keys.CLIP_TIME: torch.from_numpy(vec.clip_time).to(torch.float32).unsqueeze(-1),
+                keys.ROOT_ASSIST: torch.from_numpy(vec.root_assist).to(torch.float32),
+                keys.EPISODE_ID: torch.from_numpy(self._episode.copy()).unsqueeze(-1),
+                keys.STEP_COUNT: torch.from_numpy(vec.step_count.copy()).unsqueeze(-1)}
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        rows = np.arange(self.batch_size[0]) if mask is None else np.flatnonzero(mask.reshape(-1).cpu().numpy())
+        seeds = np.zeros(self.batch_size[0], dtype=np.int64)
+        for i in rows:
+            self._episode[i] = self._schedule.take()
+            seeds[i] = episode_seed(self._seed, self._skill, int(self._episode[i]))
+        selected = np.zeros(self.batch_size[0], dtype=bool)
+        selected[rows] = True
+        self._vec.reset(selected, seeds)
+        false = torch.zeros((*self.batch_size, 1), dtype=torch.bool)
+        return TensorDict({**self._observation(), "done": false, "terminated": false.clone(),
+                           "truncated": false.clone()}, batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        vec = self._vec
+        vec.step(tensordict.get(keys.ACTION).detach().cpu().numpy().astype(np.float64))
+        terminated = torch.from_numpy(vec.terminated.copy()).unsqueeze(-1)
+        truncated = torch.from_numpy(vec.truncated.copy()).unsqueeze(-1)
+        return TensorDict({**self._observation(), "reward": torch.from_numpy(vec.reward).to(torch.float32).unsqueeze(-1),
+                           "done": terminated | truncated, "terminated": terminated, "truncated": truncated},
+                          batch_size=self.batch_size, device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Episodes are seeded by (seed, skill, episode id); a new seed applies from the next reset on."""
+        if seed is not None:
+            self._seed = int(seed)
+
+
+def make_batched_env(skill: str, num_envs: int, *, seed: int, rsi: bool = True,
+                     time_limit: float = DEFAULT_TIME_LIMIT, root_assist: bool | dict = False,
+                     episode_ids: Sequence[int] | None = None, device: str | torch.device = "cpu"
+                     ) -> BatchedImitationEnv:
+    """``num_envs`` humanoids imitating ``skill``'s clip as one TorchRL env, ``batch_size=[num_envs]``, with
+    :func:`make_env`'s entries per row and the same arguments. ``episode_ids`` is the schedule all rows share: a
+    row that resets plays the next id (rows in order), so each episode is the single env's whatever ``num_envs``.
+    With the root assist on, rows step one by one (its hook runs Python every physics step)."""
+    return BatchedImitationEnv(skill, num_envs, seed=seed, rsi=rsi, time_limit=time_limit, root_assist=root_assist,
+                               episode_ids=episode_ids, device=device)
 
 
 def make_env(skill: str, *, seed: int, rsi: bool = True, time_limit: float = DEFAULT_TIME_LIMIT,
@@ -95,23 +203,36 @@ def make_env(skill: str, *, seed: int, rsi: bool = True, time_limit: float = DEF
     ``episode_ids``: the ids the successive episodes play (default 0, 1, 2, ...), each seeded by
     :func:`episode_seed`. ``root_assist``: ``True`` or a dict of :class:`mjhumanoid.tasks.RootAssist` gains.
     """
-    catalogue = load_catalogue()
-    if skill not in catalogue:
-        raise KeyError(f"unknown skill {skill!r}; the catalogue has: {', '.join(catalogue)}")
-    if not time_limit > 0:
-        raise ValueError(f"time_limit must be positive, got {time_limit}")
-    dm_env = mjhumanoid.load(catalogue[skill].clip,
+    dm_env = mjhumanoid.load(_clip_of(skill, time_limit),
                              task_kwargs={"rsi": rsi, "root_assist": root_assist, "extra_observations": True},
                              environment_kwargs={"time_limit": time_limit})
     base = EpisodeSeededDMControl(dm_env, skill=skill, seed=seed, episode_ids=episode_ids, device=device)
     return TransformedEnv(base, Compose(DoubleToFloat(), StepCounter()))
 
 
-def make_worker_env(skill: str, **kwargs) -> TransformedEnv:
-    """:func:`make_env` for a collector worker process: one torch thread, so that N workers share N cores
-    instead of oversubscribing them (the experts are small; the simulation is single-threaded anyway)."""
+def make_worker_env(skill: str, *, num_envs: int | None = None, **kwargs) -> EnvBase:
+    """:func:`make_env` (or :func:`make_batched_env` given ``num_envs``) for a collector worker process: one torch
+    thread, so that N workers share N cores instead of oversubscribing them (the experts are small; the
+    simulation is single-threaded anyway)."""
     torch.set_num_threads(1)
-    return make_env(skill, **kwargs)
+    return make_env(skill, **kwargs) if num_envs is None else make_batched_env(skill, num_envs, **kwargs)
+
+
+class RowByRow(nn.Module):
+    """Applies ``module`` to each row of a batch on its own: a row's result is then the unbatched call's bit for
+    bit, whatever the batch (a batched matrix product rounds differently), so that a dataset does not depend on
+    how many envs collected it."""
+
+    def __init__(self, module: nn.Module) -> None:
+        super().__init__()
+        self.module = module
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() == 1:
+            return self.module(x)
+        rows = x.reshape(-1, x.shape[-1])
+        out = torch.stack([self.module(row) for row in rows])
+        return out.reshape(*x.shape[:-1], out.shape[-1])
 
 
 class ActionNoise(nn.Module):
@@ -134,8 +255,10 @@ class ActionNoise(nn.Module):
         return action + self.std * noise
 
 
-def expert_policy(expert: str, skill: str, *, noise_std: float = 0.0, seed: int = 0) -> TensorDictModule:
-    """The TorchRL policy of an expert (one of :data:`EXPERTS`) for a skill, with optional Gaussian action noise.
+def expert_policy(expert: str, skill: str, *, noise_std: float = 0.0, seed: int = 0,
+                  row_by_row: bool = False) -> TensorDictModule:
+    """The TorchRL policy of an expert (one of :data:`EXPERTS`) for a skill, with optional Gaussian action noise;
+    ``row_by_row`` runs a network expert on each row of a batch alone (:class:`RowByRow`: for datasets).
 
     ``"tracking"``: :class:`~mjhumanoid.experts.TrackingExpert` on the skill's clip (any skill).
     ``"deepmimic"``: DeepMimic's pre-trained actor (walk, jump, spinkick, backflip), its mean action.
@@ -150,11 +273,11 @@ def expert_policy(expert: str, skill: str, *, noise_std: float = 0.0, seed: int 
     elif expert == "deepmimic":
         if skill not in DEEPMIMIC_SKILLS:
             raise ValueError(f"no DeepMimic policy for skill {skill!r}; there are: {', '.join(DEEPMIMIC_SKILLS)}")
-        policy = DeepMimicPolicy.from_skill(skill).as_tensordict_module(keys.STATE, keys.ACTION)
+        policy = _network(DeepMimicPolicy.from_skill(skill), row_by_row)
     elif expert == "deepmimic_finetuned":
         if skill not in finetuned_skills():
             raise ValueError(f"no fine-tuned policy for skill {skill!r}; there are: {', '.join(finetuned_skills())}")
-        policy = DeepMimicPolicy.from_finetuned(skill).as_tensordict_module(keys.STATE, keys.ACTION)
+        policy = _network(DeepMimicPolicy.from_finetuned(skill), row_by_row)
     else:
         raise ValueError(f"unknown expert {expert!r}; choose one of {', '.join(EXPERTS)}")
     if noise_std == 0:
@@ -162,3 +285,9 @@ def expert_policy(expert: str, skill: str, *, noise_std: float = 0.0, seed: int 
     noise = TensorDictModule(ActionNoise(noise_std, seed), in_keys=[keys.ACTION, keys.EPISODE_ID, keys.STEP_COUNT],
                              out_keys=[keys.ACTION])
     return TensorDictSequential(policy, noise)
+
+
+def _network(policy: DeepMimicPolicy, row_by_row: bool) -> TensorDictModule:
+    if row_by_row:
+        return TensorDictModule(RowByRow(policy), in_keys=[keys.STATE], out_keys=[keys.ACTION])
+    return policy.as_tensordict_module(keys.STATE, keys.ACTION)

@@ -68,3 +68,42 @@ def test_cli_with_two_workers_matches_one_worker_and_writes_the_card(tmp_path):
     card = json.loads((tmp_path / "one" / "card.json").read_text())["skills"]["jump"]
     assert card["root_assist"] and card["mean_root_assist_force_N"] > 10 and card["episodes"] == 3
     assert card["expert"] == "tracking" and card["falls"] == 0 and 0 < card["mean_reward"] <= 1
+
+
+def _old_path_dataset(skill: str, config: dict) -> TensorDict:
+    """What collection stored before the batched env: one single TorchRL env (DMControlWrapper + DoubleToFloat +
+    StepCounter) playing the episode ids in order under a Collector, the expert called unbatched."""
+    from torchrl.collectors import Collector
+
+    from svae_torchrl.collect import FRAMES_PER_WORKER, _traj_lengths, episode_record
+    from svae_torchrl.envs import EXPERTS, expert_policy, make_env, skill_names
+
+    env = make_env(skill, seed=config["seed"], rsi=config["rsi"], time_limit=config["time_limit"],
+                   root_assist=config["root_assist"], episode_ids=list(range(config["episodes"])))
+    policy = expert_policy(config["expert"], skill, noise_std=config["noise_std"], seed=config["seed"])
+    collector = Collector(env, policy, frames_per_batch=FRAMES_PER_WORKER, total_frames=-1, trajs_per_batch=1,
+                          traj_format="cat", auto_register_policy_transforms=False)
+    episodes = {}
+    for batch in collector:
+        for traj in batch.split(_traj_lengths(batch)):
+            episode = int(traj["episode_id"][0])
+            if 0 <= episode < config["episodes"]:
+                episodes[episode] = episode_record(traj, skill_id=skill_names().index(skill),
+                                                   expert_id=EXPERTS.index(config["expert"]), seed=config["seed"])
+        if len(episodes) == config["episodes"]:
+            break
+    collector.shutdown()
+    return torch.cat([episodes[e] for e in range(config["episodes"])])
+
+
+@pytest.mark.parametrize(("skill", "config", "num_envs"), [
+    ("jump", {**CONFIG, "expert": "deepmimic", "noise_std": 0.2, "time_limit": 1.0, "episodes": 5}, 3),
+    ("kick", {**CONFIG, "noise_std": 0.3, "time_limit": 1.0, "episodes": 3}, 2),
+])
+def test_the_batched_env_stores_the_single_env_dataset_bit_for_bit(tmp_path, skill, config, num_envs):
+    """Collection now steps several humanoids as one batched env; the stored episodes are the ones the single
+    env collected before (computed here, the old way), across falls and episodes of different lengths."""
+    collect_skill(tmp_path / "batched", skill, config, num_envs=num_envs)
+    stored, old = _storage(tmp_path / "batched", skill), _old_path_dataset(skill, config)
+    _assert_identical(stored.select(*old.keys(True, True)), old)
+    assert bool(stored["next", "terminated"].any()), "the settings should make falls"
