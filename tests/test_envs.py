@@ -1,4 +1,5 @@
-"""The TorchRL env over mjhumanoid: specs, dtypes, per-episode seeding, expert policies."""
+"""The TorchRL envs over mjhumanoid (single and batched): specs, dtypes, per-episode seeding, partial resets, expert
+policies."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from torchrl.envs.utils import check_env_specs
 
 from mjhumanoid.experts import DeepMimicPolicy
 from svae_torchrl import keys
-from svae_torchrl.envs import episode_seed, expert_policy, make_env, skill_names
+from svae_torchrl.envs import RowByRow, episode_seed, expert_policy, make_batched_env, make_env, skill_names
 
 
 @pytest.mark.parametrize("root_assist", [False, True])
@@ -67,3 +68,41 @@ def test_finetuned_walk_expert_acts_with_the_shipped_weights():
         want = DeepMimicPolicy.from_finetuned("walk")(td[keys.STATE])
     torch.testing.assert_close(a, want)
     assert not torch.allclose(a, b)  # the fine-tune moved the actor
+
+
+@pytest.mark.parametrize("root_assist", [False, True])
+def test_batched_env_specs_pass_torchrl_checks(root_assist):
+    env = make_batched_env("spinkick", 3, seed=0, time_limit=0.3, root_assist=root_assist)
+    check_env_specs(env)
+    td = env.rollout(5, expert_policy("tracking", "spinkick"))
+    assert td.batch_size == (3, 5) and td[keys.STATE].dtype == torch.float32
+    assert td[keys.NEXT, keys.STEP_COUNT][:, -1].tolist() == [[5]] * 3
+    assert (td[keys.NEXT, keys.ROOT_ASSIST].abs().sum() > 0) == root_assist
+
+
+def test_batched_rows_play_the_single_env_episodes_and_honour_the_reset_mask():
+    """Every row's episode is the single env's episode of the same id, value for value; a partial reset
+    restarts only the masked rows, each with the next id of the shared schedule."""
+    env = make_batched_env("walk", 2, seed=7, time_limit=0.2, episode_ids=[0, 1, 2])
+    policy = expert_policy("tracking", "walk", noise_std=0.1, seed=1)
+    first = env.rollout(6, policy, break_when_any_done=False, auto_reset=False, tensordict=env.reset())
+    for row in range(2):
+        single = make_env("walk", seed=7, time_limit=0.2, episode_ids=[row]).rollout(6, policy)
+        for key in single.keys(True, True):
+            assert torch.equal(first[row][key], single[key]), (row, key)
+    td = first[:, -1][keys.NEXT].clone()
+    td["_reset"] = torch.tensor([[False], [True]])
+    after = env.reset(td)
+    assert after[keys.EPISODE_ID].reshape(-1).tolist() == [0, 2]
+    assert torch.equal(after[keys.STATE][0], first[0, -1][keys.NEXT, keys.STATE])
+    assert after[keys.STEP_COUNT].reshape(-1).tolist() == [6, 0]
+    restarted = make_env("walk", seed=7, time_limit=0.2, episode_ids=[2]).reset()
+    assert torch.equal(after[keys.STATE][1], restarted[keys.STATE])
+
+
+def test_row_by_row_gives_each_row_the_unbatched_result():
+    policy = DeepMimicPolicy.from_skill("jump")
+    states = torch.randn(5, 197)
+    with torch.no_grad():
+        rows = RowByRow(policy)(states)
+        assert all(torch.equal(rows[i], policy(states[i])) for i in range(5))
