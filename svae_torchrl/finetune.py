@@ -4,7 +4,8 @@ DeepMimic's actors were trained in Bullet; under MuJoCo's contacts the walking p
 degrees of heading in 10 s) and keeps 87% of pybullet's reward, as the reward's world-frame root and end-effector
 terms decay. This module continues DeepMimic's own PPO in mjhumanoid, from the pre-trained actor and critic:
 
-- episodes under RSI from a ``MultiSyncCollector`` over :func:`svae_torchrl.envs.make_worker_env`, each worker
+- episodes under RSI from a ``MultiSyncCollector`` whose workers each step ``envs_per_worker`` humanoids as one
+  batched env (:func:`svae_torchrl.envs.make_batched_env`, the actor's forward batched over them), each worker
   playing its own seeded episodes;
 - DeepMimic's exploration: at each step, with probability ``exploration_rate`` (0.2, DeepMimic's rate at the
   end of its annealing, which the shipped policies were last trained under), an action sampled from a Gaussian
@@ -69,6 +70,7 @@ class FinetuneConfig:
     iterations: int = 40
     frames_per_batch: int = 4096  # DeepMimic's BatchSize
     workers: int = 2
+    envs_per_worker: int = 16  # humanoids each worker steps together (one batched env)
     epochs: int = 4
     minibatch: int = 256  # DeepMimic's MiniBatchSize
     actor_lr: float = 1e-5
@@ -91,13 +93,14 @@ class FinetuneConfig:
     def __post_init__(self) -> None:
         if self.skill not in load_catalogue():
             raise ValueError(f"unknown skill {self.skill!r}")
-        positive = ("iterations", "frames_per_batch", "workers", "epochs", "minibatch", "eval_interval",
-                    "eval_random_starts")
+        positive = ("iterations", "frames_per_batch", "workers", "envs_per_worker", "epochs", "minibatch",
+                    "eval_interval", "eval_random_starts")
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.frames_per_batch % self.workers:
-            raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must divide among {self.workers} workers")
+        if self.frames_per_batch % (self.workers * self.envs_per_worker):
+            raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must divide among {self.workers} workers x "
+                             f"{self.envs_per_worker} envs")
         if not (self.actor_lr >= 0 and self.critic_lr >= 0 and self.noise > 0 and self.time_limit > 0):
             raise ValueError("learning rates must be non-negative, noise and time_limit positive")
         if not 0 < self.exploration_rate <= 1:
@@ -190,8 +193,8 @@ def _collector(config: FinetuneConfig, actor: ProbabilisticActor) -> MultiSyncCo
     gate = TensorDictModule(ExplorationGate(config.exploration_rate), in_keys=["loc", keys.ACTION],
                             out_keys=[keys.ACTION, EXPLORATORY])
     w = config.workers
-    env_fns = [functools.partial(make_worker_env, config.skill, seed=config.seed, rsi=True,
-                                 time_limit=config.time_limit,
+    env_fns = [functools.partial(make_worker_env, config.skill, num_envs=config.envs_per_worker, seed=config.seed,
+                                 rsi=True, time_limit=config.time_limit,
                                  episode_ids=range(i, w * _EPISODES_PER_WORKER, w)) for i in range(w)]
     collector = MultiSyncCollector(env_fns, TensorDictSequential(actor, gate),
                                    frames_per_batch=config.frames_per_batch, total_frames=-1, cat_results="stack",

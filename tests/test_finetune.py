@@ -62,7 +62,8 @@ def test_missing_finetuned_weights_say_how_to_make_them(tmp_path):
 
 
 def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path):
-    config = FinetuneConfig(skill="walk", iterations=3, frames_per_batch=256, workers=2, epochs=1, minibatch=64,
+    config = FinetuneConfig(skill="walk", iterations=3, frames_per_batch=256, workers=2, envs_per_worker=4, epochs=1,
+                            minibatch=64,
                             critic_warmup=1, actor_lr=1e-4, eval_interval=1, eval_seconds=0.5, eval_random_starts=1,
                             out_dir=str(tmp_path), progress=False)
     result = finetune(config)
