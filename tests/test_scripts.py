@@ -35,6 +35,15 @@ def test_bench_env_prints_ratios():
     assert ratios["mjhumanoid / pybullet"] > 1.0  # 6x in a full run: a margin no noisy machine erases
 
 
+def test_bench_batched_prints_ratios():
+    out = _run("scripts/bench_batched.py", "--num-envs", "2", "--steps", "20", "--repeats", "1", "--chunk", "10",
+               "--policy")
+    ratios = [line.split("x [")[0].rsplit(maxsplit=1)[0].strip() for line in out.splitlines() if "x [" in line]
+    assert ratios == ["batched TorchRL / dm_control env", "vector env / dm_control env",
+                      "single TorchRL / dm_control env", "batched TorchRL + actor / dm_control env",
+                      "batched TorchRL + actor / dm_control + actor"]
+
+
 def test_converter_cli_writes_the_committed_model(tmp_path):
     target = tmp_path / "humanoid3d.xml"
     _run("-m", "mjhumanoid.converter", "--out", str(target))

@@ -1,0 +1,60 @@
+"""PPO fine-tuning frames/s of this checkout against another (e.g. the commit before the batched env), alternating.
+
+Each round runs ``scripts/finetune_policy.py`` in both checkouts, one after the other, with the same settings and
+no evaluations but the compulsory first and last, and reads the frames/s of collection plus updates from their
+``log.csv`` (iteration 1, which includes the workers' start-up, left out).
+
+    git archive <commit> | tar -x -C /tmp/before
+    python scripts/bench_ppo.py --baseline /tmp/before --iterations 4 --repeats 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def ppo_rate(checkout: Path, iterations: int, extra: list[str]) -> float:
+    """Frames per second (collection and updates) of iterations 2.. of one short fine-tuning run."""
+    with tempfile.TemporaryDirectory() as out:
+        command = [sys.executable, "scripts/finetune_policy.py", "--skill", "walk", "--iterations", str(iterations),
+                   "--eval_interval", "1000", "--eval_seconds", "0.5", "--eval_random_starts", "1",
+                   "--progress", "false", "--out_dir", out, *extra]
+        env = {**os.environ, "PYTHONPATH": str(checkout)}
+        subprocess.run(command, cwd=checkout, env=env, check=True, capture_output=True, timeout=1800)
+        with (Path(out) / "log.csv").open() as f:
+            rows = [r for r in csv.DictReader(f) if int(r["iteration"]) >= 2]
+    frames = len(rows) * (int(rows[0]["frames"]) // int(rows[0]["iteration"]))  # frames_per_batch each
+    return frames / sum(float(r["collect_s"]) + float(r["update_s"]) for r in rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--baseline", type=Path, required=True, help="the other checkout (its repository root)")
+    parser.add_argument("--iterations", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--envs_per_worker", type=int, default=16, help="this checkout's batched envs per worker")
+    args = parser.parse_args()
+    rates: dict[str, list[float]] = {"before": [], "now": []}
+    for _ in range(args.repeats):
+        rates["before"].append(ppo_rate(args.baseline.resolve(), args.iterations, []))
+        rates["now"].append(ppo_rate(ROOT, args.iterations, ["--envs_per_worker", str(args.envs_per_worker)]))
+    ratios = np.array(rates["now"]) / np.array(rates["before"])
+    print(f"PPO fine-tuning, walk, 4096 frames per iteration, 2 workers, iterations 2-{args.iterations}, "
+          f"{args.repeats} rounds; load {os.getloadavg()}")
+    print(f"  before {np.median(rates['before']):.0f} frames/s, now {np.median(rates['now']):.0f} frames/s: "
+          f"{np.median(ratios):.2f}x [{ratios.min():.2f} - {ratios.max():.2f}] (target >= 4: "
+          f"{'met' if np.median(ratios) >= 4 else 'NOT met'})")
+
+
+if __name__ == "__main__":
+    main()
