@@ -23,8 +23,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def ppo_rate(checkout: Path, iterations: int, extra: list[str]) -> float:
-    """Frames per second (collection and updates) of iterations 2.. of one short fine-tuning run."""
+def ppo_rate(checkout: Path, iterations: int, extra: list[str]) -> tuple[float, float]:
+    """Frames per second of iterations 2.. of one short fine-tuning run: of collection and updates, and of the
+    collection alone."""
     with tempfile.TemporaryDirectory() as out:
         command = [sys.executable, "scripts/finetune_policy.py", "--skill", "walk", "--iterations", str(iterations),
                    "--eval_interval", "1000", "--eval_seconds", "0.5", "--eval_random_starts", "1",
@@ -34,7 +35,8 @@ def ppo_rate(checkout: Path, iterations: int, extra: list[str]) -> float:
         with (Path(out) / "log.csv").open() as f:
             rows = [r for r in csv.DictReader(f) if int(r["iteration"]) >= 2]
     frames = len(rows) * (int(rows[0]["frames"]) // int(rows[0]["iteration"]))  # frames_per_batch each
-    return frames / sum(float(r["collect_s"]) + float(r["update_s"]) for r in rows)
+    collect = sum(float(r["collect_s"]) for r in rows)
+    return frames / (collect + sum(float(r["update_s"]) for r in rows)), frames / collect
 
 
 def main() -> None:
@@ -44,16 +46,20 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--envs_per_worker", type=int, default=16, help="this checkout's batched envs per worker")
     args = parser.parse_args()
-    rates: dict[str, list[float]] = {"before": [], "now": []}
+    rates: dict[str, list[tuple[float, float]]] = {"before": [], "now": []}
     for _ in range(args.repeats):
         rates["before"].append(ppo_rate(args.baseline.resolve(), args.iterations, []))
         rates["now"].append(ppo_rate(ROOT, args.iterations, ["--envs_per_worker", str(args.envs_per_worker)]))
-    ratios = np.array(rates["now"]) / np.array(rates["before"])
     print(f"PPO fine-tuning, walk, 4096 frames per iteration, 2 workers, iterations 2-{args.iterations}, "
           f"{args.repeats} rounds; load {os.getloadavg()}")
-    print(f"  before {np.median(rates['before']):.0f} frames/s, now {np.median(rates['now']):.0f} frames/s: "
-          f"{np.median(ratios):.2f}x [{ratios.min():.2f} - {ratios.max():.2f}] (target >= 4: "
-          f"{'met' if np.median(ratios) >= 4 else 'NOT met'})")
+    for k, what, target in ((0, "collection + updates", 4.0), (1, "collection alone", None)):
+        before, now = (np.array([r[k] for r in rates[name]]) for name in ("before", "now"))
+        ratios = now / before
+        line = (f"  {what}: before {np.median(before):.0f} frames/s, now {np.median(now):.0f} frames/s: "
+                f"{np.median(ratios):.2f}x [{ratios.min():.2f} - {ratios.max():.2f}]")
+        if target is not None:
+            line += f" (target >= {target:g}: {'met' if np.median(ratios) >= target else 'NOT met'})"
+        print(line)
 
 
 if __name__ == "__main__":
