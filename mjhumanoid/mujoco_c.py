@@ -27,9 +27,8 @@ in a test run of the divergence checks, hence its line in ``.gitignore``).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import ctypes
+from pathlib import Path
 
 import llvmlite.binding as llvm
 import mujoco
@@ -141,7 +140,7 @@ def _check_contact_views(model: mujoco.MjModel) -> None:
                                   and contacts.geom.ctypes.data - contacts.dist.ctypes.data == _CONTACT_GEOM)))
     if not ok:
         raise RuntimeError(f"mjData's contacts in MuJoCo {mujoco.__version__} are not laid out as "
-                           "mjhumanoid/mujoco_c.py reads them (ncon, time or contact geoms differ from the bindings')")
+                           "mjhumanoid/mujoco_c.py reads them (ncon, time or contact geoms differ from the bindings)")
 
 
 def data_views(model: mujoco.MjModel, data: mujoco.MjData) -> DataViews:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import math
 import shutil
 import time
 from collections.abc import Callable
@@ -36,6 +37,7 @@ from svae_torchrl.envs import (
     make_worker_env,
     skill_names,
 )
+from svae_torchrl.ray_backend import BACKENDS, ray_init_config
 
 PARTIAL = ".partial"
 FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per humanoid
@@ -64,33 +66,52 @@ def _episode_dir(partial: Path, episode: int) -> Path:
     return partial / f"episode_{episode:06d}"
 
 
-def _make_collector(skill: str, todo: list[int], config: dict, workers: int, num_envs: int):
-    """A collector of whole episodes: ``workers`` processes (one: this process), each stepping ``num_envs``
-    humanoids as one batched env over its shard of the episode ids. The experts run row by row, so an episode's
-    actions are the single env's, whatever the batch (:class:`~svae_torchrl.envs.RowByRow`)."""
+def _make_collector(skill: str, todo: list[int], config: dict, workers: int, num_envs: int, backend: str,
+                    ray_init: dict | None):
+    """A collector of whole episodes: ``workers`` workers (one: this process; else processes, or Ray actors with
+    ``backend="ray"``), each stepping ``num_envs`` humanoids as one batched env over its shard of the episode ids.
+    The experts run row by row, so an episode's actions are the single env's, whatever the batch
+    (:class:`~svae_torchrl.envs.RowByRow`)."""
     env_kwargs = dict(seed=config["seed"], rsi=config["rsi"], time_limit=config["time_limit"],
                       root_assist=config["root_assist"], num_envs=num_envs)
     policy = functools.partial(expert_policy, config["expert"], skill, noise_std=config["noise_std"],
                                seed=config["seed"], row_by_row=True)
+    frames = FRAMES_PER_WORKER * num_envs
     common = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat", auto_register_policy_transforms=False)
-    if workers == 1:
-        env = make_batched_env(skill, episode_ids=todo, **env_kwargs)
-        return Collector(env, policy(), frames_per_batch=FRAMES_PER_WORKER * num_envs, **common)
     env_fns = [functools.partial(make_worker_env, skill, episode_ids=todo[w::workers], **env_kwargs)
                for w in range(workers)]
-    return MultiSyncCollector(env_fns, policy_factory=policy, frames_per_batch=FRAMES_PER_WORKER * num_envs * workers,
-                              **common)
+    if backend == "ray":
+        # torchrl 0.15's Ray collector yields nothing with total_frames=-1: bound it by every row playing its
+        # worker's longest shard at full length, twice (rows done early play surplus episodes meanwhile);
+        # collection stops as soon as the last missing episode is saved.
+        steps = math.ceil(config["time_limit"] * 30) + 1
+        rounds = math.ceil(math.ceil(len(todo) / workers) / num_envs) + 1
+        ray_init = ray_init if ray_init is not None else ray_init_config(num_cpus=workers)
+        return Collector(env_fns, policy_factory=policy, backend="ray", num_collectors=workers,
+                         frames_per_batch=frames, total_frames=2 * workers * num_envs * steps * rounds,
+                         trajs_per_batch=1, backend_options={
+                             "ray_init_config": ray_init, "remote_configs": {"num_cpus": 1},
+                             "collector_kwargs": {"traj_format": "cat", "auto_register_policy_transforms": False}})
+    if workers == 1:
+        return Collector(make_batched_env(skill, episode_ids=todo, **env_kwargs), policy(), frames_per_batch=frames,
+                         **common)
+    return MultiSyncCollector(env_fns, policy_factory=policy, frames_per_batch=frames * workers, **common)
 
 
 def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 1, num_envs: int = DEFAULT_NUM_ENVS,
+                     backend: str = "process", ray_init: dict | None = None,
                      on_episode: Callable[[int], None] | None = None) -> None:
-    """Play every episode of ``range(config["episodes"])`` not yet saved under ``partial`` and save it there."""
+    """Play every episode of ``range(config["episodes"])`` not yet saved under ``partial`` and save it there
+    (``backend``: one of :data:`~svae_torchrl.ray_backend.BACKENDS`; ``ray_init``: ``ray.init`` arguments, default
+    :func:`~svae_torchrl.ray_backend.ray_init_config`)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     partial.mkdir(parents=True, exist_ok=True)
     todo = [e for e in range(config["episodes"]) if not _episode_dir(partial, e).is_dir()]
     if not todo:
         return
     skill_id, expert_id = skill_names().index(skill), EXPERTS.index(config["expert"])
-    collector = _make_collector(skill, todo, config, workers, num_envs)
+    collector = _make_collector(skill, todo, config, workers, num_envs, backend, ray_init)
     remaining = set(todo)
     try:
         with tqdm(total=len(todo), desc=f"{skill} episodes", unit="ep") as bar:
@@ -112,6 +133,8 @@ def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 
                     break
     finally:
         collector.shutdown()
+    if remaining:
+        raise RuntimeError(f"{skill}: the collector stopped with episodes {sorted(remaining)} unplayed")
 
 
 def _traj_lengths(batch: TensorDict) -> list[int]:
@@ -126,6 +149,7 @@ def _card_or_empty(out: Path) -> dict:
 
 
 def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1, num_envs: int = DEFAULT_NUM_ENVS,
+                  backend: str = "process", ray_init: dict | None = None,
                   on_episode: Callable[[int], None] | None = None) -> dict:
     """Collect (or finish collecting) one skill's dataset under ``out`` and record it in the card."""
     if config["expert"] not in EXPERTS:
@@ -143,7 +167,8 @@ def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1, num_
         raise ValueError(f"{partial} holds episodes collected with {settings.read_text()}, not {config}")
     partial.mkdir(parents=True, exist_ok=True)
     settings.write_text(json.dumps(config))
-    collect_episodes(partial, skill, config, workers=workers, num_envs=num_envs, on_episode=on_episode)
+    collect_episodes(partial, skill, config, workers=workers, num_envs=num_envs, backend=backend, ray_init=ray_init,
+                     on_episode=on_episode)
     episode_dirs = [_episode_dir(partial, e) for e in range(config["episodes"])]
     entry = card_entry(write_storage(episode_dirs, out / skill, partial / "scratch"), config)
     card = _card_or_empty(out)
@@ -166,6 +191,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT, help="seconds per episode")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1, help="collector processes (MultiSyncCollector if > 1)")
+    parser.add_argument("--backend", choices=BACKENDS, default="process",
+                        help="ray: the workers are Ray actors (pip install ray==2.60.0)")
+    parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default RAY_ADDRESS, else a "
+                        "local Ray on 127.0.0.1)")
     parser.add_argument("--envs", type=int, default=DEFAULT_NUM_ENVS,
                         help="humanoids each process steps together (one batched env; the data do not depend on it)")
     args = parser.parse_args(argv)
@@ -176,7 +205,9 @@ def main(argv: list[str] | None = None) -> None:
               "rsi": not args.no_rsi, "time_limit": args.time_limit, "seed": args.seed, "episodes": args.episodes}
     start = time.perf_counter()
     for skill in args.skills:
-        entry = collect_skill(args.out, skill, config, workers=args.workers, num_envs=args.envs)
+        ray_init = ray_init_config(args.ray_address, num_cpus=args.workers) if args.backend == "ray" else None
+        entry = collect_skill(args.out, skill, config, workers=args.workers, num_envs=args.envs, backend=args.backend,
+                              ray_init=ray_init)
         print(f"{skill:10s} {entry['num_steps']:6d} steps  falls {entry['falls']:3d}/{args.episodes}  "
               f"mean reward {entry['mean_reward']:.3f}  root assist {entry['mean_root_assist_force_N']:.0f} N")
     print(f"collected {len(args.skills)} skill(s) in {time.perf_counter() - start:.1f} s -> {args.out}")

@@ -21,21 +21,20 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import Tensor, nn
-from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, StepCounter, TransformedEnv
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
 import mjhumanoid
 from mjhumanoid.catalogue import load_catalogue
+from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
+from mjhumanoid.experts import DeepMimicPolicy, TrackingExpert, finetuned_skills
 from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
 from mjhumanoid.tasks import ACTION_MAX, ACTION_MIN
 from mjhumanoid.vector import VectorImitation
-from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
-from mjhumanoid.experts import DeepMimicPolicy, TrackingExpert, finetuned_skills
 from svae_torchrl import keys
 
 __all__ = ["EXPERTS", "ActionNoise", "BatchedImitationEnv", "EpisodeSeededDMControl", "RowByRow", "episode_seed",
@@ -171,8 +170,9 @@ class BatchedImitationEnv(EnvBase):
         vec.step(tensordict.get(keys.ACTION).detach().cpu().numpy().astype(np.float64))
         terminated = torch.from_numpy(vec.terminated.copy()).unsqueeze(-1)
         truncated = torch.from_numpy(vec.truncated.copy()).unsqueeze(-1)
-        return TensorDict({**self._observation(), "reward": torch.from_numpy(vec.reward).to(torch.float32).unsqueeze(-1),
-                           "done": terminated | truncated, "terminated": terminated, "truncated": truncated},
+        reward = torch.from_numpy(vec.reward).to(torch.float32).unsqueeze(-1)
+        return TensorDict({**self._observation(), "reward": reward, "done": terminated | truncated,
+                           "terminated": terminated, "truncated": truncated},
                           batch_size=self.batch_size, device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:

@@ -1,0 +1,40 @@
+"""Ray as the collectors' backend: the ``ray.init`` settings this project joins or starts a Ray cluster with.
+
+TorchRL's ``Collector(backend="ray")`` runs each collector worker as a Ray actor. Point it at an existing cluster
+with its address (``--ray-address auto`` on a node of the cluster, ``ray://head:10001`` from outside, or the
+``RAY_ADDRESS`` environment variable); without one, a local Ray starts on the loopback interface only, with the
+dashboard and usage statistics off. Ray is an optional dependency: ``pip install ray==2.60.0`` (the ``ray``
+extra).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+__all__ = ["BACKENDS", "ray_init_config", "require_ray"]
+
+BACKENDS = ("process", "ray")  # collector backends: local processes (MultiSyncCollector), or Ray actors
+
+
+def require_ray() -> None:
+    """Raise a clear error if Ray is not installed."""
+    if importlib.util.find_spec("ray") is None:
+        raise ImportError("the ray backend needs Ray: pip install ray==2.60.0 (this project's 'ray' extra)")
+
+
+def ray_init_config(address: str | None = None, *, num_cpus: int | None = None,
+                    temp_dir: str | None = None) -> dict:
+    """``ray.init`` keyword arguments: join the cluster at ``address`` (default ``RAY_ADDRESS``, if set), else a
+    local Ray on 127.0.0.1 with ``num_cpus`` CPUs, writing its session files under ``temp_dir`` (Ray's default:
+    /tmp/ray). Usage statistics are switched off in both cases (``RAY_USAGE_STATS_ENABLED=0``)."""
+    require_ray()
+    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    quiet = {"log_to_driver": False, "logging_level": "warning"}
+    if address is not None:
+        return {"address": address, **quiet}
+    config = {"_node_ip_address": "127.0.0.1", "include_dashboard": False, "num_cpus": num_cpus, **quiet}
+    if temp_dir is not None:
+        config["_temp_dir"] = str(temp_dir)
+    return config
