@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from shared_data import requires_deepmimic
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,6 +45,7 @@ def test_bench_batched_prints_ratios():
                       "batched TorchRL + actor / dm_control + actor"]
 
 
+@requires_deepmimic
 def test_converter_cli_writes_the_committed_model(tmp_path):
     target = tmp_path / "humanoid3d.xml"
     _run("-m", "mjhumanoid.converter", "--out", str(target))
