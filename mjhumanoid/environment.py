@@ -30,7 +30,7 @@ class ImitationEnvironment(control.Environment):
 
     def __init__(self, physics, task, **kwargs) -> None:
         super().__init__(physics, task, **kwargs)
-        self._fused = task.fuses_its_hooks() and physics.root_wrench is None
+        self._fused = task.fuses_its_hooks()
 
     def reset(self) -> dm_env.TimeStep:
         """``control.Environment.reset``; with the task's ``visualize_reward`` on, the character's own colours."""
@@ -41,7 +41,7 @@ class ImitationEnvironment(control.Environment):
 
     def step(self, action: np.ndarray) -> dm_env.TimeStep:
         """``control.Environment.step``, with the task's hooks and the physics made one ``control_step``."""
-        if not self._fused:
+        if not self._fused or self._physics.root_wrench is not None:  # a hook to run every physics step
             time_step = super().step(action)
             if self._task.visualize_reward and time_step.reward is not None:
                 colour_by_reward(self._physics, time_step.reward)
