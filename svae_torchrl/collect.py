@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import math
 import shutil
 import sys
 import time
@@ -47,6 +46,7 @@ from svae_torchrl.safe_files import DiskFullError, atomic_write_json
 PARTIAL = ".partial"
 FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per humanoid
 DEFAULT_NUM_ENVS = 4  # humanoids per collecting process
+_UNREACHED_FRAMES = 2**62  # "no limit" for collectors that need a finite total_frames
 
 
 def episode_record(traj: TensorDict, *, skill_id: int, expert_id: int, seed: int) -> TensorDict:
@@ -86,14 +86,12 @@ def _make_collector(skill: str, todo: list[int], config: dict, workers: int, num
     env_fns = [functools.partial(make_worker_env, skill, episode_ids=todo[w::workers], **env_kwargs)
                for w in range(workers)]
     if backend == "ray":
-        # torchrl 0.15's Ray collector yields nothing with total_frames=-1: bound it by every row playing its
-        # worker's longest shard at full length, twice (rows done early play surplus episodes meanwhile);
-        # collection stops as soon as the last missing episode is saved.
-        steps = math.ceil(config["time_limit"] * 30) + 1
-        rounds = math.ceil(math.ceil(len(todo) / workers) / num_envs) + 1
+        # torchrl 0.15's Ray collector yields nothing with total_frames=-1, and any finite bound can run out while
+        # a worker done with its shard plays surplus episodes: give it one no run reaches; collection stops as soon
+        # as the last missing episode is saved.
         ray_init = ray_init if ray_init is not None else ray_init_config(num_cpus=workers)
         return Collector(env_fns, policy_factory=policy, backend="ray", num_collectors=workers,
-                         frames_per_batch=frames, total_frames=2 * workers * num_envs * steps * rounds,
+                         frames_per_batch=frames, total_frames=_UNREACHED_FRAMES,
                          trajs_per_batch=1, backend_options={
                              "ray_init_config": ray_init, "remote_configs": {"num_cpus": 1},
                              "collector_kwargs": {"traj_format": "cat", "auto_register_policy_transforms": False}})
