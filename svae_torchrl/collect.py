@@ -5,8 +5,9 @@ one step per row, episodes contiguous and in id order; ``card.json`` the dataset
 assist and its mean force, episodes, lengths, falls, mean reward, seed, and every file's size and SHA-256).
 Each finished episode is saved at once under ``.partial/<skill>/``; a rerun with the same ``--out`` keeps them and
 collects only the missing ones. Every episode is seeded from (seed, skill, episode id) alone, so the same seed
-gives the same dataset bit for bit, interrupted or not, with any number of workers. ``--out`` is locked while a
-collection writes into it.
+gives the same dataset bit for bit, interrupted or not, with any number of workers (processes or Ray actors) and
+of humanoids per worker (``--envs``, stepped together as one batched env). ``--out`` is locked while a collection
+writes into it.
 
     python -m svae_torchrl.collect --out demos --skills walk jump --episodes 10 --expert tracking --root-assist
 """
@@ -30,12 +31,22 @@ from tqdm import tqdm
 from svae_torchrl import keys
 from svae_torchrl.arg_types import non_negative_float, non_negative_int, one_of, positive_float, positive_int
 from svae_torchrl.data import CARD, card_entry, read_card, save_episode, write_card, write_storage
-from svae_torchrl.envs import DEFAULT_TIME_LIMIT, EXPERTS, expert_policy, make_env, make_worker_env, skill_names
+from svae_torchrl.envs import (
+    DEFAULT_TIME_LIMIT,
+    EXPERTS,
+    expert_policy,
+    make_batched_env,
+    make_worker_env,
+    skill_names,
+)
+from svae_torchrl.ray_backend import BACKENDS, ray_init_config
 from svae_torchrl.run_folder import FolderLockedError, lock_folder
 from svae_torchrl.safe_files import DiskFullError, atomic_write_json
 
 PARTIAL = ".partial"
-FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per worker
+FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per humanoid
+DEFAULT_NUM_ENVS = 4  # humanoids per collecting process
+_UNREACHED_FRAMES = 2**62  # "no limit" for collectors that need a finite total_frames
 
 
 def episode_record(traj: TensorDict, *, skill_id: int, expert_id: int, seed: int) -> TensorDict:
@@ -60,30 +71,50 @@ def _episode_dir(partial: Path, episode: int) -> Path:
     return partial / f"episode_{episode:06d}"
 
 
-def _make_collector(skill: str, todo: list[int], config: dict, workers: int):
+def _make_collector(skill: str, todo: list[int], config: dict, workers: int, num_envs: int, backend: str,
+                    ray_init: dict | None):
+    """A collector of whole episodes: ``workers`` workers (one: this process; else processes, or Ray actors with
+    ``backend="ray"``), each stepping ``num_envs`` humanoids as one batched env over its shard of the episode ids.
+    The experts run row by row, so an episode's actions are the single env's, whatever the batch
+    (:class:`~svae_torchrl.envs.RowByRow`)."""
     env_kwargs = dict(seed=config["seed"], rsi=config["rsi"], time_limit=config["time_limit"],
-                      root_assist=config["root_assist"])
+                      root_assist=config["root_assist"], num_envs=num_envs)
     policy = functools.partial(expert_policy, config["expert"], skill, noise_std=config["noise_std"],
-                               seed=config["seed"])
+                               seed=config["seed"], row_by_row=True)
+    frames = FRAMES_PER_WORKER * num_envs
     common = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat", auto_register_policy_transforms=False)
-    if workers == 1:
-        return Collector(make_env(skill, episode_ids=todo, **env_kwargs), policy(),
-                         frames_per_batch=FRAMES_PER_WORKER, **common)
     env_fns = [functools.partial(make_worker_env, skill, episode_ids=todo[w::workers], **env_kwargs)
                for w in range(workers)]
-    return MultiSyncCollector(env_fns, policy_factory=policy, frames_per_batch=FRAMES_PER_WORKER * workers,
-                              **common)
+    if backend == "ray":
+        # torchrl 0.15's Ray collector yields nothing with total_frames=-1, and any finite bound can run out while
+        # a worker done with its shard plays surplus episodes: give it one no run reaches; collection stops as soon
+        # as the last missing episode is saved.
+        ray_init = ray_init if ray_init is not None else ray_init_config(num_cpus=workers)
+        return Collector(env_fns, policy_factory=policy, backend="ray", num_collectors=workers,
+                         frames_per_batch=frames, total_frames=_UNREACHED_FRAMES,
+                         trajs_per_batch=1, backend_options={
+                             "ray_init_config": ray_init, "remote_configs": {"num_cpus": 1},
+                             "collector_kwargs": {"traj_format": "cat", "auto_register_policy_transforms": False}})
+    if workers == 1:
+        return Collector(make_batched_env(skill, episode_ids=todo, **env_kwargs), policy(), frames_per_batch=frames,
+                         **common)
+    return MultiSyncCollector(env_fns, policy_factory=policy, frames_per_batch=frames * workers, **common)
 
 
-def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 1,
+def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 1, num_envs: int = DEFAULT_NUM_ENVS,
+                     backend: str = "process", ray_init: dict | None = None,
                      on_episode: Callable[[int], None] | None = None) -> None:
-    """Play every episode of ``range(config["episodes"])`` not yet saved under ``partial`` and save it there."""
+    """Play every episode of ``range(config["episodes"])`` not yet saved under ``partial`` and save it there
+    (``backend``: one of :data:`~svae_torchrl.ray_backend.BACKENDS`; ``ray_init``: ``ray.init`` arguments, default
+    :func:`~svae_torchrl.ray_backend.ray_init_config`)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     partial.mkdir(parents=True, exist_ok=True)
     todo = [e for e in range(config["episodes"]) if not _episode_dir(partial, e).is_dir()]
     if not todo:
         return
     skill_id, expert_id = skill_names().index(skill), EXPERTS.index(config["expert"])
-    collector = _make_collector(skill, todo, config, workers)
+    collector = _make_collector(skill, todo, config, workers, num_envs, backend, ray_init)
     remaining = set(todo)
     try:
         with tqdm(total=len(todo), desc=f"{skill} episodes", unit="ep") as bar:
@@ -105,6 +136,8 @@ def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 
                     break
     finally:
         collector.shutdown()
+    if remaining:
+        raise RuntimeError(f"{skill}: the collector stopped with episodes {sorted(remaining)} unplayed")
 
 
 def _traj_lengths(batch: TensorDict) -> list[int]:
@@ -135,7 +168,8 @@ def _claim_partial(partial: Path, config: dict) -> None:
     atomic_write_json(settings, config)
 
 
-def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1,
+def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1, num_envs: int = DEFAULT_NUM_ENVS,
+                  backend: str = "process", ray_init: dict | None = None,
                   on_episode: Callable[[int], None] | None = None) -> dict:
     """Collect (or finish collecting) one skill's dataset under ``out`` and record it in the card."""
     if config["expert"] not in EXPERTS:
@@ -143,11 +177,12 @@ def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1,
     if skill not in skill_names():
         raise ValueError(f"unknown skill {skill!r}; choose from {', '.join(skill_names())}")
     with lock_folder(out):
-        return _collect_skill(out, skill, config, workers=workers, on_episode=on_episode)
+        return _collect_skill(out, skill, config, workers=workers, num_envs=num_envs, backend=backend,
+                              ray_init=ray_init, on_episode=on_episode)
 
 
-def _collect_skill(out: Path, skill: str, config: dict, *, workers: int,
-                   on_episode: Callable[[int], None] | None) -> dict:
+def _collect_skill(out: Path, skill: str, config: dict, *, workers: int, num_envs: int, backend: str,
+                   ray_init: dict | None, on_episode: Callable[[int], None] | None) -> dict:
     card = _card_or_empty(out)
     previous = card["skills"].get(skill)
     if previous is not None:
@@ -157,7 +192,8 @@ def _collect_skill(out: Path, skill: str, config: dict, *, workers: int,
         return previous
     partial = out / PARTIAL / skill
     _claim_partial(partial, config)
-    collect_episodes(partial, skill, config, workers=workers, on_episode=on_episode)
+    collect_episodes(partial, skill, config, workers=workers, num_envs=num_envs, backend=backend, ray_init=ray_init,
+                     on_episode=on_episode)
     episode_dirs = [_episode_dir(partial, e) for e in range(config["episodes"])]
     data, storage = write_storage(episode_dirs, out / skill, partial / "scratch")
     entry = card_entry(data, config, storage)
@@ -186,6 +222,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="collector processes (MultiSyncCollector if > 1)")
+    parser.add_argument("--backend", choices=BACKENDS, default="process",
+                        help="ray: the workers are Ray actors (pip install ray==2.60.0)")
+    parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default RAY_ADDRESS, else a "
+                        "local Ray on 127.0.0.1)")
+    parser.add_argument("--envs", type=positive_int, default=DEFAULT_NUM_ENVS,
+                        help="humanoids each process steps together (one batched env; the data do not depend on it)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     config = {"expert": args.expert, "root_assist": args.root_assist, "noise_std": args.noise,
@@ -193,7 +235,9 @@ def main(argv: list[str] | None = None) -> None:
     start = time.perf_counter()
     for skill in args.skills:
         try:
-            entry = collect_skill(args.out, skill, config, workers=args.workers)
+            ray_init = ray_init_config(args.ray_address, num_cpus=args.workers) if args.backend == "ray" else None
+            entry = collect_skill(args.out, skill, config, workers=args.workers, num_envs=args.envs,
+                                  backend=args.backend, ray_init=ray_init)
         except (DiskFullError, FolderLockedError) as err:
             sys.exit(f"collect: {err}")
         print(f"{skill:10s} {entry['num_steps']:6d} steps  falls {entry['falls']:3d}/{args.episodes}  "
