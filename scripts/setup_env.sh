@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Idempotent set-up on a fresh Debian machine with Python 3.11, as root or as a user with sudo: libosmesa6, xvfb +
 # xdotool and chromium (apt, when missing), a .venv in the repo root with torch 2.13.0 (CPU) installed first, then
-# this package with its dev extras. Sourced by scripts/run.sh and scripts/test.sh; a rerun with nothing changed
+# this package with its dev and ray extras (the tests run Ray on loopback). Sourced by scripts/run.sh and scripts/test.sh; a rerun with nothing changed
 # takes well under a second.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -39,7 +39,7 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
   "$VENV/bin/python" -m pip install -q --upgrade pip
   # torch first and pinned: anything else would pull a multi-GB CUDA build.
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-  "$VENV/bin/python" -m pip install -q -e "$ROOT[dev]"
+  "$VENV/bin/python" -m pip install -q -e "$ROOT[dev,ray]"
   echo "$WANT" > "$STAMP"
 fi
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}"
