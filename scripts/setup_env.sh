@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Idempotent set-up on a fresh Debian machine with Python 3.11, as root or as a user with sudo: libosmesa6, xvfb +
 # xdotool and chromium (apt, when missing), a .venv in the repo root with torch 2.13.0 (CPU) installed first, then
-# this package with its dev and ray extras (the tests run Ray on loopback). Sourced by scripts/run.sh and scripts/test.sh; a rerun with nothing changed
-# takes well under a second.
+# this package with its dev and ray extras (the tests run Ray on loopback). Sourced by scripts/run.sh and
+# scripts/test.sh; a rerun with nothing changed takes well under a second.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
