@@ -33,6 +33,13 @@ SKILL_IDS = {name: i for i, name in enumerate((COMPLEX, *SUBSKILLS))}
 STATE_DIM = 42
 ACTION_DIM = 36
 CONTROL_DT = 1.0 / 30.0  # seconds per control step, DeepMimic's 30 Hz
+#: train.py arguments of a tiny model over these windows (6-step complex, 5-step subskill windows); the 42-D
+#: stand-in states are not DeepMimic's 197-D layout, so no valid-state projection.
+TINY_TRAIN_ARGS = (
+    "--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
+    "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "6",
+    "--subskill_window", "5", "--eval_interval", "0", "--progress", "false", "--valid_states", "false",
+)
 
 # Start of each quaternion in a frame's 43 pose numbers (root position 0-2 comes first).
 _QUATERNION_STARTS = (3, 7, 11, 15, 20, 24, 29, 34, 38)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from clip_windows import COMPLEX, SUBSKILLS, clip_episode
+from clip_windows import COMPLEX, SUBSKILLS, TINY_TRAIN_ARGS, clip_episode
 
 from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.checkpoint import load_checkpoint, save_checkpoint
@@ -88,10 +88,7 @@ def test_a_checkpoint_or_card_that_does_not_fit_leaves_the_previous_one(small_di
 
 
 def test_a_resume_drops_a_csv_line_cut_by_a_full_disk(tmp_path):
-    tiny = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
-            "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "6",
-            "--subskill_window", "5", "--eval_interval", "0", "--progress", "false", "--log_interval", "1",
-            "--checkpoint_interval", "2", "--steps", "4"]
+    tiny = [*TINY_TRAIN_ARGS, "--log_interval", "1", "--checkpoint_interval", "2", "--steps", "4"]
 
     def batches() -> CompositionBatches:
         sources = [EpisodeWindows([clip_episode(n)], w, skill=n, seed=i)

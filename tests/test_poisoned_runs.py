@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from clip_windows import COMPLEX, SUBSKILLS, clip_episode
+from clip_windows import COMPLEX, SUBSKILLS, TINY_TRAIN_ARGS, clip_episode
 
 from mjhumanoid.experts.deepmimic_policy import DeepMimicPolicy
 from mjhumanoid.motion import Clip, MotionFormatError, clip_path
@@ -23,9 +23,7 @@ from svae_torchrl.config import TrainConfig
 from svae_torchrl.safe_files import CorruptFileError
 from svae_torchrl.training import load_trained, train
 
-TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
-        "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "6",
-        "--subskill_window", "5", "--eval_interval", "0", "--progress", "false", "--steps", "3"]
+TINY = [*TINY_TRAIN_ARGS, "--steps", "3"]
 
 
 def _batches(config: TrainConfig) -> CompositionBatches:

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from clip_windows import COMPLEX, SUBSKILLS, clip_episode
+from clip_windows import COMPLEX, SUBSKILLS, TINY_TRAIN_ARGS, clip_episode
 
 from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.collect import collect_skill
@@ -23,10 +23,7 @@ from svae_torchrl.run_folder import FolderLockedError, lock_folder, portable_arg
 from svae_torchrl.training import train
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
-        "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "6",
-        "--subskill_window", "5", "--eval_interval", "0", "--progress", "false", "--log_interval", "1",
-        "--checkpoint_interval", "2"]
+TINY = [*TINY_TRAIN_ARGS, "--log_interval", "1", "--checkpoint_interval", "2"]
 DEMOS = {"expert": "tracking", "root_assist": True, "noise_std": 0.0, "rsi": True, "time_limit": 0.5, "episodes": 2}
 
 
