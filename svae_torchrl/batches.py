@@ -14,7 +14,8 @@ PD targets are the clip's next pose (open-loop tracking, no policy), 197-D state
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -93,10 +94,13 @@ class EpisodeWindows:
 class CompositionBatches:
     """Composition batches [B]: "complex" [B, T_c] from one source, "subskills" [B, M, T_s] from M sources.
 
-    Row b pairs one complex window with one window of each subskill, in the sources' order.
+    Row b pairs one complex window with one window of each subskill, in the sources' order, drawn independently
+    (no pairing by phase: the clips' phases are different clocks, so equal phase values mean no common moment).
+    ``splits``: each skill's :class:`SkillSplit` when the sources were built from one (for the held-out sets).
     """
 
-    def __init__(self, complex_source: WindowSource, subskill_sources: Sequence[WindowSource]) -> None:
+    def __init__(self, complex_source: WindowSource, subskill_sources: Sequence[WindowSource], *,
+                 splits: Mapping[str, SkillSplit] | None = None) -> None:
         if not subskill_sources:
             raise ValueError("need at least one subskill source")
         sources = (complex_source, *subskill_sources)
@@ -107,6 +111,7 @@ class CompositionBatches:
         if len(dims) != 1:
             raise ValueError(f"sources disagree on (state_dim, action_dim): {sorted(dims)}")
         self.complex_source, self.subskill_sources = complex_source, tuple(subskill_sources)
+        self.splits = dict(splits) if splits is not None else None
         ((self.state_dim, self.action_dim),) = dims
 
     def sample(self, batch_size: int) -> TensorDict:
@@ -156,3 +161,95 @@ def tracking_episodes(clip: str, *, skill_id: int, num_episodes: int, max_steps:
             keys.NEXT_STATE: s[1:], keys.SKILL_ID: torch.full((n,), skill_id, dtype=torch.int64),
         }, batch_size=[n]))
     return episodes
+
+
+SPLITS = ("train", "validation", "test")
+
+
+def split_episodes(num_episodes: int, *, test_fraction: float, validation_fraction: float, seed: int
+                   ) -> dict[str, list[int]]:
+    """Episode ids 0..num_episodes-1 split into train / validation / test, deterministically from ``seed``.
+
+    A seeded permutation of the ids; the first ceil(test_fraction * n) are test, the next
+    ceil(validation_fraction * n) validation, the rest train (each list sorted). Fewer than 3 episodes cannot be
+    split three ways: every list is then all the episodes, and the caller must say so (``"held_out": false``).
+    """
+    if not (0 < test_fraction < 1 and 0 < validation_fraction < 1 and test_fraction + validation_fraction < 1):
+        raise ValueError(f"need 0 < test_fraction, validation_fraction and their sum < 1; got {test_fraction}, "
+                         f"{validation_fraction}")
+    ids = list(range(num_episodes))
+    if num_episodes < 3:
+        return {name: ids for name in SPLITS}
+    order = torch.randperm(num_episodes, generator=torch.Generator().manual_seed(seed)).tolist()
+    n_test = max(1, int(np.ceil(test_fraction * num_episodes)))
+    n_val = max(1, int(np.ceil(validation_fraction * num_episodes)))
+    if n_test + n_val >= num_episodes:  # keep at least one training episode
+        n_val = max(1, num_episodes - n_test - 1)
+        n_test = num_episodes - n_val - 1
+    return {"test": sorted(order[:n_test]), "validation": sorted(order[n_test:n_test + n_val]),
+            "train": sorted(order[n_test + n_val:])}
+
+
+def ends_in_fall(episode: TensorDictBase) -> bool:
+    """Whether the episode's last step terminated (a fall; a time-limit end is truncated, not terminated).
+    Episodes without the flag (in-memory rollouts) count as not falling."""
+    flag = episode.get(("next", "terminated"), None)
+    return bool(flag is not None and flag.reshape(-1)[-1])
+
+
+def cut_before_fall(episode: TensorDictBase, margin: int) -> TensorDictBase:
+    """The episode without its last ``margin`` steps when it ends in a fall (the character is already going
+    down then); unchanged otherwise. May return an empty episode."""
+    if not ends_in_fall(episode):
+        return episode
+    return episode[: max(0, episode.batch_size[0] - margin)]
+
+
+def episode_windows(episode: TensorDictBase, window: int) -> list[TensorDictBase]:
+    """Consecutive non-overlapping windows of ``window`` steps from the start of the episode."""
+    return [episode[i:i + window] for i in range(0, episode.batch_size[0] - window + 1, window)]
+
+
+@dataclass
+class SkillSplit:
+    """One skill's episodes split by episode id into train / validation / test, falls cut.
+
+    An episode that ends in a fall loses its last ``fall_margin`` steps; one left shorter than ``window``
+    (the skill's training window) is dropped from its split, since no window fits it. ``held_out`` is false
+    when there were too few episodes to split (fewer than 3): then every split is every episode, and results
+    must say they are not held out.
+    """
+
+    skill: str
+    train: list[TensorDictBase]
+    validation: list[TensorDictBase]
+    test: list[TensorDictBase]
+    ids: dict[str, list[int]]
+    held_out: bool
+    falls: int  # episodes that ended in a fall
+    dropped: dict[str, int]  # per split: episodes dropped (shorter than the window after the fall cut)
+    lengths: list[int]  # every episode's length as recorded, before any cut
+
+    @classmethod
+    def from_episodes(cls, skill: str, episodes: Sequence[TensorDictBase], *, window: int, test_fraction: float,
+                      validation_fraction: float, seed: int, fall_margin: int) -> SkillSplit:
+        episodes = list(episodes)
+        ids = split_episodes(len(episodes), test_fraction=test_fraction, validation_fraction=validation_fraction,
+                             seed=seed)
+        parts, dropped = {}, {}
+        for name in SPLITS:
+            cut = [cut_before_fall(episodes[i], fall_margin) for i in ids[name]]
+            parts[name] = [e for e in cut if e.batch_size[0] >= window]
+            dropped[name] = len(cut) - len(parts[name])
+        if not parts["train"]:
+            raise ValueError(f"{skill}: no training episode is {window} steps long after cutting falls "
+                             f"({fall_margin} steps; lengths {[e.batch_size[0] for e in episodes]}): collect more "
+                             "or longer episodes, or use a shorter window")
+        return cls(skill, parts["train"], parts["validation"], parts["test"], ids, len(episodes) >= 3,
+                   sum(ends_in_fall(e) for e in episodes), dropped, [e.batch_size[0] for e in episodes])
+
+    def summary(self) -> dict[str, object]:
+        """What results.json records of this skill's data."""
+        return {"episodes": len(self.lengths), "held_out": self.held_out, "episode_ids": self.ids,
+                "falls": self.falls, "dropped_after_fall_cut": self.dropped,
+                "steps": {name: sum(e.batch_size[0] for e in getattr(self, name)) for name in SPLITS}}

@@ -61,10 +61,20 @@ class TrainConfig:
     max_grad_norm: float = 10.0  # gradient-norm clip; 0 disables
     steps: int = 300  # optimiser steps in all (a resumed run continues up to this)
 
-    # Evaluation, logging, checkpoints (intervals in optimiser steps; 0 disables).
-    eval_interval: int = 50  # evaluate (generation/composition MSE, additivity, physics) every this many steps
-    eval_demos: int = 4  # demonstrations per skill in the evaluation set (the first of each episode list)
-    eval_window: int = 32  # transitions generated per evaluation rollout (clipped to the demo's length)
+    # Held-out protocol (svae_torchrl.batches.SkillSplit, svae_torchrl.evaluate): episode splits, falls,
+    # evaluation windows, model selection, the zero-shot and bootstrap protocols.
+    test_fraction: float = 0.25  # share of each skill's episodes held out as the test split (never trained on
+    #   or selected on; every reported generation MSE is on it)
+    validation_fraction: float = 0.25  # share held out for model selection (validation generation MSE)
+    split_seed: int = 0  # seeds the episode split; the same for every training seed, so seeds pair
+    fall_margin: int = 15  # steps cut from the end of an episode that ends in a fall (0.5 s: already going down)
+    train_on_complex: bool = True  # false = zero-shot protocol: no complex-skill demo reaches training; the
+    #   complex slot of each batch row holds pooled subskill windows
+    control_subskills: tuple[str, ...] = ()  # the zero-shot control: a wrong subskill set (held-out demos)
+    init_from: str = ""  # checkpoint whose model weights (normaliser included) start this run (bootstrap)
+    eval_interval: int = 50  # evaluate on the test and validation windows every this many steps
+    eval_windows: int = 64  # at most this many non-overlapping held-out windows per skill per evaluation
+    #   (horizon = the encoded window, complex_window)
     physics_eval: bool = True  # also run the policy in mjhumanoid physics (needs 197-D states, 36-D actions)
     log_interval: int = 10  # log training losses every this many steps
     checkpoint_interval: int = 50  # write out_dir/checkpoint.pt every this many steps (and at the end)
@@ -92,14 +102,21 @@ class TrainConfig:
             raise ValueError(f"reconstruct must name 'complex' and/or 'subskills', got {self.reconstruct}")
         for name in ("num_samples", "tracking_episodes", "tracking_steps", "complex_window", "subskill_window",
                      "batch_size", "latent_dim", "encoder_hidden", "attention_size", "wavenet_channels",
-                     "num_mixtures", "steps", "eval_demos", "eval_window"):
+                     "num_mixtures", "steps", "eval_windows"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("eval_interval", "log_interval", "checkpoint_interval", "max_grad_norm"):
+        for name in ("eval_interval", "log_interval", "checkpoint_interval", "max_grad_norm", "fall_margin"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 disables), got {getattr(self, name)}")
         if self.complex_window < 2 and self.objective in ("variational_mi", "nonvariational_mi"):
             raise ValueError("the MI objectives need complex_window >= 2 to generate tau~")
+        if not (0 < self.test_fraction and 0 < self.validation_fraction
+                and self.test_fraction + self.validation_fraction < 1):
+            raise ValueError(f"need test_fraction, validation_fraction > 0 with a sum < 1; got "
+                             f"{self.test_fraction}, {self.validation_fraction}")
+        unknown_controls = [s for s in self.control_subskills if s not in catalogue]
+        if unknown_controls:
+            raise ValueError(f"control_subskills {unknown_controls} are not in the catalogue: {sorted(catalogue)}")
         if self.state_std_floor <= 0:
             raise ValueError(f"state_std_floor must be > 0, got {self.state_std_floor}")
         if self.lr <= 0 or self.lmbda < 0 or self.beta < 0:

@@ -34,47 +34,76 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from svae_torchrl import keys
+from svae_torchrl.batches import episode_windows
 from svae_torchrl.normalizer import StateNormalizer
 from svae_torchrl.objectives import CVAELoss
 
 PHASE = 0  # index of the phase in DeepMimic's 197-D state
 DEEPMIMIC_STATE_DIM, DEEPMIMIC_ACTION_DIM = 197, 36
+POSE_DIM = 2 + 15 * 7  # phase, root height, then 15 links' position (3) and quaternion (4); velocities follow
 
 
 @dataclass(frozen=True)
 class EvalSet:
-    """Fixed evaluation demonstrations: the first transitions of the first few episodes of each skill.
+    """Fixed evaluation windows, cut from held-out episodes (the caller picks the split).
 
-    complex: [N, T] complex-skill prefixes; rollouts generate T states from each first state.
-    complex_encode: how many of those T transitions the encoder reads (the training window T_c).
-    subskills: per subskill, [N_i, T_s] prefixes that the encoder reads.
-    physics_demo: one whole complex episode [T] for the physics rollout, with its clip (None: no physics).
+    complex: [N, T] complex-skill windows; the encoder reads all T transitions and the rollout generates T states
+    from each first state (horizon = the encoded window). complex_episode: [N] which episode each window is from
+    (shuffled-z pairs windows of different episodes). subskills: per subskill, [N_i, T_s] windows whose mean
+    posterior mean is that subskill's embedding. wrong_subskills: the same for a control set of skills that are
+    not the complex skill's subskills (empty: no control). mean_state: [D] the training split's mean complex
+    state (the dataset-mean baseline predicts it at every step; None: the windows' own mean). physics_demo: one
+    whole held-out complex episode [T] for the physics rollout, with its clip (None: no physics).
     """
 
     complex: TensorDictBase
-    complex_encode: int
+    complex_episode: Tensor
     subskills: tuple[TensorDictBase, ...]
+    wrong_subskills: tuple[TensorDictBase, ...] = ()
+    mean_state: Tensor | None = None
     physics_demo: TensorDictBase | None = None
     clip: str | None = None
 
+    @property
+    def horizon(self) -> int:
+        return int(self.complex.batch_size[-1])
+
     @classmethod
     def from_episodes(cls, complex_episodes: Sequence[TensorDictBase],
-                      subskill_episodes: Sequence[Sequence[TensorDictBase]], *, num_demos: int, rollout_steps: int,
-                      complex_window: int, subskill_window: int, clip: str | None = None) -> EvalSet:
-        """From each skill's episode list (as ``source.episodes()`` gives them), the first ``num_demos``."""
-        complex_eps = list(complex_episodes)[:num_demos]
+                      subskill_episodes: Sequence[Sequence[TensorDictBase]], *, complex_window: int,
+                      subskill_window: int, max_windows: int = 64,
+                      wrong_subskill_episodes: Sequence[Sequence[TensorDictBase]] = (),
+                      mean_state: Tensor | None = None, clip: str | None = None) -> EvalSet:
+        """Non-overlapping windows of every episode given (at most ``max_windows`` per skill, spread evenly);
+        an episode shorter than its window gives none."""
+        complex_eps = list(complex_episodes)
         if not complex_eps:
             raise ValueError("no complex-skill episodes to evaluate on")
-        length = min(max(rollout_steps, complex_window), *(e.batch_size[0] for e in complex_eps))
-        subskills = []
-        for i, episodes in enumerate(subskill_episodes):
-            eps = list(episodes)[:num_demos]
-            if not eps:
-                raise ValueError(f"no episodes for subskill {i}")
-            sub_length = min(subskill_window, *(e.batch_size[0] for e in eps))
-            subskills.append(torch.stack([e[:sub_length] for e in eps]))
-        return cls(torch.stack([e[:length] for e in complex_eps]), min(complex_window, length), tuple(subskills),
-                   complex_eps[0] if clip else None, clip)
+        cut = [(i, w) for i, e in enumerate(complex_eps) for w in episode_windows(e, complex_window)]
+        if not cut:
+            raise ValueError(f"no complex-skill episode has {complex_window} steps (lengths "
+                             f"{[e.batch_size[0] for e in complex_eps]}): shorten the window or collect longer")
+        cut = _spread(cut, max_windows)
+
+        def stacked(groups: Sequence[Sequence[TensorDictBase]], what: str) -> tuple[TensorDictBase, ...]:
+            out = []
+            for i, episodes in enumerate(groups):
+                windows = [w for e in episodes for w in episode_windows(e, subskill_window)]
+                if not windows:
+                    raise ValueError(f"no {what} {i} episode has {subskill_window} steps")
+                out.append(torch.stack(_spread(windows, max_windows)))
+            return tuple(out)
+
+        return cls(torch.stack([w for _, w in cut]), torch.tensor([i for i, _ in cut]),
+                   stacked(subskill_episodes, "subskill"), stacked(wrong_subskill_episodes, "control skill"),
+                   mean_state, max(complex_eps, key=lambda e: e.batch_size[0]) if clip else None, clip)
+
+
+def _spread(items: list, limit: int) -> list:
+    """At most ``limit`` of ``items``, evenly spaced (all of them when there are fewer)."""
+    if len(items) <= limit:
+        return items
+    return [items[int(i)] for i in np.linspace(0, len(items) - 1, limit).round()]
 
 
 @torch.no_grad()
@@ -171,25 +200,86 @@ def _start_at_phase(env, phase: float) -> np.ndarray:
     return task.get_observation(physics)["state"]
 
 
-def evaluate(loss: CVAELoss, eval_set: EvalSet, *, seed: int = 0) -> dict[str, float]:
-    """Every measure of this module on ``eval_set`` (physics only when it holds a physics demo)."""
+def pose_dims(state_dim: int) -> slice:
+    """The pose entries of a state: phase, root height and the links' positions and quaternions of DeepMimic's
+    197-D state (the velocities follow); every entry for other state sizes."""
+    return slice(0, POSE_DIM) if state_dim == DEEPMIMIC_STATE_DIM else slice(0, state_dim)
+
+
+def _scores(errors: Tensor, variance: Tensor, prefix: str) -> dict[str, float]:
+    """Normalised (the headline), pose-only normalised and raw MSE of squared errors [N, T, D]."""
+    normalized = errors / variance
+    pose = pose_dims(errors.shape[-1])
+    return {f"{prefix}_mse_normalized": float(normalized.mean()),
+            f"{prefix}_mse_pose_normalized": float(normalized[..., pose].mean()),
+            f"{prefix}_mse": float(errors.mean())}
+
+
+def baselines(eval_set: EvalSet) -> dict[str, float]:
+    """The trivial predictors on the evaluation windows, scored like the model: hold the first state still for
+    the whole horizon, and predict the dataset mean state at every step."""
+    windows = eval_set.complex
+    states, demo_next = windows.get(keys.STATE), windows.get(keys.NEXT_STATE)
+    variance = eval_variance(eval_set)
+    mean = eval_set.mean_state if eval_set.mean_state is not None else states.reshape(-1, states.shape[-1]).mean(0)
+    hold = (states[:, :1] - demo_next).pow(2)
+    return {**_scores(hold, variance, "hold_still"), **_scores((mean - demo_next).pow(2), variance, "dataset_mean")}
+
+
+def eval_variance(eval_set: EvalSet) -> Tensor:
+    """Per-entry variance of the evaluation windows' states (std floored at DEFAULT_MIN_STD): normalised MSEs
+    divide by it, so predicting the windows' own mean scores 1."""
+    states = eval_set.complex.get(keys.STATE)
+    return StateNormalizer(states.shape[-1]).fit_(states).scale.pow(2)
+
+
+def _other_episode(episode: Tensor) -> Tensor:
+    """For each window, the index of the next window (cyclically) from another episode (itself if none)."""
+    n = len(episode)
+    out = torch.arange(n)
+    for i in range(n):
+        for k in range(1, n):
+            if episode[(i + k) % n] != episode[i]:
+                out[i] = (i + k) % n
+                break
+    return out
+
+
+def evaluate(loss: CVAELoss, eval_set: EvalSet, *, seed: int = 0, physics: bool = True) -> dict[str, float]:
+    """Every measure of this module on ``eval_set``: generation (own z), z-sensitivity (another episode's z,
+    z = 0), zero-shot composition (sum of subskill embeddings, and of the control set's), additivity, the
+    trivial baselines, and physics (when ``physics`` and the set holds a physics demo)."""
     was_training = loss.training
     loss.eval()
     try:
-        complex_windows = eval_set.complex
-        own_z = encode(loss, complex_windows[:, : eval_set.complex_encode])
+        windows = eval_set.complex
+        variance = eval_variance(eval_set)
+        own_z = encode(loss, windows)
         subskill_z = [skill_embedding(loss, w) for w in eval_set.subskills]
-        composed = torch.stack(subskill_z).sum(0).expand_as(own_z)
-        states = complex_windows.get(keys.STATE)
-        variance = StateNormalizer(states.shape[-1]).fit_(states).scale.pow(2)
+        latents = {"generation": own_z, "z_shuffled": own_z[_other_episode(eval_set.complex_episode)],
+                   "z_zero": torch.zeros_like(own_z),
+                   "composition": torch.stack(subskill_z).sum(0).expand_as(own_z)}
+        if eval_set.wrong_subskills:
+            wrong = torch.stack([skill_embedding(loss, w) for w in eval_set.wrong_subskills]).sum(0)
+            latents["composition_wrong"] = wrong.expand_as(own_z)
         out = {}
-        for name, z in (("generation", own_z), ("composition", composed)):
-            errors = rollout_errors(loss, complex_windows, z)
-            out[f"{name}_mse"] = float(errors.mean())
-            out[f"{name}_mse_normalized"] = float((errors / variance).mean())
+        for name, z in latents.items():
+            out.update(_scores(rollout_errors(loss, windows, z), variance, name))
         out.update(additivity(own_z.mean(0), subskill_z))
-        if eval_set.physics_demo is not None:
+        out.update(baselines(eval_set))
+        if physics and eval_set.physics_demo is not None:
             out.update(policy_in_physics(loss, eval_set.physics_demo, eval_set.clip, own_z[0], seed=seed))
         return out
+    finally:
+        loss.train(was_training)
+
+
+def generation_score(loss: CVAELoss, eval_set: EvalSet) -> float:
+    """Normalised generation MSE under the windows' own encodings (what model selection minimises)."""
+    was_training = loss.training
+    loss.eval()
+    try:
+        errors = rollout_errors(loss, eval_set.complex, encode(loss, eval_set.complex))
+        return float((errors / eval_variance(eval_set)).mean())
     finally:
         loss.train(was_training)

@@ -108,7 +108,7 @@ class Preset:
 
 _TINY_MODEL = ("--latent_dim", "4", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
                "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "8",
-               "--subskill_window", "8", "--eval_window", "12", "--eval_demos", "2", "--checkpoint_interval", "3")
+               "--subskill_window", "8", "--eval_windows", "8", "--checkpoint_interval", "3")
 
 PRESETS: dict[str, Preset] = {
     # Every stage, tiny: 1 task, 1 seed, 2 objectives, 6 steps, one short small video.

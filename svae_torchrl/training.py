@@ -8,6 +8,7 @@ and resumable exactly (see :mod:`svae_torchrl.checkpoint`).
 from __future__ import annotations
 
 import dataclasses
+import json
 import random
 import sys
 from dataclasses import dataclass, field
@@ -15,15 +16,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
 from mjhumanoid.catalogue import load_catalogue
 from svae_torchrl import keys
-from svae_torchrl.batches import CompositionBatches, EpisodeWindows, tracking_episodes
+from svae_torchrl.batches import CompositionBatches, EpisodeWindows, SkillSplit, tracking_episodes
 from svae_torchrl.checkpoint import global_rng_state, load_checkpoint, save_checkpoint, set_global_rng_state
 from svae_torchrl.config import TrainConfig
-from svae_torchrl.evaluate import DEEPMIMIC_ACTION_DIM, DEEPMIMIC_STATE_DIM, EvalSet, evaluate
+from svae_torchrl.evaluate import DEEPMIMIC_ACTION_DIM, DEEPMIMIC_STATE_DIM, EvalSet, evaluate, generation_score
 from svae_torchrl.modules import (
     make_encoder_network,
     make_policy_network,
@@ -34,6 +36,8 @@ from svae_torchrl.normalizer import StateNormalizer
 from svae_torchrl.objectives import CompositionKLLoss, CVAELoss, NonVariationalMILoss, VariationalMILoss
 
 CHECKPOINT = "checkpoint.pt"
+SELECTED = "selected.pt"  # weights of the evaluation with the lowest validation generation MSE
+FINAL_EVAL = "final_eval.json"  # the selected model on the test windows (written when a run finishes)
 # Fields a resumed run may change: they do not alter what is computed at a given step.
 _RESUMABLE_CHANGES = frozenset({"steps", "resume", "progress", "log_interval", "checkpoint_interval", "logger"})
 
@@ -84,27 +88,43 @@ def load_trained(checkpoint: str | Path, state_dim: int, action_dim: int) -> tup
     return loss.eval(), config
 
 
-def make_batches(config: TrainConfig) -> CompositionBatches:
-    """The complex skill's and its subskills' window sources: recorded demonstrations under ``config.data``
-    (:class:`svae_torchrl.data.DemoWindows`), or else clip-tracking rollouts in mjhumanoid."""
-    windows = (config.complex_window, *[config.subskill_window] * len(config.subskills))
-    seeds = [config.seed + i for i in range(len(windows))]  # one sampler stream per skill
+def skill_episodes(config: TrainConfig, skill: str, skill_id: int) -> list[TensorDictBase]:
+    """Every recorded episode of ``skill`` (``config.data``, :class:`svae_torchrl.data.DemoWindows`), or else
+    clip-tracking rollouts in mjhumanoid."""
     if config.data:
         try:
             from svae_torchrl.data import DemoWindows
         except ImportError as err:
             raise RuntimeError(f"--data {config.data} needs svae_torchrl.data.DemoWindows, which cannot be "
                                f"imported ({err}); leave --data empty to train on clip-tracking rollouts") from err
-        sources = [DemoWindows(config.data, skill, window, seed=seed)
-                   for skill, window, seed in zip(config.skills(), windows, seeds, strict=True)]
-    else:
-        catalogue = load_catalogue()
-        sources = [EpisodeWindows(tracking_episodes(catalogue[skill].clip, skill_id=i,
-                                                    num_episodes=config.tracking_episodes,
-                                                    max_steps=config.tracking_steps, seed=seed),
-                                  window, skill=skill, seed=seed)
-                   for i, (skill, window, seed) in enumerate(zip(config.skills(), windows, seeds, strict=True))]
-    return CompositionBatches(sources[0], sources[1:])
+        return DemoWindows(config.data, skill, 1, seed=0).episodes()
+    return tracking_episodes(load_catalogue()[skill].clip, skill_id=skill_id, num_episodes=config.tracking_episodes,
+                             max_steps=config.tracking_steps, seed=config.seed + skill_id)
+
+
+def skill_split(config: TrainConfig, skill: str, skill_id: int, window: int) -> SkillSplit:
+    """``skill``'s episodes split by id (``split_seed``) into train / validation / test, falls cut."""
+    return SkillSplit.from_episodes(skill, skill_episodes(config, skill, skill_id), window=window,
+                                    test_fraction=config.test_fraction,
+                                    validation_fraction=config.validation_fraction, seed=config.split_seed,
+                                    fall_margin=config.fall_margin)
+
+
+def make_batches(config: TrainConfig) -> CompositionBatches:
+    """Window sources over the training split of the complex skill's and its subskills' episodes (recorded
+    demonstrations under ``config.data``, else clip-tracking rollouts). Zero-shot (``train_on_complex`` off):
+    the complex slot samples ``complex_window`` windows of the pooled subskill training episodes instead."""
+    windows = (config.complex_window, *[config.subskill_window] * len(config.subskills))
+    splits = {skill: skill_split(config, skill, i, window)
+              for i, (skill, window) in enumerate(zip(config.skills(), windows, strict=True))}
+    seeds = [config.seed + i for i in range(len(windows))]  # one sampler stream per skill
+    sources = [EpisodeWindows(splits[skill].train, window, skill=skill, seed=seed)
+               for skill, window, seed in zip(config.skills(), windows, seeds, strict=True)]
+    if not config.train_on_complex:
+        pooled = [e for skill in config.subskills for e in splits[skill].train]
+        sources[0] = EpisodeWindows(pooled, config.complex_window, skill="pooled subskills (zero-shot)",
+                                    seed=seeds[0])
+    return CompositionBatches(sources[0], sources[1:], splits=splits)
 
 
 def fit_normalizer(config: TrainConfig, batches: CompositionBatches) -> StateNormalizer:
@@ -120,17 +140,27 @@ def fit_normalizer(config: TrainConfig, batches: CompositionBatches) -> StateNor
     return normalizer.fit_(states, min_std=config.state_std_floor)
 
 
-def make_eval_set(config: TrainConfig, batches: CompositionBatches) -> EvalSet:
-    """The first ``eval_demos`` episodes of each skill (the sources' ``episodes()``), and the physics demo."""
-    sources = (batches.complex_source, *batches.subskill_sources)
-    if not all(callable(getattr(s, "episodes", None)) for s in sources):
-        raise ValueError("evaluation needs sources with episodes(); set --eval_interval 0 to train without it")
+def make_eval_set(config: TrainConfig, batches: CompositionBatches, split: str = "test") -> EvalSet:
+    """Evaluation windows from the ``split`` episodes of every skill (:attr:`CompositionBatches.splits`), with
+    the control subskills' episodes of that split and the physics demo; sources built without splits (given
+    by hand) are evaluated on their own episodes, which then are not held out."""
+    if batches.splits is not None:
+        splits = batches.splits
+        complex_eps = getattr(splits[config.complex_skill], split)
+        subskill_eps = [getattr(splits[s], split) for s in config.subskills]
+        mean_state = torch.cat([e.get(keys.STATE) for e in splits[config.complex_skill].train]).mean(0)
+    else:
+        sources = (batches.complex_source, *batches.subskill_sources)
+        if not all(callable(getattr(s, "episodes", None)) for s in sources):
+            raise ValueError("evaluation needs sources with episodes(); set --eval_interval 0 to train without it")
+        complex_eps, subskill_eps, mean_state = sources[0].episodes(), [s.episodes() for s in sources[1:]], None
+    controls = [getattr(skill_split(config, s, len(config.skills()) + i, config.subskill_window), split)
+                for i, s in enumerate(config.control_subskills)]
     physical = (batches.state_dim, batches.action_dim) == (DEEPMIMIC_STATE_DIM, DEEPMIMIC_ACTION_DIM)
     clip = load_catalogue()[config.complex_skill].clip if config.physics_eval and physical else None
-    return EvalSet.from_episodes(sources[0].episodes(), [s.episodes() for s in sources[1:]],
-                                 num_demos=config.eval_demos, rollout_steps=config.eval_window,
-                                 complex_window=config.complex_window, subskill_window=config.subskill_window,
-                                 clip=clip)
+    return EvalSet.from_episodes(complex_eps, subskill_eps, complex_window=config.complex_window,
+                                 subskill_window=config.subskill_window, max_windows=config.eval_windows,
+                                 wrong_subskill_episodes=controls, mean_state=mean_state, clip=clip)
 
 
 def make_logger(config: TrainConfig) -> Logger:
@@ -156,18 +186,25 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
     seed_everything(config.seed)
     batches = batches or make_batches(config)
     loss = build_loss(config, batches.state_dim, batches.action_dim, fit_normalizer(config, batches))
+    if config.init_from and not config.resume:
+        loss.load_state_dict(load_checkpoint(Path(config.init_from))["model"])  # bootstrap: pretrained weights
     optimiser = torch.optim.Adam(loss.parameters(), lr=config.lr)
-    eval_set = make_eval_set(config, batches) if config.eval_interval else None
+    eval_set = make_eval_set(config, batches, "test") if config.eval_interval else None
+    validation_set = make_eval_set(config, batches, "validation") if config.eval_interval else None
     path = Path(config.out_dir) / CHECKPOINT
     start = _restore(path, config, loss, optimiser, batches) if config.resume else 0
     if config.resume:
         _truncate_csv_logs(Path(config.out_dir) / "logs" / "scalars", start)
     logger, result = make_logger(config), TrainResult(checkpoint=path)
+    selection = Selection(Path(config.out_dir) / SELECTED, fresh=start == 0)
 
     def evaluate_and_log(step: int) -> None:
         result.evaluations[step] = evaluate(loss, eval_set, seed=config.seed)
         for name, value in result.evaluations[step].items():
             logger.log_scalar(f"eval/{name}", value, step=step)
+        score = generation_score(loss, validation_set)
+        logger.log_scalar("validation/generation_mse_normalized", score, step=step)
+        selection.offer(step, score, loss)
 
     if start == 0 and eval_set is not None:
         evaluate_and_log(0)
@@ -196,7 +233,50 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
             save_checkpoint(path, {"step": step, "config": config.to_dict(), "model": loss.state_dict(),
                                    "optimiser": optimiser.state_dict(), "rng": global_rng_state(),
                                    "sampler": batches.state_dict()})
+    if eval_set is not None:
+        write_final_evaluation(config, batches, loss, selection, eval_set, result.evaluations.get(config.steps))
     return result
+
+
+class Selection:
+    """Model selection on the validation split: the weights of the evaluation with the lowest validation
+    generation MSE, kept in ``path`` (so a resumed run keeps its best), with their step and score."""
+
+    def __init__(self, path: Path, *, fresh: bool) -> None:
+        self.path = path
+        if fresh:
+            path.unlink(missing_ok=True)
+        saved = load_checkpoint(path) if path.is_file() else None
+        self.step = int(saved["step"]) if saved else None
+        self.score = float(saved["validation_mse_normalized"]) if saved else float("inf")
+
+    def offer(self, step: int, score: float, loss: CVAELoss) -> None:
+        if score < self.score:
+            self.step, self.score = step, score
+            save_checkpoint(self.path, {"step": step, "validation_mse_normalized": score, "model": loss.state_dict()})
+
+    def model(self) -> dict[str, torch.Tensor]:
+        return load_checkpoint(self.path)["model"]
+
+
+def write_final_evaluation(config: TrainConfig, batches: CompositionBatches, loss: CVAELoss, selection: Selection,
+                           eval_set: EvalSet, last: dict[str, float] | None) -> Path:
+    """``out_dir/final_eval.json``: the selected model's measures on the test windows (what the reproduction
+    reports), the last step's beside them, the selection and each skill's split, falls and drops."""
+    selected = build_loss(config, batches.state_dim, batches.action_dim)
+    selected.load_state_dict(selection.model())
+    splits = batches.splits or {}
+    record = {
+        "selected_step": selection.step, "validation_mse_normalized": selection.score,
+        "horizon": eval_set.horizon, "test_windows": len(eval_set.complex),
+        "held_out": bool(splits) and all(s.held_out for s in splits.values()),
+        "train_on_complex": config.train_on_complex, "init_from": config.init_from,
+        "test": evaluate(selected, eval_set, seed=config.seed), "last_step_test": last,
+        "splits": {skill: split.summary() for skill, split in splits.items()},
+    }
+    path = Path(config.out_dir) / FINAL_EVAL
+    path.write_text(json.dumps(record, indent=1))
+    return path
 
 
 def _restore(path: Path, config: TrainConfig, loss: CVAELoss, optimiser: torch.optim.Optimizer,

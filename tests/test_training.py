@@ -21,7 +21,7 @@ from svae_torchrl.training import train
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
         "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "6",
-        "--subskill_window", "5", "--eval_window", "8", "--eval_demos", "1", "--progress", "false"]
+        "--subskill_window", "5", "--eval_windows", "4", "--progress", "false"]
 
 
 def tiny(tmp_path: Path, *overrides: str) -> TrainConfig:

@@ -1,7 +1,7 @@
 """Videos stage: decode states with a trained model and render them as labelled side-by-side mp4s.
 
-Per task and objective, from one run's final checkpoint and the complex skill's longest demonstration (the first
-of equals): demonstration | generated (decoder mean rollout from the demo's
+Per task and objective, from one run's final checkpoint and the complex skill's longest held-out (test split)
+demonstration (the first of equals): demonstration | generated (decoder mean rollout from the demo's
 first state under the demo's own encoding, as ``generation_mse`` measures it) | zero-shot composition (the same
 rollout under the sum of the subskill embeddings, as ``composition_mse``). Plus a latent interpolation between
 the first two subskills' embeddings, z_w = (1 - w) z_a + w z_b, decoded from the same first state. States become
@@ -10,6 +10,7 @@ qpos through :class:`mjhumanoid.state_pose.StatePose` (heading and root xy integ
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,10 +22,9 @@ from mjhumanoid.state_pose import StatePose
 from svae_torchrl import keys
 from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.config import TrainConfig
-from svae_torchrl.data import DemoWindows
 from svae_torchrl.evaluate import EvalSet, encode, generate, skill_embedding
 from svae_torchrl.render import FPS, HumanoidRenderer, grid, side_by_side, write_video
-from svae_torchrl.training import load_trained
+from svae_torchrl.training import load_trained, skill_split
 
 __all__ = ["Decoded", "decode", "RenderStats", "render_decoded"]
 
@@ -59,13 +59,15 @@ class RenderStats:
 def decode(checkpoint: Path, demos: Path, steps: int, points: int) -> Decoded:
     """Demonstration, generation, zero-shot composition and interpolation states of one trained run."""
     config = TrainConfig.from_dict(load_checkpoint(checkpoint)["config"])
-    episodes = {s: DemoWindows(demos, s, window=1).episodes() for s in config.skills()}
-    complex_episodes = episodes[config.complex_skill]
+    config = dataclasses.replace(config, data=str(demos))
+    windows = (config.complex_window, *[config.subskill_window] * len(config.subskills))
+    splits = {s: skill_split(config, s, i, w) for i, (s, w) in enumerate(zip(config.skills(), windows))}
+    complex_episodes = splits[config.complex_skill].test  # held-out demos only
     demo = max(complex_episodes, key=lambda e: e.batch_size[0])[:steps]  # the longest (the first of equals)
     loss, _ = load_trained(checkpoint, demo[keys.STATE].shape[-1], demo[keys.ACTION].shape[-1])
-    eval_set = EvalSet.from_episodes(complex_episodes, [episodes[s] for s in config.subskills],
-                                     num_demos=config.eval_demos, rollout_steps=config.eval_window,
-                                     complex_window=config.complex_window, subskill_window=config.subskill_window)
+    eval_set = EvalSet.from_episodes(complex_episodes, [splits[s].test for s in config.subskills],
+                                     complex_window=config.complex_window, subskill_window=config.subskill_window,
+                                     max_windows=config.eval_windows)
     subskill_z = [skill_embedding(loss, w) for w in eval_set.subskills]
     own_z = encode(loss, demo[: config.complex_window].unsqueeze(0))[0]
     weights = np.linspace(0.0, 1.0, points) if len(subskill_z) >= 2 else np.empty(0)
