@@ -30,6 +30,8 @@ __all__ = [
     "SummaryRow",
     "Summary",
     "summarize",
+    "HELDOUT_PANELS",
+    "plot_heldout_figure",
 ]
 
 REFERENCE = "cvae"  # the paper's original objective (eq. 1)
@@ -57,8 +59,8 @@ DEFAULT_COLUMNS: Mapping[str, str] = {
 }
 #: EvalRecord field -> scalar name that ``svae_torchrl.training`` logs (TorchRL CSVLogger: scalars/<name>.csv).
 TRAINING_SCALARS: Mapping[str, str] = {
-    "mse": "eval/generation_mse",
-    "composition_mse": "eval/composition_mse",
+    "mse": "eval/generation_mse_normalized",
+    "composition_mse": "eval/composition_mse_normalized",
     "additivity": "eval/additivity_error",
 }
 _OPTIONAL = ("composition_mse", "additivity")
@@ -326,3 +328,75 @@ def _claim(reference: str, checked: int, failures: list[str]) -> str:
     verdict = ("does not hold" if len(failures) == checked
                else f"holds for only {checked - len(failures)} of {checked} (task, objective) pairs")
     return f"{stem} {verdict}: " + "; ".join(failures) + "."
+
+
+#: Panels of the held-out Figure 3: (scalar logged by training, axis label, baseline keys of results.json).
+HELDOUT_PANELS = (("eval/generation_mse_normalized", "held-out normalised MSE", ("hold_still", "dataset_mean")),
+                  ("eval/generation_mse_pose_normalized", "pose-only normalised MSE",
+                   ("hold_still_pose", "dataset_mean_pose")),
+                  ("eval/generation_mse", "raw MSE (all 197 entries)", ("hold_still_raw", "dataset_mean_raw")))
+
+
+def plot_heldout_figure(curves: Mapping[str, Mapping[str, Mapping[str, Sequence[tuple[Sequence[int], Sequence[float]]]]]],
+                        baselines: Mapping[str, Mapping[str, float]],
+                        z_sensitivity: Mapping[str, Mapping[str, Mapping[str, float | None]]],
+                        path: str | os.PathLike) -> Path:
+    """Figure 3 on held-out windows: per task a row of panels (normalised, pose-only, raw MSE over training,
+    mean and min-max over seeds, the hold-still and dataset-mean baselines as dashed lines) and a z-sensitivity
+    bar panel (own z, another demo's z, z = 0, per objective).
+
+    ``curves[task][scalar][objective]`` = per seed (steps, values); ``baselines[task]`` = results.json's
+    baselines; ``z_sensitivity[task][objective]`` = {"own", "shuffled", "zero"} means.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(curves)
+    if not tasks:
+        raise ValueError("no curves to plot")
+    fig, axes = plt.subplots(len(tasks), len(HELDOUT_PANELS) + 1, figsize=(18, 4.2 * len(tasks)), squeeze=False)
+    objectives = list(dict.fromkeys(o for t in tasks for panel in curves[t].values() for o in panel))
+    colours = {o: f"C{k}" for k, o in enumerate(objectives)}
+    for row, task in zip(axes, tasks):
+        for ax, (scalar, label, base_keys) in zip(row, HELDOUT_PANELS):
+            for objective, seeds in curves[task].get(scalar, {}).items():
+                seeds = [s for s in seeds if len(s[0])]
+                if not seeds:
+                    continue
+                grid = np.array(sorted(set.intersection(*(set(s[0]) for s in seeds))))
+                values = np.stack([np.interp(grid, s[0], s[1]) for s in seeds])
+                ax.plot(grid, values.mean(0), color=colours[objective], label=f"{objective} ({len(seeds)} seeds)")
+                ax.fill_between(grid, values.min(0), values.max(0), color=colours[objective], alpha=0.2,
+                                linewidth=0)
+            for key, style in zip(base_keys, ("--", ":")):
+                value = baselines.get(task, {}).get(key)
+                if value is not None:
+                    ax.axhline(value, color="k", linestyle=style, linewidth=1,
+                               label=f"{key.split('_')[0]}-{key.split('_')[1]} baseline {value:.3g}")
+            ax.set_title(f"{task}: {label}", fontsize=10)
+            ax.set_xlabel("training iteration")
+            ax.set_yscale("log")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        ax = row[-1]
+        names = list(z_sensitivity.get(task, {}))
+        for k, (kind, hatch) in enumerate((("own", ""), ("shuffled", "//"), ("zero", ".."))):
+            heights = [z_sensitivity[task][o].get(kind) or 0.0 for o in names]
+            ax.bar(np.arange(len(names)) + (k - 1) * 0.27, heights, width=0.27, hatch=hatch,
+                   color=[colours.get(o, "C0") for o in names], edgecolor="k", label=f"{kind} z")
+        hold = baselines.get(task, {}).get("hold_still")
+        if hold is not None:
+            ax.axhline(hold, color="k", linestyle="--", linewidth=1, label="hold-still")
+        ax.set_xticks(np.arange(len(names)), names, rotation=20, fontsize=7)
+        ax.set_title(f"{task}: z-sensitivity (held-out normalised MSE)", fontsize=10)
+        ax.legend(fontsize=7)
+    fig.suptitle("Figure 3 on held-out test windows (horizon = encoded window): mean and min-max over seeds",
+                 fontsize=11)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -10,10 +10,13 @@ spinkick, backflip), else the clip-tracking expert with the labelled root-assist
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 from dataclasses import dataclass, field
 
 from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
+from mjhumanoid.motion import clip_path
 from svae_torchrl.config import OBJECTIVES
 
 __all__ = ["EXPERT_SPECS", "DemoSpec", "Preset", "PRESETS", "default_expert", "parse_expert"]
@@ -50,11 +53,28 @@ class DemoSpec:
     def expert_of(self, skill: str) -> str:
         return dict(self.experts).get(skill, default_expert(skill))
 
+    def time_limit_of(self, skill: str) -> float:
+        """``time_limit``, or the clip's duration when the clip does not loop (kick): its episodes end where
+        the clip ends instead of standing still after it."""
+        loop, duration = clip_timing(load_catalogue()[skill].clip)
+        return self.time_limit if loop == "wrap" else min(self.time_limit, duration)
+
     def collect_config(self, skill: str) -> dict[str, object]:
         """The dataset config collect_demos records in its card for ``skill``."""
         expert, assist = parse_expert(self.expert_of(skill))
         return {"expert": expert, "root_assist": assist, "noise_std": self.noise_std, "rsi": self.rsi,
-                "time_limit": self.time_limit, "seed": self.seed, "episodes": self.episodes}
+                "time_limit": self.time_limit_of(skill), "seed": self.seed, "episodes": self.episodes}
+
+
+def clip_timing(clip: str) -> tuple[str, float]:
+    """(loop mode, duration in seconds) of a DeepMimic clip file: "wrap" clips repeat, "none" clips end."""
+    data = json.loads(clip_path(clip).read_text())
+    return data["Loop"], float(sum(frame[0] for frame in data["Frames"][:-1]))
+
+
+def cycle_steps(clip: str, hz: int = 30) -> int:
+    """Control steps of one cycle of the clip (rounded up)."""
+    return math.ceil(clip_timing(clip)[1] * hz - 1e-9)
 
 
 @dataclass(frozen=True)
@@ -76,6 +96,16 @@ class Preset:
     video_size: tuple[int, int] = (320, 240)  # pixels per panel (width, height)
     interpolation_points: int = 3  # panels of the latent interpolation between the first two subskills
     interpolation_objective: str = "composition_kl"  # whose model (seed video_seed) the interpolation decodes
+    # The protocols run: "main" (train on the task), "zeroshot" (train on the subskills only; decode the sum of
+    # their embeddings against held-out complex demos), "bootstrap" (start from the zero-shot run's selected
+    # weights, train on the task, count iterations to the threshold).
+    protocols: tuple[str, ...] = ("main", "zeroshot", "bootstrap")
+    protocol_steps: int = 0  # optimiser steps of zero-shot and bootstrap runs (0: steps)
+    #: composition_kl's term is defined on complex demos, so it has no subskill-only (zero-shot) form.
+    zeroshot_objectives: tuple[str, ...] = ("cvae", "variational_mi", "nonvariational_mi")
+    threshold: float = 1.0  # bootstrap: iterations until held-out normalised generation MSE <= this
+    lambdas: tuple[float, ...] = ()  # lambda sweep: each shaping objective at each of these (() = the default)
+    windows: tuple[tuple[str, int], ...] = ()  # per-task complex window (transitions), overriding train_args
 
     def __post_init__(self) -> None:
         catalogue = load_catalogue()
@@ -90,6 +120,11 @@ class Preset:
             raise ValueError("a preset needs at least one task, objective and seed")
         if self.steps < 1 or self.eval_interval < 1 or self.steps % self.eval_interval:
             raise ValueError(f"eval_interval ({self.eval_interval}) must divide steps ({self.steps})")
+        unknown = set(self.protocols) - {"main", "zeroshot", "bootstrap"}
+        if unknown or "main" not in self.protocols or ("bootstrap" in self.protocols
+                                                        and "zeroshot" not in self.protocols):
+            raise ValueError(f"protocols must include 'main' and may add 'zeroshot' and 'bootstrap' (which needs "
+                             f"'zeroshot'); got {self.protocols}")
         if self.workers < 1 or self.video_steps < 2 or self.interpolation_points < 2:
             raise ValueError("need workers >= 1, video_steps >= 2 and interpolation_points >= 2")
         for skill, spec in self.demos.experts:
@@ -102,6 +137,13 @@ class Preset:
         catalogue = load_catalogue()
         return tuple(dict.fromkeys(s for t in self.tasks for s in (t, *catalogue[t].subskills)))
 
+    def control_subskills(self, task: str) -> tuple[str, ...]:
+        """The zero-shot control of ``task``: the other tasks' subskills that are not its own (a wrong set)."""
+        catalogue = load_catalogue()
+        own = {task, *catalogue[task].subskills}
+        return tuple(dict.fromkeys(s for t in self.tasks if t != task for s in catalogue[t].subskills
+                                   if s not in own))
+
     def replace(self, **changes: object) -> Preset:
         return dataclasses.replace(self, **changes)
 
@@ -113,13 +155,23 @@ _TINY_MODEL = ("--latent_dim", "4", "--encoder_hidden", "8", "--attention_size",
 PRESETS: dict[str, Preset] = {
     # Every stage, tiny: 1 task, 1 seed, 2 objectives, 6 steps, one short small video.
     "smoke": Preset("smoke", tasks=("backflip",), objectives=("cvae", "composition_kl"), seeds=(0,), steps=6,
-                    eval_interval=3, train_args=_TINY_MODEL, demos=DemoSpec(episodes=2, time_limit=1.0),
+                    eval_interval=3, train_args=_TINY_MODEL, demos=DemoSpec(episodes=3, time_limit=1.0),
                     video_objectives=("composition_kl",), video_steps=8, video_size=(96, 72),
                     interpolation_points=2),
-    # README default: both tasks, 2 seeds, every objective at the default model size.
-    "quick": Preset("quick", seeds=(0, 1), steps=200, eval_interval=25, demos=DemoSpec(episodes=4, workers=1)),
-    # The paper's comparison: both tasks, 5 seeds, every objective, videos of every objective.
+    # README default: both tasks, 2 seeds, every objective at the default model size, all three protocols.
+    # Windows of 32 transitions (1.07 s; spinkick's cycle is 39 steps, backflip's 53): the measured cost choice.
+    "quick": Preset("quick", seeds=(0, 1), steps=200, eval_interval=25, protocol_steps=100,
+                    train_args=("--complex_window", "32", "--subskill_window", "32"),
+                    demos=DemoSpec(episodes=8, workers=1), video_size=(640, 480)),
+    # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of
+    # one clip cycle, videos of every objective.
     "paper": Preset("paper", seeds=(0, 1, 2, 3, 4), steps=1500, eval_interval=100,
-                    demos=DemoSpec(episodes=8, workers=2), video_objectives=OBJECTIVES, video_steps=90,
-                    video_size=(480, 360), interpolation_points=5),
+                    train_args=("--subskill_window", "32"),
+                    windows=(("spinkick", cycle_steps("spinkick")), ("backflip", cycle_steps("backflip"))),
+                    demos=DemoSpec(episodes=32, workers=2), video_objectives=OBJECTIVES, video_steps=90,
+                    video_size=(640, 480), interpolation_points=5),
+    # Lambda sweep of the shaping objectives (cvae as the reference), main protocol only.
+    "sweep": Preset("sweep", seeds=(0, 1), steps=200, eval_interval=25, protocols=("main",),
+                    lambdas=(0.01, 0.1, 1.0, 10.0), train_args=("--complex_window", "32", "--subskill_window", "32"),
+                    demos=DemoSpec(episodes=8, workers=1), video_objectives=("composition_kl",)),
 }

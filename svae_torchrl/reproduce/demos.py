@@ -38,17 +38,19 @@ def _missing(root: Path, preset: Preset) -> list[str]:
 def collect(root: Path, preset: Preset, env: Mapping[str, str]) -> list[str]:
     """Collect the preset's skills missing from ``root``; returns the skills collected now."""
     missing = _missing(root, preset)
-    groups: dict[tuple[str, bool], list[str]] = {}
-    for skill in missing:
-        groups.setdefault(parse_expert(preset.demos.expert_of(skill)), []).append(skill)
+    groups: dict[tuple[str, bool, float], list[str]] = {}
+    for skill in missing:  # one call per (expert, assist, time limit): non-looping clips end with the clip
+        key = (*parse_expert(preset.demos.expert_of(skill)), preset.demos.time_limit_of(skill))
+        groups.setdefault(key, []).append(skill)
     spec = preset.demos
-    for (expert, assist), skills in groups.items():
+    for (expert, assist, time_limit), skills in groups.items():
         cmd = [sys.executable, "-m", COLLECT_MODULE, "--out", str(root), "--skills", *skills, "--expert", expert,
-               "--episodes", str(spec.episodes), "--time-limit", str(spec.time_limit), "--noise", str(spec.noise_std),
+               "--episodes", str(spec.episodes), "--time-limit", str(time_limit), "--noise", str(spec.noise_std),
                "--seed", str(spec.seed), "--workers", str(spec.workers)]
         cmd += ["--root-assist"] if assist else []
         cmd += [] if spec.rsi else ["--no-rsi"]
-        print(f"[demos] {', '.join(skills)}: {expert}{' + root assist' if assist else ''}, {spec.episodes} episodes",
+        print(f"[demos] {', '.join(skills)}: {expert}{' + root assist' if assist else ''}, {spec.episodes} episodes "
+              f"of at most {time_limit:.2f} s",
               flush=True)
         code = subprocess.run(cmd, env=dict(env)).returncode
         if code:
@@ -70,6 +72,17 @@ def check_windows(root: Path, task: str, complex_window: int, subskill_window: i
                              f"smaller --complex_window / --subskill_window with --train-arg")
 
 
+def _caveat(card: dict) -> str:
+    """The warning a reader needs: demos from an expert that falls, or that needs the non-physical assist."""
+    out = []
+    if card["falls"]:
+        out.append(f"its expert FALLS in {card['falls']} of {len(card['lengths'])} episodes (the last "
+                   "fall_margin steps of those are cut before training and evaluation)")
+    if card["root_assist"]:
+        out.append("its expert NEEDS THE ROOT ASSIST (a non-physical wrench) to stay up")
+    return (" Caveat: " + "; ".join(out) + ".") if out else ""
+
+
 def dataset_notes(root: Path, skills: tuple[str, ...]) -> list[str]:
     """One sentence per skill: which expert (and root assist) produced its dataset, and how it went."""
     card = read_card(root)["skills"]
@@ -81,6 +94,6 @@ def dataset_notes(root: Path, skills: tuple[str, ...]) -> list[str]:
         lengths = c["lengths"]
         notes.append(f"{skill}: expert {c['expert']} {assist}; {len(lengths)} episodes of {min(lengths)}-"
                      f"{max(lengths)} steps (mean {sum(lengths) / len(lengths) / CONTROL_HZ:.2f} s of "
-                     f"{c['time_limit']:g} s), {c['falls']} falls, mean reward {c['mean_reward']:.3f}, "
-                     f"seed {c['seed']}, action noise {c['noise_std']:g}.")
+                     f"{c['time_limit']:.2f} s), {c['falls']} falls, mean reward {c['mean_reward']:.3f}, "
+                     f"seed {c['seed']}, action noise {c['noise_std']:g}." + _caveat(c))
     return notes

@@ -1,7 +1,8 @@
 """The stages in order, each timed: demonstrations, training runs, figure and table, videos, report.
 
-Layout of ``out``: ``demos/`` (unless ``--demos`` names another dataset), ``runs/<task>/<objective>/seed<k>/``,
-``figure3.png``, ``summary.md``, ``videos/``, ``report.html``, ``timings.json`` (this invocation's stage wall
+Layout of ``out``: ``demos/`` (unless ``--demos`` names another dataset), ``runs/<task>/<objective>/seed<k>/``
+(zero-shot and bootstrap runs under ``runs/<task>/zeroshot/...`` and ``runs/<task>/bootstrap/...``),
+``figure3.png``, ``results.json``, ``summary.md``, ``videos/``, ``report.html``, ``timings.json`` (this invocation's stage wall
 times, per-run training times, rendering frame rates). Rerunning with the same ``out`` skips what is finished:
 collected skills, finished runs (interrupted ones resume), videos of unchanged runs.
 """
@@ -19,7 +20,8 @@ from pathlib import Path
 from svae_torchrl.presets import Preset
 from svae_torchrl.report import write_report
 from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
-from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_figure
+from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_heldout_figure
+from svae_torchrl.reproduce.results_json import build_results, results_html
 from svae_torchrl.reproduce.runs import CHECKPOINT, RunResult, base_config, plan_runs, run_all
 from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
 
@@ -154,8 +156,10 @@ def reproduce(preset: Preset, out: Path, *, demos: Path | None = None, overrides
         results = run_all(plan_runs(preset, out, demos, overrides), preset.workers, env)
     with timings.stage("figure"):
         records = records_of(results)
-        figure = write_figure(records, out / "figure3.png")
+        summary = build_results(preset, results, out / "results.json")
+        figure = write_heldout_figure(results, summary, out / "figure3.png")
         table, markdown = summary_html(records)
+        table += results_html(summary)
         (out / "summary.md").write_text(markdown)
         table += extra_metrics_html(results)
         print(markdown, flush=True)

@@ -10,10 +10,18 @@ from pathlib import Path
 
 import numpy as np
 
-from svae_torchrl.figures import EvalRecord, plot_mse_curves, records_from_scalar_logs, summarize
+from svae_torchrl.figures import (
+    HELDOUT_PANELS,
+    EvalRecord,
+    plot_heldout_figure,
+    plot_mse_curves,
+    records_from_scalar_logs,
+    summarize,
+)
+from svae_torchrl.reproduce.results_json import curve
 from svae_torchrl.reproduce.runs import RunResult
 
-__all__ = ["records_of", "write_figure", "summary_html", "extra_metrics_html"]
+__all__ = ["records_of", "write_figure", "write_heldout_figure", "summary_html", "extra_metrics_html"]
 
 #: Final evaluations the Figure 3 table leaves out: (scalar logged by training, column heading).
 EXTRA_METRICS = (("eval/additivity_relative", "additivity (relative)"),
@@ -27,10 +35,27 @@ def _scalars(result: RunResult) -> Path:
 
 
 def records_of(results: Sequence[RunResult]) -> list[EvalRecord]:
-    """Every evaluation of every finished run."""
-    return [r for res in results if res.finished
-            for r in records_from_scalar_logs(_scalars(res), task=res.spec.task, objective=res.spec.objective,
+    """Every evaluation of every finished run of the main protocol (held-out normalised MSE)."""
+    return [r for res in results if res.finished and res.spec.protocol == "main"
+            for r in records_from_scalar_logs(_scalars(res), task=res.spec.task, objective=res.spec.label,
                                               seed=res.spec.seed)]
+
+
+def write_heldout_figure(results: Sequence[RunResult], summary: dict, path: Path) -> Path:
+    """Figure 3 on held-out windows from the main runs' logs and results.json's baselines and z-sensitivity."""
+    curves: dict[str, dict[str, dict[str, list]]] = {}
+    for res in results:
+        if res.finished and res.spec.protocol == "main":
+            for scalar, _, _ in HELDOUT_PANELS:
+                curves.setdefault(res.spec.task, {}).setdefault(scalar, {}).setdefault(res.spec.label, []).append(
+                    curve(res, scalar))
+    if not curves:
+        return write_figure([], path)
+    tasks = summary["tasks"]
+    baselines = {t: e.get("baselines", {}) for t, e in tasks.items()}
+    z = {t: {o: {k: v["mean"] for k, v in entry["z_sensitivity"].items()} for o, entry in e["objectives"].items()}
+         for t, e in tasks.items() if "objectives" in e}
+    return plot_heldout_figure(curves, baselines, z, path)
 
 
 def write_figure(records: Sequence[EvalRecord], path: Path) -> Path:
@@ -73,8 +98,8 @@ def extra_metrics_html(results: Sequence[RunResult]) -> str:
     """Mean over finished seeds of the final values of :data:`EXTRA_METRICS`, per (task, objective)."""
     groups: dict[tuple[str, str], list[RunResult]] = {}
     for res in results:
-        if res.finished:
-            groups.setdefault((res.spec.task, res.spec.objective), []).append(res)
+        if res.finished and res.spec.protocol == "main":
+            groups.setdefault((res.spec.task, res.spec.label), []).append(res)
     head = "".join(f"<th>{escape(h)}</th>" for h in ("task", "objective", "seeds", *(c for _, c in EXTRA_METRICS)))
     rows = []
     for (task, objective), runs in groups.items():

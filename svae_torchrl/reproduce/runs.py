@@ -8,6 +8,7 @@ with the tail of its log and does not stop the others.
 
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 import json
 import shlex
@@ -28,7 +29,7 @@ from svae_torchrl.presets import Preset
 __all__ = ["RunSpec", "RunResult", "plan_runs", "base_config", "run_all", "DONE"]
 
 TRAIN_MODULE = "svae_torchrl.training"  # run as python -m, so an installed package needs no checkout
-DONE, LOG, CHECKPOINT = "done.json", "train.log", "checkpoint.pt"
+DONE, LOG, CHECKPOINT, SELECTED = "done.json", "train.log", "checkpoint.pt", "selected.pt"
 #: Rough time per step relative to cvae at the default model (measured here): longest runs start first.
 _RELATIVE_STEP_COST = {"cvae": 1.0, "composition_kl": 2.0, "variational_mi": 2.5, "nonvariational_mi": 3.0}
 _TAIL_LINES = 12
@@ -43,10 +44,18 @@ class RunSpec:
     seed: int
     out_dir: Path
     args: tuple[str, ...]
+    protocol: str = "main"  # "main", "zeroshot" or "bootstrap" (svae_torchrl.presets.Preset.protocols)
+    variant: str = ""  # e.g. "@lmbda0.3" in a lambda sweep
+
+    @property
+    def label(self) -> str:
+        """The objective as results name it: with its sweep variant."""
+        return self.objective + self.variant
 
     @property
     def id(self) -> str:
-        return f"{self.task}/{self.objective}/seed{self.seed}"
+        middle = "" if self.protocol == "main" else f"{self.protocol}/"
+        return f"{self.task}/{middle}{self.label}/seed{self.seed}"
 
 
 @dataclass(frozen=True)
@@ -64,8 +73,28 @@ class RunResult:
 
 def _base_args(preset: Preset, task: str, demos: Path) -> list[str]:
     subskills = ",".join(load_catalogue()[task].subskills)  # explicit: --complex_skill alone keeps the default's
+    window = dict(preset.windows).get(task)
+    controls = ",".join(preset.control_subskills(task))
     return ["--data", str(demos), "--complex_skill", task, "--subskills", subskills, "--steps", str(preset.steps),
-            "--eval_interval", str(preset.eval_interval), "--progress", "false", *preset.train_args]
+            "--eval_interval", str(preset.eval_interval), "--progress", "false", *preset.train_args,
+            *(["--complex_window", str(window)] if window else []),
+            *(["--control_subskills", controls] if controls else [])]
+
+
+def _variants(preset: Preset, objective: str) -> list[tuple[str, list[str]]]:
+    """(label suffix, arguments) of each lambda of the sweep for a shaping objective; one plain run else."""
+    if objective == "cvae" or not preset.lambdas:
+        return [("", [])]
+    return [(f"@lmbda{value:g}", ["--lmbda", f"{value:g}"]) for value in preset.lambdas]
+
+
+def _protocol_args(preset: Preset, protocol: str, zeroshot_dir: Path) -> list[str]:
+    steps = ["--steps", str(preset.protocol_steps)] if preset.protocol_steps else []
+    if protocol == "zeroshot":  # no complex demo in training; tau~ from V (the complex posterior is not there)
+        return [*steps, "--train_on_complex", "false", "--tau_source", "V"]
+    if protocol == "bootstrap":
+        return [*steps, "--init_from", str(zeroshot_dir / SELECTED)]
+    return []
 
 
 def base_config(preset: Preset, task: str, demos: Path) -> TrainConfig:
@@ -76,16 +105,23 @@ def base_config(preset: Preset, task: str, demos: Path) -> TrainConfig:
 def plan_runs(preset: Preset, out: Path, demos: Path, overrides: Sequence[tuple[str, str]] = ()) -> list[RunSpec]:
     """Every run of the preset; ``overrides`` are (fnmatch pattern on the run id, extra train.py arguments)."""
     specs = []
-    for task in preset.tasks:
-        for objective in preset.objectives:
-            for seed in preset.seeds:
-                run_dir = out / "runs" / task / objective / f"seed{seed}"
-                run_id = f"{task}/{objective}/seed{seed}"
-                extra = [a for pattern, args in overrides if fnmatch.fnmatchcase(run_id, pattern)
-                         for a in shlex.split(args)]
-                args = [*_base_args(preset, task, demos), "--objective", objective, "--seed", str(seed),
-                        "--out_dir", str(run_dir), *extra]
-                specs.append(RunSpec(task, objective, seed, run_dir, tuple(args)))
+    for protocol in preset.protocols:
+        for task in preset.tasks:
+            for objective in preset.objectives:
+                if protocol != "main" and objective not in preset.zeroshot_objectives:
+                    continue
+                for variant, variant_args in _variants(preset, objective):
+                    for seed in preset.seeds:
+                        spec = RunSpec(task, objective, seed, Path(), (), protocol, variant)
+                        run_dir = out / "runs" / Path(spec.id)
+                        zeroshot_dir = out / "runs" / Path(RunSpec(task, objective, seed, Path(), (), "zeroshot",
+                                                                   variant).id)
+                        extra = [a for pattern, args in overrides if fnmatch.fnmatchcase(spec.id, pattern)
+                                 for a in shlex.split(args)]
+                        args = [*_base_args(preset, task, demos), "--objective", objective, "--seed", str(seed),
+                                *variant_args, *_protocol_args(preset, protocol, zeroshot_dir),
+                                "--out_dir", str(run_dir), *extra]
+                        specs.append(dataclasses.replace(spec, out_dir=run_dir, args=tuple(args)))
     return specs
 
 
@@ -128,24 +164,27 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
 
 
 def run_all(specs: Sequence[RunSpec], workers: int, env: Mapping[str, str]) -> list[RunResult]:
-    """Every run, ``workers`` processes at a time (the costliest first); results in the order of ``specs``."""
-    order = sorted(specs, key=lambda s: -_RELATIVE_STEP_COST.get(s.objective, 1.0))
+    """Every run, ``workers`` processes at a time (the costliest first); bootstrap runs in a second wave, after
+    the zero-shot runs they start from. Results in the order of ``specs``."""
     results: dict[str, RunResult] = {}
-    pool = ThreadPoolExecutor(max_workers=workers)
-    try:
-        with tqdm(total=len(specs), desc="training runs", unit="run") as bar:
-            futures = {pool.submit(execute, spec, env): spec for spec in order}
-            for future in as_completed(futures):
-                spec = futures[future]
-                try:
-                    result = future.result()
-                except Exception as err:  # an orchestration error in one run must not stop the others
-                    result = RunResult(spec, "failed", 0.0, -1, f"{type(err).__name__}: {err}")
-                results[spec.id] = result
-                bar.write(_message(result))
-                bar.update(1)
-    finally:  # on Ctrl-C start no further run (the running ones get the terminal's SIGINT themselves)
-        pool.shutdown(wait=True, cancel_futures=True)
+    waves = [[s for s in specs if s.protocol != "bootstrap"], [s for s in specs if s.protocol == "bootstrap"]]
+    with tqdm(total=len(specs), desc="training runs", unit="run") as bar:
+        for wave in waves:
+            order = sorted(wave, key=lambda s: -_RELATIVE_STEP_COST.get(s.objective, 1.0))
+            pool = ThreadPoolExecutor(max_workers=workers)
+            try:
+                futures = {pool.submit(execute, spec, env): spec for spec in order}
+                for future in as_completed(futures):
+                    spec = futures[future]
+                    try:
+                        result = future.result()
+                    except Exception as err:  # an orchestration error in one run must not stop the others
+                        result = RunResult(spec, "failed", 0.0, -1, f"{type(err).__name__}: {err}")
+                    results[spec.id] = result
+                    bar.write(_message(result))
+                    bar.update(1)
+            finally:  # on Ctrl-C start no further run (the running ones get the terminal's SIGINT themselves)
+                pool.shutdown(wait=True, cancel_futures=True)
     return [results[s.id] for s in specs]
 
 

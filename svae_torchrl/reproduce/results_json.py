@@ -1,0 +1,287 @@
+"""``OUT/results.json``: every run's held-out evaluation gathered per task and objective, paired statistics over
+seeds against cvae, the verdict computed from them, and the issue's targets met or not.
+
+Read from each finished run's ``final_eval.json`` (the validation-selected model on the test windows) and its
+CSV logs (curves, ``train/grad_share*``). All MSEs are held-out normalised MSE unless a key says ``pose`` or
+``raw``. Paired statistics: per seed, objective minus cvae; the mean difference with a seeded percentile
+bootstrap 95% confidence interval, and Wilcoxon's signed-rank p-value (two-sided, scipy).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from svae_torchrl.presets import Preset
+from svae_torchrl.reproduce.runs import RunResult
+
+__all__ = ["build_results", "curve", "paired", "first_reaching"]
+
+FINAL_EVAL = "final_eval.json"
+REFERENCE = "cvae"
+BOOTSTRAP_RESAMPLES = 10_000
+
+
+def curve(run: RunResult, name: str) -> tuple[list[int], list[float]]:
+    """(steps, values) of one logged scalar of a run (empty when it was not logged)."""
+    path = run.spec.out_dir / "logs" / "scalars" / f"{name}.csv"
+    if not path.is_file():
+        return [], []
+    with path.open(newline="") as f:
+        rows = [(int(float(s)), float(v)) for s, v in csv.reader(f)]
+    return [s for s, _ in rows], [v for _, v in rows]
+
+
+def first_reaching(steps: Sequence[int], values: Sequence[float], level: float) -> int | None:
+    """The first step whose value is at most ``level`` (None: never)."""
+    return next((s for s, v in zip(steps, values) if v <= level), None)
+
+
+def paired(differences: Sequence[float], *, seed: int = 0) -> dict[str, object]:
+    """Mean of paired differences, its bootstrap 95% CI and Wilcoxon's signed-rank p-value."""
+    d = np.asarray([x for x in differences if x is not None and not math.isnan(x)], dtype=float)
+    if d.size == 0:
+        return {"n": 0, "mean_difference": None, "ci95": None, "wilcoxon_p": None}
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, d.size, (BOOTSTRAP_RESAMPLES, d.size))].mean(1)
+    p = None
+    if d.size >= 2 and np.any(d != 0):
+        from scipy.stats import wilcoxon
+        p = float(wilcoxon(d).pvalue)
+    return {"n": int(d.size), "mean_difference": float(d.mean()),
+            "ci95": [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))], "wilcoxon_p": p,
+            "differences": d.tolist()}
+
+
+def _reading(stat: dict[str, object]) -> str:
+    """'better' when the CI of (objective - cvae) lies below 0, 'worse' above, else 'inconclusive'."""
+    ci = stat.get("ci95")
+    if not ci:
+        return "not measured"
+    return "better" if ci[1] < 0 else "worse" if ci[0] > 0 else "inconclusive"
+
+
+def _final(run: RunResult) -> dict | None:
+    path = run.spec.out_dir / FINAL_EVAL
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _per_seed(runs: Sequence[RunResult], key: str) -> dict[str, float]:
+    out = {}
+    for run in runs:
+        final = _final(run)
+        if final is not None and key in final["test"]:
+            out[str(run.spec.seed)] = final["test"][key]
+    return out
+
+
+def _summary(per_seed: dict[str, float | None]) -> dict[str, object]:
+    values = [v for v in per_seed.values() if v is not None]
+    return {"mean": float(np.mean(values)) if values else None, "per_seed": per_seed}
+
+
+def _grad_share(runs: Sequence[RunResult]) -> tuple[dict[str, float] | None, str]:
+    """Mean over logged steps and seeds of every ``train/grad_share*`` scalar, or None and why."""
+    shares: dict[str, list[float]] = {}
+    for run in runs:
+        folder = run.spec.out_dir / "logs" / "scalars" / "train"
+        for path in sorted(folder.glob("grad_share*.csv")) + sorted(folder.glob("grad_share/*.csv")):
+            name = path.relative_to(folder).with_suffix("").as_posix()
+            shares.setdefault(name, []).extend(curve(run, f"train/{name}")[1])
+    if not shares:
+        return None, "no train/grad_share* scalar in the training logs (the training loop does not log it yet)"
+    return {k: float(np.mean(v)) for k, v in shares.items()}, "mean over logged steps and seeds"
+
+
+def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> dict:
+    """Write ``path`` (results.json) and return it."""
+    finished = [r for r in results if r.finished]
+
+    def runs_of(task: str, protocol: str, label: str) -> list[RunResult]:
+        return [r for r in finished if (r.spec.task, r.spec.protocol, r.spec.label) == (task, protocol, label)]
+
+    out: dict[str, object] = {
+        "preset": preset.name,
+        "protocol": {
+            "metric": "held-out normalised generation MSE (test split; each entry's squared error over its "
+                      "variance on the test windows), horizon = the encoded window; pose-only and raw beside it",
+            "selection": "per run, the evaluation step with the lowest validation generation MSE",
+            "bootstrap_threshold": preset.threshold,
+            "paired_statistics": "objective - cvae per seed: mean, percentile-bootstrap 95% CI "
+                                 f"({BOOTSTRAP_RESAMPLES} resamples, seed 0), Wilcoxon signed-rank p",
+            "seeds": list(preset.seeds), "protocols": list(preset.protocols),
+        },
+        "tasks": {},
+    }
+    labels = list(dict.fromkeys(r.spec.label for r in results))
+    for task in preset.tasks:
+        main = [r for r in finished if r.spec.task == task and r.spec.protocol == "main"]
+        finals = [f for f in (_final(r) for r in main) if f is not None]
+        if not finals:
+            out["tasks"][task] = {"note": "no finished main run with a final_eval.json"}
+            continue
+        test = finals[0]["test"]
+        entry: dict[str, object] = {
+            "baselines": {"hold_still": test["hold_still_mse_normalized"],
+                          "dataset_mean": test["dataset_mean_mse_normalized"],
+                          "hold_still_pose": test["hold_still_mse_pose_normalized"],
+                          "dataset_mean_pose": test["dataset_mean_mse_pose_normalized"],
+                          "hold_still_raw": test["hold_still_mse"], "dataset_mean_raw": test["dataset_mean_mse"]},
+            "horizon": finals[0]["horizon"], "test_windows": finals[0]["test_windows"],
+            "held_out": all(f["held_out"] for f in finals), "data": finals[0]["splits"], "objectives": {},
+        }
+        for label in labels:
+            runs = runs_of(task, "main", label)
+            if not runs:
+                continue
+            shots, boots = runs_of(task, "zeroshot", label), runs_of(task, "bootstrap", label)
+            share, share_note = _grad_share(runs)
+            steps_to = {}
+            for kind, group in (("bootstrap", boots), ("scratch", runs)):
+                steps_to[kind] = {str(r.spec.seed): first_reaching(*curve(r, "eval/generation_mse_normalized"),
+                                                                   preset.threshold) for r in group}
+            entry["objectives"][label] = {
+                "generation_mse": _summary(_per_seed(runs, "generation_mse_normalized")),
+                "generation_mse_pose": _summary(_per_seed(runs, "generation_mse_pose_normalized")),
+                "generation_mse_raw": _summary(_per_seed(runs, "generation_mse")),
+                "selected_step": {str(r.spec.seed): (_final(r) or {}).get("selected_step") for r in runs},
+                "z_sensitivity": {"own": _summary(_per_seed(runs, "generation_mse_normalized")),
+                                  "shuffled": _summary(_per_seed(runs, "z_shuffled_mse_normalized")),
+                                  "zero": _summary(_per_seed(runs, "z_zero_mse_normalized"))},
+                "zero_shot_mse": _summary(_per_seed(shots, "composition_mse_normalized")) if shots else None,
+                "zero_shot_controls": {
+                    "wrong_subskills": _summary(_per_seed(shots, "composition_wrong_mse_normalized")),
+                    "own_z": _summary(_per_seed(shots, "generation_mse_normalized"))} if shots else None,
+                "iterations_to_threshold": steps_to if boots else {"scratch": steps_to["scratch"]},
+                "grad_share": share, "grad_share_note": share_note,
+            }
+        entry["comparisons"] = _comparisons(entry["objectives"], preset)
+        out["tasks"][task] = entry
+    out["verdict"] = _verdict(out["tasks"], preset)
+    out["targets"] = _targets(out["tasks"])
+    path.write_text(json.dumps(out, indent=1))
+    return out
+
+
+def _censored(value: int | None, preset: Preset) -> float:
+    """Iterations to threshold, 'never' counted as one evaluation past the run's last step (censored)."""
+    steps = preset.protocol_steps or preset.steps
+    return float(value) if value is not None else float(steps + preset.eval_interval)
+
+
+def _comparisons(objectives: dict[str, dict], preset: Preset) -> dict[str, dict]:
+    """Paired (objective - cvae) statistics per measure, over the seeds both have."""
+    ref = objectives.get(REFERENCE)
+    if ref is None:
+        return {}
+    out = {}
+    for label, entry in objectives.items():
+        if label == REFERENCE:
+            continue
+        measures = {}
+
+        def pair(mine: dict[str, float | None], theirs: dict[str, float | None], name: str, censor: bool = False
+                 ) -> None:
+            seeds = sorted(set(mine) & set(theirs))
+            value = (lambda v: _censored(v, preset)) if censor else (lambda v: v)
+            stat = paired([value(mine[s]) - value(theirs[s]) for s in seeds
+                           if censor or (mine[s] is not None and theirs[s] is not None)])
+            measures[name] = {**stat, "reading": _reading(stat)}
+
+        pair(entry["generation_mse"]["per_seed"], ref["generation_mse"]["per_seed"], "generation_mse")
+        if entry["zero_shot_mse"] and ref["zero_shot_mse"]:
+            pair(entry["zero_shot_mse"]["per_seed"], ref["zero_shot_mse"]["per_seed"], "zero_shot_mse")
+        if "bootstrap" in entry["iterations_to_threshold"] and "bootstrap" in ref["iterations_to_threshold"]:
+            pair(entry["iterations_to_threshold"]["bootstrap"], ref["iterations_to_threshold"]["bootstrap"],
+                 "iterations_to_threshold", censor=True)
+        out[label] = measures
+    return out
+
+
+def _verdict(tasks: dict[str, dict], preset: Preset) -> dict[str, object]:
+    """The claim (a shaping objective beats cvae zero-shot and trains faster when bootstrapped), per objective:
+    'supported' when every paired CI on both protocols and every task lies below 0, 'contradicted' when one
+    lies above 0, else 'inconclusive' (with the statistics it rests on)."""
+    by_objective: dict[str, dict[str, object]] = {}
+    for task, entry in tasks.items():
+        for label, measures in entry.get("comparisons", {}).items():
+            for name in ("zero_shot_mse", "iterations_to_threshold"):
+                if name in measures:
+                    by_objective.setdefault(label, {})[f"{task}/{name}"] = measures[name]
+    verdict = {}
+    for label, stats in by_objective.items():
+        readings = [s["reading"] for s in stats.values()]
+        protocols = {k.split("/", 1)[1] for k in stats}
+        complete = protocols == {"zero_shot_mse", "iterations_to_threshold"} and len(stats) == 2 * len(tasks)
+        word = ("contradicted" if "worse" in readings else
+                "supported" if complete and all(r == "better" for r in readings) else "inconclusive")
+        verdict[label] = {"verdict": word, "n_seeds": len(preset.seeds),
+                          "statistics": {k: {f: s[f] for f in ("mean_difference", "ci95", "wilcoxon_p", "n")}
+                                         for k, s in stats.items()}}
+    return verdict
+
+
+def _targets(tasks: dict[str, dict]) -> dict[str, object]:
+    """The issue's quick-preset targets: best objective <= 0.5 x hold-still and < dataset-mean on every task;
+    own-z <= 0.8 x shuffled-z (for that best objective)."""
+    out = {}
+    for task, entry in tasks.items():
+        if "objectives" not in entry or not entry["objectives"]:
+            continue
+        means = {k: v["generation_mse"]["mean"] for k, v in entry["objectives"].items()
+                 if v["generation_mse"]["mean"] is not None}
+        if not means:
+            continue
+        best = min(means, key=means.get)
+        z = entry["objectives"][best]["z_sensitivity"]
+        hold, mean = entry["baselines"]["hold_still"], entry["baselines"]["dataset_mean"]
+        out[task] = {"best_objective": best, "best_generation_mse": means[best],
+                     "ratio_to_hold_still": means[best] / hold, "below_half_hold_still": means[best] <= 0.5 * hold,
+                     "below_dataset_mean": means[best] < mean,
+                     "own_over_shuffled": z["own"]["mean"] / z["shuffled"]["mean"],
+                     "own_below_0.8_shuffled": z["own"]["mean"] <= 0.8 * z["shuffled"]["mean"]}
+    return out
+
+
+def _fmt(value: object) -> str:
+    return f"{value:.3g}" if isinstance(value, float) else "n/a" if value is None else str(value)
+
+
+def results_html(summary: dict) -> str:
+    """The report's view of results.json: baselines, per-objective held-out measures, verdict and targets."""
+    from html import escape
+
+    parts = ["<h3>Held-out evaluation (results.json)</h3>"]
+    head = ("objective", "generation (norm.)", "pose (norm.)", "raw", "own z", "shuffled z", "zero z",
+            "zero-shot", "wrong subskills", "own z (zero-shot run)", "iterations to threshold (bootstrap)",
+            "grad share")
+    for task, entry in summary["tasks"].items():
+        if "objectives" not in entry:
+            parts.append(f"<p>{escape(task)}: {escape(entry.get('note', ''))}</p>")
+            continue
+        b = entry["baselines"]
+        parts.append(f"<p><b>{escape(task)}</b>: hold-still {_fmt(b['hold_still'])}, dataset-mean "
+                     f"{_fmt(b['dataset_mean'])} (normalised); horizon {entry['horizon']} steps, "
+                     f"{entry['test_windows']} test windows, held out: {entry['held_out']}.</p>")
+        rows = []
+        for label, o in entry["objectives"].items():
+            zs, zc = o["zero_shot_mse"], o["zero_shot_controls"]
+            boot = o["iterations_to_threshold"].get("bootstrap")
+            cells = [label, o["generation_mse"]["mean"], o["generation_mse_pose"]["mean"],
+                     o["generation_mse_raw"]["mean"], o["z_sensitivity"]["own"]["mean"],
+                     o["z_sensitivity"]["shuffled"]["mean"], o["z_sensitivity"]["zero"]["mean"],
+                     zs["mean"] if zs else None, zc["wrong_subskills"]["mean"] if zc else None,
+                     zc["own_z"]["mean"] if zc else None, json.dumps(boot) if boot else None,
+                     json.dumps(o["grad_share"]) if o["grad_share"] else None]
+            rows.append("<tr>" + "".join(f"<td>{escape(_fmt(c))}</td>" for c in cells) + "</tr>")
+        parts.append('<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
+                     + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
+    parts.append("<p>Verdict (paired over seeds, objective - cvae): "
+                 + escape("; ".join(f"{k}: {v['verdict']}" for k, v in summary["verdict"].items()) or "none")
+                 + "</p><p>Targets: " + escape(json.dumps(summary["targets"])) + "</p>")
+    return "".join(parts)
