@@ -9,11 +9,23 @@ import torch
 
 import mjhumanoid
 from svae_torchrl import keys
-from svae_torchrl.batches import CompositionBatches, EpisodeWindows, tracking_episodes
+from svae_torchrl.batches import (
+    CompositionBatches,
+    EpisodeWindows,
+    SkillSplit,
+    cut_before_fall,
+    ends_in_fall,
+    split_episodes,
+    tracking_episodes,
+)
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.evaluate import (
+    POSE_DIM,
     EvalSet,
+    _other_episode,
     _start_at_phase,
+    eval_variance,
+    rollout_errors,
     additivity,
     encode,
     evaluate,
@@ -38,8 +50,8 @@ def episodes() -> dict[str, list]:
 
 @pytest.fixture(scope="module")
 def eval_set(episodes) -> EvalSet:
-    return EvalSet.from_episodes(episodes["spinkick"], [episodes[s] for s in SKILLS[1:]], num_demos=2,
-                                 rollout_steps=12, complex_window=8, subskill_window=8, clip="spinkick")
+    return EvalSet.from_episodes(episodes["spinkick"], [episodes[s] for s in SKILLS[1:]], complex_window=8,
+                                 subskill_window=8, wrong_subskill_episodes=[episodes["jump"]], clip="spinkick")
 
 
 def narrow(episode, width: int):
@@ -77,8 +89,9 @@ def train_steps(loss, episodes, steps: int) -> None:
 def test_generation_mse_is_the_cached_rollout_error_in_raw_and_normalised_units(eval_set):
     loss = fresh_loss()
     windows = eval_set.complex
-    z = encode(loss, windows[:, :8])
-    rollout = loss.state_decoder_network.module.rollout(windows[keys.STATE][:, 0], z, 12)
+    assert windows.batch_size == (6, 8)  # 2 episodes of 24 steps: 3 non-overlapping 8-step windows each
+    z = encode(loss, windows)
+    rollout = loss.state_decoder_network.module.rollout(windows[keys.STATE][:, 0], z, 8)  # horizon = window
     expected = (rollout[:, 1:] - windows[keys.NEXT_STATE]).pow(2)
     torch.testing.assert_close(rollout_mse(loss, windows, z).mean(), expected.mean().detach())
     result = evaluate(loss, eval_set)
@@ -110,7 +123,7 @@ def test_composition_decodes_the_sum_of_subskill_embeddings(eval_set):
     result = evaluate(loss, eval_set)
     assert result["composition_mse"] == pytest.approx(float(expected))
     assert result["composition_mse"] != pytest.approx(result["generation_mse"])
-    own = encode(loss, eval_set.complex[:, :8]).mean(0)
+    own = encode(loss, eval_set.complex).mean(0)
     assert result["additivity_error"] == pytest.approx(float((own - total).norm()), rel=1e-5)
 
 
@@ -131,7 +144,7 @@ def test_physics_rollout_starts_at_the_demo_phase_and_is_deterministic(eval_set)
     env.close()
     assert state[0] == pytest.approx(phase, abs=1e-6)
     loss = fresh_loss()
-    z = encode(loss, eval_set.complex[:1, :8])[0]
+    z = encode(loss, eval_set.complex[:1])[0]
     first, second = (policy_in_physics(loss, demo, "spinkick", z, seed=3) for _ in range(2))
     assert first == second
     assert 0 < first["physics_time_up"] <= demo.batch_size[0] / 30 + 1e-9
@@ -143,9 +156,10 @@ def test_evaluation_leaves_the_global_generator_and_training_mode_alone(eval_set
     rng = torch.get_rng_state()
     result = evaluate(loss, eval_set)
     assert torch.equal(rng, torch.get_rng_state()) and loss.training
-    assert set(result) == {"generation_mse", "generation_mse_normalized", "composition_mse",
-                           "composition_mse_normalized", "additivity_error", "additivity_relative",
-                           "physics_time_up", "physics_mean_reward", "physics_state_mse"}
+    scored = ("generation", "z_shuffled", "z_zero", "composition", "composition_wrong", "hold_still",
+              "dataset_mean")
+    assert set(result) == {f"{n}_mse{k}" for n in scored for k in ("", "_normalized", "_pose_normalized")} | {
+        "additivity_error", "additivity_relative", "physics_time_up", "physics_mean_reward", "physics_state_mse"}
 
 
 def test_bad_inputs_fail_clearly(episodes):
@@ -153,10 +167,56 @@ def test_bad_inputs_fail_clearly(episodes):
     with pytest.raises(ValueError, match="needs DeepMimic's 197-D states"):
         policy_in_physics(loss, narrow(episodes["kick"][0], 5), "kick", torch.zeros(4))
     with pytest.raises(ValueError, match="no complex-skill episodes"):
-        EvalSet.from_episodes([], [episodes["kick"]], num_demos=1, rollout_steps=4, complex_window=4,
-                              subskill_window=4)
+        EvalSet.from_episodes([], [episodes["kick"]], complex_window=4, subskill_window=4)
+    with pytest.raises(ValueError, match="no complex-skill episode has 100 steps"):
+        EvalSet.from_episodes(episodes["spinkick"], [episodes["kick"]], complex_window=100, subskill_window=4)
     with pytest.raises(ValueError, match="fewer than a window"):
         EpisodeWindows(episodes["kick"], 1000, skill="kick")
     with pytest.raises(ValueError, match="disagree"):
         CompositionBatches(EpisodeWindows(episodes["kick"], 4, skill="kick"),
                            [EpisodeWindows([narrow(e, 3) for e in episodes["spin"]], 4, skill="spin")])
+
+
+def test_baselines_and_z_sensitivity_are_scored_on_the_same_windows(eval_set):
+    """Hold-still repeats s_1; dataset-mean predicts the given mean; shuffled z is another episode's encoding."""
+    windows = eval_set.complex
+    variance = eval_variance(eval_set)
+    hold = (windows[keys.STATE][:, :1] - windows[keys.NEXT_STATE]).pow(2)
+    result = evaluate(fresh_loss(), eval_set, physics=False)
+    assert result["hold_still_mse"] == pytest.approx(hold.mean().item())
+    assert result["hold_still_mse_normalized"] == pytest.approx((hold / variance).mean().item(), rel=1e-5)
+    pose = (hold / variance)[..., :POSE_DIM].mean().item()
+    assert result["hold_still_mse_pose_normalized"] == pytest.approx(pose, rel=1e-5)
+    mean = torch.zeros(197)
+    zero_mean = evaluate(fresh_loss(), dataclasses.replace(eval_set, mean_state=mean), physics=False)
+    assert zero_mean["dataset_mean_mse"] == pytest.approx(windows[keys.NEXT_STATE].pow(2).mean().item())
+    loss = fresh_loss()
+    own = encode(loss, windows)
+    other = _other_episode(eval_set.complex_episode)
+    assert (eval_set.complex_episode[other] != eval_set.complex_episode).all()
+    expected = rollout_errors(loss, windows, own[other])
+    assert result["z_shuffled_mse"] == pytest.approx(expected.mean().item())
+    assert result["z_zero_mse"] == pytest.approx(rollout_errors(loss, windows, torch.zeros_like(own)).mean().item())
+    assert result["composition_wrong_mse"] != pytest.approx(result["composition_mse"])
+
+
+def test_episode_splits_are_disjoint_deterministic_and_hold_out_a_fifth():
+    for n in (3, 5, 8, 32):
+        split = split_episodes(n, test_fraction=0.2, validation_fraction=0.2, seed=0)
+        ids = [i for part in split.values() for i in part]
+        assert sorted(ids) == list(range(n)) and len(split["test"]) >= 0.2 * n and split["train"]
+        assert split == split_episodes(n, test_fraction=0.2, validation_fraction=0.2, seed=0)
+    assert split != split_episodes(32, test_fraction=0.2, validation_fraction=0.2, seed=1)
+    assert split_episodes(2, test_fraction=0.2, validation_fraction=0.2, seed=0)["test"] == [0, 1]
+
+
+def test_falls_are_cut_and_too_short_episodes_dropped(episodes):
+    episode = episodes["spinkick"][0].clone()
+    standing = cut_before_fall(episode, 5)
+    assert standing.batch_size[0] == 24  # no terminated flag: not a fall
+    episode.set(("next", "terminated"), torch.zeros(24, 1, dtype=torch.bool))
+    episode[("next", "terminated")][-1] = True
+    assert ends_in_fall(episode) and cut_before_fall(episode, 5).batch_size[0] == 19
+    split = SkillSplit.from_episodes("spinkick", [episode, *episodes["spinkick"], episode.clone()], window=20,
+                                     test_fraction=0.25, validation_fraction=0.25, seed=0, fall_margin=5)
+    assert split.falls == 2 and sum(split.dropped.values()) == 2 and split.held_out
