@@ -1,26 +1,31 @@
-"""Evaluation of a trained CVAE against demonstrations (the paper's Figure 3 and what it leaves out).
+"""Evaluation of a trained CVAE against held-out demonstration windows (the paper's Figure 3 and what it leaves out).
 
 All measures are deterministic: latents are posterior means, rollouts feed back predicted means, the policy
 acts with its mean action, and the physics is seeded; nothing draws from the global generators, so evaluating
-during training does not change the training run.
+during training does not change the training run. The windows (:class:`EvalSet`) are non-overlapping cuts of
+episodes the caller holds out (the test split for what is reported, the validation split for selection); the
+rollout horizon is the encoded window.
 
-- ``generation_mse``: decoder rollout (:meth:`ConditionalWaveNet.rollout`, cached) from each complex demo's
-  first state under that demo's own encoding, against the demo's states s_2:T+1 (Figure 3).
-- ``composition_mse``: the same rollout under z_1 + ... + z_M, the sum of the subskill embeddings (each the
-  mean posterior mean over that subskill's demos): zero-shot composition.
-- ``additivity_error``: ||mu_complex - sum_i mu_i|| over the skill embeddings above, and
-  ``additivity_relative`` = that / (||mu_complex|| + ||sum_i mu_i||), in [0, 1] (0: exactly additive; 1: as far
-  apart as two vectors of those lengths can be), so shrinking the whole latent space does not game it.
-- ``physics_*``: the policy pi(a | s, z) run in mjhumanoid on the complex skill's clip, z the demo's encoding,
-  started at the clip pose of the demo's first phase (state index 0): time until fall (s), mean reward, and
-  state MSE against the demo over the steps both cover.
+- ``generation_*``: decoder rollout (:meth:`ConditionalWaveNet.rollout`, cached) from each window's first state
+  under that window's own encoding, against its states s_2:T+1 (Figure 3).
+- ``z_shuffled_*`` / ``z_zero_*``: the same under another episode's window encoding / under z = 0: if they are no
+  worse than ``generation_*``, z is ignored.
+- ``composition_*``: the rollout under z_1 + ... + z_M, the sum of the subskill embeddings (each the mean
+  posterior mean over that subskill's windows): zero-shot composition; ``composition_wrong_*`` the same for the
+  control set of other skills.
+- ``hold_still_*`` (repeat s_1) and ``dataset_mean_*`` (predict the training split's mean state): the trivial
+  baselines on the same windows; a model above them has learned nothing.
+- ``additivity_error``: ||mu_complex - sum_i mu_i||, and ``additivity_relative`` = that / (||mu_complex|| +
+  ||sum_i mu_i||), in [0, 1], so shrinking the whole latent space does not game it.
+- ``physics_*``: the policy pi(a | s, z) run in mjhumanoid on the complex skill's clip from the longest held-out
+  episode's first phase: time until fall (s), mean reward, state MSE against the demo.
 
-MSEs average over every state entry, the phase (index 0) included. ``generation_mse``, ``composition_mse`` and
-``physics_state_mse`` are in raw state units (the paper's "MSE between generated and demonstration states",
-whatever normaliser the model uses), so velocity entries (up to ~10) dominate them; ``generation_mse_normalized``
-and ``composition_mse_normalized`` divide each entry's squared error by that entry's variance over the
-evaluation set's complex demos (std floored at :data:`svae_torchrl.normalizer.DEFAULT_MIN_STD`), so every entry
-counts alike. Both depend only on the demos, not on the model's own normaliser, so runs compare.
+Each rollout measure comes three ways: ``*_mse_normalized`` (the headline: each entry's squared error over
+that entry's variance on the evaluation windows, std floored at
+:data:`svae_torchrl.normalizer.DEFAULT_MIN_STD`, so every entry counts alike and predicting the windows' own
+mean scores about 1), ``*_mse_pose_normalized`` (the same over the pose entries only: phase, root height, link
+positions and quaternions) and ``*_mse`` (raw state units, velocity-dominated). None depends on the model's
+own normaliser, so runs compare.
 """
 
 from __future__ import annotations

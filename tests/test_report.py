@@ -18,8 +18,10 @@ from torchrl.record.loggers import CSVLogger
 
 from mjhumanoid.motion import Clip
 from svae_torchrl.figures import (
+    HELDOUT_PANELS,
     EvalRecord,
     Stat,
+    plot_heldout_figure,
     plot_mse_curves,
     records_from_csv,
     records_from_scalar_logs,
@@ -27,6 +29,7 @@ from svae_torchrl.figures import (
 )
 from svae_torchrl.render import render_comparison
 from svae_torchrl.report import write_report
+from svae_torchrl.reproduce.results_json import first_reaching, paired
 
 #: (objective, seed) -> MSE at iterations 0, 100, 200 on one task.
 CURVES = {
@@ -46,7 +49,7 @@ def test_records_from_torchrl_scalar_logs_and_from_a_csv(tmp_path):
     for step in (0, 50, 100):
         logger.log_scalar("train/loss", 1.0, step=step)
         if step % 100 == 0:
-            logger.log_scalar("eval/generation_mse", 0.5 / (step + 1), step=step)
+            logger.log_scalar("eval/generation_mse_normalized", 0.5 / (step + 1), step=step)
             logger.log_scalar("eval/additivity_error", 0.25, step=step)
     records = records_from_scalar_logs(tmp_path / "logs" / "scalars", task="backflip", objective="cvae", seed=3)
     assert [(r.iteration, r.mse, r.additivity) for r in records] == [(0, 0.5, 0.25), (100, 0.5 / 101, 0.25)]
@@ -176,3 +179,27 @@ def test_report_with_assets_beside_it_plays_in_chromium(assets, tmp_path):
         write_report(tmp_path / "r2", tmp_path / "missing.png", "", {}, "")
     with pytest.raises(ValueError, match="unsupported asset type"):
         write_report(tmp_path / "r3", page, "", {}, "")
+
+
+def test_heldout_figure_draws_baselines_and_a_z_sensitivity_panel(tmp_path):
+    steps = [0, 25, 50]
+    curves = {task: {scalar: {o: [(steps, [3.0, 2.0, 1.0 + s]) for s in (0.0, 0.2)] for o in ("cvae", "composition_kl")}
+                     for scalar, _, _ in HELDOUT_PANELS} for task in ("spinkick", "backflip")}
+    baselines = {task: {"hold_still": 2.2, "dataset_mean": 1.0, "hold_still_pose": 1.5, "dataset_mean_pose": 1.0,
+                        "hold_still_raw": 14.0, "dataset_mean_raw": 6.0} for task in curves}
+    z = {task: {o: {"own": 1.0, "shuffled": 1.5, "zero": 2.0} for o in ("cvae", "composition_kl")} for task in curves}
+    path = plot_heldout_figure(curves, baselines, z, tmp_path / "fig.png")
+    image = imread(path)
+    assert image.shape[0] >= 2 * 400 and image.shape[1] >= 1800  # 2 task rows x 4 panels
+    with pytest.raises(ValueError, match="no curves"):
+        plot_heldout_figure({}, {}, {}, tmp_path / "none.png")
+
+
+def test_paired_statistics_read_the_sign_of_the_confidence_interval():
+    better = paired([-0.3, -0.2, -0.25, -0.35, -0.28])
+    assert better["ci95"][1] < 0 and better["mean_difference"] == pytest.approx(-0.276)
+    assert better["wilcoxon_p"] == pytest.approx(0.0625)  # n = 5, all negative: the smallest two-sided p
+    mixed = paired([-0.3, 0.2, -0.1, 0.25])
+    assert mixed["ci95"][0] < 0 < mixed["ci95"][1]
+    assert paired([None, float("nan")])["n"] == 0
+    assert first_reaching([0, 25, 50], [2.0, 0.9, 0.5], 1.0) == 25 and first_reaching([0], [2.0], 1.0) is None

@@ -30,7 +30,7 @@ STAGES = {"demos", "train", "figure", "render", "report"}
 def _reproduce(out: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "MUJOCO_GL": "osmesa"}
     return subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), *ARGS, "--out", str(out)],
-                          capture_output=True, text=True, env=env, timeout=120)
+                          capture_output=True, text=True, env=env, timeout=600)
 
 
 @pytest.fixture(scope="module")
@@ -79,11 +79,36 @@ def test_every_stage_writes_a_valid_output(first):
     assert "| backflip | cvae | 1 |" in summary and "| backflip | composition_kl | 1 |" in summary
 
 
+def test_results_json_holds_the_held_out_protocol(first):
+    """results.json: baselines, held-out generation MSE per seed, z-sensitivity, zero-shot and its controls,
+    iterations to threshold, the split (disjoint episode ids) and the grad-share entry with its note."""
+    out, _ = first
+    results = json.loads((out / "results.json").read_text())
+    task = results["tasks"]["backflip"]
+    assert task["held_out"] and task["horizon"] == 8 and task["test_windows"] >= 1
+    assert task["baselines"]["hold_still"] > 0 and task["baselines"]["dataset_mean"] > 0
+    for skill, data in task["data"].items():
+        ids = data["episode_ids"]
+        assert not set(ids["test"]) & set(ids["train"]) and not set(ids["validation"]) & set(ids["train"]), skill
+    cvae = task["objectives"]["cvae"]
+    assert cvae["generation_mse"]["per_seed"]["0"] == cvae["z_sensitivity"]["own"]["per_seed"]["0"] > 0
+    assert cvae["z_sensitivity"]["zero"]["mean"] > 0 and cvae["zero_shot_mse"]["mean"] > 0
+    assert cvae["zero_shot_controls"]["own_z"]["mean"] > 0
+    assert set(cvae["iterations_to_threshold"]) == {"bootstrap", "scratch"}
+    assert "grad_share" in cvae and cvae["grad_share_note"]
+    assert task["objectives"]["composition_kl"]["zero_shot_mse"] is None  # no subskill-only form
+    assert results["targets"]["backflip"]["best_objective"] in ("cvae", "composition_kl")
+    final = json.loads((out / "runs" / "backflip" / "cvae" / "seed0" / "final_eval.json").read_text())
+    assert final["selected_step"] in (0, 3, 6) and final["test"]["generation_mse_normalized"] > 0
+
+
 def test_a_crashed_run_is_reported_and_the_others_finish(first):
     out, proc = first
     timings = json.loads((out / "timings.json").read_text())
     assert {k: v["status"] for k, v in timings["runs"].items()} == {
-        "backflip/cvae/seed0": "done", "backflip/composition_kl/seed0": "done", BROKEN: "failed"}
+        "backflip/cvae/seed0": "done", "backflip/composition_kl/seed0": "done", BROKEN: "failed",
+        "backflip/zeroshot/cvae/seed0": "done", "backflip/bootstrap/cvae/seed0": "done",
+        "backflip/zeroshot/nonvariational_mi/seed0": "failed", "backflip/bootstrap/nonvariational_mi/seed0": "failed"}
     assert f"[train] FAILED {BROKEN}" in proc.stdout + proc.stderr
     assert "got &#x27;bogus&#x27;" in (out / "report.html").read_text()
     assert f"CRASHED RUN {BROKEN}" in (out / "report.html").read_text()
@@ -105,6 +130,8 @@ def test_a_rerun_skips_what_finished(first):
     assert "[demos] skip" in log and "[videos] skip backflip_composition_kl" in log
     assert "[train] skip backflip/cvae/seed0" in log and "[train] skip backflip/composition_kl/seed0" in log
     runs = json.loads((out / "timings.json").read_text())["runs"]
-    assert [k for k, v in runs.items() if v["skipped"]] == ["backflip/cvae/seed0", "backflip/composition_kl/seed0"]
+    assert [k for k, v in runs.items() if v["skipped"]] == [
+        "backflip/cvae/seed0", "backflip/composition_kl/seed0", "backflip/zeroshot/cvae/seed0",
+        "backflip/bootstrap/cvae/seed0"]
     assert runs[BROKEN]["status"] == "failed"
     assert (out / "report.html").is_file()
