@@ -8,8 +8,9 @@ rollout horizon is the encoded window.
 
 - ``generation_*``: decoder rollout (:meth:`ConditionalWaveNet.rollout`, cached) from each window's first state
   under that window's own encoding, against its states s_2:T+1 (Figure 3).
-- ``z_shuffled_*`` / ``z_zero_*``: the same under another episode's window encoding / under z = 0: if they are no
-  worse than ``generation_*``, z is ignored.
+- ``z_shuffled_*`` / ``z_zero_*``: the same under another episode's window encoding (another window of the same
+  episode when the split holds one usable episode; ``z_shuffled_other_episode`` = the share from another
+  episode) / under z = 0: if they are no worse than ``generation_*``, z is ignored.
 - ``composition_*``: the rollout under z_1 + ... + z_M, the sum of the subskill embeddings (each the mean
   posterior mean over that subskill's windows): zero-shot composition; ``composition_wrong_*`` the same for the
   control set of other skills.
@@ -239,9 +240,10 @@ def eval_variance(eval_set: EvalSet) -> Tensor:
 
 
 def _other_episode(episode: Tensor) -> Tensor:
-    """For each window, the index of the next window (cyclically) from another episode (itself if none)."""
+    """For each window, the index of the next window (cyclically) from another episode; when every window is
+    from one episode, the window half-way round (another moment of that demo)."""
     n = len(episode)
-    out = torch.arange(n)
+    out = (torch.arange(n) + n // 2) % n
     for i in range(n):
         for k in range(1, n):
             if episode[(i + k) % n] != episode[i]:
@@ -261,7 +263,8 @@ def evaluate(loss: CVAELoss, eval_set: EvalSet, *, seed: int = 0, physics: bool 
         variance = eval_variance(eval_set)
         own_z = encode(loss, windows)
         subskill_z = [skill_embedding(loss, w) for w in eval_set.subskills]
-        latents = {"generation": own_z, "z_shuffled": own_z[_other_episode(eval_set.complex_episode)],
+        other = _other_episode(eval_set.complex_episode)
+        latents = {"generation": own_z, "z_shuffled": own_z[other],
                    "z_zero": torch.zeros_like(own_z),
                    "composition": torch.stack(subskill_z).sum(0).expand_as(own_z)}
         if eval_set.wrong_subskills:
@@ -270,6 +273,8 @@ def evaluate(loss: CVAELoss, eval_set: EvalSet, *, seed: int = 0, physics: bool 
         out = {}
         for name, z in latents.items():
             out.update(_scores(rollout_errors(loss, windows, z), variance, name))
+        out["z_shuffled_other_episode"] = float((eval_set.complex_episode[other] != eval_set.complex_episode)
+                                                .float().mean())  # share of shuffled z from another episode
         out.update(additivity(own_z.mean(0), subskill_z))
         out.update(baselines(eval_set))
         if physics and eval_set.physics_demo is not None:

@@ -158,9 +158,10 @@ PRESETS: dict[str, Preset] = {
                     eval_interval=3, train_args=_TINY_MODEL, demos=DemoSpec(episodes=3, time_limit=1.0),
                     video_objectives=("composition_kl",), video_steps=8, video_size=(96, 72),
                     interpolation_points=2),
-    # README default: both tasks, 2 seeds, every objective at the default model size, all three protocols.
+    # README default: both tasks, 2 seeds, every objective at the default model size, all three protocols;
+    # 100 steps (60 for zero-shot and bootstrap): three protocols at 32-step windows cost ~6x the old 200.
     # Windows of 32 transitions (1.07 s; spinkick's cycle is 39 steps, backflip's 53): the measured cost choice.
-    "quick": Preset("quick", seeds=(0, 1), steps=200, eval_interval=25, protocol_steps=100,
+    "quick": Preset("quick", seeds=(0, 1), steps=100, eval_interval=20, protocol_steps=60,
                     train_args=("--complex_window", "32", "--subskill_window", "32"),
                     demos=DemoSpec(episodes=8, workers=1), video_size=(640, 480)),
     # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of

@@ -159,7 +159,8 @@ def test_evaluation_leaves_the_global_generator_and_training_mode_alone(eval_set
     scored = ("generation", "z_shuffled", "z_zero", "composition", "composition_wrong", "hold_still",
               "dataset_mean")
     assert set(result) == {f"{n}_mse{k}" for n in scored for k in ("", "_normalized", "_pose_normalized")} | {
-        "additivity_error", "additivity_relative", "physics_time_up", "physics_mean_reward", "physics_state_mse"}
+        "additivity_error", "additivity_relative", "physics_time_up", "physics_mean_reward", "physics_state_mse",
+        "z_shuffled_other_episode"}
 
 
 def test_bad_inputs_fail_clearly(episodes):
@@ -194,6 +195,8 @@ def test_baselines_and_z_sensitivity_are_scored_on_the_same_windows(eval_set):
     own = encode(loss, windows)
     other = _other_episode(eval_set.complex_episode)
     assert (eval_set.complex_episode[other] != eval_set.complex_episode).all()
+    assert result["z_shuffled_other_episode"] == 1.0
+    assert _other_episode(torch.zeros(4, dtype=torch.long)).tolist() == [2, 3, 0, 1]  # one episode: half-way
     expected = rollout_errors(loss, windows, own[other])
     assert result["z_shuffled_mse"] == pytest.approx(expected.mean().item())
     assert result["z_zero_mse"] == pytest.approx(rollout_errors(loss, windows, torch.zeros_like(own)).mean().item())

@@ -53,8 +53,8 @@ def write_heldout_figure(results: Sequence[RunResult], summary: dict, path: Path
         return write_figure([], path)
     tasks = summary["tasks"]
     baselines = {t: e.get("baselines", {}) for t, e in tasks.items()}
-    z = {t: {o: {k: v["mean"] for k, v in entry["z_sensitivity"].items()} for o, entry in e["objectives"].items()}
-         for t, e in tasks.items() if "objectives" in e}
+    z = {t: {o: {k: entry["z_sensitivity"][k]["mean"] for k in ("own", "shuffled", "zero")}
+             for o, entry in e["objectives"].items()} for t, e in tasks.items() if "objectives" in e}
     return plot_heldout_figure(curves, baselines, z, path)
 
 

@@ -152,7 +152,9 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
                 "selected_step": {str(r.spec.seed): (_final(r) or {}).get("selected_step") for r in runs},
                 "z_sensitivity": {"own": _summary(_per_seed(runs, "generation_mse_normalized")),
                                   "shuffled": _summary(_per_seed(runs, "z_shuffled_mse_normalized")),
-                                  "zero": _summary(_per_seed(runs, "z_zero_mse_normalized"))},
+                                  "zero": _summary(_per_seed(runs, "z_zero_mse_normalized")),
+                                  "shuffled_from_another_episode": _summary(
+                                      _per_seed(runs, "z_shuffled_other_episode"))["mean"]},
                 "zero_shot_mse": _summary(_per_seed(shots, "composition_mse_normalized")) if shots else None,
                 "zero_shot_controls": {
                     "wrong_subskills": _summary(_per_seed(shots, "composition_wrong_mse_normalized")),
