@@ -203,3 +203,10 @@ def test_paired_statistics_read_the_sign_of_the_confidence_interval():
     assert mixed["ci95"][0] < 0 < mixed["ci95"][1]
     assert paired([None, float("nan")])["n"] == 0
     assert first_reaching([0, 25, 50], [2.0, 0.9, 0.5], 1.0) == 25 and first_reaching([0], [2.0], 1.0) is None
+
+
+def test_a_verdict_needs_five_paired_seeds():
+    from svae_torchrl.reproduce.results_json import _reading
+    assert _reading(paired([0.3, 0.2])) == "too few seeds"  # CI of two values is their range: no evidence
+    assert _reading(paired([-0.3, -0.2, -0.25, -0.35, -0.28])) == "better"
+    assert _reading(paired([0.3, 0.2, 0.25, 0.35, 0.28])) == "worse"

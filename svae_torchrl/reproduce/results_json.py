@@ -25,6 +25,7 @@ __all__ = ["build_results", "curve", "paired", "first_reaching"]
 FINAL_EVAL = "final_eval.json"
 REFERENCE = "cvae"
 BOOTSTRAP_RESAMPLES = 10_000
+MIN_SEEDS = 5  # paired seeds a reading needs (Wilcoxon's smallest two-sided p at n = 5 is 0.0625)
 
 
 def curve(run: RunResult, name: str) -> tuple[list[int], list[float]]:
@@ -59,10 +60,13 @@ def paired(differences: Sequence[float], *, seed: int = 0) -> dict[str, object]:
 
 
 def _reading(stat: dict[str, object]) -> str:
-    """'better' when the CI of (objective - cvae) lies below 0, 'worse' above, else 'inconclusive'."""
+    """'better' when the CI of (objective - cvae) lies below 0, 'worse' above, else 'inconclusive'; 'too few
+    seeds' under :data:`MIN_SEEDS` (a bootstrap CI of 2 values is just their range)."""
     ci = stat.get("ci95")
     if not ci:
         return "not measured"
+    if stat["n"] < MIN_SEEDS:
+        return "too few seeds"
     return "better" if ci[1] < 0 else "worse" if ci[0] > 0 else "inconclusive"
 
 
@@ -208,7 +212,8 @@ def _comparisons(objectives: dict[str, dict], preset: Preset) -> dict[str, dict]
 def _verdict(tasks: dict[str, dict], preset: Preset) -> dict[str, object]:
     """The claim (a shaping objective beats cvae zero-shot and trains faster when bootstrapped), per objective:
     'supported' when every paired CI on both protocols and every task lies below 0, 'contradicted' when one
-    lies above 0, else 'inconclusive' (with the statistics it rests on)."""
+    lies above 0, else 'inconclusive' (with the statistics it rests on); never judged on fewer than
+    :data:`MIN_SEEDS` seeds."""
     by_objective: dict[str, dict[str, object]] = {}
     for task, entry in tasks.items():
         for label, measures in entry.get("comparisons", {}).items():
@@ -220,10 +225,12 @@ def _verdict(tasks: dict[str, dict], preset: Preset) -> dict[str, object]:
         readings = [s["reading"] for s in stats.values()]
         protocols = {k.split("/", 1)[1] for k in stats}
         complete = protocols == {"zero_shot_mse", "iterations_to_threshold"} and len(stats) == 2 * len(tasks)
-        word = ("contradicted" if "worse" in readings else
+        word = ("inconclusive: too few seeds" if "too few seeds" in readings else
+                "contradicted" if "worse" in readings else
                 "supported" if complete and all(r == "better" for r in readings) else "inconclusive")
         verdict[label] = {"verdict": word, "n_seeds": len(preset.seeds),
-                          "statistics": {k: {f: s[f] for f in ("mean_difference", "ci95", "wilcoxon_p", "n")}
+                          "statistics": {k: {f: s[f] for f in ("mean_difference", "ci95", "wilcoxon_p", "n",
+                                                                "reading")}
                                          for k, s in stats.items()}}
     return verdict
 
