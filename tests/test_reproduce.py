@@ -135,3 +135,24 @@ def test_a_rerun_skips_what_finished(first):
         "backflip/bootstrap/cvae/seed0"]
     assert runs[BROKEN]["status"] == "failed"
     assert (out / "report.html").is_file()
+
+
+def test_presets_fit_the_question():
+    """Kick (a non-looping clip) ends with its clip; the paper preset has >= 32 episodes and one-cycle windows;
+    the sweep has >= 4 lambdas; zero-shot runs see no complex demo and bootstrap runs start from them."""
+    from svae_torchrl.presets import clip_timing, cycle_steps
+    from svae_torchrl.reproduce.runs import plan_runs
+
+    assert clip_timing("kick")[0] == "none" and PRESETS["quick"].demos.time_limit_of("kick") == pytest.approx(
+        clip_timing("kick")[1])
+    assert PRESETS["quick"].demos.time_limit_of("spin") == PRESETS["quick"].demos.time_limit
+    paper = PRESETS["paper"]
+    assert paper.demos.episodes >= 32 and dict(paper.windows) == {"spinkick": 39, "backflip": 53}
+    assert cycle_steps("backflip") == 53 and len(PRESETS["sweep"].lambdas) >= 4
+    specs = {s.id: s for s in plan_runs(PRESETS["quick"], Path("o"), Path("d"))}
+    zeroshot, boot = specs["spinkick/zeroshot/cvae/seed1"], specs["spinkick/bootstrap/cvae/seed1"]
+    assert "--train_on_complex" in zeroshot.args and "spinkick/zeroshot/cvae/seed1/selected.pt" in " ".join(boot.args)
+    assert "roll" in specs["spinkick/cvae/seed0"].args  # the wrong-subskill control set
+    assert not any("zeroshot/composition_kl" in i for i in specs)
+    sweep = {s.id for s in plan_runs(PRESETS["sweep"], Path("o"), Path("d"))}
+    assert {f"backflip/composition_kl@lmbda{v:g}/seed0" for v in PRESETS["sweep"].lambdas} <= sweep

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -16,7 +17,7 @@ from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.collect import collect_skill
 from svae_torchrl.config import OBJECTIVES, TrainConfig
-from svae_torchrl.training import train
+from svae_torchrl.training import make_batches, train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
@@ -114,6 +115,30 @@ def test_a_resumed_run_on_collected_demos_repeats_the_uninterrupted_one_exactly(
     assert len(state["sampler"]) == 4  # one generator per skill
     scale = state["model"]["state_decoder_network.module.normalizer.scale"]
     assert scale.shape == (197,) and not torch.equal(scale, torch.ones(197))
+
+
+def test_zero_shot_trains_without_complex_demos_and_bootstrap_starts_from_its_selection(demos, tmp_path):
+    """train_on_complex false: the complex slot samples pooled subskill windows; the selected weights (lowest
+    validation generation MSE) and final_eval.json are written; init_from starts a run from them."""
+    common = ["--data", str(demos), "--steps", "2", "--eval_interval", "1", "--physics_eval", "false"]
+    config = tiny(tmp_path / "zeroshot", *common, "--train_on_complex", "false")
+    batches = make_batches(config)
+    pooled = batches.complex_source.episodes()
+    subskill_states = torch.cat([e["state"] for s in config.subskills for e in batches.splits[s].train])
+    assert batches.complex_source.skill.startswith("pooled") and torch.equal(
+        torch.cat([e["state"] for e in pooled]), subskill_states)
+    result = train(config)
+    final = json.loads((tmp_path / "zeroshot" / "final_eval.json").read_text())
+    scores = csv_rows(tmp_path / "zeroshot", "validation/generation_mse_normalized")
+    assert final["selected_step"] == min(scores, key=scores.get) and not final["train_on_complex"]
+    assert final["validation_mse_normalized"] == pytest.approx(min(scores.values()))
+    assert not final["held_out"]  # 2 episodes per skill cannot be split three ways: said, not hidden
+    assert set(final["test"]) >= {"generation_mse_normalized", "hold_still_mse_normalized", "z_zero_mse"}
+    boot = tiny(tmp_path / "boot", *common, "--init_from", str(tmp_path / "zeroshot" / "selected.pt"),
+                "--steps", "1")
+    started = train(boot).evaluations[0]["generation_mse"]  # step 0 = the zero-shot run's selected weights
+    assert started == pytest.approx(result.evaluations[final["selected_step"]]["generation_mse"])
+    assert started == pytest.approx(final["test"]["generation_mse"])
 
 
 def test_checkpoints_are_plain_and_resuming_with_another_config_fails(tmp_path):
