@@ -337,7 +337,10 @@ HELDOUT_PANELS = (("eval/generation_mse_normalized", "held-out normalised MSE", 
                   ("eval/generation_mse", "raw MSE (all 197 entries)", ("hold_still_raw", "dataset_mean_raw")))
 
 
-def plot_heldout_figure(curves: Mapping[str, Mapping[str, Mapping[str, Sequence[tuple[Sequence[int], Sequence[float]]]]]],
+Curve = tuple[Sequence[int], Sequence[float]]  # (steps, values) of one seed
+
+
+def plot_heldout_figure(curves: Mapping[str, Mapping[str, Mapping[str, Sequence[Curve]]]],
                         baselines: Mapping[str, Mapping[str, float]],
                         z_sensitivity: Mapping[str, Mapping[str, Mapping[str, float | None]]],
                         path: str | os.PathLike) -> Path:

@@ -183,7 +183,8 @@ def test_report_with_assets_beside_it_plays_in_chromium(assets, tmp_path):
 
 def test_heldout_figure_draws_baselines_and_a_z_sensitivity_panel(tmp_path):
     steps = [0, 25, 50]
-    curves = {task: {scalar: {o: [(steps, [3.0, 2.0, 1.0 + s]) for s in (0.0, 0.2)] for o in ("cvae", "composition_kl")}
+    objectives = ("cvae", "composition_kl")
+    curves = {task: {scalar: {o: [(steps, [3.0, 2.0, 1.0 + s]) for s in (0.0, 0.2)] for o in objectives}
                      for scalar, _, _ in HELDOUT_PANELS} for task in ("spinkick", "backflip")}
     baselines = {task: {"hold_still": 2.2, "dataset_mean": 1.0, "hold_still_pose": 1.5, "dataset_mean_pose": 1.0,
                         "hold_still_raw": 14.0, "dataset_mean_raw": 6.0} for task in curves}
@@ -210,3 +211,13 @@ def test_a_verdict_needs_five_paired_seeds():
     assert _reading(paired([0.3, 0.2])) == "too few seeds"  # CI of two values is their range: no evidence
     assert _reading(paired([-0.3, -0.2, -0.25, -0.35, -0.28])) == "better"
     assert _reading(paired([0.3, 0.2, 0.25, 0.35, 0.28])) == "worse"
+
+
+def test_exact_wilcoxon_matches_scipy():
+    scipy_stats = pytest.importorskip("scipy.stats", reason="scipy (dev extra) cross-checks the exact test")
+    from svae_torchrl.reproduce.results_json import wilcoxon_p
+    rng = np.random.default_rng(0)
+    for n in (3, 5, 8, 12):
+        d = rng.normal(0.3, 1.0, n)
+        assert wilcoxon_p(d) == pytest.approx(scipy_stats.wilcoxon(d).pvalue, rel=1e-9), n
+    assert wilcoxon_p(np.zeros(4)) is None

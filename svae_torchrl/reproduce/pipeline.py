@@ -2,9 +2,9 @@
 
 Layout of ``out``: ``demos/`` (unless ``--demos`` names another dataset), ``runs/<task>/<objective>/seed<k>/``
 (zero-shot and bootstrap runs under ``runs/<task>/zeroshot/...`` and ``runs/<task>/bootstrap/...``),
-``figure3.png``, ``results.json``, ``summary.md``, ``videos/``, ``report.html``, ``timings.json`` (this invocation's stage wall
-times, per-run training times, rendering frame rates). Rerunning with the same ``out`` skips what is finished:
-collected skills, finished runs (interrupted ones resume), videos of unchanged runs.
+``figure3.png``, ``results.json``, ``summary.md``, ``videos/``, ``report.html``, ``timings.json`` (this
+invocation's stage wall times, per-run training times, rendering frame rates). Rerunning with the same ``out``
+skips what is finished: collected skills, finished runs (interrupted ones resume), videos of unchanged runs.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ seeds against cvae, the verdict computed from them, and the issue's targets met 
 Read from each finished run's ``final_eval.json`` (the validation-selected model on the test windows) and its
 CSV logs (curves, ``train/grad_share*``). All MSEs are held-out normalised MSE unless a key says ``pose`` or
 ``raw``. Paired statistics: per seed, objective minus cvae; the mean difference with a seeded percentile
-bootstrap 95% confidence interval, and Wilcoxon's signed-rank p-value (two-sided, scipy).
+bootstrap 95% confidence interval, and Wilcoxon's exact signed-rank p-value (two-sided).
 """
 
 from __future__ import annotations
@@ -50,13 +50,35 @@ def paired(differences: Sequence[float], *, seed: int = 0) -> dict[str, object]:
         return {"n": 0, "mean_difference": None, "ci95": None, "wilcoxon_p": None}
     rng = np.random.default_rng(seed)
     means = d[rng.integers(0, d.size, (BOOTSTRAP_RESAMPLES, d.size))].mean(1)
-    p = None
-    if d.size >= 2 and np.any(d != 0):
-        from scipy.stats import wilcoxon
-        p = float(wilcoxon(d).pvalue)
     return {"n": int(d.size), "mean_difference": float(d.mean()),
-            "ci95": [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))], "wilcoxon_p": p,
+            "ci95": [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))],
+            "wilcoxon_p": wilcoxon_p(d),
             "differences": d.tolist()}
+
+
+def wilcoxon_p(differences: np.ndarray) -> float | None:
+    """Two-sided Wilcoxon signed-rank p-value, exact: zeros dropped, average ranks for ties, every sign
+    assignment enumerated (up to 20 non-zero differences; a normal approximation beyond). None if all zero."""
+    d = np.asarray(differences, dtype=float)
+    d = d[d != 0]
+    n = d.size
+    if n == 0:
+        return None
+    order = np.argsort(np.abs(d))
+    ranks = np.empty(n)
+    ranks[order] = np.arange(1, n + 1)
+    for value in np.unique(np.abs(d)):  # ties share their average rank
+        tied = np.abs(d) == value
+        ranks[tied] = ranks[tied].mean()
+    observed = ranks[d > 0].sum()
+    if n > 20:
+        mean, var = ranks.sum() / 2, (ranks ** 2).sum() / 4
+        z = (abs(observed - mean) - 0.5) / math.sqrt(var)
+        return float(min(1.0, math.erfc(z / math.sqrt(2))))
+    signs = (np.arange(2 ** n)[:, None] >> np.arange(n)) & 1  # every subset of positive signs
+    totals = signs @ ranks
+    low, high = np.mean(totals <= observed + 1e-9), np.mean(totals >= observed - 1e-9)
+    return float(min(1.0, 2 * min(low, high)))
 
 
 def _reading(stat: dict[str, object]) -> str:
@@ -180,6 +202,18 @@ def _censored(value: int | None, preset: Preset) -> float:
     return float(value) if value is not None else float(steps + preset.eval_interval)
 
 
+def _pair(mine: dict[str, float | None], theirs: dict[str, float | None], preset: Preset, *, censor: bool = False
+          ) -> dict[str, object]:
+    """Paired statistics of mine - theirs over the seeds both have (censored iterations when ``censor``)."""
+    seeds = sorted(set(mine) & set(theirs))
+    if censor:
+        diffs = [_censored(mine[s], preset) - _censored(theirs[s], preset) for s in seeds]
+    else:
+        diffs = [mine[s] - theirs[s] for s in seeds if mine[s] is not None and theirs[s] is not None]
+    stat = paired(diffs)
+    return {**stat, "reading": _reading(stat)}
+
+
 def _comparisons(objectives: dict[str, dict], preset: Preset) -> dict[str, dict]:
     """Paired (objective - cvae) statistics per measure, over the seeds both have."""
     ref = objectives.get(REFERENCE)
@@ -190,21 +224,15 @@ def _comparisons(objectives: dict[str, dict], preset: Preset) -> dict[str, dict]
         if label == REFERENCE:
             continue
         measures = {}
-
-        def pair(mine: dict[str, float | None], theirs: dict[str, float | None], name: str, censor: bool = False
-                 ) -> None:
-            seeds = sorted(set(mine) & set(theirs))
-            value = (lambda v: _censored(v, preset)) if censor else (lambda v: v)
-            stat = paired([value(mine[s]) - value(theirs[s]) for s in seeds
-                           if censor or (mine[s] is not None and theirs[s] is not None)])
-            measures[name] = {**stat, "reading": _reading(stat)}
-
-        pair(entry["generation_mse"]["per_seed"], ref["generation_mse"]["per_seed"], "generation_mse")
+        measures["generation_mse"] = _pair(entry["generation_mse"]["per_seed"], ref["generation_mse"]["per_seed"],
+                                           preset)
         if entry["zero_shot_mse"] and ref["zero_shot_mse"]:
-            pair(entry["zero_shot_mse"]["per_seed"], ref["zero_shot_mse"]["per_seed"], "zero_shot_mse")
+            measures["zero_shot_mse"] = _pair(entry["zero_shot_mse"]["per_seed"], ref["zero_shot_mse"]["per_seed"],
+                                              preset)
         if "bootstrap" in entry["iterations_to_threshold"] and "bootstrap" in ref["iterations_to_threshold"]:
-            pair(entry["iterations_to_threshold"]["bootstrap"], ref["iterations_to_threshold"]["bootstrap"],
-                 "iterations_to_threshold", censor=True)
+            measures["iterations_to_threshold"] = _pair(entry["iterations_to_threshold"]["bootstrap"],
+                                                        ref["iterations_to_threshold"]["bootstrap"], preset,
+                                                        censor=True)
         out[label] = measures
     return out
 
