@@ -26,6 +26,7 @@ from mjhumanoid.motion import clip_path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's pybullet_reference
 from pybullet_reference import PybulletDeepMimic  # noqa: E402
+from svae_torchrl.arg_types import non_negative_int, positive_float, positive_int  # noqa: E402
 
 SKILLS = ("walk", "jump", "spinkick", "backflip")
 TARGET_RATIO = 0.9
@@ -61,13 +62,13 @@ def run_pybullet(policy: DeepMimicPolicy, skill: str, start: float, seconds: flo
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skills", nargs="+", default=list(SKILLS), choices=SKILLS)
-    parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--rsi", type=int, default=0, help="extra random start times per skill (seeded)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seconds", type=positive_float, default=10.0)
+    parser.add_argument("--rsi", type=non_negative_int, default=0, help="extra random start times per skill (seeded)")
+    parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--no-pybullet", action="store_true", help="skip the pybullet reference runs")
     parser.add_argument("--finetuned", action="store_true",
                         help="in mjhumanoid, run the actor fine-tuned there where one is shipped")
-    parser.add_argument("--pybullet-updates", type=int, default=None,
+    parser.add_argument("--pybullet-updates", type=positive_int, default=None,
                         help="physics updates per action in pybullet (default: its own 8-or-9 cadence)")
     args = parser.parse_args()
 

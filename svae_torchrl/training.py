@@ -8,8 +8,10 @@ and resumable exactly (see :mod:`svae_torchrl.checkpoint`).
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import random
+import shutil
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +25,13 @@ from tqdm import tqdm
 from mjhumanoid.catalogue import load_catalogue
 from svae_torchrl import keys
 from svae_torchrl.batches import CompositionBatches, EpisodeWindows, SkillSplit, tracking_episodes
-from svae_torchrl.checkpoint import global_rng_state, load_checkpoint, save_checkpoint, set_global_rng_state
+from svae_torchrl.checkpoint import (
+    check_finite,
+    global_rng_state,
+    load_checkpoint,
+    save_checkpoint,
+    set_global_rng_state,
+)
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.evaluate import DEEPMIMIC_ACTION_DIM, DEEPMIMIC_STATE_DIM, EvalSet, evaluate, generation_score
 from svae_torchrl.modules import (
@@ -34,12 +42,17 @@ from svae_torchrl.modules import (
 )
 from svae_torchrl.normalizer import StateNormalizer
 from svae_torchrl.objectives import CompositionKLLoss, CVAELoss, NonVariationalMILoss, VariationalMILoss
+from svae_torchrl.run_folder import FolderLockedError, dataset_fingerprint, lock_folder, used_output
+from svae_torchrl.safe_files import DiskFullError, atomic_write_text
 
 CHECKPOINT = "checkpoint.pt"
 SELECTED = "selected.pt"  # weights of the evaluation with the lowest validation generation MSE
 FINAL_EVAL = "final_eval.json"  # the selected model on the test windows (written when a run finishes)
 # Fields a resumed run may change: they do not alter what is computed at a given step.
-_RESUMABLE_CHANGES = frozenset({"steps", "resume", "progress", "log_interval", "checkpoint_interval", "logger"})
+# out_dir and data are where the run and its dataset lie, not what they are (the dataset is compared by content).
+_RESUMABLE_CHANGES = frozenset({"steps", "resume", "progress", "log_interval", "checkpoint_interval", "logger",
+                                "overwrite", "out_dir", "data", "init_from"})  # init_from: read at step 0 only
+_EARLIER_RUN = (CHECKPOINT, "logs")  # what a run leaves in out_dir
 
 
 @dataclass
@@ -82,6 +95,7 @@ def build_loss(config: TrainConfig, state_dim: int, action_dim: int, normalizer:
 def load_trained(checkpoint: str | Path, state_dim: int, action_dim: int) -> tuple[CVAELoss, TrainConfig]:
     """The objective (networks and normaliser) of a training checkpoint, in eval mode, and its config."""
     state = load_checkpoint(Path(checkpoint))
+    check_finite(state["model"], str(checkpoint))
     config = TrainConfig.from_dict(state["config"])
     loss = build_loss(config, state_dim, action_dim)
     loss.load_state_dict(state["model"])
@@ -181,8 +195,18 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
     """Train ``config.objective`` up to ``config.steps`` optimiser steps (from the checkpoint if ``config.resume``).
 
     ``batches``: the composition sampler (default :func:`make_batches`); ``stop_after``: return after that
-    step as if killed there (for tests), without the final checkpoint.
+    step as if killed there (for tests), without the final checkpoint. Holds ``out_dir``'s lock throughout; an
+    ``out_dir`` holding an earlier run needs ``resume`` or ``overwrite``.
     """
+    with lock_folder(config.out_dir):
+        earlier = used_output(config.out_dir, _EARLIER_RUN)
+        if earlier and not (config.resume or config.overwrite):
+            raise ValueError(f"{config.out_dir} holds an earlier run ({', '.join(earlier)}); pass --resume to "
+                             "continue it or --overwrite to start afresh (deletes them), or use another --out_dir")
+        return _train(config, batches, stop_after=stop_after)
+
+
+def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_after: int | None) -> TrainResult:
     seed_everything(config.seed)
     batches = batches or make_batches(config)
     loss = build_loss(config, batches.state_dim, batches.action_dim, fit_normalizer(config, batches))
@@ -192,9 +216,13 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
     eval_set = make_eval_set(config, batches, "test") if config.eval_interval else None
     validation_set = make_eval_set(config, batches, "validation") if config.eval_interval else None
     path = Path(config.out_dir) / CHECKPOINT
-    start = _restore(path, config, loss, optimiser, batches) if config.resume else 0
+    data_id = dataset_fingerprint(config.data, config.skills()) if config.data else ""
+    start = _restore(path, config, loss, optimiser, batches, data_id) if config.resume else 0
     if config.resume:
         _truncate_csv_logs(Path(config.out_dir) / "logs" / "scalars", start)
+    elif config.overwrite:  # only now, with the config and the data checked
+        path.unlink(missing_ok=True)
+        shutil.rmtree(Path(config.out_dir) / "logs", ignore_errors=True)
     logger, result = make_logger(config), TrainResult(checkpoint=path)
     selection = Selection(Path(config.out_dir) / SELECTED, fresh=start == 0)
 
@@ -232,7 +260,7 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
         if (config.checkpoint_interval and step % config.checkpoint_interval == 0) or step == config.steps:
             save_checkpoint(path, {"step": step, "config": config.to_dict(), "model": loss.state_dict(),
                                    "optimiser": optimiser.state_dict(), "rng": global_rng_state(),
-                                   "sampler": batches.state_dict()})
+                                   "sampler": batches.state_dict(), "data_fingerprint": data_id})
     if eval_set is not None:
         write_final_evaluation(config, batches, loss, selection, eval_set, result.evaluations.get(config.steps))
     return result
@@ -280,16 +308,21 @@ def write_final_evaluation(config: TrainConfig, batches: CompositionBatches, los
 
 
 def _restore(path: Path, config: TrainConfig, loss: CVAELoss, optimiser: torch.optim.Optimizer,
-             batches: CompositionBatches) -> int:
+             batches: CompositionBatches, data_id: str) -> int:
     """Load the checkpoint into the model, optimiser, generators and sampler; returns its step."""
     state = load_checkpoint(path)
+    if state.get("data_fingerprint") != data_id:
+        raise ValueError(f"{path} was trained on another dataset than --data {config.data!r} (its files' checksums "
+                         "differ); resume with the dataset it was trained on")
     saved = TrainConfig.from_dict(state["config"])
     changed = {k for k, v in config.to_dict().items() if saved.to_dict()[k] != v} - _RESUMABLE_CHANGES
     if changed:
         raise ValueError(f"{path} was written with a different config: {sorted(changed)} differ "
                          f"({', '.join(f'{k}={saved.to_dict()[k]!r}' for k in sorted(changed))})")
-    if state["step"] > config.steps:
-        raise ValueError(f"{path} is at step {state['step']}, beyond --steps {config.steps}")
+    step = state["step"]
+    if not isinstance(step, int) or isinstance(step, bool) or not 0 <= step <= config.steps:
+        raise ValueError(f"{path} is at step {step!r}: a resumable step is an integer in 0..--steps {config.steps}")
+    check_finite(state["model"], str(path))
     loss.load_state_dict(state["model"])
     optimiser.load_state_dict(state["optimiser"])
     set_global_rng_state(state["rng"])
@@ -301,8 +334,9 @@ def _truncate_csv_logs(folder: Path, step: int) -> None:
     """Drop CSV rows logged after ``step`` (written by a run killed after its last checkpoint): the resumed
     run logs those steps again."""
     for csv in folder.rglob("*.csv"):
-        rows = csv.read_text().splitlines(keepends=True)
-        csv.write_text("".join(r for r in rows if int(r.split(",", 1)[0]) <= step))
+        rows = csv.read_text(errors="replace").splitlines(keepends=True)
+        whole = [r for r in rows if r.endswith("\n") and r.split(",", 1)[0].isdigit()]  # a cut last line goes
+        atomic_write_text(csv, "".join(r for r in whole if int(r.split(",", 1)[0]) <= step))
 
 
 _USAGE = """Train the trajectory CVAE with one of the paper's objectives (or ours); every config field is an override.
@@ -322,7 +356,12 @@ def main(argv: list[str]) -> None:
         for f in dataclasses.fields(TrainConfig):
             print(f"  --{f.name} (default {f.default!r})")
         return
-    config = TrainConfig.from_args(argv)
+    try:
+        config = TrainConfig.from_args(argv)
+    except ValueError as err:  # a usage error, as argparse reports one
+        print(f"usage: python -m svae_torchrl.training [--key value ...] (--help lists the keys)\n"
+              f"train: error: {err}", file=sys.stderr)
+        sys.exit(2)
     result = train(config)
     last = max(result.losses) if result.losses else None
     if last is not None:
@@ -335,5 +374,9 @@ def main(argv: list[str]) -> None:
 if __name__ == "__main__":
     try:
         main(sys.argv[1:])
-    except ValueError as err:
+    except (ValueError, FolderLockedError, DiskFullError) as err:
         sys.exit(f"train: {err}")
+    except OSError as err:  # e.g. the CSV logger's own write on a full disk
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        sys.exit(f"train: no space left on the device ({err}); free some space and rerun with --resume")
