@@ -6,7 +6,7 @@ import doctest
 
 import pytest
 import torch
-from clip_windows import ACTION_DIM, STATE_DIM, composite_batch
+from clip_windows import ACTION_DIM, STATE_DIM, SUBSKILLS, composite_batch
 from tensordict import TensorDict
 
 from svae_torchrl import keys
@@ -19,7 +19,7 @@ from svae_torchrl.modules import (
     make_state_decoder_network,
     make_variational_network,
 )
-from svae_torchrl.modules.distributions import kl_to_standard_normal
+from svae_torchrl.modules.distributions import diag_gaussian_log_prob, kl_to_standard_normal
 from svae_torchrl.objectives import (
     CompositionKLLoss,
     CVAELoss,
@@ -78,15 +78,73 @@ def test_forward_gives_finite_losses_and_detached_diagnostics(kind, data):
         assert value.requires_grad == key.startswith("loss_"), key
 
 
-def test_cvae_kl_term_is_beta_times_the_analytic_kl(data):
+def test_cvae_kl_term_is_beta_times_the_analytic_kl_per_state_entry(data):
+    """loss_kl = beta * KL / (T x D): the KL over the number of state entries the window's state term averages."""
     loss = make_loss("cvae", beta=0.25)
     out = loss(data)
     kl = torch.cat([kl_to_standard_normal(*loss.posterior(data[keys.COMPLEX])).flatten(),
                     kl_to_standard_normal(*loss.posterior(data[keys.SUBSKILLS])).flatten()]).mean()
+    entries = data[keys.COMPLEX].batch_size[-1] * STATE_DIM  # both groups' windows have 8 steps here
     torch.testing.assert_close(out["kl"], kl.detach())
-    torch.testing.assert_close(out["loss_kl"], 0.25 * kl)
+    torch.testing.assert_close(out["loss_kl"], 0.25 * kl / entries)
     loss.beta = 0.5  # schedulable
-    torch.testing.assert_close(loss(data)["loss_kl"], 0.5 * kl)
+    torch.testing.assert_close(loss(data)["loss_kl"], 0.5 * kl / entries)
+
+
+def test_reconstruction_terms_are_per_step_per_entry_means(data):
+    """loss_action is -log pi averaged over steps and action entries; loss_state the decoder's step_nll averaged
+    over steps: neither grows with the window length or the state width."""
+    loss = make_loss("cvae", reconstruct=("complex",))
+    windows = data[keys.COMPLEX]
+    torch.manual_seed(5)
+    out = loss(TensorDict({keys.COMPLEX: windows}, batch_size=[6]))
+    torch.manual_seed(5)
+    loc, scale = loss.posterior(windows)
+    decoded = loss.decode(windows, loc + scale * torch.randn_like(loc))
+    action_nll = -diag_gaussian_log_prob(windows[keys.ACTION], decoded[keys.ACTION_LOC], decoded[keys.ACTION_SCALE])
+    torch.testing.assert_close(out["loss_action"], action_nll.mean() / ACTION_DIM)
+    decoder = loss.state_decoder_network.module
+    params = (decoded[keys.NEXT_STATE_LOC], decoded[keys.NEXT_STATE_SCALE], decoded[keys.NEXT_STATE_LOGITS])
+    torch.testing.assert_close(out["loss_state"],
+                               decoder.step_nll(params, windows[keys.STATE], windows[keys.NEXT_STATE]).mean())
+
+
+def test_the_rollout_term_is_the_free_running_error_and_trains_the_encoder_through_z(data):
+    """loss_rollout = rollout_weight x MSE (state stds) of the decoder's own rollout from each window's first
+    state under that window's z; its gradient reaches the encoder, which teacher forcing barely asks for."""
+    loss = make_loss("cvae", rollout_weight=2.0)
+    assert {"loss_rollout", "rollout_mse"} <= set(loss.out_keys)
+    torch.manual_seed(7)
+    out = loss(data)
+    torch.manual_seed(7)
+    groups = []
+    for key in (keys.COMPLEX, keys.SUBSKILLS):
+        loc, scale = loss.posterior(data[key])
+        z = loc + scale * torch.randn_like(loc)
+        groups.append((data[key], z))
+    decoder = loss.state_decoder_network.module
+    expected = []
+    for windows, z in groups:
+        states = windows[keys.STATE].reshape(-1, 8, STATE_DIM)
+        generated = decoder.rollout(states[:, 0], z.reshape(-1, LATENT), 8)[:, 1:]
+        target = windows[keys.NEXT_STATE].reshape(-1, 8, STATE_DIM)
+        expected.append(decoder.state_error(generated, target).pow(2).mean(dim=(1, 2)))
+    torch.testing.assert_close(out["rollout_mse"], torch.cat(expected).mean())
+    torch.testing.assert_close(out["loss_rollout"].detach(), 2.0 * out["rollout_mse"])
+    out["loss_rollout"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in loss.encoder_network.parameters())
+    assert "loss_rollout" not in make_loss("cvae")(data).keys()  # off by default: eq. 1 alone
+
+
+def test_a_few_steps_on_the_rollout_term_lower_the_free_running_error(data):
+    loss = make_loss("cvae", rollout_weight=1.0, rollout_noise=0.05)
+    optimiser = torch.optim.Adam(loss.parameters(), lr=3e-3)
+    before = seeded(loss, data)["rollout_mse"]
+    for step in range(15):
+        optimiser.zero_grad()
+        seeded(loss, data, seed=step)["loss_rollout"].backward()
+        optimiser.step()
+    assert seeded(loss, data)["rollout_mse"] < 0.7 * before
 
 
 def test_cvae_reconstructs_a_plain_window_batch():
@@ -96,12 +154,13 @@ def test_cvae_reconstructs_a_plain_window_batch():
 
 
 @pytest.mark.parametrize("kind", MI_KINDS)
-@pytest.mark.parametrize("source", ["complex", "V"])
+@pytest.mark.parametrize("source", ["subskill_sum", "complex_posterior"])
 def test_a_gradient_step_on_the_mi_term_raises_its_bound(kind, source, data):
-    """The sign check: the paper's "+ lambda L_I" would lower the bound; our loss_mi = -lambda * bound raises it."""
+    """The sign check: the paper's "+ lambda L_I" would lower the bound; -lambda * bound / entries raises it."""
     loss = make_loss(kind, lmbda=2.0, tau_source=source)
     before = seeded(loss, data)
-    torch.testing.assert_close(before["loss_mi"].detach(), -2.0 * before["mi_bound"])
+    entries = LATENT * (len(SUBSKILLS) if kind == "nonvariational" else 1)  # eq. 7 scores M x L entries
+    torch.testing.assert_close(before["loss_mi"].detach(), -2.0 * before["mi_bound"] / entries)
     before["loss_mi"].backward()
     with torch.no_grad():
         for p in loss.parameters():
@@ -109,6 +168,26 @@ def test_a_gradient_step_on_the_mi_term_raises_its_bound(kind, source, data):
                 p -= 1e-3 * p.grad
     after = seeded(loss, data)
     assert after["mi_bound"] > before["mi_bound"] + 1e-4
+
+
+def test_with_tau_generated_from_V_training_makes_the_variational_bound_positive_on_real_windows():
+    """Eq. 6 with tau~ decoded from V: Q_alpha learns to read V back from tau~, so the bound on I(V; tau~)
+    rises above 0. From the complex window's posterior, which the batch draws independently of the subskill
+    windows, I(V; tau~) = 0 and the bound stays near 0."""
+    late_bounds = {}
+    for source in ("subskill_sum", "complex_posterior"):
+        loss = make_loss("variational", lmbda=5.0, tau_source=source)
+        optimiser = torch.optim.Adam(loss.parameters(), lr=3e-3)
+        bounds = []
+        for step in range(60):
+            out = seeded(loss, composite_batch(8, 8, seed=step), seed=step)
+            optimiser.zero_grad()
+            total(out).backward()
+            optimiser.step()
+            bounds.append(out["mi_bound"].item())
+        late_bounds[source] = sum(bounds[-15:]) / 15
+    assert late_bounds["subskill_sum"] > 0.5, late_bounds
+    assert late_bounds["subskill_sum"] > late_bounds["complex_posterior"] + 0.5, late_bounds
 
 
 def test_a_gradient_step_on_the_composition_term_lowers_its_kl(data):
@@ -137,16 +216,17 @@ def test_each_loss_decreases_over_a_few_dozen_steps_on_real_windows(kind, data):
 
 @pytest.mark.parametrize("kind", MI_KINDS)
 def test_both_tau_sources_generate_tau_and_train_the_decoders(kind, data):
-    """With tau_source="V" the bound ignores the complex window beyond its first state; with "complex" it
+    """With tau_source="subskill_sum" the bound ignores the complex window beyond its first state; with
+    "complex_posterior" it
     depends on it (through q(z | complex)). Either way the bound's gradient reaches the state decoder through
     tau~, and the policy where the bound reads tau~'s actions (Q_alpha of eq. 6; eq. 7's q(z | s_1:T) does not)."""
     later_changed = data.clone()
     later_changed[keys.COMPLEX, keys.STATE][:, 1:] += 0.5
-    for source in ("complex", "V"):
+    for source in ("subskill_sum", "complex_posterior"):
         loss = make_loss(kind, tau_source=source, num_samples=2)
         out = seeded(loss, data)
         depends = not torch.isclose(out["mi_bound"], seeded(loss, later_changed)["mi_bound"])
-        assert depends == (source == "complex"), source
+        assert depends == (source == "complex_posterior"), source
         out["loss_mi"].backward()
         for net, reached in ((loss.state_decoder_network, True), (loss.policy_network, kind == "variational")):
             assert reached == any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters()), source

@@ -93,7 +93,7 @@ def _variants(preset: Preset, objective: str) -> list[tuple[str, list[str]]]:
 def _protocol_args(preset: Preset, protocol: str, zeroshot_dir: Path) -> list[str]:
     steps = ["--steps", str(preset.protocol_steps)] if preset.protocol_steps else []
     if protocol == "zeroshot":  # no complex demo in training; tau~ from V (the complex posterior is not there)
-        return [*steps, "--train_on_complex", "false", "--tau_source", "V"]
+        return [*steps, "--train_on_complex", "false", "--tau_source", "subskill_sum"]
     if protocol == "bootstrap":
         return [*steps, "--init_from", str(zeroshot_dir / SELECTED)]
     return []
