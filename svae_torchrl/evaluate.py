@@ -1,26 +1,32 @@
-"""Evaluation of a trained CVAE against demonstrations (the paper's Figure 3 and what it leaves out).
+"""Evaluation of a trained CVAE against held-out demonstration windows (the paper's Figure 3 and what it leaves out).
 
 All measures are deterministic: latents are posterior means, rollouts feed back predicted means, the policy
 acts with its mean action, and the physics is seeded; nothing draws from the global generators, so evaluating
-during training does not change the training run.
+during training does not change the training run. The windows (:class:`EvalSet`) are non-overlapping cuts of
+episodes the caller holds out (the test split for what is reported, the validation split for selection); the
+rollout horizon is the encoded window.
 
-- ``generation_mse``: decoder rollout (:meth:`ConditionalWaveNet.rollout`, cached) from each complex demo's
-  first state under that demo's own encoding, against the demo's states s_2:T+1 (Figure 3).
-- ``composition_mse``: the same rollout under z_1 + ... + z_M, the sum of the subskill embeddings (each the
-  mean posterior mean over that subskill's demos): zero-shot composition.
-- ``additivity_error``: ||mu_complex - sum_i mu_i|| over the skill embeddings above, and
-  ``additivity_relative`` = that / (||mu_complex|| + ||sum_i mu_i||), in [0, 1] (0: exactly additive; 1: as far
-  apart as two vectors of those lengths can be), so shrinking the whole latent space does not game it.
-- ``physics_*``: the policy pi(a | s, z) run in mjhumanoid on the complex skill's clip, z the demo's encoding,
-  started at the clip pose of the demo's first phase (state index 0): time until fall (s), mean reward, and
-  state MSE against the demo over the steps both cover.
+- ``generation_*``: decoder rollout (:meth:`ConditionalWaveNet.rollout`, cached) from each window's first state
+  under that window's own encoding, against its states s_2:T+1 (Figure 3).
+- ``z_shuffled_*`` / ``z_zero_*``: the same under another episode's window encoding (another window of the same
+  episode when the split holds one usable episode; ``z_shuffled_other_episode`` = the share from another
+  episode) / under z = 0: if they are no worse than ``generation_*``, z is ignored.
+- ``composition_*``: the rollout under z_1 + ... + z_M, the sum of the subskill embeddings (each the mean
+  posterior mean over that subskill's windows): zero-shot composition; ``composition_wrong_*`` the same for the
+  control set of other skills.
+- ``hold_still_*`` (repeat s_1) and ``dataset_mean_*`` (predict the training split's mean state): the trivial
+  baselines on the same windows; a model above them has learned nothing.
+- ``additivity_error``: ||mu_complex - sum_i mu_i||, and ``additivity_relative`` = that / (||mu_complex|| +
+  ||sum_i mu_i||), in [0, 1], so shrinking the whole latent space does not game it.
+- ``physics_*``: the policy pi(a | s, z) run in mjhumanoid on the complex skill's clip from the longest held-out
+  episode's first phase: time until fall (s), mean reward, state MSE against the demo.
 
-MSEs average over every state entry, the phase (index 0) included. ``generation_mse``, ``composition_mse`` and
-``physics_state_mse`` are in raw state units (the paper's "MSE between generated and demonstration states",
-whatever normaliser the model uses), so velocity entries (up to ~10) dominate them; ``generation_mse_normalized``
-and ``composition_mse_normalized`` divide each entry's squared error by that entry's variance over the
-evaluation set's complex demos (std floored at :data:`svae_torchrl.normalizer.DEFAULT_MIN_STD`), so every entry
-counts alike. Both depend only on the demos, not on the model's own normaliser, so runs compare.
+Each rollout measure comes three ways: ``*_mse_normalized`` (the headline: each entry's squared error over
+that entry's variance on the evaluation windows, std floored at
+:data:`svae_torchrl.normalizer.DEFAULT_MIN_STD`, so every entry counts alike and predicting the windows' own
+mean scores about 1), ``*_mse_pose_normalized`` (the same over the pose entries only: phase, root height, link
+positions and quaternions) and ``*_mse`` (raw state units, velocity-dominated). None depends on the model's
+own normaliser, so runs compare.
 """
 
 from __future__ import annotations
@@ -34,47 +40,76 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from svae_torchrl import keys
+from svae_torchrl.batches import episode_windows
 from svae_torchrl.normalizer import StateNormalizer
 from svae_torchrl.objectives import CVAELoss
 
 PHASE = 0  # index of the phase in DeepMimic's 197-D state
 DEEPMIMIC_STATE_DIM, DEEPMIMIC_ACTION_DIM = 197, 36
+POSE_DIM = 2 + 15 * 7  # phase, root height, then 15 links' position (3) and quaternion (4); velocities follow
 
 
 @dataclass(frozen=True)
 class EvalSet:
-    """Fixed evaluation demonstrations: the first transitions of the first few episodes of each skill.
+    """Fixed evaluation windows, cut from held-out episodes (the caller picks the split).
 
-    complex: [N, T] complex-skill prefixes; rollouts generate T states from each first state.
-    complex_encode: how many of those T transitions the encoder reads (the training window T_c).
-    subskills: per subskill, [N_i, T_s] prefixes that the encoder reads.
-    physics_demo: one whole complex episode [T] for the physics rollout, with its clip (None: no physics).
+    complex: [N, T] complex-skill windows; the encoder reads all T transitions and the rollout generates T states
+    from each first state (horizon = the encoded window). complex_episode: [N] which episode each window is from
+    (shuffled-z pairs windows of different episodes). subskills: per subskill, [N_i, T_s] windows whose mean
+    posterior mean is that subskill's embedding. wrong_subskills: the same for a control set of skills that are
+    not the complex skill's subskills (empty: no control). mean_state: [D] the training split's mean complex
+    state (the dataset-mean baseline predicts it at every step; None: the windows' own mean). physics_demo: one
+    whole held-out complex episode [T] for the physics rollout, with its clip (None: no physics).
     """
 
     complex: TensorDictBase
-    complex_encode: int
+    complex_episode: Tensor
     subskills: tuple[TensorDictBase, ...]
+    wrong_subskills: tuple[TensorDictBase, ...] = ()
+    mean_state: Tensor | None = None
     physics_demo: TensorDictBase | None = None
     clip: str | None = None
 
+    @property
+    def horizon(self) -> int:
+        return int(self.complex.batch_size[-1])
+
     @classmethod
     def from_episodes(cls, complex_episodes: Sequence[TensorDictBase],
-                      subskill_episodes: Sequence[Sequence[TensorDictBase]], *, num_demos: int, rollout_steps: int,
-                      complex_window: int, subskill_window: int, clip: str | None = None) -> EvalSet:
-        """From each skill's episode list (as ``source.episodes()`` gives them), the first ``num_demos``."""
-        complex_eps = list(complex_episodes)[:num_demos]
+                      subskill_episodes: Sequence[Sequence[TensorDictBase]], *, complex_window: int,
+                      subskill_window: int, max_windows: int = 64,
+                      wrong_subskill_episodes: Sequence[Sequence[TensorDictBase]] = (),
+                      mean_state: Tensor | None = None, clip: str | None = None) -> EvalSet:
+        """Non-overlapping windows of every episode given (at most ``max_windows`` per skill, spread evenly);
+        an episode shorter than its window gives none."""
+        complex_eps = list(complex_episodes)
         if not complex_eps:
             raise ValueError("no complex-skill episodes to evaluate on")
-        length = min(max(rollout_steps, complex_window), *(e.batch_size[0] for e in complex_eps))
-        subskills = []
-        for i, episodes in enumerate(subskill_episodes):
-            eps = list(episodes)[:num_demos]
-            if not eps:
-                raise ValueError(f"no episodes for subskill {i}")
-            sub_length = min(subskill_window, *(e.batch_size[0] for e in eps))
-            subskills.append(torch.stack([e[:sub_length] for e in eps]))
-        return cls(torch.stack([e[:length] for e in complex_eps]), min(complex_window, length), tuple(subskills),
-                   complex_eps[0] if clip else None, clip)
+        cut = [(i, w) for i, e in enumerate(complex_eps) for w in episode_windows(e, complex_window)]
+        if not cut:
+            raise ValueError(f"no complex-skill episode has {complex_window} steps (lengths "
+                             f"{[e.batch_size[0] for e in complex_eps]}): shorten the window or collect longer")
+        cut = _spread(cut, max_windows)
+
+        def stacked(groups: Sequence[Sequence[TensorDictBase]], what: str) -> tuple[TensorDictBase, ...]:
+            out = []
+            for i, episodes in enumerate(groups):
+                windows = [w for e in episodes for w in episode_windows(e, subskill_window)]
+                if not windows:
+                    raise ValueError(f"no {what} {i} episode has {subskill_window} steps")
+                out.append(torch.stack(_spread(windows, max_windows)))
+            return tuple(out)
+
+        return cls(torch.stack([w for _, w in cut]), torch.tensor([i for i, _ in cut]),
+                   stacked(subskill_episodes, "subskill"), stacked(wrong_subskill_episodes, "control skill"),
+                   mean_state, max(complex_eps, key=lambda e: e.batch_size[0]) if clip else None, clip)
+
+
+def _spread(items: list, limit: int) -> list:
+    """At most ``limit`` of ``items``, evenly spaced (all of them when there are fewer)."""
+    if len(items) <= limit:
+        return items
+    return [items[int(i)] for i in np.linspace(0, len(items) - 1, limit).round()]
 
 
 @torch.no_grad()
@@ -171,25 +206,90 @@ def _start_at_phase(env, phase: float) -> np.ndarray:
     return task.get_observation(physics)["state"]
 
 
-def evaluate(loss: CVAELoss, eval_set: EvalSet, *, seed: int = 0) -> dict[str, float]:
-    """Every measure of this module on ``eval_set`` (physics only when it holds a physics demo)."""
+def pose_dims(state_dim: int) -> slice:
+    """The pose entries of a state: phase, root height and the links' positions and quaternions of DeepMimic's
+    197-D state (the velocities follow); every entry for other state sizes."""
+    return slice(0, POSE_DIM) if state_dim == DEEPMIMIC_STATE_DIM else slice(0, state_dim)
+
+
+def _scores(errors: Tensor, variance: Tensor, prefix: str) -> dict[str, float]:
+    """Normalised (the headline), pose-only normalised and raw MSE of squared errors [N, T, D]."""
+    normalized = errors / variance
+    pose = pose_dims(errors.shape[-1])
+    return {f"{prefix}_mse_normalized": float(normalized.mean()),
+            f"{prefix}_mse_pose_normalized": float(normalized[..., pose].mean()),
+            f"{prefix}_mse": float(errors.mean())}
+
+
+def baselines(eval_set: EvalSet) -> dict[str, float]:
+    """The trivial predictors on the evaluation windows, scored like the model: hold the first state still for
+    the whole horizon, and predict the dataset mean state at every step."""
+    windows = eval_set.complex
+    states, demo_next = windows.get(keys.STATE), windows.get(keys.NEXT_STATE)
+    variance = eval_variance(eval_set)
+    mean = eval_set.mean_state if eval_set.mean_state is not None else states.reshape(-1, states.shape[-1]).mean(0)
+    hold = (states[:, :1] - demo_next).pow(2)
+    return {**_scores(hold, variance, "hold_still"), **_scores((mean - demo_next).pow(2), variance, "dataset_mean")}
+
+
+def eval_variance(eval_set: EvalSet) -> Tensor:
+    """Per-entry variance of the evaluation windows' states (std floored at DEFAULT_MIN_STD): normalised MSEs
+    divide by it, so predicting the windows' own mean scores 1."""
+    states = eval_set.complex.get(keys.STATE)
+    return StateNormalizer(states.shape[-1]).fit_(states).scale.pow(2)
+
+
+def _other_episode(episode: Tensor) -> Tensor:
+    """For each window, the index of the next window (cyclically) from another episode; when every window is
+    from one episode, the window half-way round (another moment of that demo)."""
+    n = len(episode)
+    out = (torch.arange(n) + n // 2) % n
+    for i in range(n):
+        for k in range(1, n):
+            if episode[(i + k) % n] != episode[i]:
+                out[i] = (i + k) % n
+                break
+    return out
+
+
+def evaluate(loss: CVAELoss, eval_set: EvalSet, *, seed: int = 0, physics: bool = True) -> dict[str, float]:
+    """Every measure of this module on ``eval_set``: generation (own z), z-sensitivity (another episode's z,
+    z = 0), zero-shot composition (sum of subskill embeddings, and of the control set's), additivity, the
+    trivial baselines, and physics (when ``physics`` and the set holds a physics demo)."""
     was_training = loss.training
     loss.eval()
     try:
-        complex_windows = eval_set.complex
-        own_z = encode(loss, complex_windows[:, : eval_set.complex_encode])
+        windows = eval_set.complex
+        variance = eval_variance(eval_set)
+        own_z = encode(loss, windows)
         subskill_z = [skill_embedding(loss, w) for w in eval_set.subskills]
-        composed = torch.stack(subskill_z).sum(0).expand_as(own_z)
-        states = complex_windows.get(keys.STATE)
-        variance = StateNormalizer(states.shape[-1]).fit_(states).scale.pow(2)
+        other = _other_episode(eval_set.complex_episode)
+        latents = {"generation": own_z, "z_shuffled": own_z[other],
+                   "z_zero": torch.zeros_like(own_z),
+                   "composition": torch.stack(subskill_z).sum(0).expand_as(own_z)}
+        if eval_set.wrong_subskills:
+            wrong = torch.stack([skill_embedding(loss, w) for w in eval_set.wrong_subskills]).sum(0)
+            latents["composition_wrong"] = wrong.expand_as(own_z)
         out = {}
-        for name, z in (("generation", own_z), ("composition", composed)):
-            errors = rollout_errors(loss, complex_windows, z)
-            out[f"{name}_mse"] = float(errors.mean())
-            out[f"{name}_mse_normalized"] = float((errors / variance).mean())
+        for name, z in latents.items():
+            out.update(_scores(rollout_errors(loss, windows, z), variance, name))
+        out["z_shuffled_other_episode"] = float((eval_set.complex_episode[other] != eval_set.complex_episode)
+                                                .float().mean())  # share of shuffled z from another episode
         out.update(additivity(own_z.mean(0), subskill_z))
-        if eval_set.physics_demo is not None:
+        out.update(baselines(eval_set))
+        if physics and eval_set.physics_demo is not None:
             out.update(policy_in_physics(loss, eval_set.physics_demo, eval_set.clip, own_z[0], seed=seed))
         return out
+    finally:
+        loss.train(was_training)
+
+
+def generation_score(loss: CVAELoss, eval_set: EvalSet) -> float:
+    """Normalised generation MSE under the windows' own encodings (what model selection minimises)."""
+    was_training = loss.training
+    loss.eval()
+    try:
+        errors = rollout_errors(loss, eval_set.complex, encode(loss, eval_set.complex))
+        return float((errors / eval_variance(eval_set)).mean())
     finally:
         loss.train(was_training)

@@ -30,7 +30,7 @@ from svae_torchrl.data import read_card
 __all__ = ["FolderLockedError", "LOCK", "dataset_fingerprint", "lock_folder", "portable_args", "used_output"]
 
 LOCK = ".lock"
-_PATH_ARGS = ("--out_dir", "--data")
+_PATH_ARGS = ("--out_dir", "--data", "--init_from")
 
 
 class FolderLockedError(RuntimeError):
