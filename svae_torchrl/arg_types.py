@@ -16,30 +16,27 @@ __all__ = ["finite_float", "non_negative_float", "non_negative_int", "one_of", "
            "strict_bool"]
 
 
-def _number(text: str, kind: type, what: str) -> int | float:
+def _number(text: str, kind: type, what: str, within: Callable[[float], bool] = math.isfinite) -> int | float:
+    """``text`` as ``kind``, finite and ``within`` its bound, else a usage error saying it expected ``what``."""
     try:
         value = kind(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
     if kind is float and not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"expected {what}, got {text!r} (not finite)")
+    if not within(value):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return value
 
 
 def positive_int(text: str) -> int:
     """An integer >= 1 (counts: steps, frames, episodes, workers, repeats)."""
-    value = _number(text, int, "an integer >= 1")
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
+    return _number(text, int, "an integer >= 1", lambda v: v >= 1)
 
 
 def non_negative_int(text: str) -> int:
     """An integer >= 0 (seeds, optional extras where 0 means none)."""
-    value = _number(text, int, "an integer >= 0")
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return value
+    return _number(text, int, "an integer >= 0", lambda v: v >= 0)
 
 
 def finite_float(text: str) -> float:
@@ -49,18 +46,12 @@ def finite_float(text: str) -> float:
 
 def positive_float(text: str) -> float:
     """A finite number > 0 (durations in seconds, rates in Hz)."""
-    value = _number(text, float, "a number > 0")
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
+    return _number(text, float, "a number > 0", lambda v: v > 0)
 
 
 def non_negative_float(text: str) -> float:
     """A finite number >= 0 (noise levels, times)."""
-    value = _number(text, float, "a number >= 0")
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
+    return _number(text, float, "a number >= 0", lambda v: v >= 0)
 
 
 def strict_bool(text: str) -> bool:

@@ -183,12 +183,7 @@ def plot_mse_curves(
         ax.legend(fontsize=8)
     band = "min-max" if spread == "minmax" else "+-1 std"
     fig.suptitle(f"State MSE over training: mean and {band} over seeds", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=120)
 
 
 @dataclass(frozen=True)
@@ -258,6 +253,18 @@ class Summary:
         body = "".join("<tr>" + "".join(f"<td>{escape(c)}</td>" for c in row) + "</tr>" for row in self._cells())
         return (f'<table class="summary"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>\n'
                 f'<p class="claim">{escape(self.claim)}</p>')
+
+
+def _save(fig, path: str | Path, *, dpi: int) -> Path:
+    """Lay out, write (parents created) and close a matplotlib figure; returns its path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
 
 
 def _first_reaching(iterations: Sequence[int] | np.ndarray, mse: Sequence[float] | np.ndarray, level: float) -> float:
@@ -397,9 +404,4 @@ def plot_heldout_figure(curves: Mapping[str, Mapping[str, Mapping[str, Sequence[
         ax.legend(fontsize=7)
     fig.suptitle("Figure 3 on held-out test windows (horizon = encoded window): mean and min-max over seeds",
                  fontsize=11)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
