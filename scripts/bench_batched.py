@@ -35,6 +35,7 @@ from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import DeepMimicPolicy
 from mjhumanoid.vector import VectorImitation
 from svae_torchrl import keys
+from svae_torchrl.arg_types import positive_int
 from svae_torchrl.envs import make_batched_env, make_env
 
 CONTROL_DT = 1 / 30
@@ -156,10 +157,10 @@ def _ratio_line(label: str, runs: dict[str, list[float]], num: str, den: str, ta
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skill", default="walk")
-    parser.add_argument("--num-envs", type=int, default=16)
-    parser.add_argument("--steps", type=int, default=600, help="control steps per contender and round")
-    parser.add_argument("--repeats", type=int, default=3, help="rounds")
-    parser.add_argument("--chunk", type=int, default=20, help="control steps per turn of a contender")
+    parser.add_argument("--num-envs", type=positive_int, default=16)
+    parser.add_argument("--steps", type=positive_int, default=600, help="control steps per contender and round")
+    parser.add_argument("--repeats", type=positive_int, default=3, help="rounds")
+    parser.add_argument("--chunk", type=positive_int, default=20, help="control steps per turn of a contender")
     parser.add_argument("--policy", action="store_true", help="also run DeepMimic's actor in the loop")
     parser.add_argument("--processes", action="store_true", help="also measure 1 against 2 processes")
     args = parser.parse_args()

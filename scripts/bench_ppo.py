@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from svae_torchrl.arg_types import positive_int
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -42,9 +44,10 @@ def ppo_rate(checkout: Path, iterations: int, extra: list[str]) -> tuple[float, 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", type=Path, required=True, help="the other checkout (its repository root)")
-    parser.add_argument("--iterations", type=int, default=4)
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--envs_per_worker", type=int, default=16, help="this checkout's batched envs per worker")
+    parser.add_argument("--iterations", type=positive_int, default=4)
+    parser.add_argument("--repeats", type=positive_int, default=2)
+    parser.add_argument("--envs_per_worker", type=positive_int, default=16,
+                        help="this checkout's batched envs per worker")
     args = parser.parse_args()
     rates: dict[str, list[tuple[float, float]]] = {"before": [], "now": []}
     for _ in range(args.repeats):

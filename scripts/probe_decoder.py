@@ -22,6 +22,7 @@ import argparse
 import torch
 
 from svae_torchrl import keys
+from svae_torchrl.arg_types import positive_int
 from svae_torchrl.data import DemoWindows
 from svae_torchrl.modules import DiagGaussianMixture, StateLayout
 from svae_torchrl.training import load_trained
@@ -78,7 +79,8 @@ def main() -> None:
     parser.add_argument("checkpoints", nargs="+")
     parser.add_argument("--data", required=True, help="held-out demonstrations (scripts/collect_demos.py)")
     parser.add_argument("--skill", default="spinkick")
-    parser.add_argument("--window", type=int, default=16, help="generated steps per window (the encoded window)")
+    parser.add_argument("--window", type=positive_int, default=16,
+                        help="generated steps per window (the encoded window)")
     args = parser.parse_args()
     windows = heldout_windows(args.data, args.skill, args.window)
     print(f"{args.skill}: {len(windows['states'])} held-out windows of {args.window} steps from {args.data}")
