@@ -29,7 +29,8 @@ from mjhumanoid.motion import Clip, available_clips
 from mjhumanoid.physics import ACTION_SIZE, DEFAULT_FALL_CONTACT_BODIES, STATE_SIZE, Physics
 from mjhumanoid.reward import ImitationReward
 
-__all__ = ["SUITE", "ALL_TASKS", "load", "Imitation", "RootAssist", "CONTROL_TIMESTEP", "DEFAULT_TIME_LIMIT"]
+__all__ = ["SUITE", "ALL_TASKS", "load", "Imitation", "RootAssist", "CONTROL_TIMESTEP", "DEFAULT_TIME_LIMIT",
+           "clip_pose_action"]
 
 CONTROL_TIMESTEP = 1 / 30  # seconds per action, DeepMimic's UpdateRate
 DEFAULT_TIME_LIMIT = 20.0  # seconds, as pybullet's DeepMimic env
@@ -44,6 +45,14 @@ ACTION_MAX = np.array([
 ])
 
 SUITE = containers.TaggedTasks()
+
+
+def clip_pose_action(physics: Physics, clip: Clip, clip_time: float, lookahead: float = CONTROL_TIMESTEP
+                     ) -> np.ndarray:
+    """The 36-D action whose PD targets are ``clip``'s pose at ``clip_time + lookahead``: an action taken at clip
+    time ``t`` is held for one control step, so it asks for the pose the clip reaches when that step ends
+    (open-loop clip tracking; :meth:`Imitation.clip_pose_action` reads the time from a running task)."""
+    return physics.pd_targets_as_action(clip.qpos(float(clip_time) + lookahead))
 
 
 @dataclass(frozen=True)
@@ -133,6 +142,11 @@ class Imitation(PicklesWithoutRecords, base.Task):
     def clip_time(self, physics: Physics) -> float:
         """Time in the clip that the current physics time corresponds to."""
         return self.start_time + float(physics.data.time)
+
+    def clip_pose_action(self, physics: Physics, time: float | None = None) -> np.ndarray:
+        """:func:`clip_pose_action` of this task's clip at clip ``time`` (default: the current clip time): the
+        clip's pose one control step ahead, as an action."""
+        return clip_pose_action(physics, self.clip, self.clip_time(physics) if time is None else time)
 
     def initialize_episode(self, physics: Physics) -> None:
         """Start on the clip: at ``start_time`` if given, else at a uniformly random time under RSI, else at 0."""

@@ -33,20 +33,19 @@ from tqdm import tqdm
 import mjhumanoid
 from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import DeepMimicPolicy
+from mjhumanoid.tasks import CONTROL_TIMESTEP, clip_pose_action
 from mjhumanoid.vector import VectorImitation
 from svae_torchrl import keys
 from svae_torchrl.arg_types import positive_int
 from svae_torchrl.envs import make_batched_env, make_env
 
-CONTROL_DT = 1 / 30
 TIME_LIMIT = 10.0
 
 
 def clip_actions(clip: str, steps: int) -> np.ndarray:
     """The clip's pose one control step ahead as PD targets, from phase 0."""
     env = mjhumanoid.load(clip, task_kwargs={"rsi": False})
-    return np.stack([env.physics.pd_targets_as_action(env.task.clip.qpos((k + 1) * CONTROL_DT))
-                     for k in range(steps)])
+    return np.stack([clip_pose_action(env.physics, env.task.clip, k * CONTROL_TIMESTEP) for k in range(steps)])
 
 
 def _chunks(n: int, size: int) -> Iterator[range]:

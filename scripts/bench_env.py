@@ -39,18 +39,17 @@ from tqdm import tqdm
 
 import mjhumanoid
 from mjhumanoid.motion import clip_path
+from mjhumanoid.tasks import CONTROL_TIMESTEP, clip_pose_action
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's pybullet_reference
 from pybullet_reference import PybulletDeepMimic  # noqa: E402
 from svae_torchrl.arg_types import non_negative_int, positive_int  # noqa: E402
 
-CONTROL_DT = 1 / 30
-
 
 def clip_actions(env, steps: int) -> np.ndarray:
     """The clip's pose as PD targets at each control step, from phase 0."""
     phys, clip = env.physics, env.task.clip
-    return np.stack([phys.pd_targets_as_action(clip.qpos((k + 1) * CONTROL_DT)) for k in range(steps)])
+    return np.stack([clip_pose_action(phys, clip, k * CONTROL_TIMESTEP) for k in range(steps)])
 
 
 def _load(clip: str, noslip: int | None, **environment_kwargs):

@@ -21,10 +21,10 @@ from collections.abc import Callable
 
 import torch
 
+from mjhumanoid.physics import STATE_SIZE
 from svae_torchrl.arg_types import non_negative_int, positive_int
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.modules import ConditionalWaveNet, StateLayout
-from svae_torchrl.modules.state_layout import DEEPMIMIC_STATE_DIM
 
 
 def median_seconds(fns: tuple[Callable[[], torch.Tensor], ...], repeats: int) -> list[float]:
@@ -46,7 +46,7 @@ def main() -> None:
     parser.add_argument("--batch", type=positive_int, nargs="+", default=[1, 32, 64], help="rollouts run together")
     parser.add_argument("--repeats", type=positive_int, default=10,
                         help="timed runs per measurement (median reported)")
-    parser.add_argument("--state-dim", type=positive_int, default=197, help="DeepMimic's state width")
+    parser.add_argument("--state-dim", type=positive_int, default=STATE_SIZE, help="DeepMimic's state width")
     parser.add_argument("--latent-dim", type=positive_int, default=TrainConfig().latent_dim, help="width of z")
     parser.add_argument("--threads", type=non_negative_int, default=0,
                         help="torch intra-op threads (0: torch's default)")
@@ -57,7 +57,7 @@ def main() -> None:
 
     torch.manual_seed(args.seed)
     config = TrainConfig().wavenet_config()
-    layout = StateLayout.deepmimic() if args.state_dim == DEEPMIMIC_STATE_DIM else None  # valid states, as trained
+    layout = StateLayout.deepmimic() if args.state_dim == STATE_SIZE else None  # valid states, as trained
     net = ConditionalWaveNet(args.state_dim, args.latent_dim, config, layout=layout).eval()
     print(f"WaveNet {config}, receptive field {net.receptive_field}, {sum(p.numel() for p in net.parameters())} "
           f"parameters; {args.steps}-step rollouts; torch {torch.__version__}, {torch.get_num_threads()} threads")

@@ -20,6 +20,7 @@ import torch
 import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy
 from mjhumanoid.motion import clip_path
+from mjhumanoid.tasks import clip_pose_action
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's pybullet_reference
 from pybullet_reference import PybulletDeepMimic  # noqa: E402
@@ -42,7 +43,7 @@ def main() -> None:
         pb.set_time(args.time)
         before = pb.state()
         if args.clip_pd:
-            action = phys.pd_targets_as_action(clip.qpos(args.time + 1 / 30))
+            action = clip_pose_action(phys, clip, args.time)
         else:
             with torch.no_grad():
                 action = DeepMimicPolicy.from_skill(args.skill)(torch.as_tensor(before, dtype=torch.float32))

@@ -38,8 +38,7 @@ def play_physics(env) -> tuple[float, float, bool]:
     phys, task = env.physics, env.task
     rewards = []
     while not ts.last():
-        t_next = task.clip_time(phys) + CONTROL_TIMESTEP
-        ts = env.step(phys.pd_targets_as_action(task.clip.qpos(t_next)))
+        ts = env.step(task.clip_pose_action(phys))
         rewards.append(ts.reward)
     return float(np.mean(rewards)), float(phys.data.time), task.fallen or task.diverged
 

@@ -29,7 +29,7 @@ def play(clip: str, rate: float, seconds: float, policy: DeepMimicPolicy | None)
     with torch.no_grad():
         while not ts.last():
             if policy is None:
-                action = phys.pd_targets_as_action(task.clip.qpos(task.clip_time(phys) + 1 / 30))
+                action = task.clip_pose_action(phys)
             else:
                 action = policy(torch.as_tensor(ts.observation["state"], dtype=torch.float32)).double().numpy()
             ts = env.step(action)

@@ -141,16 +141,16 @@ def tracking_episodes(clip: str, *, skill_id: int, num_episodes: int, max_steps:
     initialisation (seeds seed, seed + 1, ...), each action the PD targets of the clip's pose one control step
     ahead, until a fall or ``max_steps``. Open-loop tracking falls after about 1 s, so episodes are short."""
     import mjhumanoid  # physics only when asked for
+    from mjhumanoid.tasks import CONTROL_TIMESTEP
 
     episodes = []
     for i in range(num_episodes):
         env = mjhumanoid.load(clip, task_kwargs={"random": seed + i, "rsi": True},
-                              environment_kwargs={"time_limit": max_steps / 30.0 + 1e-6})
+                              environment_kwargs={"time_limit": max_steps * CONTROL_TIMESTEP + 1e-6})
         timestep, states, actions = env.reset(), [], []
         states.append(timestep.observation["state"])
         while not timestep.last() and len(actions) < max_steps:
-            target_time = env.task.clip_time(env.physics) + env.control_timestep()
-            actions.append(env.physics.pd_targets_as_action(env.task.clip.qpos(target_time)))
+            actions.append(env.task.clip_pose_action(env.physics))
             timestep = env.step(actions[-1])
             states.append(timestep.observation["state"])
         env.close()

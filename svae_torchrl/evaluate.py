@@ -39,13 +39,14 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
+from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
+from mjhumanoid.tasks import CONTROL_TIMESTEP
 from svae_torchrl import keys
 from svae_torchrl.batches import episode_windows
 from svae_torchrl.normalizer import StateNormalizer
 from svae_torchrl.objectives import CVAELoss
 
 PHASE = 0  # index of the phase in DeepMimic's 197-D state
-DEEPMIMIC_STATE_DIM, DEEPMIMIC_ACTION_DIM = 197, 36
 POSE_DIM = 2 + 15 * 7  # phase, root height, then 15 links' position (3) and quaternion (4); velocities follow
 
 
@@ -163,12 +164,12 @@ def policy_in_physics(loss: CVAELoss, demo: TensorDictBase, clip: str, z: Tensor
     import mjhumanoid  # physics only when asked for
 
     states, action_dim = demo.get(keys.STATE), demo.get(keys.ACTION).shape[-1]
-    if states.shape[-1] != DEEPMIMIC_STATE_DIM or action_dim != DEEPMIMIC_ACTION_DIM:
-        raise ValueError(f"physics evaluation needs DeepMimic's {DEEPMIMIC_STATE_DIM}-D states and "
-                         f"{DEEPMIMIC_ACTION_DIM}-D actions, got {states.shape[-1]} and {action_dim}")
+    if states.shape[-1] != STATE_SIZE or action_dim != ACTION_SIZE:
+        raise ValueError(f"physics evaluation needs DeepMimic's {STATE_SIZE}-D states and "
+                         f"{ACTION_SIZE}-D actions, got {states.shape[-1]} and {action_dim}")
     steps = states.shape[0]
     env = mjhumanoid.load(clip, task_kwargs={"random": seed, "rsi": False},
-                          environment_kwargs={"time_limit": (steps + 0.5) / 30.0})
+                          environment_kwargs={"time_limit": (steps + 0.5) * CONTROL_TIMESTEP})
     try:
         state = _start_at_phase(env, float(states[0, PHASE]))
         spec = env.action_spec()
@@ -209,7 +210,7 @@ def _start_at_phase(env, phase: float) -> np.ndarray:
 def pose_dims(state_dim: int) -> slice:
     """The pose entries of a state: phase, root height and the links' positions and quaternions of DeepMimic's
     197-D state (the velocities follow); every entry for other state sizes."""
-    return slice(0, POSE_DIM) if state_dim == DEEPMIMIC_STATE_DIM else slice(0, state_dim)
+    return slice(0, POSE_DIM) if state_dim == STATE_SIZE else slice(0, state_dim)
 
 
 def _scores(errors: Tensor, variance: Tensor, prefix: str) -> dict[str, float]:

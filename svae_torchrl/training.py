@@ -23,6 +23,7 @@ from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
 from mjhumanoid.catalogue import load_catalogue
+from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
 from svae_torchrl import keys
 from svae_torchrl.batches import CompositionBatches, EpisodeWindows, SkillSplit, tracking_episodes
 from svae_torchrl.checkpoint import (
@@ -33,7 +34,7 @@ from svae_torchrl.checkpoint import (
     set_global_rng_state,
 )
 from svae_torchrl.config import TrainConfig
-from svae_torchrl.evaluate import DEEPMIMIC_ACTION_DIM, DEEPMIMIC_STATE_DIM, EvalSet, evaluate, generation_score
+from svae_torchrl.evaluate import EvalSet, evaluate, generation_score
 from svae_torchrl.modules import (
     StateLayout,
     make_encoder_network,
@@ -76,8 +77,8 @@ def state_layout(config: TrainConfig, state_dim: int) -> StateLayout | None:
     """DeepMimic's valid-state layout when ``config.valid_states`` (which needs 197-D states), else None."""
     if not config.valid_states:
         return None
-    if state_dim != DEEPMIMIC_STATE_DIM:
-        raise ValueError(f"valid_states projects DeepMimic's {DEEPMIMIC_STATE_DIM}-D states, but the data's states "
+    if state_dim != STATE_SIZE:
+        raise ValueError(f"valid_states projects DeepMimic's {STATE_SIZE}-D states, but the data's states "
                          f"are {state_dim}-D; pass --valid_states false")
     return StateLayout.deepmimic()
 
@@ -226,7 +227,7 @@ def make_eval_set(config: TrainConfig, batches: CompositionBatches, split: str =
         complex_eps, subskill_eps, mean_state = sources[0].episodes(), [s.episodes() for s in sources[1:]], None
     controls = [getattr(skill_split(config, s, len(config.skills()) + i, config.subskill_window), split)
                 for i, s in enumerate(config.control_subskills)]
-    physical = (batches.state_dim, batches.action_dim) == (DEEPMIMIC_STATE_DIM, DEEPMIMIC_ACTION_DIM)
+    physical = (batches.state_dim, batches.action_dim) == (STATE_SIZE, ACTION_SIZE)
     clip = load_catalogue()[config.complex_skill].clip if config.physics_eval and physical else None
     return EvalSet.from_episodes(complex_eps, subskill_eps, complex_window=config.complex_window,
                                  subskill_window=config.subskill_window, max_windows=config.eval_windows,

@@ -18,7 +18,7 @@ from mjhumanoid import control_step, motion, mujoco_c, physics, reward, stable_p
 env = mjhumanoid.load("walk", task_kwargs={"random": 7})
 env.reset()
 for _ in range(20):
-    ts = env.step(env.physics.pd_targets_as_action(env.task.clip.qpos(env.task.clip_time(env.physics) + 1 / 30)))
+    ts = env.step(env.task.clip_pose_action(env.physics))
 kernels = (control_step.control_step_kernel, mujoco_c._new_data_views, physics._new_physics_record,
            stable_pd._new_controller_record, physics._new_act_record, motion._new_clip_record,
            reward._new_reward_record, control_step.new_step_record)  # the env's kernel and every record built
@@ -34,7 +34,7 @@ def _step_walk_here() -> tuple[np.ndarray, float]:
     env = mjhumanoid.load("walk", task_kwargs={"random": 7})
     env.reset()
     for _ in range(20):
-        ts = env.step(env.physics.pd_targets_as_action(env.task.clip.qpos(env.task.clip_time(env.physics) + 1 / 30)))
+        ts = env.step(env.task.clip_pose_action(env.physics))
     return ts.observation["state"], ts.reward
 
 

@@ -96,7 +96,7 @@ def test_islands_off_leaves_trajectories_bit_identical(clip):
         qpos = []
         for _ in range(45):
             phys = env.physics
-            action = phys.pd_targets_as_action(env.task.clip.qpos(env.task.clip_time(phys) + 1 / 30))
+            action = env.task.clip_pose_action(phys)
             if env.step(action + 0.2 * rng.standard_normal(action.shape)).last():
                 env.reset()
             qpos.append(phys.data.qpos.copy())

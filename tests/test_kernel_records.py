@@ -17,8 +17,7 @@ from mjhumanoid.physics import DEFAULT_FALL_CONTACT_BODIES
 
 
 def _clip_action(env) -> np.ndarray:
-    task = env.task
-    return env.physics.pd_targets_as_action(task.clip.qpos(task.clip_time(env.physics) + 1 / 30))
+    return env.task.clip_pose_action(env.physics)
 
 
 def test_a_new_timestep_after_stepping_steps_as_a_physics_built_with_it():

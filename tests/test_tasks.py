@@ -8,12 +8,12 @@ import pytest
 
 import mjhumanoid
 from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
+from mjhumanoid.tasks import CONTROL_TIMESTEP
 
 
 def _near_clip_actions(env, rng, steps: int, noise: float = 0.05) -> list[np.ndarray]:
-    phys, clip = env.physics, env.task.clip
-    t0 = env.task.start_time
-    return [phys.pd_targets_as_action(clip.qpos(t0 + (k + 1) / 30)) + noise * rng.standard_normal(ACTION_SIZE)
+    t0, task = env.task.start_time, env.task
+    return [task.clip_pose_action(env.physics, t0 + k * CONTROL_TIMESTEP) + noise * rng.standard_normal(ACTION_SIZE)
             for k in range(steps)]
 
 
@@ -151,7 +151,7 @@ def test_fused_step_gives_dm_control_timesteps_bit_for_bit(task_kwargs, flat):
     ends, steps = [], 0
     while len(ends) < 3:
         task = fused.task
-        action = fused.physics.pd_targets_as_action(task.clip.qpos(task.clip_time(fused.physics) + 1 / 30))
+        action = task.clip_pose_action(fused.physics)
         steps += 1
         if len(ends) == 1 and steps == 10:  # drop the character into the floor: its torso lands on it
             for physics in (fused.physics, plain.physics):

@@ -17,7 +17,7 @@ def _twins(clip: str, seeds: list[int], time_limit: float, **task_kwargs):
 
 
 def _near_clip(envs, rng: np.random.Generator, noise: float) -> np.ndarray:
-    actions = [e.physics.pd_targets_as_action(e.task.clip.qpos(e.task.clip_time(e.physics) + 1 / 30)) for e in envs]
+    actions = [e.task.clip_pose_action(e.physics) for e in envs]
     return np.stack(actions) + rng.normal(0.0, noise, (len(envs), 36))
 
 

@@ -19,7 +19,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-DEEPMIMIC_STATE_DIM = 197  # phase (1), root height (1), 15 links x (com 3, quaternion 4), 15 links x (lin 3, ang 3)
+from mjhumanoid.physics import STATE_SIZE
+
 DEEPMIMIC_PHASE = 0  # index of the phase
 DEEPMIMIC_NUM_LINKS = 15
 _FIRST_LINK = 2  # each link's 7 pose entries start here: com (3), then quaternion w, x, y, z (4)
@@ -58,7 +59,7 @@ class StateLayout(nn.Module):
     def deepmimic(cls) -> StateLayout:
         """DeepMimic's 197-D humanoid state (DESIGN.md: phase, root height, link poses, link velocities)."""
         starts = tuple(_FIRST_LINK + _LINK_POSE * k + 3 for k in range(DEEPMIMIC_NUM_LINKS))
-        return cls(DEEPMIMIC_STATE_DIM, phase_index=DEEPMIMIC_PHASE, quaternion_starts=starts)
+        return cls(STATE_SIZE, phase_index=DEEPMIMIC_PHASE, quaternion_starts=starts)
 
     @property
     def is_identity(self) -> bool:
