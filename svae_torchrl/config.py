@@ -1,107 +1,126 @@
-"""The training configuration: one typed, documented dataclass, with ``--key value`` command-line overrides.
+"""The training configuration: one typed, documented dataclass, read from ``--key value`` flags and config files.
 
 The defaults are a quick preset that trains at a useful rate on a 2-core CPU; every field is documented where
-it is declared. ``TrainConfig.from_args(["--objective", "nonvariational_mi", "--steps", "200"])`` gives the
-defaults with those two fields replaced; types are checked and unknown keys rejected with the known ones listed.
+it is declared, and its annotation is its type and bound (:mod:`svae_torchrl.config_cli` turns both into the
+command line). ``TrainConfig.from_args(["--objective", "nonvariational_mi", "--steps", "200"])`` gives the
+defaults with those two fields replaced; ``python -m svae_torchrl.training --config run.json --steps 600`` reads
+a file of fields (:func:`~svae_torchrl.config_cli.write_config_file` writes one) with the flags on top. Types and
+bounds are checked the same way for every source; unknown keys are rejected with the known ones listed.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import typing
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Annotated, ClassVar
 
 from mjhumanoid.catalogue import load_catalogue
+from svae_torchrl.arg_types import one_of
+from svae_torchrl.config_cli import (
+    ConfigParser,
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    check_fields,
+)
 from svae_torchrl.modules import EncoderConfig, PolicyConfig, WaveNetConfig
 from svae_torchrl.objectives._composition import TAU_SOURCES
 
 OBJECTIVES = ("cvae", "variational_mi", "nonvariational_mi", "composition_kl")
 LOGGERS = ("csv", "tensorboard")
-_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+WINDOW_GROUPS = ("complex", "subskills")
+Objective = Annotated[str, one_of(OBJECTIVES, "objective")]
+TauSource = Annotated[str, one_of(TAU_SOURCES, "tau_source")]
+WindowGroup = Annotated[str, one_of(WINDOW_GROUPS, "window group")]
+LoggerName = Annotated[str, one_of(LOGGERS, "logger")]
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything a training run depends on; saved in every checkpoint."""
 
+    #: Fields that go back to their default when a later source (file, flags) sets the other without them: a new
+    #: complex skill brings its own subskills (svae_torchrl.config_cli).
+    FOLLOWS: ClassVar[Mapping[str, str]] = {"subskills": "complex_skill"}
+
     # What to optimise (paper section 2-3; "composition_kl" is ours, not the paper's).
-    objective: str = "cvae"  # cvae (eq. 1), variational_mi (eq. 6), nonvariational_mi (eq. 7), composition_kl
+    objective: Objective = "cvae"  # cvae (eq. 1), variational_mi (eq. 6), nonvariational_mi (eq. 7), composition_kl
     complex_skill: str = "spinkick"  # a composite skill of motions/catalogue.json
     subskills: tuple[str, ...] = ()  # its subskills, in batch order; () = the catalogue's list for complex_skill
-    reconstruct: tuple[str, ...] = ("complex", "subskills")  # window groups eq. 1 reconstructs
-    lmbda: float = 0.1  # the paper's lambda: weight of the shaping term (MI bound or composition KL)
-    beta: float = 1.0  # weight of eq. 1's KL(q(z|s) || N(0, I)); 1 is the paper's CVAE
-    tau_source: str = "subskill_sum"  # MI objectives: tau~ generated from V ("subskill_sum") or from the complex
-    # window's posterior ("complex_posterior", the paper's text; I(V; tau~) = 0 then: see TrajectoryMILoss)
-    num_samples: int = 1  # N draws of (z_1:M, V, tau~) per row in the MI bound
+    reconstruct: tuple[WindowGroup, ...] = WINDOW_GROUPS  # window groups eq. 1 reconstructs
+    lmbda: NonNegativeFloat = 0.1  # the paper's lambda: weight of the shaping term (MI bound or composition KL)
+    beta: NonNegativeFloat = 1.0  # weight of eq. 1's KL(q(z|s) || N(0, I)); 1 is the paper's CVAE
+    tau_source: TauSource = "subskill_sum"  # MI objectives: tau~ generated from V ("subskill_sum") or from the
+    # complex window's posterior ("complex_posterior", the paper's text; I(V; tau~) = 0 then: see TrajectoryMILoss)
+    num_samples: PositiveInt = 1  # N draws of (z_1:M, V, tau~) per row in the MI bound
 
     # Data.
     data: str = ""  # demonstrations root (svae_torchrl.data.DemoWindows); "" = clip-tracking rollouts (below)
-    tracking_episodes: int = 8  # without --data: episodes per skill of clip-PD tracking in mjhumanoid (RSI)
-    tracking_steps: int = 90  # without --data: control steps per tracking episode at most (30 Hz)
-    complex_window: int = 16  # T_c: transitions per complex-skill window
-    subskill_window: int = 16  # T_s: transitions per subskill window
-    batch_size: int = 16  # rows per composition batch (one complex + M subskill windows each)
+    tracking_episodes: PositiveInt = 8  # without --data: episodes per skill of clip-PD tracking in mjhumanoid (RSI)
+    tracking_steps: PositiveInt = 90  # without --data: control steps per tracking episode at most (30 Hz)
+    complex_window: PositiveInt = 16  # T_c: transitions per complex-skill window
+    subskill_window: PositiveInt = 16  # T_s: transitions per subskill window
+    batch_size: PositiveInt = 16  # rows per composition batch (one complex + M subskill windows each)
     normalize_states: bool = True  # networks read states less the training data's per-dim mean, over its std
-    state_std_floor: float = 0.05  # floor of that std (state units), for dims nearly constant in the data
+    state_std_floor: PositiveFloat = 0.05  # floor of that std (state units), for dims nearly constant in the data
 
     # The decoder trained the way it is used (svae_torchrl/objectives/cvae.py, modules/wavenet.py, issue 12).
-    rollout_weight: float = 10.0  # weight of the free-running term: MSE (state stds) of the decoder's own cached
-    # rollout over each reconstructed window, from its first state under its z; 0 = teacher forcing only (paper)
-    rollout_noise: float = 0.05  # std of the Gaussian noise added to every fed-back state of that rollout (state
-    # stds): the decoder learns to steer back from states off the demonstrations
+    rollout_weight: NonNegativeFloat = 10.0  # weight of the free-running term: MSE (state stds) of the decoder's
+    # own cached rollout over each reconstructed window, from its first state under its z; 0 = teacher forcing
+    # only (paper)
+    rollout_noise: NonNegativeFloat = 0.05  # std of the Gaussian noise added to every fed-back state of that
+    # rollout (state stds): the decoder learns to steer back from states off the demonstrations
     normalize_deltas: bool = True  # the decoder predicts (s_t+1 - s_t - mean) / std with the deltas' own mean and
     # std, fitted once to the training demonstrations like the state normaliser (false: deltas over the state std)
-    delta_std_floor: float = 1e-3  # floor of that std (state units), for entries that barely move per step
+    delta_std_floor: PositiveFloat = 1e-3  # floor of that std (state units), for entries that barely move per step
     valid_states: bool = True  # generated states are projected onto valid DeepMimic states in every rollout
     # (training, tau~, evaluation): unit link quaternions with w >= 0, predicted phase wrapped to [0, 1), phase
     # deltas wrapped to [-0.5, 0.5); needs the 197-D state (false for other data: no projection)
 
     # Model sizes.
-    latent_dim: int = 16  # dimension of z
-    encoder_hidden: int = 64  # BiLSTM units per direction (encoder and Q_alpha)
-    attention_size: int = 32  # width of the attention scorer
-    wavenet_channels: int = 32  # residual and skip channels of the state decoder
-    wavenet_dilations: tuple[int, ...] = (1, 2, 4, 8)  # one dilation stack (kernel 2: receptive field 16)
-    num_mixtures: int = 1  # Gaussian components per next state
-    policy_hidden: tuple[int, ...] = (128, 128)  # policy MLP hidden layers
+    latent_dim: PositiveInt = 16  # dimension of z
+    encoder_hidden: PositiveInt = 64  # BiLSTM units per direction (encoder and Q_alpha)
+    attention_size: PositiveInt = 32  # width of the attention scorer
+    wavenet_channels: PositiveInt = 32  # residual and skip channels of the state decoder
+    wavenet_dilations: tuple[PositiveInt, ...] = (1, 2, 4, 8)  # one dilation stack (kernel 2: receptive field 16)
+    num_mixtures: PositiveInt = 1  # Gaussian components per next state
+    policy_hidden: tuple[PositiveInt, ...] = (128, 128)  # policy MLP hidden layers
 
     # Optimisation.
-    seed: int = 0  # seeds torch, numpy, python's random and the window samplers
-    lr: float = 1e-3  # Adam learning rate
-    max_grad_norm: float = 10.0  # gradient-norm clip; 0 disables
-    steps: int = 300  # optimiser steps in all (a resumed run continues up to this)
+    seed: NonNegativeInt = 0  # seeds torch, numpy, python's random and the window samplers
+    lr: PositiveFloat = 1e-3  # Adam learning rate
+    max_grad_norm: NonNegativeFloat = 10.0  # gradient-norm clip; 0 disables
+    steps: PositiveInt = 300  # optimiser steps in all (a resumed run continues up to this)
 
     # Held-out protocol (svae_torchrl.batches.SkillSplit, svae_torchrl.evaluate): episode splits, falls,
     # evaluation windows, model selection, the zero-shot and bootstrap protocols.
-    test_fraction: float = 0.25  # share of each skill's episodes held out as the test split (never trained on
+    test_fraction: PositiveFloat = 0.25  # share of each skill's episodes held out as the test split (never trained on
     #   or selected on; every reported generation MSE is on it)
-    validation_fraction: float = 0.25  # share held out for model selection (validation generation MSE)
-    split_seed: int = 0  # seeds the episode split; the same for every training seed, so seeds pair
-    fall_margin: int = 15  # steps cut from the end of an episode that ends in a fall (0.5 s: already going down)
+    validation_fraction: PositiveFloat = 0.25  # share held out for model selection (validation generation MSE)
+    split_seed: NonNegativeInt = 0  # seeds the episode split; the same for every training seed, so seeds pair
+    fall_margin: NonNegativeInt = 15  # steps cut from the end of an episode that ends in a fall (0.5 s: already
+    #   going down)
     train_on_complex: bool = True  # false = zero-shot protocol: no complex-skill demo reaches training; the
     #   complex slot of each batch row holds pooled subskill windows
     control_subskills: tuple[str, ...] = ()  # the zero-shot control: a wrong subskill set (held-out demos)
     init_from: str = ""  # checkpoint whose model weights (normaliser included) start this run (bootstrap)
-    eval_interval: int = 50  # evaluate on the test and validation windows every this many steps
-    eval_windows: int = 64  # at most this many non-overlapping held-out windows per skill per evaluation
+    eval_interval: NonNegativeInt = 50  # evaluate on the test and validation windows every this many steps
+    eval_windows: PositiveInt = 64  # at most this many non-overlapping held-out windows per skill per evaluation
     #   (horizon = the encoded window, complex_window)
     physics_eval: bool = True  # also run the policy in mjhumanoid physics (needs 197-D states, 36-D actions)
-    log_interval: int = 10  # log training losses every this many steps
-    checkpoint_interval: int = 50  # write out_dir/checkpoint.pt every this many steps (and at the end)
+    log_interval: NonNegativeInt = 10  # log training losses every this many steps
+    checkpoint_interval: NonNegativeInt = 50  # write out_dir/checkpoint.pt every this many steps (and at the end)
     out_dir: str = "runs/default"  # checkpoint and logs (out_dir/logs/scalars/*.csv)
-    logger: str = "csv"  # "csv" (torchrl CSVLogger) or "tensorboard" (needs the tensorboard package)
+    logger: LoggerName = "csv"  # "csv" (torchrl CSVLogger) or "tensorboard" (needs the tensorboard package)
     progress: bool = True  # tqdm progress bar
     resume: bool = False  # continue from out_dir/checkpoint.pt (config must match, steps may grow)
     overwrite: bool = False  # start afresh in an out_dir holding an earlier run (its checkpoint and logs go)
 
     def __post_init__(self) -> None:
+        check_fields(self)  # each field's type and bound, as its annotation says
         catalogue = load_catalogue()
-        _check_choice("objective", self.objective, OBJECTIVES)
-        _check_choice("tau_source", self.tau_source, TAU_SOURCES)
-        _check_choice("logger", self.logger, LOGGERS)
         if self.complex_skill not in catalogue:
             raise ValueError(f"complex_skill {self.complex_skill!r} is not in the catalogue: {sorted(catalogue)}")
         if not self.subskills:
@@ -112,34 +131,17 @@ class TrainConfig:
         unknown = [s for s in self.subskills if s not in catalogue]
         if unknown:
             raise ValueError(f"subskills {unknown} are not in the catalogue: {sorted(catalogue)}")
-        if not self.reconstruct or any(g not in ("complex", "subskills") for g in self.reconstruct):
+        if not self.reconstruct:
             raise ValueError(f"reconstruct must name 'complex' and/or 'subskills', got {self.reconstruct}")
-        for name in ("num_samples", "tracking_episodes", "tracking_steps", "complex_window", "subskill_window",
-                     "batch_size", "latent_dim", "encoder_hidden", "attention_size", "wavenet_channels",
-                     "num_mixtures", "steps", "eval_windows"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("eval_interval", "log_interval", "checkpoint_interval", "max_grad_norm", "fall_margin"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0 (0 disables), got {getattr(self, name)}")
         if self.complex_window < 2 and self.objective in ("variational_mi", "nonvariational_mi"):
             raise ValueError("the MI objectives need complex_window >= 2 to generate tau~")
-        if not (0 < self.test_fraction and 0 < self.validation_fraction
-                and self.test_fraction + self.validation_fraction < 1):
-            raise ValueError(f"need test_fraction, validation_fraction > 0 with a sum < 1; got "
+        if self.test_fraction + self.validation_fraction >= 1:
+            raise ValueError(f"need test_fraction + validation_fraction < 1; got "
                              f"{self.test_fraction}, {self.validation_fraction}")
         unknown_controls = [s for s in self.control_subskills if s not in catalogue]
         if unknown_controls:
             raise ValueError(f"control_subskills {unknown_controls} are not in the catalogue: {sorted(catalogue)}")
-        if self.state_std_floor <= 0 or self.delta_std_floor <= 0:
-            raise ValueError(f"state_std_floor and delta_std_floor must be > 0, got {self.state_std_floor}, "
-                             f"{self.delta_std_floor}")
-        if self.rollout_weight < 0 or self.rollout_noise < 0:
-            raise ValueError(f"rollout_weight and rollout_noise must be >= 0, got {self.rollout_weight}, "
-                             f"{self.rollout_noise}")
-        if self.lr <= 0 or self.lmbda < 0 or self.beta < 0:
-            raise ValueError(f"need lr > 0, lmbda >= 0, beta >= 0; got {self.lr}, {self.lmbda}, {self.beta}")
-        if not self.wavenet_dilations or min(self.wavenet_dilations) < 1 or not self.policy_hidden:
+        if not self.wavenet_dilations or not self.policy_hidden:
             raise ValueError("wavenet_dilations and policy_hidden must be non-empty lists of positive integers")
 
     # ---- the module configs these sizes describe ----------------------------------------------------------
@@ -162,62 +164,15 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict[str, object]) -> TrainConfig:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    def from_dict(cls, values: Mapping[str, object]) -> TrainConfig:
+        return cls(**values)
 
     @classmethod
     def from_args(cls, argv: Sequence[str], base: TrainConfig | None = None) -> TrainConfig:
-        """``base`` (default: the defaults) with ``--key value`` / ``--key=value`` overrides.
+        """``base`` (default: the defaults) with ``--key value`` / ``--key=value`` overrides (and ``--config FILE``).
 
         Keys may use dashes or underscores; tuples are comma-separated (``--subskills kick,spin``); a bool key
-        given with no value means true (``--resume``).
+        given with no value means true (``--resume``). Raises :class:`~svae_torchrl.config_cli.ConfigError` (a
+        ValueError) naming the key for a usage error.
         """
-        base = base or cls()
-        hints = typing.get_type_hints(cls)
-        names = [f.name for f in dataclasses.fields(cls)]
-        overrides: dict[str, object] = {}
-        args = list(argv)
-        while args:
-            token = args.pop(0)
-            if not token.startswith("--") or token == "--":
-                raise ValueError(f"expected --key value, got {token!r} (keys: {', '.join(names)})")
-            key, _, value = token[2:].partition("=")
-            key = key.replace("-", "_")
-            if key not in hints:
-                close = difflib.get_close_matches(key, names, n=3)
-                hint = f"; did you mean {', '.join('--' + c for c in close)}?" if close else ""
-                raise ValueError(f"unknown config key --{key}{hint} (keys: {', '.join(names)})")
-            if not value and "=" not in token:
-                if hints[key] is bool and (not args or args[0].startswith("--")):
-                    value = "true"
-                elif not args:
-                    raise ValueError(f"--{key} needs a value")
-                else:
-                    value = args.pop(0)
-            overrides[key] = _parse(key, value, hints[key])
-        if "complex_skill" in overrides and "subskills" not in overrides:
-            overrides["subskills"] = ()  # a new complex skill brings its own subskills from the catalogue
-        return dataclasses.replace(base, **overrides)
-
-
-def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
-
-
-def _parse(key: str, text: str, kind: object) -> object:
-    """Parse a command-line value as the field's type: int, float, bool, str or tuple[int | str, ...]."""
-    try:
-        if kind is bool:
-            if text.lower() not in (*_TRUE, *_FALSE):
-                raise ValueError(f"expected one of {_TRUE + _FALSE}")
-            return text.lower() in _TRUE
-        if kind is int or kind is float or kind is str:
-            return kind(text)
-        if typing.get_origin(kind) is tuple:
-            item = typing.get_args(kind)[0]
-            return tuple(item(part) for part in text.split(",") if part.strip())
-    except ValueError as err:
-        raise ValueError(f"--{key}: cannot read {text!r} as {getattr(kind, '__name__', kind)} ({err})") from err
-    raise TypeError(f"--{key}: unsupported field type {kind}")
-
+        return ConfigParser(cls).parse(argv, base)[0]

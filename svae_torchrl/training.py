@@ -7,7 +7,7 @@ and resumable exactly (see :mod:`svae_torchrl.checkpoint`).
 
 from __future__ import annotations
 
-import dataclasses
+import argparse
 import errno
 import json
 import random
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.record.loggers import Logger
+from torchrl.record.loggers import Logger, get_logger
 from tqdm import tqdm
 
 from mjhumanoid.catalogue import load_catalogue
@@ -34,6 +34,7 @@ from svae_torchrl.checkpoint import (
     set_global_rng_state,
 )
 from svae_torchrl.config import TrainConfig
+from svae_torchrl.config_cli import ConfigParser
 from svae_torchrl.evaluate import EvalSet, evaluate, generation_score
 from svae_torchrl.modules import (
     StateLayout,
@@ -235,16 +236,14 @@ def make_eval_set(config: TrainConfig, batches: CompositionBatches, split: str =
 
 
 def make_logger(config: TrainConfig) -> Logger:
-    """A TorchRL logger writing under ``out_dir/logs`` (CSV: ``scalars/<name>.csv``, rows ``step,value``)."""
-    if config.logger == "tensorboard":
-        try:
-            from torchrl.record.loggers.tensorboard import TensorboardLogger
-            return TensorboardLogger(exp_name="logs", log_dir=config.out_dir)
-        except ImportError as err:
-            raise RuntimeError(f"--logger tensorboard needs the tensorboard package ({err}); "
-                               "use --logger csv") from err
-    from torchrl.record.loggers import CSVLogger
-    return CSVLogger(exp_name="logs", log_dir=config.out_dir)
+    """TorchRL's ``config.logger`` logger (``torchrl.record.loggers.get_logger``) writing under ``out_dir/logs``.
+    CSV: ``scalars/<name>.csv`` with rows ``step,value``, which a resumed run truncates to its checkpoint's step
+    (:func:`_truncate_csv_logs`) and the reproduction reads."""
+    try:
+        return get_logger(config.logger, logger_name=config.out_dir, experiment_name="logs")
+    except ImportError as err:  # tensorboard is optional
+        raise RuntimeError(f"--logger {config.logger} needs a package that is not installed ({err}); "
+                           "use --logger csv") from err
 
 
 def train(config: TrainConfig, batches: CompositionBatches | None = None, *, stop_after: int | None = None
@@ -401,30 +400,38 @@ def _truncate_csv_logs(folder: Path, step: int) -> None:
         atomic_write_text(csv, "".join(r for r in whole if int(r.split(",", 1)[0]) <= step))
 
 
-_USAGE = """Train the trajectory CVAE with one of the paper's objectives (or ours); every config field is an override.
+_EXAMPLES = """examples:
+  python -m svae_torchrl.training --objective nonvariational_mi --steps 300 --out_dir runs/nvmi
+  python -m svae_torchrl.training --out_dir runs/nvmi --steps 600 --resume    # continue exactly where it stopped
+  python -m svae_torchrl.training --config runs/nvmi/config.json --seed 1 --out_dir runs/nvmi_s1
+  python -m svae_torchrl.training --data demos/ --objective variational_mi    # recorded demonstrations
 
-    python scripts/train.py --objective nonvariational_mi --steps 300 --out_dir runs/nvmi
-    python scripts/train.py --out_dir runs/nvmi --steps 600 --resume      # continue exactly where it stopped
-    python scripts/train.py --data demos/ --objective variational_mi      # recorded demonstrations (DemoWindows)
-
-Fields, types and defaults: svae_torchrl/config.py (``--help`` lists them). Writes out_dir/checkpoint.pt and
-TorchRL CSV logs under out_dir/logs/scalars/ (train/*.csv every log_interval, eval/*.csv every eval_interval).
+--config reads a JSON or TOML file of TrainConfig fields (svae_torchrl/config.py; the reproduction writes one per
+run); flags given with it override it. Writes out_dir/checkpoint.pt and TorchRL CSV logs under
+out_dir/logs/scalars/ (train/*.csv every log_interval, eval/*.csv every eval_interval).
 """
 
 
-def main(argv: list[str]) -> None:
-    if {"-h", "--help"} & set(argv):
-        print(_USAGE)
-        for f in dataclasses.fields(TrainConfig):
-            print(f"  --{f.name} (default {f.default!r})")
-        return
+def config_parser(prog: str | None = None) -> ConfigParser[TrainConfig]:
+    """The training command line: a flag per TrainConfig field and ``--config FILE``."""
+    return ConfigParser(TrainConfig, prog=prog, epilog=_EXAMPLES,
+                        formatter_class=argparse.RawDescriptionHelpFormatter,
+                        description="Train the trajectory CVAE with one of the paper's objectives (or ours).")
+
+
+def main(argv: list[str], prog: str | None = None) -> None:
+    """The command line: a usage error exits 2 before anything is written; a run that cannot start or go on (a
+    locked or used folder, a refused resume, a full disk) exits 1 with the reason; else train and print the last
+    loss, the evaluations and the checkpoint."""
+    config, _ = config_parser(prog).parse_or_exit(argv)
     try:
-        config = TrainConfig.from_args(argv)
-    except ValueError as err:  # a usage error, as argparse reports one
-        print(f"usage: python -m svae_torchrl.training [--key value ...] (--help lists the keys)\n"
-              f"train: error: {err}", file=sys.stderr)
-        sys.exit(2)
-    result = train(config)
+        result = train(config)
+    except (ValueError, FolderLockedError, DiskFullError) as err:
+        sys.exit(f"train: {err}")
+    except OSError as err:  # e.g. the CSV logger's own write on a full disk
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        sys.exit(f"train: no space left on the device ({err}); free some space and rerun with --resume")
     last = max(result.losses) if result.losses else None
     if last is not None:
         print(f"step {last}: loss {result.losses[last]:.6g}")
@@ -434,11 +441,4 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main(sys.argv[1:])
-    except (ValueError, FolderLockedError, DiskFullError) as err:
-        sys.exit(f"train: {err}")
-    except OSError as err:  # e.g. the CSV logger's own write on a full disk
-        if err.errno not in (errno.ENOSPC, errno.EDQUOT):
-            raise
-        sys.exit(f"train: no space left on the device ({err}); free some space and rerun with --resume")
+    main(sys.argv[1:], prog="python -m svae_torchrl.training")

@@ -28,7 +28,8 @@ CASES = [
     (["scripts/bench_env.py", "--steps", "-10"], "--steps: expected an integer >= 1"),
     (["scripts/bench_train.py", "--steps", "-1"], "--steps: expected an integer >= 1"),
     (["scripts/reproduce.py", "--out", "{tmp}/r", "--seeds", "0"], "--seeds: expected an integer >= 1"),
-    (["scripts/train.py", "--steps", "-10", "--out_dir", "{tmp}/run"], "steps must be >= 1"),
+    (["scripts/train.py", "--steps", "-10", "--out_dir", "{tmp}/run"], "--steps: expected an integer >= 1"),
+    (["-m", "svae_torchrl.training", "--config", "{tmp}/none.json"], "none.json: no such config file"),
 ]
 
 

@@ -17,6 +17,7 @@ from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.collect import collect_skill
 from svae_torchrl.config import OBJECTIVES, TrainConfig
+from svae_torchrl.config_cli import write_config_file
 from svae_torchrl.training import make_batches, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,13 +60,13 @@ def test_overrides_are_typed_and_unknown_keys_are_rejected():
     assert TrainConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="unknown config key --stpes; did you mean --steps"):
         TrainConfig.from_args(["--stpes", "3"])
-    with pytest.raises(ValueError, match="cannot read 'many' as int"):
+    with pytest.raises(ValueError, match="--steps: expected an integer >= 1, got 'many'"):
         TrainConfig.from_args(["--steps", "many"])
-    with pytest.raises(ValueError, match="objective must be one of"):
+    with pytest.raises(ValueError, match="unknown objective 'elbo'; choose from cvae"):
         TrainConfig.from_args(["--objective", "elbo"])
     with pytest.raises(ValueError, match="no subskills in the catalogue"):
         TrainConfig(complex_skill="walk")
-    with pytest.raises(ValueError, match="needs a value"):
+    with pytest.raises(ValueError, match="--steps: expected one argument"):
         TrainConfig.from_args(["--steps"])
 
 
@@ -184,13 +185,15 @@ def test_checkpoints_are_plain_and_resuming_with_another_config_fails(tmp_path):
 
 def test_train_script_runs_on_physics_rollouts_and_resumes(tmp_path):
     """scripts/train.py on its default data (clip-tracking rollouts in mjhumanoid, 197-D), with the physics
-    evaluation: 2 steps, then --resume to 3; the result equals an uninterrupted in-process run."""
+    evaluation: 2 steps; then ``python -m svae_torchrl.training --config`` of that run with ``--steps 3 --resume``
+    on top; the result equals an uninterrupted in-process run."""
     args = [*TINY, "--out_dir", str(tmp_path / "script"), "--objective", "composition_kl", "--tracking_episodes",
             "1", "--tracking_steps", "20", "--eval_interval", "1", "--log_interval", "1"]
     env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}
-    for steps in (["--steps", "2"], ["--steps", "3", "--resume"]):
-        run = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *args, *steps], env=env,
-                             capture_output=True, text=True, timeout=120)
+    config = write_config_file(TrainConfig.from_args([*args, "--steps", "2"]), tmp_path / "config.json")
+    for command in ([str(ROOT / "scripts" / "train.py"), *args, "--steps", "2"],
+                    ["-m", "svae_torchrl.training", "--config", str(config), "--steps", "3", "--resume"]):
+        run = subprocess.run([sys.executable, *command], env=env, capture_output=True, text=True, timeout=120)
         assert run.returncode == 0, run.stderr[-2000:]
     reference = train(TrainConfig.from_args([*args, "--out_dir", str(tmp_path / "reference"), "--steps", "3"]))
     assert csv_rows(tmp_path / "script", "train/loss") == reference.losses
