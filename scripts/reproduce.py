@@ -46,9 +46,10 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--expert", type=_expert, action="append", default=[], metavar="SKILL=EXPERT",
                         help=f"expert of a skill's demonstrations: {', '.join(EXPERT_SPECS)}")
     parser.add_argument("--train-arg", action="append", default=[], metavar="'--key value'",
-                        help="extra scripts/train.py arguments for every run (repeatable)")
+                        help="training flags (python -m svae_torchrl.training --help) on top of every run's "
+                             "config (repeatable)")
     parser.add_argument("--override", nargs=2, action="append", default=[], metavar=("PATTERN", "ARGS"),
-                        help="extra scripts/train.py arguments for the runs whose id (task/objective/seedK) "
+                        help="training flags on top of the config of the runs whose id (task/objective/seedK) "
                              "matches the fnmatch PATTERN (repeatable)")
     args = parser.parse_args(argv)
 

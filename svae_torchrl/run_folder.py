@@ -4,9 +4,9 @@
   second writer is refused at once with :class:`FolderLockedError` naming the holder (pid, host, command, start).
   The kernel drops the lock when its process dies, even by ``kill -9``, so a dead writer's lock never blocks a
   rerun (the file's old contents are just overwritten by the next holder).
-* :func:`portable_args`: command-line arguments with the paths of ``--out_dir`` and ``--data`` written relative to
-  the run folder, so a run recorded as ``--out /abs/dir`` is the same run as ``--out dir`` from the parent, and a
-  moved output folder (with its dataset inside) is still the same run.
+* :func:`portable_config`: a run's config values with its paths (``out_dir``, ``data``, ``init_from``) written
+  relative to the run folder, so a run recorded as ``--out /abs/dir`` is the same run as ``--out dir`` from the
+  parent, and a moved output folder (with its dataset inside) is still the same run.
 * :func:`dataset_fingerprint`: what identifies a dataset independently of where it lies: the SHA-256s its card
   records for the skills used.
 * :func:`used_output`: what a previous run left in a training folder (checkpoint, logs).
@@ -21,16 +21,17 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
 from svae_torchrl.data import read_card
 
-__all__ = ["FolderLockedError", "LOCK", "dataset_fingerprint", "lock_folder", "portable_args", "used_output"]
+__all__ = ["FolderLockedError", "LOCK", "PATH_FIELDS", "dataset_fingerprint", "lock_folder", "portable_config",
+           "used_output"]
 
 LOCK = ".lock"
-_PATH_ARGS = ("--out_dir", "--data", "--init_from")
+PATH_FIELDS = ("out_dir", "data", "init_from")  # the TrainConfig fields that are paths
 
 
 class FolderLockedError(RuntimeError):
@@ -72,16 +73,17 @@ def lock_folder(folder: str | os.PathLike) -> Iterator[Path]:
         os.close(fd)  # closing drops the flock
 
 
-def portable_args(args: Sequence[str], run_dir: str | os.PathLike, *, stored: bool = False) -> list[str]:
-    """``args`` with the values of ``--out_dir`` and ``--data`` as paths relative to ``run_dir``, so two
-    spellings or a moved folder compare equal. Relative values are read from the current directory, or from
-    ``run_dir`` when ``stored`` (arguments that this function wrote before)."""
+def portable_config(values: Mapping[str, object], run_dir: str | os.PathLike, *, stored: bool = False
+                    ) -> dict[str, object]:
+    """A config's ``values`` as JSON types (tuples as lists), with the non-empty :data:`PATH_FIELDS` as paths
+    relative to ``run_dir``, so two spellings or a moved folder compare equal. Relative paths are read from the
+    current directory, or from ``run_dir`` when ``stored`` (values that this function wrote before)."""
     base = Path(run_dir).resolve()
-    out = list(args)
-    for i, token in enumerate(out[:-1]):
-        if token in _PATH_ARGS and out[i + 1]:
-            value = base / out[i + 1] if stored else Path(out[i + 1])
-            out[i + 1] = os.path.relpath(value.resolve(), base)
+    out = json.loads(json.dumps(dict(values)))
+    for key in PATH_FIELDS:
+        if out.get(key):
+            value = base / out[key] if stored else Path(out[key])
+            out[key] = os.path.relpath(value.resolve(), base)
     return out
 
 

@@ -6,6 +6,7 @@ the same folder, which must skip what finished.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -16,6 +17,8 @@ import cv2
 import pytest
 from matplotlib.image import imread
 
+from svae_torchrl.checkpoint import load_checkpoint
+from svae_torchrl.config import TrainConfig
 from svae_torchrl.presets import PRESETS
 from svae_torchrl.reproduce.demos import check_windows
 
@@ -78,6 +81,12 @@ def test_every_stage_writes_a_valid_output(first):
     summary = (out / "summary.md").read_text()
     assert "| backflip | cvae | 1 |" in summary and "| backflip | composition_kl | 1 |" in summary
 
+    run = out / "runs" / "backflip" / "composition_kl" / "seed0"  # its config.json is the record of the run
+    recorded = TrainConfig.from_args(["--config", str(run / "config.json")])
+    trained = TrainConfig.from_dict(load_checkpoint(run / "checkpoint.pt")["config"])
+    assert dataclasses.replace(trained, overwrite=False) == recorded and recorded.steps == SMOKE.steps
+    assert f"-m svae_torchrl.training --config {run / 'config.json'} --overwrite" in (run / "train.log").read_text()
+
 
 def test_results_json_holds_the_held_out_protocol(first):
     """results.json: baselines, held-out generation MSE per seed, z-sensitivity, zero-shot and its controls,
@@ -110,7 +119,8 @@ def test_a_crashed_run_is_reported_and_the_others_finish(first):
         "backflip/zeroshot/cvae/seed0": "done", "backflip/bootstrap/cvae/seed0": "done",
         "backflip/zeroshot/nonvariational_mi/seed0": "failed", "backflip/bootstrap/nonvariational_mi/seed0": "failed"}
     assert f"[train] FAILED {BROKEN}" in proc.stdout + proc.stderr
-    assert "got &#x27;bogus&#x27;" in (out / "report.html").read_text()
+    assert "unknown objective &#x27;bogus&#x27;" in (out / "report.html").read_text()
+    assert not (out / "runs" / BROKEN).exists()  # refused while planning: never started, nothing written
     assert f"CRASHED RUN {BROKEN}" in (out / "report.html").read_text()
     for objective in ("cvae", "composition_kl"):
         assert (out / "runs" / "backflip" / objective / "seed0" / "done.json").is_file()
@@ -151,8 +161,10 @@ def test_presets_fit_the_question():
     assert cycle_steps("backflip") == 53 and len(PRESETS["sweep"].lambdas) >= 4
     specs = {s.id: s for s in plan_runs(PRESETS["quick"], Path("o"), Path("d"))}
     zeroshot, boot = specs["spinkick/zeroshot/cvae/seed1"], specs["spinkick/bootstrap/cvae/seed1"]
-    assert "--train_on_complex" in zeroshot.args and "spinkick/zeroshot/cvae/seed1/selected.pt" in " ".join(boot.args)
-    assert "roll" in specs["spinkick/cvae/seed0"].args  # the wrong-subskill control set
+    assert not zeroshot.config.train_on_complex and zeroshot.config.steps == PRESETS["quick"].protocol_steps
+    assert boot.config.init_from == str(Path("o/runs/spinkick/zeroshot/cvae/seed1/selected.pt").absolute())
+    assert specs["spinkick/cvae/seed0"].config.control_subskills == ("roll",)  # the wrong-subskill control set
+    assert specs["spinkick/cvae/seed0"].config.complex_window == 32  # the preset's train_args
     assert not any("zeroshot/composition_kl" in i for i in specs)
     sweep = {s.id for s in plan_runs(PRESETS["sweep"], Path("o"), Path("d"))}
     assert {f"backflip/composition_kl@lmbda{v:g}/seed0" for v in PRESETS["sweep"].lambdas} <= sweep

@@ -18,8 +18,10 @@ from clip_windows import COMPLEX, SUBSKILLS, TINY_TRAIN_ARGS, clip_episode
 from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.collect import collect_skill
 from svae_torchrl.config import TrainConfig
-from svae_torchrl.reproduce.runs import DONE, RunSpec, _finished_before, execute
-from svae_torchrl.run_folder import FolderLockedError, lock_folder, portable_args
+from svae_torchrl.config_cli import write_config_file
+from svae_torchrl.presets import PRESETS
+from svae_torchrl.reproduce.runs import CONFIG, DONE, RunSpec, _finished_before, execute, plan_runs
+from svae_torchrl.run_folder import FolderLockedError, lock_folder
 from svae_torchrl.training import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,26 +106,38 @@ def test_a_moved_run_and_dataset_resume_and_another_dataset_is_refused(two_datas
 def test_done_records_compare_paths_relative_to_the_run(tmp_path, monkeypatch):
     run = tmp_path / "out" / "runs" / "kick" / "cvae" / "seed0"
     run.mkdir(parents=True)
-    absolute = RunSpec("kick", "cvae", 0, run, ("--data", str(tmp_path / "out" / "demos"), "--out_dir", str(run)))
-    (run / DONE).write_text(json.dumps({"args": portable_args(absolute.args, run), "wall_s": 1.5}))
+    config = TrainConfig(complex_skill="kick", subskills=("spin",), data=str(tmp_path / "out" / "demos"),
+                         out_dir=str(run))
+    (run / DONE).write_text(json.dumps({"config": RunSpec("kick", "cvae", 0, run, config).record(), "wall_s": 1.5}))
     monkeypatch.chdir(tmp_path)
     relative = RunSpec("kick", "cvae", 0, Path("out/runs/kick/cvae/seed0"),
-                       ("--data", "out/demos", "--out_dir", "out/runs/kick/cvae/seed0"))
+                       dataclasses.replace(config, data="out/demos", out_dir="out/runs/kick/cvae/seed0"))
     assert _finished_before(relative)["wall_s"] == 1.5
-    (run / DONE).write_text(json.dumps({"args": list(absolute.args), "wall_s": 2.5}))  # an older, absolute record
-    assert _finished_before(relative)["wall_s"] == 2.5
-    other = dataclasses.replace(relative, args=("--data", "elsewhere", "--out_dir", "out/runs/kick/cvae/seed0"))
-    assert _finished_before(other) is None
+    for changed in ({"data": "elsewhere"}, {"lr": 0.01}):
+        assert _finished_before(dataclasses.replace(relative, config=dataclasses.replace(config, **changed))) is None
+    # Records written before runs had config files hold the train.py arguments: relative to the run, or absolute.
+    for data, out_dir in (("../../../../demos", "."), (str(tmp_path / "out" / "demos"), str(run))):
+        args = ["--complex_skill", "kick", "--subskills", "spin", "--data", data, "--out_dir", out_dir]
+        (run / DONE).write_text(json.dumps({"args": args, "wall_s": 2.5}))
+        assert _finished_before(relative)["wall_s"] == 2.5
+    (run / DONE).write_text(json.dumps({"args": ["--data", "../../../../demos", "--out_dir", ".", "--lr", "0.5"],
+                                        "wall_s": 2.5}))
+    assert _finished_before(relative) is None
 
 
-def test_a_rerun_that_fails_validation_deletes_nothing(tmp_path):
-    """A run whose new arguments are refused keeps the finished run's done.json, checkpoint and logs."""
-    run = tmp_path / "run"
-    config = TrainConfig.from_args([*TINY, "--steps", "2", "--out_dir", str(run)])
+def test_a_rerun_with_an_invalid_override_is_refused_before_it_starts_and_deletes_nothing(tmp_path):
+    """A finished run whose new config is invalid is recorded as failed with the reason; its done.json,
+    config.json, checkpoint and logs stay as they were."""
+    specs = {s.id: s for s in plan_runs(PRESETS["smoke"], tmp_path, tmp_path / "demos", [("*/cvae/*", "--steps -3")])}
+    spec, valid = specs["backflip/cvae/seed0"], specs["backflip/composition_kl/seed0"]
+    assert spec.config is None and "--steps: expected an integer >= 1, got '-3'" in spec.error
+    assert valid.config.steps == PRESETS["smoke"].steps and valid.config.out_dir == str(valid.out_dir.absolute())
+    config = TrainConfig.from_args([*TINY, "--steps", "2", "--out_dir", str(spec.out_dir)])
     train(config, _clip_batches(config))
-    (run / DONE).write_text(json.dumps({"args": ["--steps", "2"], "wall_s": 1.0}))
-    kept = {p: p.read_bytes() for p in run.rglob("*") if p.is_file() and p.name != "train.log"}
-    spec = RunSpec("kick", "cvae", 0, run, (*TINY, "--steps", "-3", "--out_dir", str(run)))
+    write_config_file(config, spec.out_dir / CONFIG)
+    (spec.out_dir / DONE).write_text(json.dumps({"config": config.to_dict(), "wall_s": 1.0}))
+    kept = {p: p.read_bytes() for p in spec.out_dir.rglob("*") if p.is_file()}
     result = execute(spec, {**os.environ, "PYTHONPATH": str(ROOT)})
-    assert result.status == "failed" and "steps must be >= 1" in result.tail
-    assert {p: p.read_bytes() for p in kept} == kept
+    assert result.status == "failed" and "expected an integer >= 1" in result.tail
+    assert "not started" in result.where
+    assert {p: p.read_bytes() for p in spec.out_dir.rglob("*") if p.is_file()} == kept

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -200,6 +201,22 @@ def test_train_script_runs_on_physics_rollouts_and_resumes(tmp_path):
     physics = csv_rows(tmp_path / "script", "eval/physics_time_up")
     assert sorted(physics) == [0, 1, 2, 3] and all(0 < t <= 20 / 30 + 1e-9 for t in physics.values())
     assert "loss" in run.stdout
+
+
+def test_a_run_with_torchrl_logging_and_physics_evaluation_warns_nothing_from_our_code(tmp_path):
+    """Future and deprecation warnings attributed to our own files (torchrl's warnings about how it is called
+    land on the calling line): none in a short run on physics rollouts with its CSV logs and physics evaluation."""
+    config = tiny(tmp_path, "--steps", "2", "--tracking_episodes", "1", "--tracking_steps", "20", "--eval_interval",
+                  "2", "--log_interval", "1")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train(config)
+    ours = [f"{w.filename}:{w.lineno}: {w.category.__name__}: {w.message}" for w in caught
+            if issubclass(w.category, (FutureWarning, DeprecationWarning))
+            and Path(w.filename).resolve().is_relative_to(ROOT) and ".venv" not in Path(w.filename).parts]
+    assert not ours, ours
+    assert sorted(csv_rows(tmp_path, "train/loss")) == [1, 2]
+    assert sorted(csv_rows(tmp_path, "eval/physics_time_up")) == [0, 2]
 
 
 def test_missing_data_module_or_folder_fails_clearly(tmp_path):

@@ -24,7 +24,7 @@ from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summa
 from svae_torchrl.reproduce.results_json import build_results, results_html
 from svae_torchrl.reproduce.runs import CHECKPOINT, RunResult, base_config, plan_runs, run_all
 from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
-from svae_torchrl.run_folder import lock_folder, portable_args
+from svae_torchrl.run_folder import lock_folder
 
 __all__ = ["reproduce", "child_env"]
 
@@ -76,7 +76,7 @@ def _videos(preset: Preset, out: Path, demos: Path, results: Sequence[RunResult]
                 notes.append(f"No video of {task} / {objective}: none of its runs finished.")
                 continue
             name, seed = f"{task}_{objective}", run.spec.seed
-            key = {"args": portable_args(run.spec.args, run.spec.out_dir),
+            key = {"config": run.spec.record(),
                    "video": [preset.video_steps, list(preset.video_size), preset.interpolation_points]}
             with_interpolation = objective == interpolated
             files = manifest.get(name, {}).get("files", [])
@@ -112,8 +112,7 @@ def _run_notes(results: Sequence[RunResult]) -> list[str]:
     failed = [r for r in results if r.status == "failed"]
     notes = [f"Training runs: {len(results)} planned, {len(done)} trained now, {len(skipped)} finished before "
              f"(skipped), {len(failed)} crashed."]
-    notes += [f"CRASHED RUN {r.spec.id} (exit {r.returncode}; log {r.spec.out_dir / 'train.log'}): {r.tail}"
-              for r in failed]
+    notes += [f"CRASHED RUN {r.spec.id} ({r.where}): {r.tail}" for r in failed]
     times = ", ".join(f"{r.spec.id} {r.wall_s:.0f} s" for r in results if r.finished)
     if times:
         notes.append(f"Training wall time per run (one process and one torch thread each): {times}.")

@@ -1,9 +1,14 @@
-"""Training stage: every (task, objective, seed) run as its own ``scripts/train.py`` process, ``workers`` at a time.
+"""Training stage: every (task, objective, seed) run as its own ``python -m svae_torchrl.training`` process,
+``workers`` at a time, each from a typed config file.
 
-Each run writes ``train.log`` (its whole output) and, when it exits cleanly, ``done.json`` (its arguments and
-wall time) beside its checkpoint and CSV logs. A run whose ``done.json`` holds the same arguments is skipped; one
-with a checkpoint but no ``done.json`` (interrupted) continues with ``--resume``. A run that fails is recorded
-with the tail of its log and does not stop the others.
+Each run's :class:`~svae_torchrl.config.TrainConfig` is planned in process (the preset's and the command line's
+overrides checked there, a run with an invalid one recorded as failed with the reason) and written to
+``config.json`` in its folder: the record of the run, which ``python -m svae_torchrl.training --config
+<run>/config.json`` reads back (paths in it are absolute). The run writes ``train.log`` (its whole output) and,
+when it exits cleanly, ``done.json`` (the config that finished, its paths relative to the run folder, and its wall
+time). A run whose ``done.json`` holds the same config is skipped; one with a checkpoint but no ``done.json``
+(interrupted) continues with ``--resume``. A run that fails is recorded with the tail of its log and does not
+stop the others.
 """
 
 from __future__ import annotations
@@ -22,16 +27,16 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from mjhumanoid.catalogue import load_catalogue
 from svae_torchrl.config import TrainConfig
+from svae_torchrl.config_cli import write_config_file
 from svae_torchrl.presets import Preset
-from svae_torchrl.run_folder import portable_args
+from svae_torchrl.run_folder import PATH_FIELDS, portable_config
 from svae_torchrl.safe_files import atomic_write_json
 
-__all__ = ["RunSpec", "RunResult", "plan_runs", "base_config", "run_all", "DONE"]
+__all__ = ["RunSpec", "RunResult", "plan_runs", "base_config", "run_all", "DONE", "CONFIG"]
 
 TRAIN_MODULE = "svae_torchrl.training"  # run as python -m, so an installed package needs no checkout
-DONE, LOG, CHECKPOINT, SELECTED = "done.json", "train.log", "checkpoint.pt", "selected.pt"
+DONE, LOG, CHECKPOINT, SELECTED, CONFIG = "done.json", "train.log", "checkpoint.pt", "selected.pt", "config.json"
 #: Rough time per step relative to cvae at the default model (measured here): longest runs start first.
 _RELATIVE_STEP_COST = {"cvae": 1.0, "composition_kl": 2.0, "variational_mi": 2.5, "nonvariational_mi": 3.0}
 _TAIL_LINES = 12
@@ -39,15 +44,17 @@ _TAIL_LINES = 12
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One training run: its identity, its folder and the ``scripts/train.py`` arguments (bar ``--resume``)."""
+    """One training run: its identity, its folder and its config (``resume`` / ``overwrite`` are chosen when it
+    runs). A run whose overrides were invalid has no config and ``error`` says why."""
 
     task: str
     objective: str
     seed: int
     out_dir: Path
-    args: tuple[str, ...]
+    config: TrainConfig | None
     protocol: str = "main"  # "main", "zeroshot" or "bootstrap" (svae_torchrl.presets.Preset.protocols)
     variant: str = ""  # e.g. "@lmbda0.3" in a lambda sweep
+    error: str = ""
 
     @property
     def label(self) -> str:
@@ -58,6 +65,10 @@ class RunSpec:
     def id(self) -> str:
         middle = "" if self.protocol == "main" else f"{self.protocol}/"
         return f"{self.task}/{middle}{self.label}/seed{self.seed}"
+
+    def record(self) -> dict[str, object]:
+        """The config as ``done.json`` keeps it: JSON types, paths relative to the run folder."""
+        return portable_config(self.config.to_dict(), self.out_dir)
 
 
 @dataclass(frozen=True)
@@ -72,70 +83,95 @@ class RunResult:
     def finished(self) -> bool:
         return self.status != "failed"
 
-
-def _base_args(preset: Preset, task: str, demos: Path) -> list[str]:
-    subskills = ",".join(load_catalogue()[task].subskills)  # explicit: --complex_skill alone keeps the default's
-    window = dict(preset.windows).get(task)
-    controls = ",".join(preset.control_subskills(task))
-    return ["--data", str(demos), "--complex_skill", task, "--subskills", subskills, "--steps", str(preset.steps),
-            "--eval_interval", str(preset.eval_interval), "--progress", "false", *preset.train_args,
-            *(["--complex_window", str(window)] if window else []),
-            *(["--control_subskills", controls] if controls else [])]
-
-
-def _variants(preset: Preset, objective: str) -> list[tuple[str, list[str]]]:
-    """(label suffix, arguments) of each lambda of the sweep for a shaping objective; one plain run else."""
-    if objective == "cvae" or not preset.lambdas:
-        return [("", [])]
-    return [(f"@lmbda{value:g}", ["--lmbda", f"{value:g}"]) for value in preset.lambdas]
-
-
-def _protocol_args(preset: Preset, protocol: str, zeroshot_dir: Path) -> list[str]:
-    steps = ["--steps", str(preset.protocol_steps)] if preset.protocol_steps else []
-    if protocol == "zeroshot":  # no complex demo in training; tau~ from V (the complex posterior is not there)
-        return [*steps, "--train_on_complex", "false", "--tau_source", "subskill_sum"]
-    if protocol == "bootstrap":
-        return [*steps, "--init_from", str(zeroshot_dir / SELECTED)]
-    return []
+    @property
+    def where(self) -> str:
+        """Where a failure's details are: the exit status and log, or that the run never started."""
+        if self.spec.config is None:
+            return "not started: its config is invalid"
+        return f"exit {self.returncode}; log {self.spec.out_dir / LOG}"
 
 
 def base_config(preset: Preset, task: str, demos: Path) -> TrainConfig:
-    """The config every run of ``task`` shares (checks the preset's training arguments before any run starts)."""
-    return TrainConfig.from_args(_base_args(preset, task, demos))
+    """The config every run of ``task`` shares: the preset's budget, its ``train_args`` overrides, the task's
+    window and zero-shot control set (raises for an invalid override before any run starts)."""
+    config = TrainConfig(data=str(demos), complex_skill=task, steps=preset.steps, eval_interval=preset.eval_interval,
+                         progress=False)
+    config = TrainConfig.from_args(preset.train_args, base=config)
+    window = dict(preset.windows).get(task)
+    return dataclasses.replace(config, complex_window=window or config.complex_window,
+                               control_subskills=preset.control_subskills(task) or config.control_subskills)
+
+
+def _variants(preset: Preset, objective: str) -> list[tuple[str, dict[str, float]]]:
+    """(label suffix, config changes) of each lambda of the sweep for a shaping objective; one plain run else."""
+    if objective == "cvae" or not preset.lambdas:
+        return [("", {})]
+    return [(f"@lmbda{value:g}", {"lmbda": float(value)}) for value in preset.lambdas]
+
+
+def _protocol_changes(preset: Preset, protocol: str, zeroshot_dir: Path) -> dict[str, object]:
+    steps = {"steps": preset.protocol_steps} if preset.protocol_steps else {}
+    if protocol == "zeroshot":  # no complex demo in training; tau~ from V (the complex posterior is not there)
+        return {**steps, "train_on_complex": False, "tau_source": "subskill_sum"}
+    if protocol == "bootstrap":
+        return {**steps, "init_from": str(zeroshot_dir / SELECTED)}
+    return {}
+
+
+def _absolute_paths(config: TrainConfig) -> TrainConfig:
+    """``config`` with its paths absolute, so its file means the same from any directory."""
+    return dataclasses.replace(config, **{k: str(Path(getattr(config, k)).absolute())
+                                          for k in PATH_FIELDS if getattr(config, k)})
 
 
 def plan_runs(preset: Preset, out: Path, demos: Path, overrides: Sequence[tuple[str, str]] = ()) -> list[RunSpec]:
-    """Every run of the preset; ``overrides`` are (fnmatch pattern on the run id, extra train.py arguments)."""
+    """Every run of the preset; ``overrides`` are (fnmatch pattern on the run id, training flags on top)."""
     specs = []
+    bases = {task: base_config(preset, task, demos) for task in preset.tasks}
     for protocol in preset.protocols:
         for task in preset.tasks:
             for objective in preset.objectives:
                 if protocol != "main" and objective not in preset.zeroshot_objectives:
                     continue
-                for variant, variant_args in _variants(preset, objective):
+                for variant, variant_changes in _variants(preset, objective):
                     for seed in preset.seeds:
-                        spec = RunSpec(task, objective, seed, Path(), (), protocol, variant)
+                        spec = RunSpec(task, objective, seed, Path(), None, protocol, variant)
                         run_dir = out / "runs" / Path(spec.id)
-                        zeroshot_dir = out / "runs" / Path(RunSpec(task, objective, seed, Path(), (), "zeroshot",
+                        zeroshot_dir = out / "runs" / Path(RunSpec(task, objective, seed, Path(), None, "zeroshot",
                                                                    variant).id)
                         extra = [a for pattern, args in overrides if fnmatch.fnmatchcase(spec.id, pattern)
                                  for a in shlex.split(args)]
-                        args = [*_base_args(preset, task, demos), "--objective", objective, "--seed", str(seed),
-                                *variant_args, *_protocol_args(preset, protocol, zeroshot_dir),
-                                "--out_dir", str(run_dir), *extra]
-                        specs.append(dataclasses.replace(spec, out_dir=run_dir, args=tuple(args)))
+                        try:
+                            config = dataclasses.replace(
+                                bases[task], objective=objective, seed=seed, **variant_changes,
+                                **_protocol_changes(preset, protocol, zeroshot_dir), out_dir=str(run_dir))
+                            config = _absolute_paths(TrainConfig.from_args(extra, base=config))
+                        except ValueError as err:
+                            specs.append(dataclasses.replace(spec, out_dir=run_dir,
+                                                             error=f"invalid training config: {err}"))
+                        else:
+                            specs.append(dataclasses.replace(spec, out_dir=run_dir, config=config))
     return specs
 
 
-def _finished_before(spec: RunSpec) -> dict | None:
-    """The run's ``done.json`` if it records these arguments (paths compared relative to the run folder)."""
-    path = spec.out_dir / DONE
+def _recorded_config(done: Mapping[str, object], run_dir: Path) -> dict[str, object] | None:
+    """The config a ``done.json`` records; one written before runs had config files records the train.py
+    arguments (paths relative to the run folder), read back as that config."""
+    if "config" in done:
+        return portable_config(done["config"], run_dir, stored=True)
     try:
-        done = json.loads(path.read_text())
+        return portable_config(TrainConfig.from_args(done["args"]).to_dict(), run_dir, stored=True)
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _finished_before(spec: RunSpec) -> dict | None:
+    """The run's ``done.json`` if it records this config (paths compared relative to the run folder)."""
+    try:
+        done = json.loads((spec.out_dir / DONE).read_text())
     except (OSError, json.JSONDecodeError):
         return None  # absent or cut: not finished
-    same = portable_args(done.get("args", []), spec.out_dir, stored=True) == portable_args(spec.args, spec.out_dir)
-    return done if same else None
+    return done if isinstance(done, dict) and _recorded_config(done, spec.out_dir) == spec.record() else None
 
 
 def _tail(path: Path, offset: int) -> str:
@@ -147,13 +183,15 @@ def _tail(path: Path, offset: int) -> str:
 
 
 def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
-    """Run (or resume, or skip) one training run in its own process."""
+    """Run (or resume, or skip) one training run in its own process, from its ``config.json``."""
+    if spec.config is None:  # refused before anything ran: what the folder holds stays as it is
+        return RunResult(spec, "failed", 0.0, 2, spec.error)
     done = _finished_before(spec)
     if done is not None:
         return RunResult(spec, "skipped", float(done["wall_s"]))
-    spec.out_dir.mkdir(parents=True, exist_ok=True)  # a stale done.json stays until this run replaces it
-    resume = ["--resume"] if (spec.out_dir / CHECKPOINT).is_file() else ["--overwrite"]
-    cmd = [sys.executable, "-m", TRAIN_MODULE, *spec.args, *resume]
+    config = write_config_file(spec.config, spec.out_dir / CONFIG)  # a stale done.json stays until replaced
+    resume = "--resume" if (spec.out_dir / CHECKPOINT).is_file() else "--overwrite"
+    cmd = [sys.executable, "-m", TRAIN_MODULE, "--config", str(config), resume]
     start = time.perf_counter()
     with (spec.out_dir / LOG).open("a") as log:
         offset = log.tell()
@@ -163,7 +201,7 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
     wall = time.perf_counter() - start
     if code:
         return RunResult(spec, "failed", wall, code, _tail(spec.out_dir / LOG, offset))
-    done = {"args": portable_args(spec.args, spec.out_dir), "wall_s": wall, "resumed": resume == ["--resume"]}
+    done = {"config": spec.record(), "wall_s": wall, "resumed": resume == "--resume"}
     atomic_write_json(spec.out_dir / DONE, done)
     return RunResult(spec, "done", wall)
 
@@ -199,4 +237,4 @@ def _message(result: RunResult) -> str:
         return f"[train] skip {spec.id}: finished before ({result.wall_s:.0f} s)"
     if result.status == "done":
         return f"[train] done {spec.id} in {result.wall_s:.1f} s"
-    return f"[train] FAILED {spec.id} (exit {result.returncode}; log {spec.out_dir / LOG}):\n{result.tail}"
+    return f"[train] FAILED {spec.id} ({result.where}):\n{result.tail}"
