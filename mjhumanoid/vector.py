@@ -12,7 +12,9 @@ Per env, ``step`` leaves ``state`` (N, 197), ``reward``, ``discount``, ``termina
 ``reset(mask, seeds)`` restarts the selected envs, each from its own seed (RSI draws from it), and
 ``step(actions, auto_reset=True)`` restarts the envs whose episode ended, keeping their last state in
 ``final_state``. With the root assist on (a Python hook every physics step), each env steps on its own, through
-its dm_control env.
+its dm_control env. ``end_with_clip`` also truncates an episode of a clip that does not loop (kick) once the
+clip time reaches the clip's end: past it the reference holds the last frame while the state's phase restarts
+at 0, so a phase-reading policy would be asked for two motions at one phase.
 
 >>> from mjhumanoid.vector import VectorImitation
 >>> envs = VectorImitation("walk", 4, seeds=[0, 1, 2, 3])
@@ -39,7 +41,7 @@ class VectorImitation:
     stepped together and reset one by one; ``seeds`` (one per env) starts their first episodes."""
 
     def __init__(self, clip: str, num_envs: int, *, seeds: Sequence[int], time_limit: float = DEFAULT_TIME_LIMIT,
-                 task_kwargs: dict | None = None) -> None:
+                 task_kwargs: dict | None = None, end_with_clip: bool = False) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
         if len(seeds) != num_envs:
@@ -54,6 +56,8 @@ class VectorImitation:
         self._nstep = first._n_sub_steps
         self._step_limit = first._step_limit  # dm_control's: time_limit / control_timestep (float, inf if none)
         self._fused = first.physics.root_wrench is None
+        clip = first.task.clip
+        self._clip_end = clip.cycle_time if end_with_clip and clip.loop != "wrap" else np.inf
         self.state = np.zeros((num_envs, STATE_SIZE))
         self.final_state = np.zeros((num_envs, STATE_SIZE))
         self.root_assist = np.zeros((num_envs, 6))
@@ -98,7 +102,7 @@ class VectorImitation:
         else:
             self._step_each(actions)
         self.step_count += 1
-        self.truncated[:] = self.step_count >= self._step_limit
+        self.truncated[:] = (self.step_count >= self._step_limit) | (self.clip_time >= self._clip_end - 1e-9)
         self.terminated[:] = (self.diverged | self.fallen) & ~self.truncated
         self.discount[:] = np.where(self.terminated, 0.0, 1.0)
         done = self.done

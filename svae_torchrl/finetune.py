@@ -1,4 +1,4 @@
-"""PPO fine-tuning of DeepMimic's pre-trained policies in mjhumanoid, with TorchRL.
+"""PPO imitation policies in mjhumanoid with TorchRL: DeepMimic's pre-trained actors fine-tuned, or new ones.
 
 DeepMimic's actors were trained in Bullet; under MuJoCo's contacts the walking policy drifts to the left (45
 degrees of heading in 10 s) and keeps 87% of pybullet's reward, as the reward's world-frame root and end-effector
@@ -16,6 +16,12 @@ terms decay. This module continues DeepMimic's own PPO in mjhumanoid, from the p
   deviations, and the critic's from all steps;
 - unlike DeepMimic (momentum SGD at 2.5e-6 / 0.01, one epoch, actor weight decay), Adam at 1e-5 / 1e-4 for
   4 epochs, with a few iterations that fit only the critic to the new dynamics before the actor moves.
+
+``init_from`` says where the actor and critic start: ``"deepmimic"`` (the skill's own DeepMimic actor and
+critic), ``"deepmimic:SKILL"`` (another skill's, for a clip DeepMimic ships no policy for), or
+``"residual:SKILL"`` (a :class:`~mjhumanoid.experts.residual_policy.ResidualPolicy`: the clip tracker's action
+plus a correction network that starts at zero, its hidden layers and the critic from SKILL's). Episodes of a
+clip that does not loop (kick) end where the clip ends, as in DeepMimic.
 
 Every ``eval_interval`` iterations the deterministic (mean) actor runs ``eval_seconds`` from phase 0 and from
 ``eval_random_starts`` seeded clip times; a run's reward is summed and divided by the full horizon, so a fall
@@ -49,12 +55,13 @@ from tqdm import tqdm
 
 import mjhumanoid
 from mjhumanoid.catalogue import load_catalogue
-from mjhumanoid.experts import EXPLORATION_NOISE, DeepMimicCritic, DeepMimicPolicy
+from mjhumanoid.experts import EXPLORATION_NOISE, SKILLS, DeepMimicCritic, DeepMimicPolicy
+from mjhumanoid.experts.residual_policy import ResidualPolicy
 from svae_torchrl import keys
 from svae_torchrl.envs import make_worker_env
 
 __all__ = ["EXPLORATORY", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead", "evaluate_policy",
-           "finetune", "make_actor", "make_critic"]
+           "finetune", "initial_networks", "make_actor", "make_critic"]
 
 EXPLORATORY = "exploratory"  # bool [..., 1]: the step's action was sampled, not the mean
 _EVAL_STREAM = 7  # seed stream of the evaluation start times
@@ -67,6 +74,7 @@ class FinetuneConfig:
     discount, lambda, exploration and advantage clip; the optimiser's are ours (see the module doc)."""
 
     skill: str = "walk"
+    init_from: str = "deepmimic"  # "deepmimic", "deepmimic:SKILL" or "residual:SKILL" (see the module doc)
     iterations: int = 40
     frames_per_batch: int = 4096  # DeepMimic's BatchSize
     workers: int = 2
@@ -93,6 +101,13 @@ class FinetuneConfig:
     def __post_init__(self) -> None:
         if self.skill not in load_catalogue():
             raise ValueError(f"unknown skill {self.skill!r}")
+        kind, _, source = self.init_from.partition(":")
+        source = source or self.skill
+        if kind not in ("deepmimic", "residual") or (kind == "residual" and ":" not in self.init_from):
+            raise ValueError(f"init_from must be 'deepmimic', 'deepmimic:SKILL' or 'residual:SKILL', "
+                             f"got {self.init_from!r}")
+        if source not in SKILLS:
+            raise ValueError(f"init_from {self.init_from!r}: DeepMimic ships actors for {', '.join(SKILLS)} only")
         positive = ("iterations", "frames_per_batch", "workers", "envs_per_worker", "epochs", "minibatch",
                     "eval_interval", "eval_random_starts")
         for name in positive:
@@ -146,6 +161,16 @@ class ExplorationGate(nn.Module):
         return torch.where(explore, action, loc), explore
 
 
+def initial_networks(config: FinetuneConfig) -> tuple[DeepMimicPolicy, DeepMimicCritic]:
+    """The actor and critic ``config.init_from`` names, before any training."""
+    kind, _, source = config.init_from.partition(":")
+    source = source or config.skill
+    actor, critic = DeepMimicPolicy.from_skill(source), DeepMimicCritic.from_skill(source)
+    if kind == "residual":
+        actor = ResidualPolicy.for_clip(load_catalogue()[config.skill].clip, warm_start=actor)
+    return actor, critic
+
+
 def make_actor(policy: DeepMimicPolicy, noise: float = EXPLORATION_NOISE) -> ProbabilisticActor:
     """The TorchRL actor: samples ``"action"`` ~ N(policy(state), (noise a_norm.std)^2) and its log-prob."""
     head = TensorDictModule(GaussianHead(policy, noise), in_keys=[keys.STATE], out_keys=["loc", "scale"])
@@ -194,7 +219,7 @@ def _collector(config: FinetuneConfig, actor: ProbabilisticActor) -> MultiSyncCo
                             out_keys=[keys.ACTION, EXPLORATORY])
     w = config.workers
     env_fns = [functools.partial(make_worker_env, config.skill, num_envs=config.envs_per_worker, seed=config.seed,
-                                 rsi=True, time_limit=config.time_limit,
+                                 rsi=True, time_limit=config.time_limit, end_with_clip=True,
                                  episode_ids=range(i, w * _EPISODES_PER_WORKER, w)) for i in range(w)]
     collector = MultiSyncCollector(env_fns, TensorDictSequential(actor, gate),
                                    frames_per_batch=config.frames_per_batch, total_frames=-1, cat_results="stack",
@@ -212,7 +237,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
-    policy, critic = DeepMimicPolicy.from_skill(config.skill), DeepMimicCritic.from_skill(config.skill)
+    policy, critic = initial_networks(config)
     actor, value = make_actor(policy, config.noise), make_critic(critic)
     advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=value, average_gae=False)
     # critic_coeff=None: the forward pass gives the actor's clipped objective only; the critic loss is taken
@@ -291,7 +316,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     torch.save(policy.state_dict(), result.last_weights)
     result.card = out / "card.json"
     result.card.write_text(json.dumps({
-        "skill": config.skill, "command": "python scripts/finetune_policy.py " + " ".join(
+        "skill": config.skill, "policy": type(policy).__name__, "command": "python scripts/finetune_policy.py " + " ".join(
             f"--{k} {v}" for k, v in asdict(config).items() if v != getattr(FinetuneConfig, k)),
         "config": asdict(config), "eval_starts": starts,
         "pretrained": result.evaluations[0], "best_iteration": result.best_iteration,

@@ -53,8 +53,9 @@ FINETUNED_DIR = Path(__file__).resolve().parent / "finetuned"
 
 
 def finetuned_skills() -> tuple[str, ...]:
-    """Skills whose policy has been fine-tuned in mjhumanoid (see :data:`FINETUNED_DIR`)."""
-    return tuple(sorted(p.stem for p in FINETUNED_DIR.glob("*.pt") if p.stem in SKILLS))
+    """Skills with a policy trained in mjhumanoid shipped in :data:`FINETUNED_DIR` (weights ``.pt`` and card
+    ``.json``)."""
+    return tuple(sorted(p.stem for p in FINETUNED_DIR.glob("*.pt") if p.with_suffix(".json").is_file()))
 
 
 def skill_checkpoint(skill: str) -> str:
@@ -150,20 +151,30 @@ class DeepMimicPolicy(nn.Module):
 
     @classmethod
     def from_finetuned(cls, skill: str, path: str | os.PathLike[str] | None = None) -> DeepMimicPolicy:
-        """A skill's policy after PPO fine-tuning in mjhumanoid: the pre-trained actor with the weights of
-        ``path`` (default: the shipped ``FINETUNED_DIR/<skill>.pt``), a state dict loaded with ``weights_only``."""
+        """A skill's policy trained by PPO in mjhumanoid (fine-tuned from DeepMimic's actor, or a
+        :class:`~mjhumanoid.experts.residual_policy.ResidualPolicy` where the state dict holds a feedforward table):
+        the state dict at ``path`` (default: the shipped ``FINETUNED_DIR/<skill>.pt``), loaded with ``weights_only``."""
+        from mjhumanoid.experts.residual_policy import ResidualPolicy  # a subclass: imported late
+
         path = Path(path) if path is not None else FINETUNED_DIR / f"{skill}.pt"
         if not path.is_file():
             shipped = ", ".join(finetuned_skills()) or "none"
             raise FileNotFoundError(f"no fine-tuned weights at {path}; fine-tuned skills: {shipped} "
                                     "(scripts/finetune_policy.py makes them)")
-        policy = cls.from_skill(skill)
         state = torch.load(path, map_location="cpu", weights_only=True)
         if not isinstance(state, Mapping) or not all(isinstance(v, Tensor) for v in state.values()):
             raise ValueError(f"{path} is not a state dict of tensors")
+        missing = [k for k in ("hidden0.weight", "hidden1.weight", "output.weight") if k not in state]
+        if missing:
+            raise ValueError(f"{path} is not a DeepMimic actor's state dict: no {', '.join(missing)}")
         bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
         if bad:
             raise ValueError(f"{path}: fine-tuned weights {bad} hold NaN or inf; rerun scripts/finetune_policy.py")
+        (h0, size_in), (h1, _), (size_out, _) = (state[f"{k}.weight"].shape for k in ("hidden0", "hidden1", "output"))
+        if "feedforward" in state:
+            policy = ResidualPolicy(size_in, size_out, (h0, h1), samples=state["feedforward"].shape[0] - 1)
+        else:
+            policy = cls(size_in, size_out, (h0, h1))
         policy.load_state_dict(state)
         return policy
 
