@@ -41,8 +41,14 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Generic, TypeVar
 
-from svae_torchrl.arg_types import finite_float, non_negative_float, non_negative_int, positive_float, positive_int
-from svae_torchrl.arg_types import strict_bool as _strict_bool
+from svae_torchrl.arg_types import (
+    finite_float,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    strict_bool,
+)
 from svae_torchrl.safe_files import atomic_write_text
 
 __all__ = ["ConfigError", "ConfigParser", "NonNegativeFloat", "NonNegativeInt", "PositiveFloat", "PositiveInt",
@@ -72,7 +78,7 @@ def _text(text: str) -> str:
     return text
 
 
-_PLAIN = {bool: _strict_bool, int: _integer, float: finite_float, str: _text}
+_PLAIN = {bool: strict_bool, int: _integer, float: finite_float, str: _text}
 _KIND_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
 
 
