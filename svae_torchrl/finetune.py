@@ -36,7 +36,7 @@ from __future__ import annotations
 import copy
 import csv
 import functools
-import json
+import io
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -58,12 +58,15 @@ from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import EXPLORATION_NOISE, SKILLS, DeepMimicCritic, DeepMimicPolicy
 from mjhumanoid.experts.residual_policy import ResidualPolicy
 from svae_torchrl import keys
+from svae_torchrl.checkpoint import check_finite, global_rng_state, load_checkpoint, save_checkpoint, set_global_rng_state
 from svae_torchrl.envs import make_worker_env
+from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json
 
 __all__ = ["EXPLORATORY", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead", "evaluate_policy",
            "finetune", "initial_networks", "make_actor", "make_critic"]
 
 EXPLORATORY = "exploratory"  # bool [..., 1]: the step's action was sampled, not the mean
+CHECKPOINT = "checkpoint.pt"  # the run's resumable state, in out_dir
 _EVAL_STREAM = 7  # seed stream of the evaluation start times
 _EPISODES_PER_WORKER = 1_000_000  # length of each worker's episode schedule: far more than any run plays
 
@@ -96,6 +99,8 @@ class FinetuneConfig:
     eval_random_starts: int = 6  # seeded clip times evaluated besides phase 0: the selection score
     seed: int = 0
     out_dir: str = "runs/finetune"
+    checkpoint_interval: int = 10  # iterations between checkpoints (and at the last one)
+    resume: bool = False  # continue from out_dir/checkpoint.pt
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -109,7 +114,7 @@ class FinetuneConfig:
         if source not in SKILLS:
             raise ValueError(f"init_from {self.init_from!r}: DeepMimic ships actors for {', '.join(SKILLS)} only")
         positive = ("iterations", "frames_per_batch", "workers", "envs_per_worker", "epochs", "minibatch",
-                    "eval_interval", "eval_random_starts")
+                    "eval_interval", "eval_random_starts", "checkpoint_interval")
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -214,28 +219,87 @@ def _evaluation(policy: DeepMimicPolicy, config: FinetuneConfig, starts: list[fl
             "min_up": min(up for up, _ in runs[1:])}
 
 
-def _collector(config: FinetuneConfig, actor: ProbabilisticActor) -> MultiSyncCollector:
+def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: int) -> MultiSyncCollector:
+    """Workers playing episodes of their own id shards; each resume (``generation``) moves to unplayed ids."""
     gate = TensorDictModule(ExplorationGate(config.exploration_rate), in_keys=["loc", keys.ACTION],
                             out_keys=[keys.ACTION, EXPLORATORY])
-    w = config.workers
+    w, first = config.workers, generation * config.workers * _EPISODES_PER_WORKER
     env_fns = [functools.partial(make_worker_env, config.skill, num_envs=config.envs_per_worker, seed=config.seed,
                                  rsi=True, time_limit=config.time_limit, end_with_clip=True,
-                                 episode_ids=range(i, w * _EPISODES_PER_WORKER, w)) for i in range(w)]
+                                 episode_ids=range(first + i, first + w * _EPISODES_PER_WORKER, w)) for i in range(w)]
     collector = MultiSyncCollector(env_fns, TensorDictSequential(actor, gate),
                                    frames_per_batch=config.frames_per_batch, total_frames=-1, cat_results="stack",
                                    auto_register_policy_transforms=False,
                                    # workers see new weights only at update_policy_weights_(), never mid-step
                                    weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
-    collector.set_seed(config.seed)
+    collector.set_seed(config.seed + generation)
     return collector
 
 
+#: Config fields a resumed run may change: how long it runs, how often it saves, what it shows.
+_RESUMABLE_CHANGES = ("iterations", "checkpoint_interval", "resume", "progress", "out_dir")
+
+
+@dataclass
+class _RunState:
+    """What a checkpoint restores: the networks, optimisers, selection, log and random generators."""
+
+    iteration: int
+    generation: int  # times the run was started: its collector's episode-id shard and seed
+    best_score: float
+    best_state: dict
+    rows: list[dict]
+    evaluations: dict[int, dict[str, float]]
+    best_iteration: int = 0
+
+
+def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy: nn.Module, critic: nn.Module,
+                     actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer) -> None:
+    save_checkpoint(path, {"config": asdict(config), "iteration": run.iteration, "generation": run.generation,
+                           "best_score": run.best_score, "best_state": run.best_state,
+                           "best_iteration": run.best_iteration, "rows": run.rows,
+                           "evaluations": {str(k): v for k, v in run.evaluations.items()},
+                           "policy": policy.state_dict(), "critic": critic.state_dict(),
+                           "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
+                           "rng": global_rng_state()})
+
+
+def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Module,
+            actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer) -> _RunState:
+    payload = load_checkpoint(path)
+    saved, asked = payload["config"], asdict(config)
+    changed = sorted(k for k in asked if k not in _RESUMABLE_CHANGES and saved.get(k) != asked[k])
+    if changed:
+        raise ValueError(f"{path} was written with other settings ({', '.join(f'{k}={saved.get(k)!r}' for k in changed)}"
+                         f"); resume with those, or start a new --out_dir")
+    if payload["iteration"] > config.iterations:
+        raise ValueError(f"{path} is at iteration {payload['iteration']}, past --iterations {config.iterations}")
+    for name in ("policy", "critic", "best_state"):
+        check_finite(payload[name], f"{path}: {name}")
+    policy.load_state_dict(payload["policy"])
+    critic.load_state_dict(payload["critic"])
+    actor_opt.load_state_dict(payload["actor_opt"])
+    critic_opt.load_state_dict(payload["critic_opt"])
+    set_global_rng_state(payload["rng"])
+    return _RunState(payload["iteration"], payload["generation"] + 1, payload["best_score"], payload["best_state"],
+                     payload["rows"], {int(k): v for k, v in payload["evaluations"].items()},
+                     payload["best_iteration"])
+
+
 def finetune(config: FinetuneConfig) -> FinetuneResult:
-    """Fine-tune ``config.skill``'s DeepMimic policy; write ``best.pt`` (the best actor's state dict, for
-    :meth:`DeepMimicPolicy.from_finetuned`), ``last.pt`` (the final one), ``log.csv`` and ``card.json`` to
-    ``config.out_dir``."""
+    """Train ``config.skill``'s actor from ``config.init_from``; write ``best.pt`` (the best actor's state dict,
+    for :meth:`DeepMimicPolicy.from_finetuned`), ``last.pt`` (the final one), ``log.csv``, ``card.json`` and, every
+    ``checkpoint_interval`` iterations, ``checkpoint.pt`` to ``config.out_dir``.
+
+    With ``resume``, the run continues from ``checkpoint.pt``: networks, optimisers, selection, log and the
+    learner's random generators as saved. The episodes the workers were playing are not saved: the resumed run's
+    workers start new episodes (unplayed ids, a new seed), so a resumed run is a valid continuation of the same
+    training, not a bit-exact replay of an uninterrupted one."""
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    checkpoint = out / CHECKPOINT
+    if checkpoint.exists() and not config.resume:
+        raise ValueError(f"{checkpoint} exists: pass --resume true to continue that run, or use another --out_dir")
     torch.manual_seed(config.seed)
     policy, critic = initial_networks(config)
     actor, value = make_actor(policy, config.noise), make_critic(critic)
@@ -248,15 +312,18 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     critic_opt = torch.optim.Adam(critic.parameters(), lr=config.critic_lr)
     pretrained = copy.deepcopy(policy)
     starts = _eval_starts(config)
-    result = FinetuneResult()
-    result.evaluations[0] = _evaluation(policy, config, starts)
-    best_score, best_state = result.evaluations[0]["score"], copy.deepcopy(policy.state_dict())
-    rows = [{"iteration": 0, "frames": 0, **result.evaluations[0]}]
-    collector = _collector(config, actor)
-    bar = tqdm(total=config.iterations, desc=f"PPO {config.skill}", unit="it", disable=not config.progress)
+    if config.resume and checkpoint.exists():
+        run = _resume(checkpoint, config, policy, critic, actor_opt, critic_opt)
+    else:
+        first = _evaluation(policy, config, starts)
+        run = _RunState(0, 0, first["score"], copy.deepcopy(policy.state_dict()),
+                        [{"iteration": 0, "frames": 0, **first}], {0: first})
+    collector = _collector(config, actor, run.generation) if run.iteration < config.iterations else None
+    bar = tqdm(total=config.iterations, initial=run.iteration, desc=f"PPO {config.skill}", unit="it",
+               disable=not config.progress)
     started = time.perf_counter()
     try:
-        for iteration, batch in enumerate(collector, start=1):
+        for iteration, batch in enumerate(collector if collector is not None else (), start=run.iteration + 1):
             collect_s = time.perf_counter() - started
             with torch.no_grad():
                 advantage(batch)
@@ -296,33 +363,40 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                    "update_s": time.perf_counter() - started - collect_s}
             if iteration % config.eval_interval == 0 or iteration == config.iterations:
                 evaluation = _evaluation(policy, config, starts)
-                result.evaluations[iteration] = evaluation
+                run.evaluations[iteration] = evaluation
                 row.update(evaluation)
-                if evaluation["score"] > best_score:
-                    best_score, best_state = evaluation["score"], copy.deepcopy(policy.state_dict())
-                    result.best_iteration = iteration
-            rows.append(row)
-            _write_log(out / "log.csv", rows)
-            bar.set_postfix(reward=f"{row['batch_reward']:.3f}", score=f"{best_score:.3f}")
+                if evaluation["score"] > run.best_score:
+                    run.best_score, run.best_state = evaluation["score"], copy.deepcopy(policy.state_dict())
+                    run.best_iteration = iteration
+            run.rows.append(row)
+            run.iteration = iteration
+            _write_log(out / "log.csv", run.rows)
+            if iteration % config.checkpoint_interval == 0 or iteration == config.iterations:
+                _save_checkpoint(checkpoint, config, run, policy, critic, actor_opt, critic_opt)
+            bar.set_postfix(reward=f"{row['batch_reward']:.3f}", score=f"{run.best_score:.3f}")
             bar.update(1)
             if iteration >= config.iterations:
                 break
             started = time.perf_counter()
     finally:
         bar.close()
-        collector.shutdown()
-    result.best_weights, result.last_weights = out / "best.pt", out / "last.pt"
-    torch.save(best_state, result.best_weights)
-    torch.save(policy.state_dict(), result.last_weights)
-    result.card = out / "card.json"
-    result.card.write_text(json.dumps({
+        if collector is not None:
+            collector.shutdown()
+    result = FinetuneResult(evaluations=run.evaluations, best_iteration=run.best_iteration,
+                            best_weights=out / "best.pt", last_weights=out / "last.pt", card=out / "card.json")
+    for path, state in ((result.best_weights, run.best_state), (result.last_weights, policy.state_dict())):
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        atomic_write_bytes(path, buffer.getbuffer())
+    atomic_write_json(result.card, {
         "skill": config.skill, "policy": type(policy).__name__, "command": "python scripts/finetune_policy.py " + " ".join(
-            f"--{k} {v}" for k, v in asdict(config).items() if v != getattr(FinetuneConfig, k)),
-        "config": asdict(config), "eval_starts": starts,
-        "pretrained": result.evaluations[0], "best_iteration": result.best_iteration,
-        "best": result.evaluations.get(result.best_iteration, result.evaluations[0]),
+            f"--{k} {v}" for k, v in asdict(config).items() if v != getattr(FinetuneConfig, k)
+            and k not in ("resume", "progress")),
+        "config": asdict(config), "eval_starts": starts, "resumed": run.generation,
+        "pretrained": run.evaluations[0], "best_iteration": run.best_iteration,
+        "best": run.evaluations.get(run.best_iteration, run.evaluations[0]),
         "frames": config.iterations * config.frames_per_batch,
-    }, indent=1))
+    })
     return result
 
 

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["DiskFullError", "CorruptFileError", "atomic_write_text", "atomic_write_json", "write_tensors",
+__all__ = ["DiskFullError", "CorruptFileError", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "write_tensors",
            "read_tensors", "sha256_of", "free_bytes"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64, "int64": torch.int64, "int32": torch.int32,
@@ -59,13 +59,13 @@ def _disk_full(path: Path, err: OSError) -> DiskFullError:
                                     "free); free some space and rerun: finished work is kept")
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` atomically: temporary file in the same folder, fsync, rename over ``path``."""
+def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview) -> None:
+    """Write ``data`` to ``path`` atomically: temporary file in the same folder, fsync, rename over ``path``."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -74,6 +74,11 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
         if isinstance(err, OSError) and err.errno in _NO_SPACE:
             raise _disk_full(path, err) from err
         raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """:func:`atomic_write_bytes` of ``text`` (UTF-8)."""
+    atomic_write_bytes(path, text.encode())
 
 
 def atomic_write_json(path: str | os.PathLike, value: object) -> None:

@@ -93,3 +93,30 @@ def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path
         assert torch.equal(best.hidden0.weight, pretrained.hidden0.weight)
     if result.best_iteration == 3:
         assert torch.equal(best.hidden0.weight, tuned.hidden0.weight)
+
+
+def test_a_stopped_run_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path):
+    def config(**kw):
+        return FinetuneConfig(**{**dict(skill="walk", iterations=2, frames_per_batch=128, workers=1, envs_per_worker=4,
+                                        epochs=1, minibatch=64, critic_warmup=0, actor_lr=1e-4, eval_interval=1,
+                                        eval_seconds=0.3, eval_random_starts=1, checkpoint_interval=1,
+                                        out_dir=str(tmp_path), progress=False), **kw})
+
+    finetune(config())
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert saved["iteration"] == 2 and saved["generation"] == 0
+    with pytest.raises(ValueError, match="--resume true"):
+        finetune(config(iterations=3))
+    with pytest.raises(ValueError, match="actor_lr"):
+        finetune(config(iterations=3, actor_lr=1e-3, resume=True))
+    result = finetune(config(iterations=3, resume=True))
+    with (tmp_path / "log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3]
+    assert float(rows[1]["batch_reward"]) == pytest.approx(saved["rows"][1]["batch_reward"])  # the log carried over
+    card = json.loads((tmp_path / "card.json").read_text())
+    assert card["resumed"] == 1 and card["frames"] == 3 * 128 and sorted(result.evaluations) == [0, 1, 2, 3]
+    # The resumed learner started from the saved weights: iteration 3's drift is measured from them.
+    resumed = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert resumed["iteration"] == 3 and resumed["generation"] == 1
+    assert not torch.equal(resumed["policy"]["output.weight"], saved["policy"]["output.weight"])
