@@ -1,7 +1,11 @@
-"""Fine-tune a DeepMimic policy in mjhumanoid with TorchRL's PPO (svae_torchrl/finetune.py); every
-FinetuneConfig field is an option.
+"""Train an imitation policy in mjhumanoid with TorchRL's PPO (svae_torchrl/finetune.py).
+
+Every FinetuneConfig field is an option (or a key of ``--config FILE``, JSON or TOML).
 
     python scripts/finetune_policy.py --skill walk --iterations 40 --out_dir runs/finetune_walk
+    python scripts/finetune_policy.py --skill kick --init_from residual:spinkick --exploration_rate 1 \
+        --actor_lr 5e-5 --iterations 1500 --out_dir runs/kick      # a clip DeepMimic ships no policy for
+    python scripts/finetune_policy.py ... --resume true            # continue from out_dir/checkpoint.pt
     python scripts/finetune_policy.py --skill walk --out_dir runs/finetune_walk --install   # ship the best actor
     python scripts/finetune_policy.py --install-from runs/finetune_walk                     # ship a finished run's
 
@@ -13,34 +17,22 @@ actor. ``--install-from DIR`` does the same for a run already finished in DIR, w
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import shutil
 import sys
 from pathlib import Path
 
 from mjhumanoid.experts import FINETUNED_DIR
-from svae_torchrl.arg_types import finite_float, strict_bool
+from svae_torchrl.config_cli import ConfigParser
 from svae_torchrl.finetune import FinetuneConfig, finetune
 
 
 def parse_args(argv: list[str]) -> tuple[FinetuneConfig, bool, Path | None]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(FinetuneConfig):
-        if f.type in ("bool", bool):
-            parser.add_argument(f"--{f.name}", type=strict_bool, default=f.default)
-        else:
-            kind = {"int": int, "float": finite_float, "str": str}[str(f.type)]
-            parser.add_argument(f"--{f.name}", type=kind, default=f.default, help=f"default {f.default!r}")
+    parser = ConfigParser(FinetuneConfig, description=__doc__.splitlines()[0])
     parser.add_argument("--install", action="store_true", help="ship the best actor in mjhumanoid/experts/finetuned")
     parser.add_argument("--install-from", type=Path, default=None, help="ship the best actor of a finished run")
-    args = vars(parser.parse_args(argv))
-    install, install_from = args.pop("install"), args.pop("install_from")
-    try:
-        return FinetuneConfig(**args), install, install_from
-    except ValueError as err:  # values valid one by one but not together (e.g. batch vs workers)
-        parser.error(str(err))
+    config, extra = parser.parse_or_exit(argv)
+    return config, extra.install, extra.install_from
 
 
 def install_run(run_dir: Path) -> None:

@@ -58,6 +58,7 @@ from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import EXPLORATION_NOISE, SKILLS, DeepMimicCritic, DeepMimicPolicy
 from mjhumanoid.experts.residual_policy import ResidualPolicy
 from svae_torchrl import keys
+from svae_torchrl.config_cli import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, check_fields
 from svae_torchrl.checkpoint import check_finite, global_rng_state, load_checkpoint, save_checkpoint, set_global_rng_state
 from svae_torchrl.envs import make_worker_env
 from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json
@@ -78,32 +79,33 @@ class FinetuneConfig:
 
     skill: str = "walk"
     init_from: str = "deepmimic"  # "deepmimic", "deepmimic:SKILL" or "residual:SKILL" (see the module doc)
-    iterations: int = 40
-    frames_per_batch: int = 4096  # DeepMimic's BatchSize
-    workers: int = 2
-    envs_per_worker: int = 16  # humanoids each worker steps together (one batched env)
-    epochs: int = 4
-    minibatch: int = 256  # DeepMimic's MiniBatchSize
-    actor_lr: float = 1e-5
-    critic_lr: float = 1e-4
-    critic_warmup: int = 2  # iterations that update only the critic
+    iterations: PositiveInt = 40
+    frames_per_batch: PositiveInt = 4096  # DeepMimic's BatchSize
+    workers: PositiveInt = 2  # collector worker processes
+    envs_per_worker: PositiveInt = 16  # humanoids each worker steps together (one batched env)
+    epochs: PositiveInt = 4  # passes over each batch
+    minibatch: PositiveInt = 256  # DeepMimic's MiniBatchSize
+    actor_lr: NonNegativeFloat = 1e-5  # Adam
+    critic_lr: NonNegativeFloat = 1e-4  # Adam
+    critic_warmup: NonNegativeInt = 2  # iterations that update only the critic
     clip_epsilon: float = 0.2  # DeepMimic's RatioClip
     gamma: float = 0.95  # DeepMimic's Discount
     lmbda: float = 0.95  # DeepMimic's TDLambda
-    noise: float = EXPLORATION_NOISE  # exploration std in units of a_norm.std
+    noise: PositiveFloat = EXPLORATION_NOISE  # exploration std in units of a_norm.std
     exploration_rate: float = 0.2  # DeepMimic's ExpParamsEnd Rate: fraction of steps that explore
     advantage_clip: float = 4.0  # DeepMimic's NormAdvClip, in standard deviations
-    time_limit: float = 10.0  # s per training episode
-    eval_interval: int = 2
-    eval_seconds: float = 10.0
-    eval_random_starts: int = 6  # seeded clip times evaluated besides phase 0: the selection score
-    seed: int = 0
+    time_limit: PositiveFloat = 10.0  # s per training episode
+    eval_interval: PositiveInt = 2  # iterations between evaluations
+    eval_seconds: PositiveFloat = 10.0  # s per evaluation run
+    eval_random_starts: PositiveInt = 6  # seeded clip times evaluated besides phase 0: the selection score
+    seed: NonNegativeInt = 0
     out_dir: str = "runs/finetune"
-    checkpoint_interval: int = 10  # iterations between checkpoints (and at the last one)
+    checkpoint_interval: PositiveInt = 10  # iterations between checkpoints (and at the last one)
     resume: bool = False  # continue from out_dir/checkpoint.pt
     progress: bool = True
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if self.skill not in load_catalogue():
             raise ValueError(f"unknown skill {self.skill!r}")
         kind, _, source = self.init_from.partition(":")
@@ -113,16 +115,9 @@ class FinetuneConfig:
                              f"got {self.init_from!r}")
         if source not in SKILLS:
             raise ValueError(f"init_from {self.init_from!r}: DeepMimic ships actors for {', '.join(SKILLS)} only")
-        positive = ("iterations", "frames_per_batch", "workers", "envs_per_worker", "epochs", "minibatch",
-                    "eval_interval", "eval_random_starts", "checkpoint_interval")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.frames_per_batch % (self.workers * self.envs_per_worker):
             raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must divide among {self.workers} workers x "
                              f"{self.envs_per_worker} envs")
-        if not (self.actor_lr >= 0 and self.critic_lr >= 0 and self.noise > 0 and self.time_limit > 0):
-            raise ValueError("learning rates must be non-negative, noise and time_limit positive")
         if not 0 < self.exploration_rate <= 1:
             raise ValueError(f"exploration_rate must be in (0, 1], got {self.exploration_rate}")
 

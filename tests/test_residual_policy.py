@@ -58,8 +58,7 @@ def test_end_with_clip_truncates_a_non_looping_clip_where_it_ends():
     assert vec.clip_time[0] == pytest.approx(cycle, abs=1 / 30)  # within the last control step of the clip
     looping = VectorImitation("walk", 1, seeds=[0], time_limit=10.0, end_with_clip=True)
     for _ in range(40):  # 1.3 s: past walk's cycle, which loops
-        looping.step(np.zeros((1, 36)) + looping.envs[0].physics.pd_targets_as_action(
-            looping.envs[0].task.clip.qpos(looping.clip_time[0] + 1 / 30)))
+        looping.step(looping.envs[0].task.clip_pose_action(looping.envs[0].physics, looping.clip_time[0])[None])
     assert not looping.truncated.any()
 
 

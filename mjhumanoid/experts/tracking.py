@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from mjhumanoid.motion import Clip
 from mjhumanoid.physics import ACTION_SIZE, Physics
-from mjhumanoid.tasks import CONTROL_TIMESTEP
+from mjhumanoid.tasks import CONTROL_TIMESTEP, clip_pose_action
 
 __all__ = ["TrackingExpert"]
 
@@ -33,7 +33,7 @@ class TrackingExpert(nn.Module):
 
     def action(self, clip_time: float) -> np.ndarray:
         """36-D PD targets (float64) for an action taken at ``clip_time`` seconds into the clip."""
-        return self._physics.pd_targets_as_action(self.clip.qpos(float(clip_time) + self.lookahead))
+        return clip_pose_action(self._physics, self.clip, float(clip_time), self.lookahead)
 
     def forward(self, clip_time: Tensor) -> Tensor:
         if not isinstance(clip_time, Tensor) or clip_time.ndim == 0 or clip_time.shape[-1] != 1:
