@@ -246,13 +246,14 @@ class _RunState:
     rows: list[dict]
     evaluations: dict[int, dict[str, float]]
     best_iteration: int = 0
+    wall_s: float = 0.0  # seconds of training so far, over every start of the run (evaluations included)
 
 
 def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy: nn.Module, critic: nn.Module,
                      actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer) -> None:
     save_checkpoint(path, {"config": asdict(config), "iteration": run.iteration, "generation": run.generation,
                            "best_score": run.best_score, "best_state": run.best_state,
-                           "best_iteration": run.best_iteration, "rows": run.rows,
+                           "best_iteration": run.best_iteration, "rows": run.rows, "wall_s": run.wall_s,
                            "evaluations": {str(k): v for k, v in run.evaluations.items()},
                            "policy": policy.state_dict(), "critic": critic.state_dict(),
                            "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
@@ -278,7 +279,7 @@ def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Mo
     set_global_rng_state(payload["rng"])
     return _RunState(payload["iteration"], payload["generation"] + 1, payload["best_score"], payload["best_state"],
                      payload["rows"], {int(k): v for k, v in payload["evaluations"].items()},
-                     payload["best_iteration"])
+                     payload["best_iteration"], payload["wall_s"])
 
 
 def finetune(config: FinetuneConfig) -> FinetuneResult:
@@ -290,6 +291,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     learner's random generators as saved. The episodes the workers were playing are not saved: the resumed run's
     workers start new episodes (unplayed ids, a new seed), so a resumed run is a valid continuation of the same
     training, not a bit-exact replay of an uninterrupted one."""
+    launched = time.perf_counter()
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT
@@ -313,6 +315,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         first = _evaluation(policy, config, starts)
         run = _RunState(0, 0, first["score"], copy.deepcopy(policy.state_dict()),
                         [{"iteration": 0, "frames": 0, **first}], {0: first})
+    wall_before = run.wall_s
     collector = _collector(config, actor, run.generation) if run.iteration < config.iterations else None
     bar = tqdm(total=config.iterations, initial=run.iteration, desc=f"PPO {config.skill}", unit="it",
                disable=not config.progress)
@@ -364,7 +367,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                     run.best_score, run.best_state = evaluation["score"], copy.deepcopy(policy.state_dict())
                     run.best_iteration = iteration
             run.rows.append(row)
-            run.iteration = iteration
+            run.iteration, run.wall_s = iteration, wall_before + time.perf_counter() - launched
             _write_log(out / "log.csv", run.rows)
             if iteration % config.checkpoint_interval == 0 or iteration == config.iterations:
                 _save_checkpoint(checkpoint, config, run, policy, critic, actor_opt, critic_opt)
@@ -390,7 +393,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         "config": asdict(config), "eval_starts": starts, "resumed": run.generation,
         "pretrained": run.evaluations[0], "best_iteration": run.best_iteration,
         "best": run.evaluations.get(run.best_iteration, run.evaluations[0]),
-        "frames": config.iterations * config.frames_per_batch,
+        "frames": config.iterations * config.frames_per_batch, "wall_s": run.wall_s,
     })
     return result
 

@@ -116,6 +116,7 @@ def test_a_stopped_run_resumes_from_its_checkpoint_and_refuses_other_settings(tm
     assert float(rows[1]["batch_reward"]) == pytest.approx(saved["rows"][1]["batch_reward"])  # the log carried over
     card = json.loads((tmp_path / "card.json").read_text())
     assert card["resumed"] == 1 and card["frames"] == 3 * 128 and sorted(result.evaluations) == [0, 1, 2, 3]
+    assert card["wall_s"] > saved["wall_s"] > 0  # the training time of both starts
     # The resumed learner started from the saved weights: iteration 3's drift is measured from them.
     resumed = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert resumed["iteration"] == 3 and resumed["generation"] == 1
