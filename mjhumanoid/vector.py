@@ -68,14 +68,20 @@ class VectorImitation:
         """(N,) bool: the last step ended the env's episode."""
         return self.terminated | self.truncated
 
-    def reset(self, mask: np.ndarray | None = None, seeds: Sequence[int] | None = None) -> None:
+    def reset(self, mask: np.ndarray | None = None, seeds: Sequence[int] | None = None,
+              start_times: Sequence[float] | None = None) -> None:
         """Restart the envs selected by ``mask`` (N bools; default all), each env ``i`` from ``seeds[i]`` if given
-        (one entry per env, read for the selected ones), else continuing its random stream."""
+        (one entry per env, read for the selected ones), else continuing its random stream; ``start_times[i]``
+        (clip time in s, one entry per env) starts env ``i``'s episode there instead of where RSI would, as the
+        task's ``start_time`` does (for this episode only)."""
         for i in range(self.num_envs) if mask is None else np.flatnonzero(mask):
             env = self.envs[i]
             if seeds is not None:
                 env.task._random = np.random.RandomState(int(seeds[i]))
-            observation = env.reset().observation
+            if start_times is None:
+                observation = env.reset().observation
+            else:
+                observation = self._reset_at(env, float(start_times[i]))
             self.state[i] = observation["state"]
             self.clip_time[i] = observation["clip_time"][0]
             self.root_assist[i] = 0.0
@@ -83,6 +89,18 @@ class VectorImitation:
             self.step_count[i] = 0
             self.reward[i], self.discount[i] = 0.0, 1.0
             self.terminated[i] = self.truncated[i] = False
+
+    @staticmethod
+    def _reset_at(env, start_time: float) -> dict:
+        """``env.reset()`` with the task's fixed start time set to ``start_time`` for this episode."""
+        if not (np.isfinite(start_time) and start_time >= 0):
+            raise ValueError(f"start times must be finite, non-negative clip times in s, got {start_time}")
+        task, fixed = env.task, env.task.fixed_start_time
+        task.fixed_start_time = start_time
+        try:
+            return env.reset().observation
+        finally:
+            task.fixed_start_time = fixed
 
     def step(self, actions: np.ndarray, *, auto_reset: bool = False, seeds: Sequence[int] | None = None) -> None:
         """One control step of every env with ``actions`` (N, 36); with ``auto_reset``, the envs whose episode

@@ -23,6 +23,7 @@ import torch
 import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
 from mjhumanoid.motion import clip_path
+from mjhumanoid.rollout import RowByRow, rollout
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's pybullet_reference
 from pybullet_reference import PybulletDeepMimic  # noqa: E402
@@ -34,15 +35,8 @@ TARGET_RATIO = 0.9
 
 def run_mujoco(policy: DeepMimicPolicy, skill: str, start: float, seconds: float) -> tuple[float, float]:
     """(time up in s, mean per-step reward) of the policy in mjhumanoid from clip time ``start``."""
-    env = mjhumanoid.load(skill, task_kwargs={"start_time": start}, environment_kwargs={"time_limit": seconds})
-    ts = env.reset()
-    rewards = []
-    while not ts.last():
-        with torch.no_grad():
-            action = policy(torch.as_tensor(ts.observation["state"], dtype=torch.float32)).double().numpy()
-        ts = env.step(action)
-        rewards.append(ts.reward)
-    return float(env.physics.data.time), float(np.mean(rewards))
+    run = rollout(RowByRow(policy), skill, [start], seconds)[0]
+    return run.time_up, run.reward_while_up
 
 
 def run_pybullet(policy: DeepMimicPolicy, skill: str, start: float, seconds: float,

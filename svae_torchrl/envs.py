@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import Tensor, nn
+from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, StepCounter, TransformedEnv
 from torchrl.envs.libs.dm_control import DMControlWrapper
@@ -32,7 +32,9 @@ import mjhumanoid
 from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
 from mjhumanoid.experts import DeepMimicPolicy, TrackingExpert, finetuned_skills
+from mjhumanoid.experts.acting import EXPERTS
 from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
+from mjhumanoid.rollout import RowByRow
 from mjhumanoid.tasks import ACTION_MAX, ACTION_MIN
 from mjhumanoid.vector import VectorImitation
 from svae_torchrl import keys
@@ -41,8 +43,6 @@ __all__ = ["EXPERTS", "ActionNoise", "BatchedImitationEnv", "EpisodeSeededDMCont
            "expert_policy", "make_batched_env", "make_env", "make_worker_env", "skill_names"]
 
 DEFAULT_TIME_LIMIT = 10.0  # seconds per demonstration episode (DeepMimic's evaluation horizon)
-#: Expert names; a dataset's "expert_id" indexes this tuple (append only: ids are stored in datasets).
-EXPERTS = ("tracking", "deepmimic", "deepmimic_finetuned")
 SURPLUS_EPISODE = -1  # id of episodes played past the schedule (collected by a worker, then discarded)
 
 
@@ -216,23 +216,6 @@ def make_worker_env(skill: str, *, num_envs: int | None = None, **kwargs) -> Env
     simulation is single-threaded anyway)."""
     torch.set_num_threads(1)
     return make_env(skill, **kwargs) if num_envs is None else make_batched_env(skill, num_envs, **kwargs)
-
-
-class RowByRow(nn.Module):
-    """Applies ``module`` to each row of a batch on its own: a row's result is then the unbatched call's bit for
-    bit, whatever the batch (a batched matrix product rounds differently), so that a dataset does not depend on
-    how many envs collected it."""
-
-    def __init__(self, module: nn.Module) -> None:
-        super().__init__()
-        self.module = module
-
-    def forward(self, x: Tensor) -> Tensor:
-        if x.dim() == 1:
-            return self.module(x)
-        rows = x.reshape(-1, x.shape[-1])
-        out = torch.stack([self.module(row) for row in rows])
-        return out.reshape(*x.shape[:-1], out.shape[-1])
 
 
 class ActionNoise(nn.Module):

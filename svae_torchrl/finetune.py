@@ -160,20 +160,13 @@ def make_critic(critic: DeepMimicCritic) -> ValueOperator:
 
 def evaluate_policy(policy: DeepMimicPolicy, skill: str, starts: list[float], seconds: float
                     ) -> list[tuple[float, float]]:
-    """(time up in s, reward summed over the run / steps in ``seconds``) of the mean action from each start."""
-    clip = load_catalogue()[skill].clip
-    out = []
-    for start in starts:
-        env = mjhumanoid.load(clip, task_kwargs={"start_time": float(start)},
-                              environment_kwargs={"time_limit": seconds})
-        ts, total = env.reset(), 0.0
-        with torch.no_grad():
-            while not ts.last():
-                action = policy(torch.as_tensor(ts.observation["state"], dtype=torch.float32))
-                ts = env.step(action.double().numpy())
-                total += ts.reward
-        out.append((float(env.physics.data.time), total / round(seconds / env.control_timestep())))
-    return out
+    """(time up in s, reward summed over the run / steps of its full horizon) of the mean action from each start:
+    :func:`mjhumanoid.rollout.rollout` row by row, so each run is the single dm_control env's; the horizon is
+    ``seconds``, or a non-looping clip's time left to its end if shorter."""
+    from mjhumanoid.rollout import RowByRow, rollout
+
+    runs = rollout(RowByRow(policy), load_catalogue()[skill].clip, starts, seconds)
+    return [(run.time_up, run.reward) for run in runs]
 
 
 def _eval_starts(config: FinetuneConfig) -> list[float]:

@@ -55,7 +55,7 @@ Q_V_SCALE = "q_v_scale"
 
 # Entries of collected demonstrations (``scripts/collect_demos.py``), one per step, beside the window keys.
 EPISODE_ID = "episode_id"  # int64 [..., T], which episode of its skill (seeds it, orders the storage)
-EXPERT_ID = "expert_id"  # int64 [..., T], index into svae_torchrl.envs.EXPERTS
+EXPERT_ID = "expert_id"  # int64 [..., T], index into mjhumanoid.experts.acting.EXPERTS
 SEED = "seed"  # int64 [..., T], the collection seed
 CLIP_TIME = "clip_time"  # float [..., T, 1], clip time of s_t in seconds
 ROOT_ASSIST = "root_assist"  # float [..., T, 6], root-assist force (N) and torque (N m) held over step t

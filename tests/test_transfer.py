@@ -8,37 +8,29 @@ the walking policy fine-tuned in mjhumanoid, issue 3's own bar of 90%.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
-import torch
 
-import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
+from mjhumanoid.rollout import RolloutRecord, RowByRow, rollout
 
 PYBULLET_REWARD = {"walk": 0.62, "jump": 0.55, "spinkick": 0.21, "backflip": 0.44}
 
 
-def _phase0_run(policy: DeepMimicPolicy, skill: str):
-    env = mjhumanoid.load(skill, task_kwargs={"rsi": False}, environment_kwargs={"time_limit": 10.0})
-    ts, rewards = env.reset(), []
-    with torch.no_grad():
-        while not ts.last():
-            ts = env.step(policy(torch.as_tensor(ts.observation["state"], dtype=torch.float32)).double().numpy())
-            rewards.append(ts.reward)
-    return env, float(np.mean(rewards))
+def _phase0_run(policy: DeepMimicPolicy, skill: str) -> RolloutRecord:
+    return rollout(RowByRow(policy), skill, [0.0], 10.0)[0]
 
 
 @pytest.mark.parametrize("skill", sorted(PYBULLET_REWARD))
 def test_policy_stays_up_for_10_s(skill):
-    env, reward = _phase0_run(DeepMimicPolicy.from_skill(skill), skill)
-    assert not env.task.fallen and not env.task.diverged
-    assert env.physics.data.time == pytest.approx(10.0, abs=1e-6)
-    assert reward >= 0.8 * PYBULLET_REWARD[skill]
+    run = _phase0_run(DeepMimicPolicy.from_skill(skill), skill)
+    assert not run.fell and run.steps == 300
+    assert run.time_up == pytest.approx(10.0, abs=1e-6)
+    assert run.reward_while_up >= 0.8 * PYBULLET_REWARD[skill]
 
 
 def test_walk_finetuned_in_mujoco_meets_the_transfer_target():
     # The shipped PPO fine-tune (scripts/finetune_policy.py) closes walk's gap: issue 3's bar is 90% of pybullet.
     assert "walk" in finetuned_skills()
-    env, reward = _phase0_run(DeepMimicPolicy.from_finetuned("walk"), "walk")
-    assert not env.task.fallen and env.physics.data.time == pytest.approx(10.0, abs=1e-6)
-    assert reward >= 0.9 * PYBULLET_REWARD["walk"]
+    run = _phase0_run(DeepMimicPolicy.from_finetuned("walk"), "walk")
+    assert not run.fell and run.time_up == pytest.approx(10.0, abs=1e-6)
+    assert run.reward_while_up >= 0.9 * PYBULLET_REWARD["walk"]

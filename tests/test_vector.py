@@ -73,3 +73,16 @@ def test_bad_arguments_fail_clearly():
     with pytest.raises(ValueError, match="env 1"):
         vec.step(actions)
     np.testing.assert_array_equal(vec.state, state)  # nothing stepped
+
+
+def test_reset_at_start_times_is_the_fixed_start_env_and_then_rsi_again():
+    vec = VectorImitation("walk", 2, seeds=[0, 1])
+    vec.reset(seeds=[5, 6], start_times=[0.25, 0.5])
+    for i, start in enumerate((0.25, 0.5)):
+        twin = mjhumanoid.load("walk", task_kwargs={"start_time": start, "extra_observations": True})
+        np.testing.assert_array_equal(vec.state[i], twin.reset().observation["state"])
+        assert vec.start_time[i] == start
+    vec.reset(seeds=[5, 6])  # the fixed start held for that episode only: RSI from the seeds again
+    np.testing.assert_array_equal(vec.state, VectorImitation("walk", 2, seeds=[5, 6]).state)
+    with pytest.raises(ValueError, match="start times"):
+        vec.reset(start_times=[0.0, -1.0])

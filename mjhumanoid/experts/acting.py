@@ -1,4 +1,5 @@
-"""Experts as dm_control policies, ``policy(time_step) -> action``, by name: for the viewer, videos and scripts.
+"""Experts by name: as dm_control policies, ``policy(time_step) -> action``, for the viewer, videos and scripts;
+and as batched policies for :func:`mjhumanoid.rollout.rollout` (evaluation).
 
 ``"deepmimic"``: DeepMimic's pre-trained actor of the task's skill (mean action); ``"deepmimic_finetuned"``: that
 actor fine-tuned in mjhumanoid, where one is shipped; ``"tracking"``: the clip's pose one control step ahead
@@ -8,18 +9,35 @@ actor fine-tuned in mjhumanoid, where one is shipped; ``"tracking"``: the clip's
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import dm_env
 import numpy as np
 import torch
+from torch import Tensor
 
 from mjhumanoid.experts.deepmimic_policy import SKILLS, DeepMimicPolicy, finetuned_skills
 from mjhumanoid.experts.tracking import TrackingExpert
+from mjhumanoid.rollout import RowByRow
 
-__all__ = ["EXPERTS", "dm_control_policy"]
+__all__ = ["EXPERTS", "BatchedExpert", "batched_expert", "dm_control_policy", "expert_actor"]
 
-#: Expert names, the tracker first: it plays every clip.
+#: Expert names, the tracker first: it plays every clip. Append only: datasets store indices into it ("expert_id").
 EXPERTS = ("tracking", "deepmimic", "deepmimic_finetuned")
+
+
+def expert_actor(expert: str, skill: str) -> DeepMimicPolicy:
+    """The actor network of a network expert (``"deepmimic"`` or ``"deepmimic_finetuned"``) for ``skill``."""
+    if expert == "deepmimic":
+        if skill not in SKILLS:
+            raise ValueError(f"no DeepMimic policy for {skill!r}; there are: {', '.join(SKILLS)} "
+                             "(use --expert tracking for any clip)")
+        return DeepMimicPolicy.from_skill(skill)
+    if expert == "deepmimic_finetuned":
+        if skill not in finetuned_skills():
+            raise ValueError(f"no fine-tuned policy for {skill!r}; there are: {', '.join(finetuned_skills())}")
+        return DeepMimicPolicy.from_finetuned(skill)
+    raise ValueError(f"unknown expert {expert!r}; choose one of {', '.join(EXPERTS)}")
 
 
 def dm_control_policy(expert: str, env) -> Callable[[dm_env.TimeStep], np.ndarray]:
@@ -28,17 +46,7 @@ def dm_control_policy(expert: str, env) -> Callable[[dm_env.TimeStep], np.ndarra
     if expert == "tracking":
         tracker = TrackingExpert(skill)
         return lambda time_step: tracker.action(env.task.clip_time(env.physics))
-    if expert == "deepmimic":
-        if skill not in SKILLS:
-            raise ValueError(f"no DeepMimic policy for {skill!r}; there are: {', '.join(SKILLS)} "
-                             "(use --expert tracking for any clip)")
-        actor = DeepMimicPolicy.from_skill(skill)
-    elif expert == "deepmimic_finetuned":
-        if skill not in finetuned_skills():
-            raise ValueError(f"no fine-tuned policy for {skill!r}; there are: {', '.join(finetuned_skills())}")
-        actor = DeepMimicPolicy.from_finetuned(skill)
-    else:
-        raise ValueError(f"unknown expert {expert!r}; choose one of {', '.join(EXPERTS)}")
+    actor = expert_actor(expert, skill)
 
     @torch.no_grad()
     def act(time_step: dm_env.TimeStep) -> np.ndarray:
@@ -46,3 +54,25 @@ def dm_control_policy(expert: str, env) -> Callable[[dm_env.TimeStep], np.ndarra
         return actor(state).numpy().astype(np.float64)
 
     return act
+
+
+@dataclass(frozen=True)
+class BatchedExpert:
+    """An expert as :func:`mjhumanoid.rollout.rollout` runs it: ``policy`` reads the entries named in ``reads``."""
+
+    policy: Callable[..., Tensor]
+    reads: tuple[str, ...]
+
+
+def batched_expert(expert: str, skill: str) -> BatchedExpert:
+    """``expert``'s batched policy for ``skill``'s clip; each row acts as :func:`dm_control_policy` would on its
+    own, bit for bit (networks run row by row, :class:`~mjhumanoid.rollout.RowByRow`; the tracker reads the
+    float64 clip time and returns float64 targets)."""
+    if expert == "tracking":
+        tracker = TrackingExpert(skill)
+
+        def track(clip_time: Tensor) -> Tensor:
+            return torch.from_numpy(np.stack([tracker.action(t) for t in clip_time.reshape(-1).tolist()]))
+
+        return BatchedExpert(track, ("clip_time",))
+    return BatchedExpert(RowByRow(expert_actor(expert, skill)), ("state",))
