@@ -1,0 +1,75 @@
+"""python -m mjhumanoid.experts.evaluate: held-out starts from their own stream, each run the dm_control env's
+under the named expert, a markdown table and a JSON record, and issue 14's targets judged only at their setting."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+import mjhumanoid
+from mjhumanoid.experts import evaluate as ev
+from mjhumanoid.experts.acting import dm_control_policy
+
+
+def test_held_out_starts_are_seeded_and_not_fine_tunings_selection_starts():
+    from svae_torchrl.finetune import FinetuneConfig, _eval_starts
+
+    starts = ev.held_out_starts("walk", 20, seed=0)
+    assert starts == ev.held_out_starts("walk", 20, seed=0) != ev.held_out_starts("walk", 20, seed=1)
+    cycle = mjhumanoid.load("walk").task.clip.cycle_time
+    assert all(0.0 <= t < cycle for t in starts)
+    selection = _eval_starts(FinetuneConfig(skill="walk", eval_random_starts=20))
+    assert not set(starts) & set(selection)
+
+
+def test_a_run_is_the_dm_control_episode_of_the_named_expert():
+    result = ev.evaluate_expert("walk", "deepmimic_finetuned", starts=1, seconds=1.0)
+    for record in (result.phase0, result.runs[0]):
+        env = mjhumanoid.load("walk", task_kwargs={"start_time": record.start_time},
+                              environment_kwargs={"time_limit": 1.0})
+        act, ts, total, steps = dm_control_policy("deepmimic_finetuned", env), env.reset(), 0.0, 0
+        while not ts.last():
+            ts = env.step(act(ts))
+            total, steps = total + ts.reward, steps + 1
+        assert (record.reward_sum, record.steps, record.time_up) == (total, steps, float(env.physics.data.time))
+
+
+def test_all_covers_every_network_expert_and_the_tracker_for_the_rest():
+    pairs = ev.shipped_experts()
+    assert {("walk", "deepmimic"), ("jump", "deepmimic"), ("spinkick", "deepmimic"), ("backflip", "deepmimic"),
+            ("walk", "deepmimic_finetuned"), ("kick", "tracking"), ("spin", "tracking"),
+            ("roll", "tracking")} <= set(pairs)
+    assert ("walk", "tracking") not in pairs and len(pairs) == len(set(pairs))
+
+
+def test_targets_are_judged_only_at_twenty_starts_of_ten_seconds():
+    base = {"skill": "spinkick", "starts": 20, "up_to_the_end": 19, "reward": 0.1, "phase0_reward": 0.3,
+            "phase0_fell": False}
+    assert ev.target_met(base) is True
+    assert ev.target_met({**base, "up_to_the_end": 18}) is False
+    assert ev.target_met({**base, "phase0_reward": 0.2}) is False
+    assert ev.target_met({**base, "skill": "kick"}) is False  # kick's bar is the mean reward, 0.5
+    assert ev.target_met({**base, "skill": "walk"}) is None
+    short = ev.evaluate_expert("spinkick", "deepmimic", starts=2, seconds=0.5)
+    assert short.summary()["target_met"] is None
+
+
+def test_the_command_prints_a_table_and_writes_every_run(tmp_path, capsys):
+    out = tmp_path / "experts.json"
+    ev.main(["--skill", "kick", "--expert", "tracking", "--starts", "3", "--seconds", "10", "--json", str(out)])
+    table = capsys.readouterr().out
+    assert "| kick | tracking |" in table and "/3 |" in table
+    record = json.loads(out.read_text())
+    (kick,) = record["evaluations"]
+    assert record["stream"] == ev.HELD_OUT_STREAM and len(kick["runs"]) == 3
+    env = mjhumanoid.load("kick")
+    cycle = env.task.clip.cycle_time
+    for run in kick["runs"]:  # kick does not loop: each run's horizon is the clip's remainder
+        assert run["horizon_steps"] == math.ceil((cycle - run["start_time"]) / env.control_timestep())
+        assert run["time_up"] <= run["horizon_steps"] * env.control_timestep() + 1e-6
+    with pytest.raises(SystemExit):
+        ev.main(["--skill", "kick"])
+    with pytest.raises(SystemExit):
+        ev.main(["--skill", "kick", "--expert", "deepmimic"])  # no DeepMimic policy for kick
