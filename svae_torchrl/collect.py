@@ -7,7 +7,9 @@ Each finished episode is saved at once under ``.partial/<skill>/``; a rerun with
 collects only the missing ones. Every episode is seeded from (seed, skill, episode id) alone, so the same seed
 gives the same dataset bit for bit, interrupted or not, with any number of workers (processes or Ray actors) and
 of humanoids per worker (``--envs``, stepped together as one batched env). ``--out`` is locked while a collection
-writes into it.
+writes into it. ``--noise`` adds seeded Gaussian noise to the action the env executes; the dataset stores that
+executed action, or with ``--stored-action expert`` the expert's clean action at the same state (so a policy cloned
+from it learns to return from the perturbed states); the card records both settings.
 
     python -m svae_torchrl.collect --out demos --skills walk jump --episodes 10 --expert tracking --root-assist
 """
@@ -24,13 +26,23 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
+from tensordict import NestedKey, TensorDict
 from torchrl.collectors import Collector, MultiSyncCollector
 from tqdm import tqdm
 
+from mjhumanoid.experts import finetuned_skills
 from svae_torchrl import keys
 from svae_torchrl.arg_types import non_negative_float, non_negative_int, one_of, positive_float, positive_int
-from svae_torchrl.data import CARD, card_entry, read_card, save_episode, write_card, write_storage
+from svae_torchrl.data import (
+    CARD,
+    STORED_ACTIONS,
+    card_entry,
+    collected_with,
+    read_card,
+    save_episode,
+    write_card,
+    write_storage,
+)
 from svae_torchrl.envs import (
     DEFAULT_TIME_LIMIT,
     EXPERTS,
@@ -49,15 +61,17 @@ DEFAULT_NUM_ENVS = 4  # humanoids per collecting process
 _UNREACHED_FRAMES = 2**62  # "no limit" for collectors that need a finite total_frames
 
 
-def episode_record(traj: TensorDict, *, skill_id: int, expert_id: int, seed: int) -> TensorDict:
-    """The stored entries of one trajectory [T]: float32 states and actions, per-step ids, reward and flags."""
+def episode_record(traj: TensorDict, *, skill_id: int, expert_id: int, seed: int,
+                   action_key: NestedKey = keys.ACTION) -> TensorDict:
+    """The stored entries of one trajectory [T]: float32 states and actions (the entry ``action_key``: the executed
+    action, or the expert's clean one), per-step ids, reward and flags."""
     T = traj.shape[0]
     ids = {name: torch.full((T,), value, dtype=torch.int64)
            for name, value in ((keys.SKILL_ID, skill_id), (keys.EXPERT_ID, expert_id), (keys.SEED, seed))}
     nxt = traj[keys.NEXT]
     return TensorDict({
         keys.STATE: traj[keys.STATE].float(),
-        keys.ACTION: traj[keys.ACTION].float(),
+        keys.ACTION: traj[action_key].float(),
         keys.CLIP_TIME: traj[keys.CLIP_TIME],
         keys.ROOT_ASSIST: nxt[keys.ROOT_ASSIST],  # the wrench held over step t
         keys.STEP_COUNT: traj[keys.STEP_COUNT],
@@ -80,7 +94,8 @@ def _make_collector(skill: str, todo: list[int], config: dict, workers: int, num
     env_kwargs = dict(seed=config["seed"], rsi=config["rsi"], time_limit=config["time_limit"],
                       root_assist=config["root_assist"], num_envs=num_envs)
     policy = functools.partial(expert_policy, config["expert"], skill, noise_std=config["noise_std"],
-                               seed=config["seed"], row_by_row=True)
+                               seed=config["seed"], row_by_row=True,
+                               keep_expert_action=config["stored_action"] == "expert")
     frames = FRAMES_PER_WORKER * num_envs
     common = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat", auto_register_policy_transforms=False)
     env_fns = [functools.partial(make_worker_env, skill, episode_ids=todo[w::workers], **env_kwargs)
@@ -114,6 +129,7 @@ def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 
     if not todo:
         return
     skill_id, expert_id = skill_names().index(skill), EXPERTS.index(config["expert"])
+    action_key = keys.EXPERT_ACTION if config["stored_action"] == "expert" else keys.ACTION
     collector = _make_collector(skill, todo, config, workers, num_envs, backend, ray_init)
     remaining = set(todo)
     try:
@@ -123,7 +139,8 @@ def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 
                     episode = int(traj[keys.EPISODE_ID][0])
                     if episode not in remaining:
                         continue  # a surplus episode, or one another worker already finished
-                    record = episode_record(traj, skill_id=skill_id, expert_id=expert_id, seed=config["seed"])
+                    record = episode_record(traj, skill_id=skill_id, expert_id=expert_id, seed=config["seed"],
+                                            action_key=action_key)
                     tmp = partial / f".tmp_{episode:06d}"
                     shutil.rmtree(tmp, ignore_errors=True)
                     save_episode(record, tmp)
@@ -157,7 +174,7 @@ def _claim_partial(partial: Path, config: dict) -> None:
     settings = partial / "config.json"
     if settings.is_file():
         try:
-            before = json.loads(settings.read_text())
+            before = collected_with(json.loads(settings.read_text()))
         except json.JSONDecodeError:
             before = None  # cut by a crash while written before writes were atomic: nothing to trust
         saved = any(partial.glob("episode_*"))
@@ -171,7 +188,12 @@ def _claim_partial(partial: Path, config: dict) -> None:
 def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1, num_envs: int = DEFAULT_NUM_ENVS,
                   backend: str = "process", ray_init: dict | None = None,
                   on_episode: Callable[[int], None] | None = None) -> dict:
-    """Collect (or finish collecting) one skill's dataset under ``out`` and record it in the card."""
+    """Collect (or finish collecting) one skill's dataset under ``out`` and record it in the card (``config``:
+    the card's collection settings; ``stored_action`` may be left out, for ``"executed"``)."""
+    config = collected_with(config)
+    if config["stored_action"] not in STORED_ACTIONS:
+        raise ValueError(f"unknown stored_action {config['stored_action']!r}; choose one of "
+                         f"{', '.join(STORED_ACTIONS)}")
     if config["expert"] not in EXPERTS:
         raise ValueError(f"unknown expert {config['expert']!r}; choose one of {', '.join(EXPERTS)}")
     if skill not in skill_names():
@@ -186,7 +208,7 @@ def _collect_skill(out: Path, skill: str, config: dict, *, workers: int, num_env
     card = _card_or_empty(out)
     previous = card["skills"].get(skill)
     if previous is not None:
-        before = {k: previous.get(k) for k in config}
+        before = collected_with(previous, config)
         if before != config:
             raise ValueError(f"{out}: {skill!r} was collected with {before}, not {config}; use another --out")
         return previous
@@ -213,10 +235,14 @@ def main(argv: list[str] | None = None) -> None:
                         help="catalogue skills")
     parser.add_argument("--episodes", type=positive_int, default=10, help="episodes per skill")
     parser.add_argument("--expert", choices=EXPERTS, default="tracking", help="deepmimic: walk, jump, spinkick, "
-                        "backflip only; deepmimic_finetuned: walk (fine-tuned in mjhumanoid)")
+                        "backflip only; deepmimic_finetuned (fine-tuned in mjhumanoid): "
+                        f"{', '.join(finetuned_skills()) or 'none shipped'}")
     parser.add_argument("--root-assist", action="store_true", help="apply the labelled root-assist wrench")
     parser.add_argument("--noise", type=non_negative_float, default=0.0,
-                        help="std of Gaussian action noise (action units)")
+                        help="std of Gaussian noise added to the executed action (action units)")
+    parser.add_argument("--stored-action", choices=STORED_ACTIONS, default="executed",
+                        help="what the dataset stores as the action: the executed one, noise included (default), "
+                        "or the expert's clean one while the env executes the noisy one (demos of recoveries)")
     parser.add_argument("--no-rsi", action="store_true", help="start every episode at the clip's first frame")
     parser.add_argument("--time-limit", type=positive_float, default=DEFAULT_TIME_LIMIT, help="seconds per episode")
     parser.add_argument("--seed", type=non_negative_int, default=0)
@@ -231,7 +257,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     config = {"expert": args.expert, "root_assist": args.root_assist, "noise_std": args.noise,
-              "rsi": not args.no_rsi, "time_limit": args.time_limit, "seed": args.seed, "episodes": args.episodes}
+              "stored_action": args.stored_action, "rsi": not args.no_rsi, "time_limit": args.time_limit,
+              "seed": args.seed, "episodes": args.episodes}
     start = time.perf_counter()
     for skill in args.skills:
         try:

@@ -38,8 +38,9 @@ from mjhumanoid.tasks import RootAssist
 from svae_torchrl import keys
 from svae_torchrl.safe_files import CorruptFileError, atomic_write_json, read_tensors, write_tensors
 
-__all__ = ["CARD", "FORMAT", "CorruptFileError", "DemoWindows", "DemosExperienceReplay", "card_entry",
-           "load_skill", "read_card", "read_episode", "save_episode", "write_card", "write_storage"]
+__all__ = ["CARD", "CONFIG_DEFAULTS", "FORMAT", "STORED_ACTIONS", "CorruptFileError", "DemoWindows",
+           "DemosExperienceReplay", "card_entry", "collected_with", "load_skill", "read_card", "read_episode",
+           "save_episode", "write_card", "write_storage"]
 
 CARD = "card.json"
 FORMAT = "svae_torchrl.demos/2"  # version 1: torchrl ReplayBuffer.dumps folders (read through pickle)
@@ -50,6 +51,17 @@ VALUE_LIMITS = {keys.STATE: 1e4, keys.ACTION: 1e4, keys.NEXT_STATE: 1e4}
 _DEFAULT_LIMIT = 1e7
 _REQUIRED = (keys.STATE, keys.ACTION, keys.NEXT_STATE, keys.EPISODE_ID, keys.SKILL_ID, (keys.NEXT, "done"))
 _TED_FLAGS = ("done", "terminated", "truncated")
+#: What a dataset stores as "action": the action the env executed (noise included), or the expert's clean one.
+STORED_ACTIONS = ("executed", "expert")
+#: Collection settings added after datasets were first written, with the value every earlier dataset had.
+CONFIG_DEFAULTS = {"stored_action": "executed"}
+
+
+def collected_with(config: dict, names: Sequence[str] | None = None) -> dict:
+    """The collection settings ``names`` (default: all) of a config or card entry, those it predates at the
+    value earlier datasets had (:data:`CONFIG_DEFAULTS`)."""
+    full = {**CONFIG_DEFAULTS, **config}
+    return {k: full.get(k) for k in (full if names is None else names)}
 
 
 def read_card(root: str | Path) -> dict:

@@ -30,9 +30,8 @@ from torchrl.envs.libs.dm_control import DMControlWrapper
 
 import mjhumanoid
 from mjhumanoid.catalogue import load_catalogue
-from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
-from mjhumanoid.experts import DeepMimicPolicy, TrackingExpert, finetuned_skills
-from mjhumanoid.experts.acting import EXPERTS
+from mjhumanoid.experts import DeepMimicPolicy, TrackingExpert
+from mjhumanoid.experts.acting import EXPERTS, expert_actor
 from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
 from mjhumanoid.rollout import RowByRow
 from mjhumanoid.tasks import ACTION_MAX, ACTION_MIN
@@ -238,36 +237,33 @@ class ActionNoise(nn.Module):
         return action + self.std * noise
 
 
-def expert_policy(expert: str, skill: str, *, noise_std: float = 0.0, seed: int = 0,
-                  row_by_row: bool = False) -> TensorDictModule:
-    """The TorchRL policy of an expert (one of :data:`EXPERTS`) for a skill, with optional Gaussian action noise;
+def expert_policy(expert: str, skill: str, *, noise_std: float = 0.0, seed: int = 0, row_by_row: bool = False,
+                  keep_expert_action: bool = False) -> TensorDictModule:
+    """The TorchRL policy of an expert (one of :data:`EXPERTS`) for a skill, with optional Gaussian action noise
+    (:class:`ActionNoise`) in ``"action"``, the action the env executes; ``keep_expert_action`` also writes the
+    expert's clean action to ``"expert_action"`` (so a dataset can store it while the env executes the noisy one);
     ``row_by_row`` runs a network expert on each row of a batch alone (:class:`RowByRow`: for datasets).
 
     ``"tracking"``: :class:`~mjhumanoid.experts.TrackingExpert` on the skill's clip (any skill).
     ``"deepmimic"``: DeepMimic's pre-trained actor (walk, jump, spinkick, backflip), its mean action.
     ``"deepmimic_finetuned"``: that actor after PPO fine-tuning in mjhumanoid, where one is shipped
-    (:func:`mjhumanoid.experts.finetuned_skills`: walk).
+    (:func:`mjhumanoid.experts.finetuned_skills`).
     """
     catalogue = load_catalogue()
     if skill not in catalogue:
         raise KeyError(f"unknown skill {skill!r}; the catalogue has: {', '.join(catalogue)}")
     if expert == "tracking":
         policy = TrackingExpert(catalogue[skill].clip).as_tensordict_module(keys.CLIP_TIME, keys.ACTION)
-    elif expert == "deepmimic":
-        if skill not in DEEPMIMIC_SKILLS:
-            raise ValueError(f"no DeepMimic policy for skill {skill!r}; there are: {', '.join(DEEPMIMIC_SKILLS)}")
-        policy = _network(DeepMimicPolicy.from_skill(skill), row_by_row)
-    elif expert == "deepmimic_finetuned":
-        if skill not in finetuned_skills():
-            raise ValueError(f"no fine-tuned policy for skill {skill!r}; there are: {', '.join(finetuned_skills())}")
-        policy = _network(DeepMimicPolicy.from_finetuned(skill), row_by_row)
     else:
-        raise ValueError(f"unknown expert {expert!r}; choose one of {', '.join(EXPERTS)}")
-    if noise_std == 0:
-        return policy
-    noise = TensorDictModule(ActionNoise(noise_std, seed), in_keys=[keys.ACTION, keys.EPISODE_ID, keys.STEP_COUNT],
-                             out_keys=[keys.ACTION])
-    return TensorDictSequential(policy, noise)
+        policy = _network(expert_actor(expert, skill), row_by_row)
+    modules = [policy]
+    if keep_expert_action:
+        modules.append(TensorDictModule(torch.clone, in_keys=[keys.ACTION], out_keys=[keys.EXPERT_ACTION]))
+    if noise_std != 0:
+        modules.append(TensorDictModule(ActionNoise(noise_std, seed),
+                                        in_keys=[keys.ACTION, keys.EPISODE_ID, keys.STEP_COUNT],
+                                        out_keys=[keys.ACTION]))
+    return policy if len(modules) == 1 else TensorDictSequential(*modules)
 
 
 def _network(policy: DeepMimicPolicy, row_by_row: bool) -> TensorDictModule:

@@ -60,3 +60,6 @@ SEED = "seed"  # int64 [..., T], the collection seed
 CLIP_TIME = "clip_time"  # float [..., T, 1], clip time of s_t in seconds
 ROOT_ASSIST = "root_assist"  # float [..., T, 6], root-assist force (N) and torque (N m) held over step t
 STEP_COUNT = "step_count"  # int64 [..., T, 1], steps since the episode began
+# The expert's clean action at s_t, float [..., T, action_dim], beside the noisy "action" the env executed, while
+# collecting with --stored-action expert (the dataset stores it as "action").
+EXPERT_ACTION = "expert_action"

@@ -3,8 +3,9 @@
 ``smoke`` exercises every stage in seconds (tests); ``quick`` is the README default (both tasks, 2 seeds, every
 objective, 200 steps: 3.6 minutes measured on this 2-core CPU); ``paper`` is the paper's comparison (both tasks,
 5 seeds, every objective, 1500 steps; sized to fit the 60-minute budget: at 600 steps it took 18 minutes).
-The expert of each skill is part of the preset: DeepMimic's shipped policy where there is one (walk, jump,
-spinkick, backflip), else the clip-tracking expert with the labelled root-assist wrench.
+The expert of each skill is part of the preset (:func:`default_expert`): the policy fine-tuned in mjhumanoid where
+one is shipped, else DeepMimic's (walk, jump, spinkick, backflip), else the clip-tracking expert held up by the
+labelled root-assist wrench, a diagnostic stand-in.
 """
 
 from __future__ import annotations
@@ -16,18 +17,24 @@ from dataclasses import dataclass, field
 
 from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
+from mjhumanoid.experts import finetuned_skills
 from mjhumanoid.motion import clip_path
 from svae_torchrl.config import OBJECTIVES
+from svae_torchrl.data import STORED_ACTIONS
 
 __all__ = ["EXPERT_SPECS", "DemoSpec", "Preset", "PRESETS", "default_expert", "parse_expert"]
 
 #: Expert specs a skill may name: the collect_demos expert, with the root-assist wrench on or off.
-EXPERT_SPECS = {"deepmimic": ("deepmimic", False), "tracking": ("tracking", False),
-                "tracking+assist": ("tracking", True)}
+EXPERT_SPECS = {"deepmimic_finetuned": ("deepmimic_finetuned", False), "deepmimic": ("deepmimic", False),
+                "tracking": ("tracking", False), "tracking+assist": ("tracking", True)}
 
 
 def default_expert(skill: str) -> str:
-    """DeepMimic's policy for the skills it ships one for, else tracking with root assist."""
+    """The shipped expert that stands on its own: the policy fine-tuned in mjhumanoid where one is shipped
+    (:func:`~mjhumanoid.experts.finetuned_skills`, read at call time), else DeepMimic's; else the tracker with the
+    root assist, a labelled diagnostic (a non-physical wrench holds the character up; the dataset card says so)."""
+    if skill in finetuned_skills():
+        return "deepmimic_finetuned"
     return "deepmimic" if skill in DEEPMIMIC_SKILLS else "tracking+assist"
 
 
@@ -44,11 +51,17 @@ class DemoSpec:
 
     episodes: int = 8  # episodes per skill
     time_limit: float = 10.0  # seconds per episode (30 control steps per second)
-    noise_std: float = 0.0  # Gaussian action noise (action units)
+    noise_std: float = 0.0  # Gaussian noise on the executed action (action units)
+    stored_action: str = "executed"  # what the datasets store: the executed action, or the expert's clean one
     rsi: bool = True  # reference state initialisation: start each episode at a random clip phase
     seed: int = 0
     workers: int = 1  # collector processes per collect_demos call
     experts: tuple[tuple[str, str], ...] = ()  # (skill, expert spec) overrides of default_expert
+
+    def __post_init__(self) -> None:
+        if self.stored_action not in STORED_ACTIONS:
+            raise ValueError(f"unknown stored_action {self.stored_action!r}; choose one of "
+                             f"{', '.join(STORED_ACTIONS)}")
 
     def expert_of(self, skill: str) -> str:
         return dict(self.experts).get(skill, default_expert(skill))
@@ -62,8 +75,9 @@ class DemoSpec:
     def collect_config(self, skill: str) -> dict[str, object]:
         """The dataset config collect_demos records in its card for ``skill``."""
         expert, assist = parse_expert(self.expert_of(skill))
-        return {"expert": expert, "root_assist": assist, "noise_std": self.noise_std, "rsi": self.rsi,
-                "time_limit": self.time_limit_of(skill), "seed": self.seed, "episodes": self.episodes}
+        return {"expert": expert, "root_assist": assist, "noise_std": self.noise_std,
+                "stored_action": self.stored_action, "rsi": self.rsi, "time_limit": self.time_limit_of(skill),
+                "seed": self.seed, "episodes": self.episodes}
 
 
 def clip_timing(clip: str) -> tuple[str, float]:

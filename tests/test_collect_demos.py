@@ -131,3 +131,50 @@ def test_ray_workers_store_the_dataset_one_process_stores(tmp_path):
             shutil.rmtree(home_ray, ignore_errors=True)
     collect_skill(tmp_path / "local", "kick", config, num_envs=3)
     _assert_identical(_storage(tmp_path / "ray", "kick"), _storage(tmp_path / "local", "kick"))
+
+
+def test_executed_noise_with_the_clean_expert_action_stored(tmp_path):
+    """--stored-action expert: the env executes the noisy action (the states are those of the default, noisy-action
+    dataset, and not the noise-free one's) while the dataset stores the expert's clean action at each stored state,
+    exactly (the expert runs row by row)."""
+    from mjhumanoid.experts import DeepMimicPolicy
+
+    config = {**CONFIG, "expert": "deepmimic", "noise_std": 0.2, "time_limit": 0.5, "episodes": 2}
+    card = collect_skill(tmp_path / "clean", "jump", {**config, "stored_action": "expert"}, num_envs=2)
+    collect_skill(tmp_path / "noisy", "jump", config, num_envs=2)
+    collect_skill(tmp_path / "none", "jump", {**config, "noise_std": 0.0}, num_envs=2)
+    clean, noisy, none = (_storage(tmp_path / name, "jump") for name in ("clean", "noisy", "none"))
+    assert torch.equal(clean["state"], noisy["state"]) and torch.equal(clean["next", "state"], noisy["next", "state"])
+    assert not torch.equal(clean["state"], none["state"])
+    actor = DeepMimicPolicy.from_skill("jump")
+    with torch.no_grad():
+        expert = torch.stack([actor(state) for state in clean["state"]])
+    assert torch.equal(clean["action"], expert)
+    assert (noisy["action"] - expert).abs().max() > 0.1  # the default stores the executed, noisy action
+    assert card["stored_action"] == "expert" and card["noise_std"] == 0.2
+    noisy_card = json.loads((tmp_path / "noisy" / "card.json").read_text())["skills"]["jump"]
+    assert noisy_card["stored_action"] == "executed"
+    with pytest.raises(ValueError, match="use another --out"):
+        collect_skill(tmp_path / "noisy", "jump", {**config, "stored_action": "expert"})
+    with pytest.raises(ValueError, match="stored_action"):
+        collect_skill(tmp_path / "bad", "jump", {**config, "stored_action": "both"})
+
+
+def test_cli_stores_the_tracker_clean_action_and_reads_cards_from_before_the_setting(tmp_path, capsys):
+    from mjhumanoid.experts import TrackingExpert
+    from svae_torchrl.collect import main
+
+    main(["--out", str(tmp_path), "--skills", "kick", "--episodes", "1", "--time-limit", "0.2", "--noise", "0.1",
+          "--stored-action", "expert", "--seed", "2"])
+    data = _storage(tmp_path, "kick")
+    assert torch.equal(data["action"], TrackingExpert("kick")(data["clip_time"]))
+    card_path = tmp_path / "card.json"
+    card = json.loads(card_path.read_text())
+    assert card["skills"]["kick"]["stored_action"] == "expert"
+    # A card written before the setting existed stored the executed action, and is read as such.
+    del card["skills"]["kick"]["stored_action"]
+    card_path.write_text(json.dumps(card))
+    config = {**CONFIG, "noise_std": 0.1, "time_limit": 0.2, "seed": 2, "episodes": 1}
+    assert collect_skill(tmp_path, "kick", config)["noise_std"] == 0.1  # reused: same settings
+    with pytest.raises(ValueError, match="use another --out"):
+        collect_skill(tmp_path, "kick", {**config, "stored_action": "expert"})

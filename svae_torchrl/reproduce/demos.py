@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from mjhumanoid.catalogue import load_catalogue
-from svae_torchrl.data import CARD, read_card
+from svae_torchrl.data import CARD, collected_with, read_card
 from svae_torchrl.presets import Preset, parse_expert
 
 __all__ = ["collect", "check_windows", "dataset_notes"]
@@ -29,8 +29,8 @@ def _missing(root: Path, preset: Preset) -> list[str]:
         want, have = preset.demos.collect_config(skill), card.get(skill)
         if have is None:
             missing.append(skill)
-        elif {k: have.get(k) for k in want} != want:
-            raise ValueError(f"{root}: {skill!r} was collected with {({k: have.get(k) for k in want})}, but the "
+        elif collected_with(have, want) != want:
+            raise ValueError(f"{root}: {skill!r} was collected with {collected_with(have, want)}, but the "
                              f"preset asks for {want}; use another --out or --demos")
     return missing
 
@@ -46,7 +46,7 @@ def collect(root: Path, preset: Preset, env: Mapping[str, str]) -> list[str]:
     for (expert, assist, time_limit), skills in groups.items():
         cmd = [sys.executable, "-m", COLLECT_MODULE, "--out", str(root), "--skills", *skills, "--expert", expert,
                "--episodes", str(spec.episodes), "--time-limit", str(time_limit), "--noise", str(spec.noise_std),
-               "--seed", str(spec.seed), "--workers", str(spec.workers)]
+               "--stored-action", spec.stored_action, "--seed", str(spec.seed), "--workers", str(spec.workers)]
         cmd += ["--root-assist"] if assist else []
         cmd += [] if spec.rsi else ["--no-rsi"]
         print(f"[demos] {', '.join(skills)}: {expert}{' + root assist' if assist else ''}, {spec.episodes} episodes "
@@ -83,6 +83,14 @@ def _caveat(card: dict) -> str:
     return (" Caveat: " + "; ".join(out) + ".") if out else ""
 
 
+def _stored(card: dict) -> str:
+    """Which action the dataset stores, where noise makes it matter."""
+    if not card["noise_std"]:
+        return ""
+    stored = collected_with(card)["stored_action"]
+    return " (stored: the expert's clean action)" if stored == "expert" else " (stored: the noisy executed action)"
+
+
 def dataset_notes(root: Path, skills: tuple[str, ...]) -> list[str]:
     """One sentence per skill: which expert (and root assist) produced its dataset, and how it went."""
     card = read_card(root)["skills"]
@@ -95,5 +103,5 @@ def dataset_notes(root: Path, skills: tuple[str, ...]) -> list[str]:
         notes.append(f"{skill}: expert {c['expert']} {assist}; {len(lengths)} episodes of {min(lengths)}-"
                      f"{max(lengths)} steps (mean {sum(lengths) / len(lengths) / CONTROL_HZ:.2f} s of "
                      f"{c['time_limit']:.2f} s), {c['falls']} falls, mean reward {c['mean_reward']:.3f}, "
-                     f"seed {c['seed']}, action noise {c['noise_std']:g}." + _caveat(c))
+                     f"seed {c['seed']}, action noise {c['noise_std']:g}{_stored(c)}." + _caveat(c))
     return notes
