@@ -73,3 +73,32 @@ def test_the_command_prints_a_table_and_writes_every_run(tmp_path, capsys):
         ev.main(["--skill", "kick"])
     with pytest.raises(SystemExit):
         ev.main(["--skill", "kick", "--expert", "deepmimic"])  # no DeepMimic policy for kick
+
+
+def test_a_residual_policy_shipped_later_is_evaluated_and_becomes_the_default(tmp_path, monkeypatch):
+    """Weights for a clip DeepMimic has no policy for, dropped into FINETUNED_DIR (a temporary one here), need no
+    code change: --all evaluates them in the tracker's place and the presets collect with them."""
+    import torch
+
+    from mjhumanoid.experts import DeepMimicPolicy
+    from mjhumanoid.experts import deepmimic_policy as weights
+    from mjhumanoid.experts.residual_policy import ResidualPolicy
+    from svae_torchrl.presets import DemoSpec, default_expert
+
+    folder = tmp_path / "finetuned"
+    folder.mkdir()
+    policy = ResidualPolicy.for_clip("kick", warm_start=DeepMimicPolicy.from_skill("walk"))
+    torch.save(policy.state_dict(), folder / "kick.pt")
+    (folder / "kick.json").write_text('{"skill": "kick", "made_by": "tests/test_expert_evaluate.py (untrained)"}')
+    monkeypatch.setattr(weights, "FINETUNED_DIR", folder)
+    pairs = ev.shipped_experts()
+    assert ("kick", "deepmimic_finetuned") in pairs and ("kick", "tracking") not in pairs
+    assert default_expert("kick") == "deepmimic_finetuned"
+    assert DemoSpec().collect_config("kick")["expert"] == "deepmimic_finetuned"
+    result = ev.evaluate_expert("kick", "deepmimic_finetuned", starts=1, seconds=0.5)
+    env = mjhumanoid.load("kick", task_kwargs={"start_time": 0.0}, environment_kwargs={"time_limit": 0.5})
+    act, ts, total = dm_control_policy("deepmimic_finetuned", env), env.reset(), 0.0
+    while not ts.last():
+        ts = env.step(act(ts))
+        total += ts.reward
+    assert result.phase0.reward_sum == total

@@ -36,6 +36,7 @@ def finetuned_jump(tmp_path, monkeypatch):
     with torch.no_grad():
         actor.output.bias += 0.05
     torch.save(actor.state_dict(), folder / "jump.pt")
+    (folder / "jump.json").write_text('{"skill": "jump", "made_by": "tests/test_presets.py (a bias shift)"}')
     monkeypatch.setattr(weights, "FINETUNED_DIR", folder)
     return actor
 
