@@ -29,6 +29,11 @@ CASES = [
     (["scripts/bench_train.py", "--steps", "-1"], "--steps: expected an integer >= 1"),
     (["scripts/reproduce.py", "--out", "{tmp}/r", "--seeds", "0"], "--seeds: expected an integer >= 1"),
     (["scripts/train.py", "--steps", "-10", "--out_dir", "{tmp}/run"], "steps must be >= 1"),
+    (["scripts/collect_demos.py", "--out", "{tmp}/demos", "--stored-action", "noisy"],
+     "--stored-action: invalid choice: 'noisy'"),
+    (["-m", "mjhumanoid.experts.evaluate", "--all", "--starts", "0"], "--starts: expected an integer >= 1"),
+    (["-m", "mjhumanoid.experts.evaluate", "--all", "--seconds", "nan"], "--seconds: expected a number > 0"),
+    (["-m", "mjhumanoid.experts.evaluate", "--skill", "kick"], "--skill needs --expert"),
 ]
 
 
