@@ -23,6 +23,7 @@ import sys
 from pathlib import Path
 
 from mjhumanoid.experts import FINETUNED_DIR
+from mjhumanoid.experts.evaluate import evaluate_expert, markdown_table
 from svae_torchrl.config_cli import ConfigParser
 from svae_torchrl.finetune import FinetuneConfig, finetune
 
@@ -36,11 +37,16 @@ def parse_args(argv: list[str]) -> tuple[FinetuneConfig, bool, Path | None]:
 
 
 def install_run(run_dir: Path) -> None:
-    """Copy a finished run's best actor and card to mjhumanoid/experts/finetuned/<skill>.pt / .json."""
+    """Copy a finished run's best actor to mjhumanoid/experts/finetuned/<skill>.pt and its card, with the actor's
+    held-out evaluation (:mod:`mjhumanoid.experts.evaluate`: 20 starts never used for selection), to <skill>.json."""
     card = json.loads((run_dir / "card.json").read_text())
     if card["best_iteration"] == 0:
         sys.exit(f"finetune_policy.py: no iteration of {run_dir} beat the pre-trained actor; nothing installed")
     skill = card["skill"]
+    held_out = evaluate_expert(skill, "deepmimic_finetuned", weights=run_dir / "best.pt", progress=True)
+    card["held_out"] = {"command": f"python -m mjhumanoid.experts.evaluate --skill {skill} --expert "
+                                   "deepmimic_finetuned", **held_out.summary()}
+    print(markdown_table([held_out]))
     FINETUNED_DIR.mkdir(exist_ok=True)
     shutil.copyfile(run_dir / "best.pt", FINETUNED_DIR / f"{skill}.pt")
     (FINETUNED_DIR / f"{skill}.json").write_text(json.dumps(card, indent=1) + "\n")

@@ -102,3 +102,20 @@ def test_a_residual_policy_shipped_later_is_evaluated_and_becomes_the_default(tm
         ts = env.step(act(ts))
         total += ts.reward
     assert result.phase0.reward_sum == total
+
+
+def test_weights_evaluate_a_candidate_in_place_of_the_shipped_policy(tmp_path):
+    import torch
+
+    from mjhumanoid.experts import FINETUNED_DIR, DeepMimicPolicy
+
+    shipped = ev.evaluate_expert("walk", "deepmimic_finetuned", starts=2, seconds=0.5)
+    same = ev.evaluate_expert("walk", "deepmimic_finetuned", starts=2, seconds=0.5, weights=FINETUNED_DIR / "walk.pt")
+    assert same.as_dict() == shipped.as_dict()
+    candidate = DeepMimicPolicy.from_skill("walk").state_dict()
+    torch.save(candidate, tmp_path / "best.pt")
+    other = ev.evaluate_expert("walk", "deepmimic_finetuned", starts=2, seconds=0.5, weights=tmp_path / "best.pt")
+    pretrained = ev.evaluate_expert("walk", "deepmimic", starts=2, seconds=0.5)
+    assert [r.reward for r in other.runs] == [r.reward for r in pretrained.runs]
+    with pytest.raises(SystemExit):
+        ev.main(["--all", "--weights", str(tmp_path / "best.pt")])

@@ -10,17 +10,22 @@ from pathlib import Path
 import pytest
 import torch
 
-from mjhumanoid.experts import DeepMimicPolicy
+from mjhumanoid.catalogue import load_catalogue
+from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
+from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
 from mjhumanoid.experts import deepmimic_policy as weights
 from svae_torchrl.collect import collect_skill
 from svae_torchrl.data import load_skill, read_card
 from svae_torchrl.presets import EXPERT_SPECS, PRESETS, DemoSpec, default_expert, parse_expert
 
 
-def test_defaults_today_fine_tuned_walk_deepmimic_then_tracking_with_assist():
-    assert default_expert("walk") == "deepmimic_finetuned"
-    assert [default_expert(s) for s in ("jump", "spinkick", "backflip")] == ["deepmimic"] * 3
-    assert [default_expert(s) for s in ("kick", "spin", "roll")] == ["tracking+assist"] * 3
+def test_defaults_are_the_shipped_fine_tuned_policy_then_deepmimic_then_tracking_with_assist():
+    shipped = finetuned_skills()
+    assert {"walk", "spinkick"} <= set(shipped)
+    for skill in load_catalogue():
+        want = ("deepmimic_finetuned" if skill in shipped else "deepmimic" if skill in DEEPMIMIC_SKILLS
+                else "tracking+assist")
+        assert default_expert(skill) == want, skill
     assert parse_expert("deepmimic_finetuned") == ("deepmimic_finetuned", False) and len(EXPERT_SPECS) == 4
 
 

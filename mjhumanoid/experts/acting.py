@@ -8,6 +8,7 @@ actor fine-tuned in mjhumanoid, where one is shipped; ``"tracking"``: the clip's
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -26,8 +27,13 @@ __all__ = ["EXPERTS", "BatchedExpert", "batched_expert", "dm_control_policy", "e
 EXPERTS = ("tracking", "deepmimic", "deepmimic_finetuned")
 
 
-def expert_actor(expert: str, skill: str) -> DeepMimicPolicy:
-    """The actor network of a network expert (``"deepmimic"`` or ``"deepmimic_finetuned"``) for ``skill``."""
+def expert_actor(expert: str, skill: str, weights: str | os.PathLike[str] | None = None) -> DeepMimicPolicy:
+    """The actor network of a network expert (``"deepmimic"`` or ``"deepmimic_finetuned"``) for ``skill``;
+    ``weights``: a fine-tuned state dict other than the shipped one (a candidate, before it ships)."""
+    if weights is not None:
+        if expert != "deepmimic_finetuned":
+            raise ValueError(f"weights go with the deepmimic_finetuned expert, not {expert!r}")
+        return DeepMimicPolicy.from_finetuned(skill, path=weights)
     if expert == "deepmimic":
         if skill not in SKILLS:
             raise ValueError(f"no DeepMimic policy for {skill!r}; there are: {', '.join(SKILLS)} "
@@ -64,7 +70,7 @@ class BatchedExpert:
     reads: tuple[str, ...]
 
 
-def batched_expert(expert: str, skill: str) -> BatchedExpert:
+def batched_expert(expert: str, skill: str, weights: str | os.PathLike[str] | None = None) -> BatchedExpert:
     """``expert``'s batched policy for ``skill``'s clip; each row acts as :func:`dm_control_policy` would on its
     own, bit for bit (networks run row by row, :class:`~mjhumanoid.rollout.RowByRow`; the tracker reads the
     float64 clip time and returns float64 targets)."""
@@ -75,4 +81,4 @@ def batched_expert(expert: str, skill: str) -> BatchedExpert:
             return torch.from_numpy(np.stack([tracker.action(t) for t in clip_time.reshape(-1).tolist()]))
 
         return BatchedExpert(track, ("clip_time",))
-    return BatchedExpert(RowByRow(expert_actor(expert, skill)), ("state",))
+    return BatchedExpert(RowByRow(expert_actor(expert, skill, weights)), ("state",))

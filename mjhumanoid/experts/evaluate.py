@@ -111,10 +111,11 @@ def shipped_experts() -> list[tuple[str, str]]:
 
 
 def evaluate_expert(skill: str, expert: str, *, starts: int = 20, seconds: float = 10.0, seed: int = 0,
-                    progress: bool = False) -> ExpertEvaluation:
-    """Run ``expert`` on ``skill`` from phase 0 and from ``starts`` held-out random clip times."""
+                    weights: Path | None = None, progress: bool = False) -> ExpertEvaluation:
+    """Run ``expert`` on ``skill`` from phase 0 and from ``starts`` held-out random clip times (``weights``: a
+    fine-tuned state dict to evaluate in place of the shipped one)."""
     clip = load_catalogue()[skill].clip
-    policy = batched_expert(expert, clip)
+    policy = batched_expert(expert, skill, weights)
     times = [0.0, *held_out_starts(clip, starts, seed)]
     records = rollout(policy.policy, clip, times, seconds, reads=policy.reads, progress=progress,
                       desc=f"{skill} {expert}")
@@ -162,7 +163,11 @@ def main(argv: list[str] | None = None) -> None:
                         "comes first if sooner)")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seeds the held-out stream [seed, 14]")
     parser.add_argument("--json", type=Path, default=None, help="write every run's record here")
+    parser.add_argument("--weights", type=Path, default=None, help="with --skill and --expert deepmimic_finetuned: "
+                        "a candidate state dict (a run's best.pt) in place of the shipped one")
     args = parser.parse_args(argv)
+    if args.weights is not None and (args.all or args.expert != "deepmimic_finetuned"):
+        parser.error("--weights goes with --skill and --expert deepmimic_finetuned")
     if args.skill is not None and args.expert is None:
         parser.error("--skill needs --expert (one of " + ", ".join(EXPERTS) + ")")
     if args.all and args.expert is not None:
@@ -172,7 +177,7 @@ def main(argv: list[str] | None = None) -> None:
     for skill, expert in tqdm(pairs, desc="experts", unit="expert", disable=len(pairs) == 1):
         try:
             evaluations.append(evaluate_expert(skill, expert, starts=args.starts, seconds=args.seconds,
-                                               seed=args.seed, progress=True))
+                                               seed=args.seed, weights=args.weights, progress=True))
         except (ValueError, FileNotFoundError) as err:
             sys.exit(f"evaluate: {err}")
     print(f"Held-out evaluation, {args.starts} random starts (stream [{args.seed}, {HELD_OUT_STREAM}]) + phase 0, "
