@@ -92,7 +92,7 @@ def _make_collector(skill: str, todo: list[int], config: dict, workers: int, num
     The experts run row by row, so an episode's actions are the single env's, whatever the batch
     (:class:`~svae_torchrl.envs.RowByRow`)."""
     env_kwargs = dict(seed=config["seed"], rsi=config["rsi"], time_limit=config["time_limit"],
-                      root_assist=config["root_assist"], num_envs=num_envs)
+                      root_assist=config["root_assist"], end_with_clip=config["end_with_clip"], num_envs=num_envs)
     policy = functools.partial(expert_policy, config["expert"], skill, noise_std=config["noise_std"],
                                seed=config["seed"], row_by_row=True,
                                keep_expert_action=config["stored_action"] == "expert")
@@ -252,12 +252,15 @@ def main(argv: list[str] | None = None) -> None:
                         help="ray: the workers are Ray actors (pip install ray==2.60.0)")
     parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default RAY_ADDRESS, else a "
                         "local Ray on 127.0.0.1)")
+    parser.add_argument("--end-with-clip", action="store_true", help="end the episodes of a clip that does not loop "
+                        "(kick) where the clip ends, as the experts were trained")
     parser.add_argument("--envs", type=positive_int, default=DEFAULT_NUM_ENVS,
                         help="humanoids each process steps together (one batched env; the data do not depend on it)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     config = {"expert": args.expert, "root_assist": args.root_assist, "noise_std": args.noise,
-              "stored_action": args.stored_action, "rsi": not args.no_rsi, "time_limit": args.time_limit,
+              "stored_action": args.stored_action, "end_with_clip": args.end_with_clip, "rsi": not args.no_rsi,
+              "time_limit": args.time_limit,
               "seed": args.seed, "episodes": args.episodes}
     start = time.perf_counter()
     for skill in args.skills:

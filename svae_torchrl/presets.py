@@ -54,6 +54,7 @@ class DemoSpec:
     noise_std: float = 0.0  # Gaussian noise on the executed action (action units)
     stored_action: str = "executed"  # what the datasets store: the executed action, or the expert's clean one
     rsi: bool = True  # reference state initialisation: start each episode at a random clip phase
+    end_with_clip: bool = True  # a non-looping clip's episodes end where it ends (kick), as its expert was trained
     seed: int = 0
     workers: int = 1  # collector processes per collect_demos call
     experts: tuple[tuple[str, str], ...] = ()  # (skill, expert spec) overrides of default_expert
@@ -76,7 +77,8 @@ class DemoSpec:
         """The dataset config collect_demos records in its card for ``skill``."""
         expert, assist = parse_expert(self.expert_of(skill))
         return {"expert": expert, "root_assist": assist, "noise_std": self.noise_std,
-                "stored_action": self.stored_action, "rsi": self.rsi, "time_limit": self.time_limit_of(skill),
+                "stored_action": self.stored_action, "end_with_clip": self.end_with_clip, "rsi": self.rsi,
+                "time_limit": self.time_limit_of(skill),
                 "seed": self.seed, "episodes": self.episodes}
 
 

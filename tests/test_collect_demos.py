@@ -178,3 +178,13 @@ def test_cli_stores_the_tracker_clean_action_and_reads_cards_from_before_the_set
     assert collect_skill(tmp_path, "kick", config)["noise_std"] == 0.1  # reused: same settings
     with pytest.raises(ValueError, match="use another --out"):
         collect_skill(tmp_path, "kick", {**config, "stored_action": "expert"})
+
+
+def test_end_with_clip_ends_kick_episodes_where_the_clip_ends(tmp_path):
+    config = {**CONFIG, "root_assist": True, "noise_std": 0.0, "time_limit": 3.0, "episodes": 3}
+    past = collect_skill(tmp_path / "past", "kick", config)
+    ended = collect_skill(tmp_path / "ended", "kick", {**config, "end_with_clip": True})
+    assert past["lengths"] == [90, 90, 90] and past["end_with_clip"] is False  # held up, they run 3 s past the clip
+    assert ended["end_with_clip"] is True and all(0 < n <= 46 for n in ended["lengths"])  # 1.53 s clip, RSI starts
+    data, _ = load_skill(tmp_path / "ended", "kick")
+    assert float(data["clip_time"].max()) <= 1.53 + 1 / 30

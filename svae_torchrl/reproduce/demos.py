@@ -49,6 +49,7 @@ def collect(root: Path, preset: Preset, env: Mapping[str, str]) -> list[str]:
                "--stored-action", spec.stored_action, "--seed", str(spec.seed), "--workers", str(spec.workers)]
         cmd += ["--root-assist"] if assist else []
         cmd += [] if spec.rsi else ["--no-rsi"]
+        cmd += ["--end-with-clip"] if spec.end_with_clip else []
         print(f"[demos] {', '.join(skills)}: {expert}{' + root assist' if assist else ''}, {spec.episodes} episodes "
               f"of at most {time_limit:.2f} s",
               flush=True)
