@@ -8,9 +8,11 @@ rollout horizon is the encoded window.
 
 - ``generation_*``: decoder rollout (:meth:`ConditionalWaveNet.rollout`, cached) from each window's first state
   under that window's own encoding, against its states s_2:T+1 (Figure 3).
-- ``z_shuffled_*`` / ``z_zero_*``: the same under another episode's window encoding (another window of the same
-  episode when the split holds one usable episode; ``z_shuffled_other_episode`` = the share from another
-  episode) / under z = 0: if they are no worse than ``generation_*``, z is ignored.
+- ``z_shuffled_*`` / ``z_zero_*``: the same under another episode's window encoding / under z = 0: if they are
+  no worse than ``generation_*``, z is ignored. A window of the same episode is never the shuffled z (it may
+  share the moment's skill and phase, so it would hide an ignored z): when every window comes from one
+  episode, ``z_shuffled_*`` are absent and ``z_shuffled_other_episode`` is 0 (else 1): the z test cannot be
+  made on that split; ``eval_episodes`` counts the episodes the windows come from.
 - ``composition_*``: the rollout under z_1 + ... + z_M, the sum of the subskill embeddings (each the mean
   posterior mean over that subskill's windows): zero-shot composition; ``composition_wrong_*`` the same for the
   control set of other skills.
@@ -239,16 +241,15 @@ def eval_variance(eval_set: EvalSet) -> Tensor:
     return StateNormalizer(states.shape[-1]).fit_(states).scale.pow(2)
 
 
-def _other_episode(episode: Tensor) -> Tensor:
-    """For each window, the index of the next window (cyclically) from another episode; when every window is
-    from one episode, the window half-way round (another moment of that demo)."""
+def _other_episode(episode: Tensor) -> Tensor | None:
+    """For each window, the index of the next window (cyclically) from another episode; None when every window
+    is from one episode (no shuffled z can be drawn from another demonstration)."""
     n = len(episode)
-    out = (torch.arange(n) + n // 2) % n
+    if n == 0 or bool((episode == episode[0]).all()):
+        return None
+    out = torch.empty(n, dtype=torch.long)
     for i in range(n):
-        for k in range(1, n):
-            if episode[(i + k) % n] != episode[i]:
-                out[i] = (i + k) % n
-                break
+        out[i] = next((i + k) % n for k in range(1, n) if episode[(i + k) % n] != episode[i])
     return out
 
 
@@ -264,7 +265,7 @@ def evaluate(loss: CVAELoss, eval_set: EvalSet, *, seed: int = 0, physics: bool 
         own_z = encode(loss, windows)
         subskill_z = [skill_embedding(loss, w) for w in eval_set.subskills]
         other = _other_episode(eval_set.complex_episode)
-        latents = {"generation": own_z, "z_shuffled": own_z[other],
+        latents = {"generation": own_z, **({"z_shuffled": own_z[other]} if other is not None else {}),
                    "z_zero": torch.zeros_like(own_z),
                    "composition": torch.stack(subskill_z).sum(0).expand_as(own_z)}
         if eval_set.wrong_subskills:
@@ -273,8 +274,8 @@ def evaluate(loss: CVAELoss, eval_set: EvalSet, *, seed: int = 0, physics: bool 
         out = {}
         for name, z in latents.items():
             out.update(_scores(rollout_errors(loss, windows, z), variance, name))
-        out["z_shuffled_other_episode"] = float((eval_set.complex_episode[other] != eval_set.complex_episode)
-                                                .float().mean())  # share of shuffled z from another episode
+        out["z_shuffled_other_episode"] = float(other is not None)  # 0: no z test on this split
+        out["eval_episodes"] = float(len(eval_set.complex_episode.unique()))
         out.update(additivity(own_z.mean(0), subskill_z))
         out.update(baselines(eval_set))
         if physics and eval_set.physics_demo is not None:

@@ -159,11 +159,13 @@ PRESETS: dict[str, Preset] = {
                     video_objectives=("composition_kl",), video_steps=8, video_size=(96, 72),
                     interpolation_points=2),
     # README default: both tasks, 2 seeds, every objective at the default model size, all three protocols;
-    # 100 steps (60 for zero-shot and bootstrap): three protocols at 32-step windows cost ~6x the old 200.
-    # Windows of 32 transitions (1.07 s; spinkick's cycle is 39 steps, backflip's 53): the measured cost choice.
-    "quick": Preset("quick", seeds=(0, 1), steps=100, eval_interval=20, protocol_steps=60,
-                    train_args=("--complex_window", "32", "--subskill_window", "32"),
-                    demos=DemoSpec(episodes=8, workers=1), video_size=(640, 480)),
+    # 150 steps (100 for zero-shot and bootstrap) at lr 5e-3: at lr 1e-3 held-out generation was still falling
+    # steeply at 100 steps (measured in docs/reproduce.md). Windows of 32 transitions (1.07 s; spinkick's cycle
+    # is 39 steps, backflip's 53): the measured cost choice. 16 episodes of 4 s per skill: the test split holds
+    # 4 episodes per skill (the z test needs windows of 2 or more; 8 x 10 s left spinkick one after its falls).
+    "quick": Preset("quick", seeds=(0, 1), steps=150, eval_interval=25, protocol_steps=100, threshold=0.8,
+                    train_args=("--complex_window", "32", "--subskill_window", "32", "--lr", "5e-3"),
+                    demos=DemoSpec(episodes=16, time_limit=4.0, workers=1), video_size=(640, 480)),
     # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of
     # one clip cycle, videos of every objective.
     "paper": Preset("paper", seeds=(0, 1, 2, 3, 4), steps=1500, eval_interval=100,
@@ -173,6 +175,7 @@ PRESETS: dict[str, Preset] = {
                     video_size=(640, 480), interpolation_points=5),
     # Lambda sweep of the shaping objectives (cvae as the reference), main protocol only.
     "sweep": Preset("sweep", seeds=(0, 1), steps=200, eval_interval=25, protocols=("main",),
-                    lambdas=(0.01, 0.1, 1.0, 10.0), train_args=("--complex_window", "32", "--subskill_window", "32"),
-                    demos=DemoSpec(episodes=8, workers=1), video_objectives=("composition_kl",)),
+                    lambdas=(0.01, 0.1, 1.0, 10.0),
+                    train_args=("--complex_window", "32", "--subskill_window", "32", "--lr", "5e-3"),
+                    demos=DemoSpec(episodes=16, time_limit=4.0, workers=1), video_objectives=("composition_kl",)),
 }

@@ -163,7 +163,7 @@ def test_evaluation_leaves_the_global_generator_and_training_mode_alone(eval_set
               "dataset_mean")
     assert set(result) == {f"{n}_mse{k}" for n in scored for k in ("", "_normalized", "_pose_normalized")} | {
         "additivity_error", "additivity_relative", "physics_time_up", "physics_mean_reward", "physics_state_mse",
-        "z_shuffled_other_episode"}
+        "z_shuffled_other_episode", "eval_episodes"}
 
 
 def test_bad_inputs_fail_clearly(episodes):
@@ -199,11 +199,23 @@ def test_baselines_and_z_sensitivity_are_scored_on_the_same_windows(eval_set):
     other = _other_episode(eval_set.complex_episode)
     assert (eval_set.complex_episode[other] != eval_set.complex_episode).all()
     assert result["z_shuffled_other_episode"] == 1.0
-    assert _other_episode(torch.zeros(4, dtype=torch.long)).tolist() == [2, 3, 0, 1]  # one episode: half-way
+    assert _other_episode(torch.tensor([0, 0, 1])).tolist() == [2, 2, 0]
+    assert _other_episode(torch.zeros(4, dtype=torch.long)) is None  # one episode: no shuffled z at all
     expected = rollout_errors(loss, windows, own[other])
     assert result["z_shuffled_mse"] == pytest.approx(expected.mean().item())
     assert result["z_zero_mse"] == pytest.approx(rollout_errors(loss, windows, torch.zeros_like(own)).mean().item())
     assert result["composition_wrong_mse"] != pytest.approx(result["composition_mse"])
+
+
+def test_windows_of_one_episode_make_no_z_test(episodes):
+    """Shuffled z never comes from the window's own episode: with one episode there is none, and it says so."""
+    one = EvalSet.from_episodes(episodes["spinkick"][:1], [episodes[s] for s in SKILLS[1:]], complex_window=8,
+                                subskill_window=8)
+    assert len(one.complex) > 1
+    result = evaluate(fresh_loss(), one, physics=False)
+    assert not any(k.startswith("z_shuffled_mse") for k in result)
+    assert result["z_shuffled_other_episode"] == 0.0 and result["eval_episodes"] == 1.0
+    assert "z_zero_mse_normalized" in result
 
 
 def test_episode_splits_are_disjoint_deterministic_and_hold_out_a_fifth():

@@ -277,11 +277,15 @@ def _targets(tasks: dict[str, dict]) -> dict[str, object]:
         best = min(means, key=means.get)
         z = entry["objectives"][best]["z_sensitivity"]
         hold, mean = entry["baselines"]["hold_still"], entry["baselines"]["dataset_mean"]
+        own, shuffled = z["own"]["mean"], z["shuffled"]["mean"]
         out[task] = {"best_objective": best, "best_generation_mse": means[best],
                      "ratio_to_hold_still": means[best] / hold, "below_half_hold_still": means[best] <= 0.5 * hold,
                      "below_dataset_mean": means[best] < mean,
-                     "own_over_shuffled": z["own"]["mean"] / z["shuffled"]["mean"],
-                     "own_below_0.8_shuffled": z["own"]["mean"] <= 0.8 * z["shuffled"]["mean"]}
+                     "own_over_shuffled": own / shuffled if shuffled else None,
+                     "own_below_0.8_shuffled": own <= 0.8 * shuffled if shuffled else None}
+        if not shuffled:
+            out[task]["z_test"] = ("not made: the test windows come from one episode, and a shuffled z is drawn "
+                                   "from other episodes only; collect more episodes per skill")
     return out
 
 
