@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -17,6 +18,7 @@ from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.collect import collect_skill
 from svae_torchrl.config import OBJECTIVES, TrainConfig
+from svae_torchrl.config_cli import write_config_file
 from svae_torchrl.training import make_batches, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,13 +61,13 @@ def test_overrides_are_typed_and_unknown_keys_are_rejected():
     assert TrainConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="unknown config key --stpes; did you mean --steps"):
         TrainConfig.from_args(["--stpes", "3"])
-    with pytest.raises(ValueError, match="cannot read 'many' as int"):
+    with pytest.raises(ValueError, match="--steps: expected an integer >= 1, got 'many'"):
         TrainConfig.from_args(["--steps", "many"])
-    with pytest.raises(ValueError, match="objective must be one of"):
+    with pytest.raises(ValueError, match="unknown objective 'elbo'; choose from cvae"):
         TrainConfig.from_args(["--objective", "elbo"])
     with pytest.raises(ValueError, match="no subskills in the catalogue"):
         TrainConfig(complex_skill="walk")
-    with pytest.raises(ValueError, match="needs a value"):
+    with pytest.raises(ValueError, match="--steps: expected one argument"):
         TrainConfig.from_args(["--steps"])
 
 
@@ -184,19 +186,37 @@ def test_checkpoints_are_plain_and_resuming_with_another_config_fails(tmp_path):
 
 def test_train_script_runs_on_physics_rollouts_and_resumes(tmp_path):
     """scripts/train.py on its default data (clip-tracking rollouts in mjhumanoid, 197-D), with the physics
-    evaluation: 2 steps, then --resume to 3; the result equals an uninterrupted in-process run."""
+    evaluation: 2 steps; then ``python -m svae_torchrl.training --config`` of that run with ``--steps 3 --resume``
+    on top; the result equals an uninterrupted in-process run."""
     args = [*TINY, "--out_dir", str(tmp_path / "script"), "--objective", "composition_kl", "--tracking_episodes",
             "1", "--tracking_steps", "20", "--eval_interval", "1", "--log_interval", "1"]
     env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}
-    for steps in (["--steps", "2"], ["--steps", "3", "--resume"]):
-        run = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *args, *steps], env=env,
-                             capture_output=True, text=True, timeout=120)
+    config = write_config_file(TrainConfig.from_args([*args, "--steps", "2"]), tmp_path / "config.json")
+    for command in ([str(ROOT / "scripts" / "train.py"), *args, "--steps", "2"],
+                    ["-m", "svae_torchrl.training", "--config", str(config), "--steps", "3", "--resume"]):
+        run = subprocess.run([sys.executable, *command], env=env, capture_output=True, text=True, timeout=120)
         assert run.returncode == 0, run.stderr[-2000:]
     reference = train(TrainConfig.from_args([*args, "--out_dir", str(tmp_path / "reference"), "--steps", "3"]))
     assert csv_rows(tmp_path / "script", "train/loss") == reference.losses
     physics = csv_rows(tmp_path / "script", "eval/physics_time_up")
     assert sorted(physics) == [0, 1, 2, 3] and all(0 < t <= 20 / 30 + 1e-9 for t in physics.values())
     assert "loss" in run.stdout
+
+
+def test_a_run_with_torchrl_logging_and_physics_evaluation_warns_nothing_from_our_code(tmp_path):
+    """Future and deprecation warnings attributed to our own files (torchrl's warnings about how it is called
+    land on the calling line): none in a short run on physics rollouts with its CSV logs and physics evaluation."""
+    config = tiny(tmp_path, "--steps", "2", "--tracking_episodes", "1", "--tracking_steps", "20", "--eval_interval",
+                  "2", "--log_interval", "1")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train(config)
+    ours = [f"{w.filename}:{w.lineno}: {w.category.__name__}: {w.message}" for w in caught
+            if issubclass(w.category, (FutureWarning, DeprecationWarning))
+            and Path(w.filename).resolve().is_relative_to(ROOT) and ".venv" not in Path(w.filename).parts]
+    assert not ours, ours
+    assert sorted(csv_rows(tmp_path, "train/loss")) == [1, 2]
+    assert sorted(csv_rows(tmp_path, "eval/physics_time_up")) == [0, 2]
 
 
 def test_missing_data_module_or_folder_fails_clearly(tmp_path):
