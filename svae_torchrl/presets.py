@@ -1,8 +1,8 @@
 """Budgets of ``scripts/reproduce.py``: which tasks, objectives, seeds, demonstrations, steps and videos a run does.
 
 ``smoke`` exercises every stage in seconds (tests); ``quick`` is the README default (both tasks, 2 seeds, every
-objective, 200 steps: 3.6 minutes measured on this 2-core CPU); ``paper`` is the paper's comparison (both tasks,
-5 seeds, every objective, 1500 steps; sized to fit the 60-minute budget: at 600 steps it took 18 minutes).
+objective, 150 steps; its wall time is in docs/reproduce.md); ``paper`` is the paper's comparison (both tasks,
+5 seeds, every objective, 1500 steps).
 The expert of each skill is part of the preset (:func:`default_expert`): the policy fine-tuned in mjhumanoid where
 one is shipped, else DeepMimic's (walk, jump, spinkick, backflip), else the clip-tracking expert held up by the
 labelled root-assist wrench, a diagnostic stand-in.
