@@ -58,8 +58,14 @@ from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import EXPLORATION_NOISE, SKILLS, DeepMimicCritic, DeepMimicPolicy
 from mjhumanoid.experts.residual_policy import ResidualPolicy
 from svae_torchrl import keys
+from svae_torchrl.checkpoint import (
+    check_finite,
+    global_rng_state,
+    load_checkpoint,
+    save_checkpoint,
+    set_global_rng_state,
+)
 from svae_torchrl.config_cli import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, check_fields
-from svae_torchrl.checkpoint import check_finite, global_rng_state, load_checkpoint, save_checkpoint, set_global_rng_state
 from svae_torchrl.envs import make_worker_env
 from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json
 
@@ -259,8 +265,9 @@ def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Mo
     saved, asked = payload["config"], asdict(config)
     changed = sorted(k for k in asked if k not in _RESUMABLE_CHANGES and saved.get(k) != asked[k])
     if changed:
-        raise ValueError(f"{path} was written with other settings ({', '.join(f'{k}={saved.get(k)!r}' for k in changed)}"
-                         f"); resume with those, or start a new --out_dir")
+        settings = ", ".join(f"{k}={saved.get(k)!r}" for k in changed)
+        raise ValueError(f"{path} was written with other settings ({settings}); resume with those, or start a new "
+                         "--out_dir")
     if payload["iteration"] > config.iterations:
         raise ValueError(f"{path} is at iteration {payload['iteration']}, past --iterations {config.iterations}")
     for name in ("policy", "critic", "best_state"):
@@ -380,7 +387,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         torch.save(state, buffer)
         atomic_write_bytes(path, buffer.getbuffer())
     atomic_write_json(result.card, {
-        "skill": config.skill, "policy": type(policy).__name__, "command": "python scripts/finetune_policy.py " + " ".join(
+        "skill": config.skill, "policy": type(policy).__name__,
+        "command": "python scripts/finetune_policy.py " + " ".join(
             f"--{k} {v}" for k, v in asdict(config).items() if v != getattr(FinetuneConfig, k)
             and k not in ("resume", "progress")),
         "config": asdict(config), "eval_starts": starts, "resumed": run.generation,

@@ -27,7 +27,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["DiskFullError", "CorruptFileError", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "write_tensors",
+__all__ = ["DiskFullError", "CorruptFileError", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
+           "write_tensors",
            "read_tensors", "sha256_of", "free_bytes"]
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64, "int64": torch.int64, "int32": torch.int32,

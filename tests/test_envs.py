@@ -7,7 +7,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from mjhumanoid.experts import DeepMimicPolicy
+from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
 from svae_torchrl import keys
 from svae_torchrl.envs import RowByRow, episode_seed, expert_policy, make_batched_env, make_env, skill_names
 
@@ -53,8 +53,9 @@ def test_bad_arguments_are_refused():
         make_env("moonwalk", seed=0)
     with pytest.raises(ValueError, match="no DeepMimic policy"):
         expert_policy("deepmimic", "kick")
+    untrained = next(s for s in skill_names() if s not in finetuned_skills())
     with pytest.raises(ValueError, match="no fine-tuned policy"):
-        expert_policy("deepmimic_finetuned", "backflip")
+        expert_policy("deepmimic_finetuned", untrained)
     with pytest.raises(ValueError, match="unknown expert"):
         expert_policy("oracle", "walk")
 

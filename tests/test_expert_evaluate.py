@@ -37,11 +37,15 @@ def test_a_run_is_the_dm_control_episode_of_the_named_expert():
 
 
 def test_all_covers_every_network_expert_and_the_tracker_for_the_rest():
-    pairs = ev.shipped_experts()
-    assert {("walk", "deepmimic"), ("jump", "deepmimic"), ("spinkick", "deepmimic"), ("backflip", "deepmimic"),
-            ("walk", "deepmimic_finetuned"), ("kick", "tracking"), ("spin", "tracking"),
-            ("roll", "tracking")} <= set(pairs)
-    assert ("walk", "tracking") not in pairs and len(pairs) == len(set(pairs))
+    from mjhumanoid.catalogue import load_catalogue
+    from mjhumanoid.experts import SKILLS, finetuned_skills
+
+    pairs, catalogue = ev.shipped_experts(), load_catalogue()
+    want = {(s, "deepmimic") for s in catalogue if s in SKILLS}
+    want |= {(s, "deepmimic_finetuned") for s in finetuned_skills()}
+    want |= {(s, "tracking") for s in catalogue if s not in SKILLS and s not in finetuned_skills()}
+    assert set(pairs) == want and len(pairs) == len(set(pairs))
+    assert ("walk", "deepmimic_finetuned") in pairs and ("walk", "tracking") not in pairs
 
 
 def test_targets_are_judged_only_at_twenty_starts_of_ten_seconds():

@@ -97,7 +97,8 @@ def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path
 
 def test_a_stopped_run_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path):
     def config(**kw):
-        return FinetuneConfig(**{**dict(skill="walk", iterations=2, frames_per_batch=128, workers=1, envs_per_worker=4,
+        return FinetuneConfig(**{**dict(skill="walk", iterations=2, frames_per_batch=128, workers=1,
+                                        envs_per_worker=4,
                                         epochs=1, minibatch=64, critic_warmup=0, actor_lr=1e-4, eval_interval=1,
                                         eval_seconds=0.3, eval_random_starts=1, checkpoint_interval=1,
                                         out_dir=str(tmp_path), progress=False), **kw})

@@ -81,8 +81,9 @@ def test_ppo_from_the_residual_tracker_trains_a_kick(tmp_path):
     assert card["policy"] == "ResidualPolicy" and "--init_from residual:spinkick" in card["command"]
     tuned = DeepMimicPolicy.from_finetuned("kick", path=result.last_weights)
     assert isinstance(tuned, ResidualPolicy)
-    assert float(tuned.output.weight.detach().abs().max()) > 0  # the correction moved off zero in the actor's iteration
-    plot = subprocess.run([sys.executable, "scripts/plot_finetune.py", str(tmp_path), "--out", str(tmp_path / "c.png")],
-                          cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True)
+    assert float(tuned.output.weight.detach().abs().max()) > 0  # the correction moved off zero in the actor's step
+    plot = subprocess.run([sys.executable, "scripts/plot_finetune.py", str(tmp_path), "--out",
+                           str(tmp_path / "c.png")], cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                          text=True)
     assert plot.returncode == 0, plot.stderr
     assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

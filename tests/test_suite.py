@@ -7,8 +7,8 @@ import pytest
 
 import mjhumanoid
 from mjhumanoid import suite
-from mjhumanoid.experts import DeepMimicPolicy
-from mjhumanoid.experts.acting import dm_control_policy
+from mjhumanoid.experts import SKILLS, finetuned_skills
+from mjhumanoid.experts.acting import dm_control_policy, expert_actor
 
 
 def test_all_tasks_are_domain_task_pairs_of_every_clip_task():
@@ -21,10 +21,11 @@ def test_all_tasks_are_domain_task_pairs_of_every_clip_task():
 
 def test_benchmarking_tasks_are_those_with_a_shipped_expert():
     names = {task for _, task in suite.BENCHMARKING}
-    assert {"walk", "jump", "spinkick", "backflip"} <= names
-    assert "kick" not in names
+    assert names == {t for t in mjhumanoid.ALL_TASKS if t in SKILLS or t in finetuned_skills()}
+    assert {"walk", "jump", "spinkick", "backflip", "kick"} <= names and "spin" not in names
     for name in names:
-        assert DeepMimicPolicy.from_skill(name).state_size == 197
+        expert = "deepmimic_finetuned" if name in finetuned_skills() else "deepmimic"
+        assert expert_actor(expert, name).state_size == 197
 
 
 def test_load_gives_the_same_episode_as_the_short_form():

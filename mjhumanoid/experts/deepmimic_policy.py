@@ -153,7 +153,8 @@ class DeepMimicPolicy(nn.Module):
     def from_finetuned(cls, skill: str, path: str | os.PathLike[str] | None = None) -> DeepMimicPolicy:
         """A skill's policy trained by PPO in mjhumanoid (fine-tuned from DeepMimic's actor, or a
         :class:`~mjhumanoid.experts.residual_policy.ResidualPolicy` where the state dict holds a feedforward table):
-        the state dict at ``path`` (default: the shipped ``FINETUNED_DIR/<skill>.pt``), loaded with ``weights_only``."""
+        the state dict at ``path`` (default: the shipped ``FINETUNED_DIR/<skill>.pt``), loaded with
+        ``weights_only``."""
         from mjhumanoid.experts.residual_policy import ResidualPolicy  # a subclass: imported late
 
         path = Path(path) if path is not None else FINETUNED_DIR / f"{skill}.pt"
