@@ -7,32 +7,41 @@ Each finished episode is saved at once under ``.partial/<skill>/``; a rerun with
 collects only the missing ones. Every episode is seeded from (seed, skill, episode id) alone, so the same seed
 gives the same dataset bit for bit, interrupted or not, with any number of workers (processes or Ray actors) and
 of humanoids per worker (``--envs``, stepped together as one batched env). ``--out`` is locked while a collection
-writes into it. ``--noise`` adds seeded Gaussian noise to the action the env executes; the dataset stores that
+writes into it. ``--noise_std`` adds seeded Gaussian noise to the action the env executes; the dataset stores that
 executed action, or with ``--stored-action expert`` the expert's clean action at the same state (so a policy cloned
 from it learns to return from the perturbed states); the card records both settings.
 
     python -m svae_torchrl.collect --out demos --skills walk jump --episodes 10 --expert tracking --root-assist
+    python -m svae_torchrl.collect --out demos --skills kick --config collect.json   # CollectConfig keys, JSON/TOML
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import shutil
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Annotated
 
 import torch
 from tensordict import NestedKey, TensorDict
 from torchrl.collectors import Collector, MultiSyncCollector
 from tqdm import tqdm
 
-from mjhumanoid.experts import finetuned_skills
 from svae_torchrl import keys
-from svae_torchrl.arg_types import non_negative_float, non_negative_int, one_of, positive_float, positive_int
+from svae_torchrl.arg_types import one_of, positive_int
+from svae_torchrl.config_cli import (
+    ConfigParser,
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    check_fields,
+)
 from svae_torchrl.data import (
     CARD,
     STORED_ACTIONS,
@@ -54,6 +63,9 @@ from svae_torchrl.envs import (
 from svae_torchrl.ray_backend import BACKENDS, ray_init_config
 from svae_torchrl.run_folder import FolderLockedError, lock_folder
 from svae_torchrl.safe_files import DiskFullError, atomic_write_json
+
+Expert = Annotated[str, one_of(EXPERTS, "expert")]
+StoredAction = Annotated[str, one_of(STORED_ACTIONS, "stored action")]
 
 PARTIAL = ".partial"
 FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per humanoid
@@ -228,40 +240,40 @@ def _collect_skill(out: Path, skill: str, config: dict, *, workers: int, num_env
     return entry
 
 
+@dataclass(frozen=True)
+class CollectConfig:
+    """How each skill's demonstrations are collected: what the dataset card records per skill."""
+
+    expert: Expert = "tracking"  # tracking (any clip), deepmimic (walk, jump, spinkick, backflip), deepmimic_finetuned
+    root_assist: bool = False  # apply the labelled, non-physical root-assist wrench
+    noise_std: NonNegativeFloat = 0.0  # std of Gaussian noise added to the executed action (action units)
+    stored_action: StoredAction = "executed"  # executed (noise included) or expert (its clean action)
+    end_with_clip: bool = False  # end a non-looping clip's episodes (kick) where the clip ends
+    rsi: bool = True  # start each episode at a random clip time (false: at the first frame)
+    time_limit: PositiveFloat = DEFAULT_TIME_LIMIT  # seconds per episode
+    seed: NonNegativeInt = 0  # with (skill, episode id), seeds every episode
+    episodes: PositiveInt = 10  # episodes per skill
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ConfigParser(CollectConfig, description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="dataset folder (rerun to resume)")
     parser.add_argument("--skills", nargs="*", type=one_of(skill_names(), "skill"), default=list(skill_names()),
                         help="catalogue skills")
-    parser.add_argument("--episodes", type=positive_int, default=10, help="episodes per skill")
-    parser.add_argument("--expert", choices=EXPERTS, default="tracking", help="deepmimic: walk, jump, spinkick, "
-                        "backflip only; deepmimic_finetuned (fine-tuned in mjhumanoid): "
-                        f"{', '.join(finetuned_skills()) or 'none shipped'}")
-    parser.add_argument("--root-assist", action="store_true", help="apply the labelled root-assist wrench")
-    parser.add_argument("--noise", type=non_negative_float, default=0.0,
-                        help="std of Gaussian noise added to the executed action (action units)")
-    parser.add_argument("--stored-action", choices=STORED_ACTIONS, default="executed",
-                        help="what the dataset stores as the action: the executed one, noise included (default), "
-                        "or the expert's clean one while the env executes the noisy one (demos of recoveries)")
-    parser.add_argument("--no-rsi", action="store_true", help="start every episode at the clip's first frame")
-    parser.add_argument("--time-limit", type=positive_float, default=DEFAULT_TIME_LIMIT, help="seconds per episode")
-    parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="collector processes (MultiSyncCollector if > 1)")
     parser.add_argument("--backend", choices=BACKENDS, default="process",
                         help="ray: the workers are Ray actors (pip install ray==2.60.0)")
     parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default RAY_ADDRESS, else a "
                         "local Ray on 127.0.0.1)")
-    parser.add_argument("--end-with-clip", action="store_true", help="end the episodes of a clip that does not loop "
-                        "(kick) where the clip ends, as the experts were trained")
     parser.add_argument("--envs", type=positive_int, default=DEFAULT_NUM_ENVS,
                         help="humanoids each process steps together (one batched env; the data do not depend on it)")
-    args = parser.parse_args(argv)
+    settings, args = parser.parse_or_exit(sys.argv[1:] if argv is None else argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    config = {"expert": args.expert, "root_assist": args.root_assist, "noise_std": args.noise,
-              "stored_action": args.stored_action, "end_with_clip": args.end_with_clip, "rsi": not args.no_rsi,
-              "time_limit": args.time_limit,
-              "seed": args.seed, "episodes": args.episodes}
+    config = asdict(settings)
     start = time.perf_counter()
     for skill in args.skills:
         try:
@@ -270,7 +282,7 @@ def main(argv: list[str] | None = None) -> None:
                                   backend=args.backend, ray_init=ray_init)
         except (DiskFullError, FolderLockedError) as err:
             sys.exit(f"collect: {err}")
-        print(f"{skill:10s} {entry['num_steps']:6d} steps  falls {entry['falls']:3d}/{args.episodes}  "
+        print(f"{skill:10s} {entry['num_steps']:6d} steps  falls {entry['falls']:3d}/{settings.episodes}  "
               f"mean reward {entry['mean_reward']:.3f}  root assist {entry['mean_root_assist_force_N']:.0f} N")
     print(f"collected {len(args.skills)} skill(s) in {time.perf_counter() - start:.1f} s -> {args.out}")
 

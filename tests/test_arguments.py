@@ -31,7 +31,7 @@ CASES = [
     (["scripts/train.py", "--steps", "-10", "--out_dir", "{tmp}/run"], "--steps: expected an integer >= 1"),
     (["-m", "svae_torchrl.training", "--config", "{tmp}/none.json"], "none.json: no such config file"),
     (["scripts/collect_demos.py", "--out", "{tmp}/demos", "--stored-action", "noisy"],
-     "--stored-action: invalid choice: 'noisy'"),
+     "--stored-action: unknown stored action 'noisy'; choose from executed, expert"),
     (["-m", "mjhumanoid.experts.evaluate", "--all", "--starts", "0"], "--starts: expected an integer >= 1"),
     (["-m", "mjhumanoid.experts.evaluate", "--all", "--seconds", "nan"], "--seconds: expected a number > 0"),
     (["-m", "mjhumanoid.experts.evaluate", "--skill", "kick"], "--skill needs --expert"),

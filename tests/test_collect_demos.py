@@ -164,7 +164,7 @@ def test_cli_stores_the_tracker_clean_action_and_reads_cards_from_before_the_set
     from mjhumanoid.experts import TrackingExpert
     from svae_torchrl.collect import main
 
-    main(["--out", str(tmp_path), "--skills", "kick", "--episodes", "1", "--time-limit", "0.2", "--noise", "0.1",
+    main(["--out", str(tmp_path), "--skills", "kick", "--episodes", "1", "--time-limit", "0.2", "--noise_std", "0.1",
           "--stored-action", "expert", "--seed", "2"])
     data = _storage(tmp_path, "kick")
     assert torch.equal(data["action"], TrackingExpert("kick")(data["clip_time"]))

@@ -1,4 +1,5 @@
-"""Demonstrations stage: ``scripts/collect_demos.py`` once per (expert, root assist) group of missing skills.
+"""Demonstrations stage: ``python -m svae_torchrl.collect --config FILE`` (a :class:`CollectConfig`) once per
+(expert, root assist, time limit) group of missing skills.
 
 A skill already in the dataset card with the preset's config is reused as it is; one collected with another
 config is an error (the card is the record of what produced the data). After collection every training window
@@ -9,10 +10,13 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
 from mjhumanoid.catalogue import load_catalogue
+from svae_torchrl.collect import CollectConfig
+from svae_torchrl.config_cli import write_config_file
 from svae_torchrl.data import CARD, collected_with, read_card
 from svae_torchrl.presets import Preset, parse_expert
 
@@ -44,18 +48,16 @@ def collect(root: Path, preset: Preset, env: Mapping[str, str]) -> list[str]:
         groups.setdefault(key, []).append(skill)
     spec = preset.demos
     for (expert, assist, time_limit), skills in groups.items():
-        cmd = [sys.executable, "-m", COLLECT_MODULE, "--out", str(root), "--skills", *skills, "--expert", expert,
-               "--episodes", str(spec.episodes), "--time-limit", str(time_limit), "--noise", str(spec.noise_std),
-               "--stored-action", spec.stored_action, "--seed", str(spec.seed), "--workers", str(spec.workers)]
-        cmd += ["--root-assist"] if assist else []
-        cmd += [] if spec.rsi else ["--no-rsi"]
-        cmd += ["--end-with-clip"] if spec.end_with_clip else []
-        print(f"[demos] {', '.join(skills)}: {expert}{' + root assist' if assist else ''}, {spec.episodes} episodes "
-              f"of at most {time_limit:.2f} s",
-              flush=True)
-        code = subprocess.run(cmd, env=dict(env)).returncode
-        if code:
-            raise RuntimeError(f"collecting {', '.join(skills)} failed (exit {code}): {' '.join(cmd)}")
+        config = CollectConfig(**preset.demos.collect_config(skills[0]))  # the same for every skill of the group
+        with tempfile.TemporaryDirectory() as folder:
+            path = write_config_file(config, Path(folder) / "collect.json")
+            cmd = [sys.executable, "-m", COLLECT_MODULE, "--out", str(root), "--skills", *skills, "--config",
+                   str(path), "--workers", str(spec.workers)]
+            print(f"[demos] {', '.join(skills)}: {expert}{' + root assist' if assist else ''}, {spec.episodes} "
+                  f"episodes of at most {time_limit:.2f} s", flush=True)
+            code = subprocess.run(cmd, env=dict(env)).returncode
+            if code:
+                raise RuntimeError(f"collecting {', '.join(skills)} failed (exit {code}): {' '.join(cmd)}")
     if not missing:
         print(f"[demos] skip: every skill is in {root / CARD} already", flush=True)
     return missing
