@@ -244,7 +244,7 @@ def _collect_skill(out: Path, skill: str, config: dict, *, workers: int, num_env
 class CollectConfig:
     """How each skill's demonstrations are collected: what the dataset card records per skill."""
 
-    expert: Expert = "tracking"  # tracking (any clip), deepmimic (walk, jump, spinkick, backflip), deepmimic_finetuned
+    expert: Expert = "tracking"  # tracking (any clip), deepmimic (its 4 skills), deepmimic_finetuned (trained here)
     root_assist: bool = False  # apply the labelled, non-physical root-assist wrench
     noise_std: NonNegativeFloat = 0.0  # std of Gaussian noise added to the executed action (action units)
     stored_action: StoredAction = "executed"  # executed (noise included) or expert (its clean action)
