@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from mjhumanoid.catalogue import load_catalogue
+from mjhumanoid.tasks import CONTROL_TIMESTEP
 from svae_torchrl.collect import CollectConfig
 from svae_torchrl.config_cli import write_config_file
 from svae_torchrl.data import CARD, collected_with, read_card
@@ -23,7 +24,6 @@ from svae_torchrl.presets import Preset, parse_expert
 __all__ = ["collect", "check_windows", "dataset_notes"]
 
 COLLECT_MODULE = "svae_torchrl.collect"  # run as python -m, so an installed package needs no checkout
-CONTROL_HZ = 30  # control steps per second of demonstration
 
 
 def _missing(root: Path, preset: Preset) -> list[str]:
@@ -104,7 +104,7 @@ def dataset_notes(root: Path, skills: tuple[str, ...]) -> list[str]:
                   f"{c['mean_root_assist_torque_Nm']:.0f} N m)") if c["root_assist"] else "without root assist"
         lengths = c["lengths"]
         notes.append(f"{skill}: expert {c['expert']} {assist}; {len(lengths)} episodes of {min(lengths)}-"
-                     f"{max(lengths)} steps (mean {sum(lengths) / len(lengths) / CONTROL_HZ:.2f} s of "
+                     f"{max(lengths)} steps (mean {sum(lengths) / len(lengths) * CONTROL_TIMESTEP:.2f} s of "
                      f"{c['time_limit']:.2f} s), {c['falls']} falls, mean reward {c['mean_reward']:.3f}, "
                      f"seed {c['seed']}, action noise {c['noise_std']:g}{_stored(c)}." + _caveat(c))
     return notes
