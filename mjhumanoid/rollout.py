@@ -34,9 +34,8 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from mjhumanoid.motion import Clip
 from mjhumanoid.physics import ACTION_SIZE
-from mjhumanoid.vector import VectorImitation
+from mjhumanoid.vector import VectorImitation, horizon_seconds
 
 __all__ = ["INPUTS", "RolloutRecord", "RowByRow", "horizon_seconds", "rollout"]
 
@@ -84,18 +83,6 @@ class RowByRow(nn.Module):
         rows = x.reshape(-1, x.shape[-1])
         out = torch.stack([self.module(row) for row in rows])
         return out.reshape(*x.shape[:-1], out.shape[-1])
-
-
-def horizon_seconds(clip: Clip, start_time: float, seconds: float) -> float:
-    """How long a run from ``start_time`` lasts if it stays up: ``seconds``, or for a clip that does not loop the
-    time left until its end if that is shorter."""
-    if clip.loop == "wrap":
-        return float(seconds)
-    left = clip.cycle_time - float(start_time)
-    if not left > 0:
-        raise ValueError(f"start time {start_time} s is at or past the end of {clip.name!r}, which does not loop "
-                         f"({clip.cycle_time:.4f} s long); start earlier")
-    return min(float(seconds), left)
 
 
 def rollout(policy: Callable[..., Tensor | np.ndarray], clip: str, start_times: Sequence[float], seconds: float, *,

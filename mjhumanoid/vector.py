@@ -30,10 +30,23 @@ import numpy as np
 from numba.typed import List
 
 from mjhumanoid.control_step import batch_control_step_kernel
+from mjhumanoid.motion import Clip
 from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
 from mjhumanoid.tasks import DEFAULT_TIME_LIMIT, load
 
-__all__ = ["VectorImitation"]
+__all__ = ["VectorImitation", "horizon_seconds"]
+
+
+def horizon_seconds(clip: Clip, start_time: float, seconds: float) -> float:
+    """How long a run from ``start_time`` lasts if it stays up: ``seconds``, or for a clip that does not loop the
+    time left until its end if that is shorter."""
+    if clip.loop == "wrap":
+        return float(seconds)
+    left = clip.cycle_time - float(start_time)
+    if not left > 0:
+        raise ValueError(f"start time {start_time} s is at or past the end of {clip.name!r}, which does not loop "
+                         f"({clip.cycle_time:.4f} s long); start earlier")
+    return min(float(seconds), left)
 
 
 class VectorImitation:
@@ -55,9 +68,9 @@ class VectorImitation:
         self.num_envs = num_envs
         self._nstep = first._n_sub_steps
         self._step_limit = first._step_limit  # dm_control's: time_limit / control_timestep (float, inf if none)
+        self._time_limit, self._end_with_clip = float(time_limit), end_with_clip
         self._fused = first.physics.root_wrench is None
-        clip = first.task.clip
-        self._clip_end = clip.cycle_time if end_with_clip and clip.loop != "wrap" else np.inf
+        self._limits = np.full(num_envs, self._step_limit)  # per episode: shorter where it ends with the clip
         self.state = np.zeros((num_envs, STATE_SIZE))
         self.final_state = np.zeros((num_envs, STATE_SIZE))
         self.root_assist = np.zeros((num_envs, 6))
@@ -90,9 +103,17 @@ class VectorImitation:
             self.clip_time[i] = observation["clip_time"][0]
             self.root_assist[i] = 0.0
             self.start_time[i] = env.task.start_time
+            self._limits[i] = self._episode_limit(env)
             self.step_count[i] = 0
             self.reward[i], self.discount[i] = 0.0, 1.0
             self.terminated[i] = self.truncated[i] = False
+
+    def _episode_limit(self, env) -> float:
+        """The step count that ends ``env``'s new episode: the time limit's, or with ``end_with_clip`` the one of
+        :func:`horizon_seconds` (as dm_control's, ``horizon / control_timestep``)."""
+        if not self._end_with_clip:
+            return self._step_limit
+        return horizon_seconds(env.task.clip, env.task.start_time, self._time_limit) / env.control_timestep()
 
     @staticmethod
     def _reset_at(env, start_time: float) -> dict:
@@ -120,7 +141,7 @@ class VectorImitation:
         else:
             self._step_each(actions)
         self.step_count += 1
-        self.truncated[:] = (self.step_count >= self._step_limit) | (self.clip_time >= self._clip_end - 1e-9)
+        self.truncated[:] = self.step_count >= self._limits
         self.terminated[:] = (self.diverged | self.fallen) & ~self.truncated
         self.discount[:] = np.where(self.terminated, 0.0, 1.0)
         done = self.done

@@ -11,12 +11,10 @@ while saving is a :class:`~svae_torchrl.safe_files.DiskFullError`, and the previ
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import io
 import os
 import random
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -24,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from svae_torchrl.safe_files import CorruptFileError, DiskFullError, free_bytes
+from svae_torchrl.safe_files import CorruptFileError, DiskFullError, atomic_write_bytes, free_bytes
 
 DIGEST = "sha256"  # the payload entry holding the digest of everything else
 
@@ -86,20 +84,12 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()  # serialised first: torch.save turns a write error into a bare RuntimeError
     torch.save({**payload, DIGEST: payload_digest(payload)}, buffer)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buffer.getbuffer())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as err:
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise DiskFullError(err.errno, f"no space left writing {path} ({free_bytes(path) / 1e6:.1f} MB free); "
-                                           "the previous checkpoint is intact: free space and rerun with --resume"
-                                ) from err
-        raise
+        atomic_write_bytes(path, buffer.getbuffer())
+    except DiskFullError as err:
+        raise DiskFullError(err.errno, f"no space left writing {path} ({free_bytes(path) / 1e6:.1f} MB free); "
+                                       "the previous checkpoint is intact: free space and rerun with --resume"
+                            ) from err
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

@@ -44,7 +44,9 @@ class ResidualPolicy(DeepMimicPolicy):
             warm_start.state_size, warm_start.action_size,
             (warm_start.hidden0.out_features, warm_start.hidden1.out_features), samples)
         if warm_start is not None:
-            policy.load_state_dict(warm_start.state_dict(), strict=False)  # every entry but the table
+            skipped = policy.load_state_dict(warm_start.state_dict(), strict=False)  # every entry but the table
+            if skipped.unexpected_keys or skipped.missing_keys != ["feedforward"]:
+                raise ValueError(f"warm start is not a DeepMimic actor: {skipped}")
         tracker = TrackingExpert(clip)
         times = np.linspace(0.0, tracker.clip.cycle_time, samples + 1)
         with torch.no_grad():
