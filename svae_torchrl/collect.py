@@ -7,7 +7,8 @@ Each finished episode is saved at once under ``.partial/<skill>/``; a rerun with
 collects only the missing ones. Every episode is seeded from (seed, skill, episode id) alone, so the same seed
 gives the same dataset bit for bit, interrupted or not, with any number of workers (processes or Ray actors) and
 of humanoids per worker (``--envs``, stepped together as one batched env). ``--out`` is locked while a collection
-writes into it. ``--noise_std`` adds seeded Gaussian noise to the action the env executes; the dataset stores that
+writes into it. ``--noise_std`` adds seeded Gaussian noise to the action the env executes (with ``--noise_scale
+a_norm`` per entry in units of DeepMimic's action-normaliser std, as its exploration noise); the dataset stores that
 executed action, or with ``--stored-action expert`` the expert's clean action at the same state (so a policy cloned
 from it learns to return from the perturbed states); the card records both settings.
 
@@ -55,6 +56,7 @@ from svae_torchrl.data import (
 from svae_torchrl.envs import (
     DEFAULT_TIME_LIMIT,
     EXPERTS,
+    NOISE_SCALES,
     expert_policy,
     make_batched_env,
     make_worker_env,
@@ -66,6 +68,7 @@ from svae_torchrl.safe_files import DiskFullError, atomic_write_json
 
 Expert = Annotated[str, one_of(EXPERTS, "expert")]
 StoredAction = Annotated[str, one_of(STORED_ACTIONS, "stored action")]
+NoiseScale = Annotated[str, one_of(NOISE_SCALES, "noise scale")]
 
 PARTIAL = ".partial"
 FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per humanoid
@@ -106,7 +109,7 @@ def _make_collector(skill: str, todo: list[int], config: dict, workers: int, num
     env_kwargs = dict(seed=config["seed"], rsi=config["rsi"], time_limit=config["time_limit"],
                       root_assist=config["root_assist"], end_with_clip=config["end_with_clip"], num_envs=num_envs)
     policy = functools.partial(expert_policy, config["expert"], skill, noise_std=config["noise_std"],
-                               seed=config["seed"], row_by_row=True,
+                               noise_scale=config["noise_scale"], seed=config["seed"], row_by_row=True,
                                keep_expert_action=config["stored_action"] == "expert")
     frames = FRAMES_PER_WORKER * num_envs
     common = dict(total_frames=-1, trajs_per_batch=1, traj_format="cat", auto_register_policy_transforms=False)
@@ -206,6 +209,8 @@ def collect_skill(out: Path, skill: str, config: dict, *, workers: int = 1, num_
     if config["stored_action"] not in STORED_ACTIONS:
         raise ValueError(f"unknown stored_action {config['stored_action']!r}; choose one of "
                          f"{', '.join(STORED_ACTIONS)}")
+    if config["noise_scale"] not in NOISE_SCALES:
+        raise ValueError(f"unknown noise_scale {config['noise_scale']!r}; choose one of {', '.join(NOISE_SCALES)}")
     if config["expert"] not in EXPERTS:
         raise ValueError(f"unknown expert {config['expert']!r}; choose one of {', '.join(EXPERTS)}")
     if skill not in skill_names():
@@ -246,7 +251,9 @@ class CollectConfig:
 
     expert: Expert = "tracking"  # tracking (any clip), deepmimic (its 4 skills), deepmimic_finetuned (trained here)
     root_assist: bool = False  # apply the labelled, non-physical root-assist wrench
-    noise_std: NonNegativeFloat = 0.0  # std of Gaussian noise added to the executed action (action units)
+    noise_std: NonNegativeFloat = 0.0  # std of Gaussian noise added to the executed action (units: noise_scale)
+    noise_scale: NoiseScale = "action"  # action (noise_std in action units, every entry) or a_norm (times each
+    # entry's DeepMimic action-normaliser std: noise_std 0.05 is DeepMimic's exploration noise)
     stored_action: StoredAction = "executed"  # executed (noise included) or expert (its clean action)
     end_with_clip: bool = False  # end a non-looping clip's episodes (kick) where the clip ends
     rsi: bool = True  # start each episode at a random clip time (false: at the first frame)

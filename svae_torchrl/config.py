@@ -26,6 +26,7 @@ from svae_torchrl.config_cli import (
     check_fields,
 )
 from svae_torchrl.modules import EncoderConfig, PolicyConfig, WaveNetConfig
+from svae_torchrl.modules.state_layout import DEEPMIMIC_PHASE
 from svae_torchrl.objectives._composition import TAU_SOURCES
 
 OBJECTIVES = ("cvae", "variational_mi", "nonvariational_mi", "composition_kl")
@@ -75,6 +76,9 @@ class TrainConfig:
     normalize_deltas: bool = True  # the decoder predicts (s_t+1 - s_t - mean) / std with the deltas' own mean and
     # std, fitted once to the training demonstrations like the state normaliser (false: deltas over the state std)
     delta_std_floor: PositiveFloat = 1e-3  # floor of that std (state units), for entries that barely move per step
+    decoder_reads_phase: bool = True  # the state decoder reads the phase entry of its input states (false: it
+    # does not, so the clip phase, the experts' plan, reaches it only through z; the phase is still predicted and
+    # advanced, and the policy still reads it)
     valid_states: bool = True  # generated states are projected onto valid DeepMimic states in every rollout
     # (training, tau~, evaluation): unit link quaternions with w >= 0, predicted phase wrapped to [0, 1), phase
     # deltas wrapped to [-0.5, 0.5); needs the 197-D state (false for other data: no projection)
@@ -150,7 +154,8 @@ class TrainConfig:
 
     def wavenet_config(self) -> WaveNetConfig:
         return WaveNetConfig(residual_channels=self.wavenet_channels, skip_channels=self.wavenet_channels,
-                             dilations=self.wavenet_dilations, num_mixtures=self.num_mixtures)
+                             dilations=self.wavenet_dilations, num_mixtures=self.num_mixtures,
+                             unread_inputs=() if self.decoder_reads_phase else (DEEPMIMIC_PHASE,))
 
     def policy_config(self) -> PolicyConfig:
         return PolicyConfig(hidden_sizes=self.policy_hidden)

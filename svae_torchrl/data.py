@@ -54,7 +54,7 @@ _TED_FLAGS = ("done", "terminated", "truncated")
 #: What a dataset stores as "action": the action the env executed (noise included), or the expert's clean one.
 STORED_ACTIONS = ("executed", "expert")
 #: Collection settings added after datasets were first written, with the value every earlier dataset had.
-CONFIG_DEFAULTS = {"stored_action": "executed", "end_with_clip": False}
+CONFIG_DEFAULTS = {"stored_action": "executed", "end_with_clip": False, "noise_scale": "action"}
 
 
 def collected_with(config: dict, names: Sequence[str] | None = None) -> dict:

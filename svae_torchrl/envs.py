@@ -38,8 +38,9 @@ from mjhumanoid.tasks import ACTION_MAX, ACTION_MIN
 from mjhumanoid.vector import VectorImitation
 from svae_torchrl import keys
 
-__all__ = ["EXPERTS", "ActionNoise", "BatchedImitationEnv", "EpisodeSeededDMControl", "RowByRow", "episode_seed",
-           "expert_policy", "make_batched_env", "make_env", "make_worker_env", "skill_names"]
+__all__ = ["EXPERTS", "NOISE_SCALES", "ActionNoise", "BatchedImitationEnv", "EpisodeSeededDMControl", "RowByRow",
+           "action_noise_scale", "episode_seed", "expert_policy", "make_batched_env", "make_env", "make_worker_env",
+           "skill_names"]
 
 DEFAULT_TIME_LIMIT = 10.0  # seconds per demonstration episode (DeepMimic's evaluation horizon)
 SURPLUS_EPISODE = -1  # id of episodes played past the schedule (collected by a worker, then discarded)
@@ -219,15 +220,31 @@ def make_worker_env(skill: str, *, num_envs: int | None = None, **kwargs) -> Env
     return make_env(skill, **kwargs) if num_envs is None else make_batched_env(skill, num_envs, **kwargs)
 
 
-class ActionNoise(nn.Module):
-    """Adds N(0, std^2) to the action, drawn from a generator seeded by (seed, episode id, step): reproducible
-    per episode whichever process or order plays it."""
+#: How the action noise's std is set per action entry: "action", ``noise_std`` in action units for every entry;
+#: "a_norm", ``noise_std`` times each entry's std in DeepMimic's action normaliser (a_norm.std, shared by every
+#: shipped humanoid3d policy), DeepMimic's exploration noise at ``noise_std`` = EXPLORATION_NOISE (0.05).
+NOISE_SCALES = ("action", "a_norm")
 
-    def __init__(self, std: float, seed: int) -> None:
+
+def action_noise_scale(scale: str) -> torch.Tensor:
+    """The per-entry multiplier [36] of the action noise's std for one of :data:`NOISE_SCALES`."""
+    if scale == "action":
+        return torch.ones(ACTION_SIZE)
+    if scale == "a_norm":
+        return DeepMimicPolicy.from_skill("walk").action_std.clone()
+    raise ValueError(f"unknown noise scale {scale!r}; choose one of {', '.join(NOISE_SCALES)}")
+
+
+class ActionNoise(nn.Module):
+    """Adds N(0, (std * scale)^2) to the action (``scale``: per entry, default 1), drawn from a generator seeded
+    by (seed, episode id, step): reproducible per episode whichever process or order plays it."""
+
+    def __init__(self, std: float, seed: int, scale: torch.Tensor | None = None) -> None:
         super().__init__()
         if not std >= 0:
             raise ValueError(f"action noise std must be non-negative, got {std}")
         self.std, self.seed = float(std), int(seed)
+        self.register_buffer("scale", torch.ones(ACTION_SIZE) if scale is None else scale.detach().clone())
 
     def forward(self, action: torch.Tensor, episode: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
         if self.std == 0:
@@ -236,14 +253,15 @@ class ActionNoise(nn.Module):
         for i, (e, s) in enumerate(zip(episode.reshape(-1).tolist(), step.reshape(-1).tolist(), strict=True)):
             gen = torch.Generator().manual_seed(episode_seed(self.seed, "noise", e) * 100003 + s)
             noise.view(-1, action.shape[-1])[i] = torch.randn(action.shape[-1], generator=gen)
-        return action + self.std * noise
+        return action + self.std * self.scale * noise
 
 
 def expert_policy(expert: str, skill: str, *, noise_std: float = 0.0, seed: int = 0, row_by_row: bool = False,
-                  keep_expert_action: bool = False) -> TensorDictModule:
+                  keep_expert_action: bool = False, noise_scale: str = "action") -> TensorDictModule:
     """The TorchRL policy of an expert (one of :data:`EXPERTS`) for a skill, with optional Gaussian action noise
-    (:class:`ActionNoise`) in ``"action"``, the action the env executes; ``keep_expert_action`` also writes the
-    expert's clean action to ``"expert_action"`` (so a dataset can store it while the env executes the noisy one);
+    (:class:`ActionNoise`, its std per entry ``noise_std`` times :func:`action_noise_scale` of ``noise_scale``) in
+    ``"action"``, the action the env executes; ``keep_expert_action`` also writes the expert's clean action to
+    ``"expert_action"`` (so a dataset can store it while the env executes the noisy one);
     ``row_by_row`` runs a network expert on each row of a batch alone (:class:`RowByRow`: for datasets).
 
     ``"tracking"``: :class:`~mjhumanoid.experts.TrackingExpert` on the skill's clip (any skill).
@@ -262,7 +280,7 @@ def expert_policy(expert: str, skill: str, *, noise_std: float = 0.0, seed: int 
     if keep_expert_action:
         modules.append(TensorDictModule(torch.clone, in_keys=[keys.ACTION], out_keys=[keys.EXPERT_ACTION]))
     if noise_std != 0:
-        modules.append(TensorDictModule(ActionNoise(noise_std, seed),
+        modules.append(TensorDictModule(ActionNoise(noise_std, seed, action_noise_scale(noise_scale)),
                                         in_keys=[keys.ACTION, keys.EPISODE_ID, keys.STEP_COUNT],
                                         out_keys=[keys.ACTION]))
     return policy if len(modules) == 1 else TensorDictSequential(*modules)

@@ -21,6 +21,7 @@ from mjhumanoid.experts import finetuned_skills
 from mjhumanoid.motion import clip_path
 from svae_torchrl.config import OBJECTIVES
 from svae_torchrl.data import STORED_ACTIONS
+from svae_torchrl.envs import NOISE_SCALES
 
 __all__ = ["EXPERT_SPECS", "DemoSpec", "Preset", "PRESETS", "default_expert", "parse_expert"]
 
@@ -51,7 +52,8 @@ class DemoSpec:
 
     episodes: int = 8  # episodes per skill
     time_limit: float = 10.0  # seconds per episode (30 control steps per second)
-    noise_std: float = 0.0  # Gaussian noise on the executed action (action units)
+    noise_std: float = 0.0  # Gaussian noise on the executed action (units: noise_scale)
+    noise_scale: str = "action"  # "action" (action units) or "a_norm" (DeepMimic's per-entry action std)
     stored_action: str = "executed"  # what the datasets store: the executed action, or the expert's clean one
     rsi: bool = True  # reference state initialisation: start each episode at a random clip phase
     end_with_clip: bool = True  # a non-looping clip's episodes end where it ends (kick), as its expert was trained
@@ -60,6 +62,8 @@ class DemoSpec:
     experts: tuple[tuple[str, str], ...] = ()  # (skill, expert spec) overrides of default_expert
 
     def __post_init__(self) -> None:
+        if self.noise_scale not in NOISE_SCALES:
+            raise ValueError(f"unknown noise_scale {self.noise_scale!r}; choose one of {', '.join(NOISE_SCALES)}")
         if self.stored_action not in STORED_ACTIONS:
             raise ValueError(f"unknown stored_action {self.stored_action!r}; choose one of "
                              f"{', '.join(STORED_ACTIONS)}")
@@ -77,7 +81,8 @@ class DemoSpec:
         """The dataset config collect_demos records in its card for ``skill``."""
         expert, assist = parse_expert(self.expert_of(skill))
         return {"expert": expert, "root_assist": assist, "noise_std": self.noise_std,
-                "stored_action": self.stored_action, "end_with_clip": self.end_with_clip, "rsi": self.rsi,
+                "noise_scale": self.noise_scale, "stored_action": self.stored_action,
+                "end_with_clip": self.end_with_clip, "rsi": self.rsi,
                 "time_limit": self.time_limit_of(skill),
                 "seed": self.seed, "episodes": self.episodes}
 

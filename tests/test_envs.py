@@ -7,9 +7,18 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
+from mjhumanoid.experts import SKILLS, DeepMimicPolicy, finetuned_skills
 from svae_torchrl import keys
-from svae_torchrl.envs import RowByRow, episode_seed, expert_policy, make_batched_env, make_env, skill_names
+from svae_torchrl.envs import (
+    ActionNoise,
+    RowByRow,
+    action_noise_scale,
+    episode_seed,
+    expert_policy,
+    make_batched_env,
+    make_env,
+    skill_names,
+)
 
 
 @pytest.mark.parametrize("root_assist", [False, True])
@@ -45,6 +54,25 @@ def test_action_noise_is_reproducible_per_episode_and_step():
     torch.testing.assert_close(again[keys.ACTION], noisy[keys.ACTION], rtol=0, atol=0)
     assert torch.equal(clean[0][keys.STATE], noisy[0][keys.STATE])
     assert 0.05 < (noisy[keys.ACTION] - clean[keys.ACTION])[0].std() < 0.2
+
+
+def test_a_norm_noise_is_deepmimics_exploration_noise_per_entry():
+    """With scale "a_norm" each entry's noise is the same draw times that entry's std in DeepMimic's action
+    normaliser, the one every shipped policy (pre-trained or fine-tuned) carries, so noise_std 0.05 is DeepMimic's
+    exploration noise (DeepMimicPolicy.exploration_std)."""
+    a_norm = action_noise_scale("a_norm")
+    shipped = [*map(DeepMimicPolicy.from_skill, SKILLS), *map(DeepMimicPolicy.from_finetuned, finetuned_skills())]
+    for policy in shipped:
+        assert torch.equal(policy.action_std, a_norm)
+    torch.testing.assert_close(0.05 * a_norm, DeepMimicPolicy.from_skill("walk").exploration_std)
+    assert torch.equal(action_noise_scale("action"), torch.ones(36)) and a_norm.max() > 10 * a_norm.min()
+    action, episode, step = torch.zeros(3, 36), torch.tensor([[0], [1], [1]]), torch.tensor([[0], [0], [1]])
+    plain = ActionNoise(0.05, seed=2)(action, episode, step)
+    scaled = ActionNoise(0.05, seed=2, scale=a_norm)(action, episode, step)
+    torch.testing.assert_close(scaled, plain * a_norm)
+    assert len(set(plain[:, 0].tolist())) == 3  # another episode or step draws anew
+    with pytest.raises(ValueError, match="unknown noise scale"):
+        action_noise_scale("radians")
 
 
 def test_bad_arguments_are_refused():

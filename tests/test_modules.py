@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -326,6 +327,33 @@ def test_noise_is_fed_back_but_not_returned_and_off_by_default(deepmimic_states)
     assert net.layout.project(noisy).sub(noisy).abs().max() < 1e-6  # what is returned is valid
     with pytest.raises(ValueError, match="noise_std"):
         net.rollout(deepmimic_states, z, 6, noise_std=-1.0)
+
+
+def test_a_decoder_that_does_not_read_the_phase_predicts_the_same_from_any_phase_and_still_advances_it(
+        deepmimic_states):
+    """unread_inputs=(phase,): teacher-forced and cached (mean) predictions ignore the input phase, as the
+    rollout's other entries do, while the phase is still advanced by the predicted delta; the weights and the
+    checkpoint keys are those of a decoder that reads it."""
+    net = deepmimic_decoder(deepmimic_states)
+    blind = ConditionalWaveNet(197, LATENT, dataclasses.replace(net.config, unread_inputs=(0,)), net.normalizer,
+                               delta_normalizer=net.delta_normalizer, layout=net.layout)
+    blind.load_state_dict(net.state_dict())
+    z, shifted = torch.randn(4, LATENT), deepmimic_states.clone()
+    shifted[:, 0] = (shifted[:, 0] + 0.37) % 1.0
+    windows = torch.stack([deepmimic_states, deepmimic_states.roll(1, 0)], 1)  # [4, 2, 197]
+    moved = windows.clone()
+    moved[..., 0] = (moved[..., 0] + 0.37) % 1.0
+    delta = {name: (d(windows, z)[0] - windows.unsqueeze(-2), d(moved, z)[0] - moved.unsqueeze(-2))
+             for name, d in (("reads", net), ("blind", blind))}
+    torch.testing.assert_close(*delta["blind"], atol=1e-5, rtol=0)
+    assert not torch.allclose(*delta["reads"], atol=1e-3)
+    a, b = blind.rollout(deepmimic_states, z, 5), blind.rollout(shifted, z, 5)
+    torch.testing.assert_close(a[..., 1:], b[..., 1:], atol=1e-5, rtol=0)
+    torch.testing.assert_close(blind.layout.difference(b, a)[..., 0], torch.full((4, 6), 0.37), atol=1e-5, rtol=0)
+    assert not torch.allclose(a[:, 1:, 0], a[:, :1, 0])  # the phase moves on
+    torch.testing.assert_close(blind.rollout_naive(deepmimic_states, z, 5), a, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="unread_inputs"):
+        ConditionalWaveNet(3, LATENT, WaveNetConfig(unread_inputs=(3,)))
 
 
 def test_step_nll_is_the_raw_nll_in_units_of_the_delta_std_per_entry(deepmimic_states):

@@ -63,16 +63,20 @@ def test_the_reproduction_passes_noise_and_the_stored_action_to_the_card(tmp_pat
     from svae_torchrl.reproduce.demos import collect, dataset_notes
 
     preset = PRESETS["smoke"].replace(demos=DemoSpec(episodes=1, time_limit=0.2, noise_std=0.1,
-                                                     stored_action="expert"))
+                                                     noise_scale="a_norm", stored_action="expert"))
     env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     assert set(collect(tmp_path, preset, env)) == set(preset.skills())
     card = read_card(tmp_path)["skills"]
     for skill in preset.skills():
-        assert {k: card[skill][k] for k in ("noise_std", "stored_action")} == {"noise_std": 0.1,
-                                                                              "stored_action": "expert"}
-    assert all("stored: the expert's clean action" in note for note in dataset_notes(tmp_path, preset.skills()))
+        assert {k: card[skill][k] for k in ("noise_std", "noise_scale", "stored_action")} == {
+            "noise_std": 0.1, "noise_scale": "a_norm", "stored_action": "expert"}
+    assert all("0.1 x DeepMimic's action-normaliser std per entry (stored: the expert's clean action)" in note
+               for note in dataset_notes(tmp_path, preset.skills()))
     assert collect(tmp_path, preset, env) == []  # the card's settings are the preset's: nothing to redo
     with pytest.raises(ValueError, match="preset asks for"):
-        collect(tmp_path, preset.replace(demos=DemoSpec(episodes=1, time_limit=0.2, noise_std=0.1)), env)
+        collect(tmp_path, preset.replace(demos=DemoSpec(episodes=1, time_limit=0.2, noise_std=0.1,
+                                                        stored_action="expert")), env)  # noise in action units
     with pytest.raises(ValueError, match="stored_action"):
         DemoSpec(stored_action="noisy")
+    with pytest.raises(ValueError, match="noise_scale"):
+        DemoSpec(noise_scale="radians")

@@ -44,6 +44,7 @@ class WaveNetConfig:
     num_stacks: int = 1  # how many times the dilation stack repeats
     num_mixtures: int = 1  # K Gaussian components per next state (1: a single Gaussian)
     predict_delta: bool = True  # component means are s_t + delta (an easier target than s_t+1 itself)
+    unread_inputs: tuple[int, ...] = ()  # state entries the network does not read (still predicted and advanced)
     min_log_std: float = -7.0  # clamp of the log-std head
     max_log_std: float = 2.0
 
@@ -157,8 +158,13 @@ class ConditionalWaveNet(nn.Module):
             raise ValueError("a delta normaliser needs WaveNetConfig(predict_delta=True)")
         self.state_dim, self.latent_dim, self.config, self.normalizer = state_dim, latent_dim, config, normalizer
         self.delta_normalizer, self.layout = delta_normalizer, layout
+        if not all(0 <= i < state_dim for i in config.unread_inputs):
+            raise ValueError(f"unread_inputs {config.unread_inputs} must index {state_dim}-D states")
         channels, skip = config.residual_channels, config.skip_channels
         self.input = nn.Linear(state_dim, channels)
+        read = torch.ones(state_dim)
+        read[list(config.unread_inputs)] = 0.0
+        self.register_buffer("read_mask", read, persistent=False)  # from the config, so not in checkpoints
         self.layers = nn.ModuleList(
             _GatedResidualLayer(channels, skip, latent_dim, config.kernel_size, dilation)
             for _ in range(config.num_stacks)
@@ -172,6 +178,11 @@ class ConditionalWaveNet(nn.Module):
     def receptive_field(self) -> int:
         """How many states (the current one included) a prediction can see."""
         return 1 + sum(layer.history for layer in self.layers)
+
+    def _input_weight(self) -> Tensor:
+        """The input projection's weight with the columns of ``unread_inputs`` zeroed: those entries reach the
+        network as their normalised mean."""
+        return self.input.weight * self.read_mask if self.config.unread_inputs else self.input.weight
 
     def _state_affine(self) -> tuple[Tensor, Tensor]:
         """(mean, std) of the normaliser; (0, 1) without one."""
@@ -255,7 +266,8 @@ class ConditionalWaveNet(nn.Module):
         """:meth:`forward` on checked inputs, z [..., 1 or T, L]."""
         batch, steps = state.shape[:-2], state.shape[-2]
         state = state.reshape(-1, steps, self.state_dim)
-        x = self.input(state if self.normalizer is None else self.normalizer(state))
+        x = F.linear(state if self.normalizer is None else self.normalizer(state), self._input_weight(),
+                     self.input.bias)
         z = z.reshape(x.shape[0], -1, self.latent_dim)
         skip_sum = 0.0
         for layer in self.layers:
@@ -284,7 +296,7 @@ class ConditionalWaveNet(nn.Module):
             return self._memo[1]
         channels, taps = self.config.residual_channels, self.config.kernel_size
         mean, std = self._state_affine()
-        input_weight = self.input.weight / std  # the normaliser folded in: W ((s - mean) / std) + b
+        input_weight = self._input_weight() / std  # the normaliser folded in: W ((s - mean) / std) + b
         layers, residual_bias = [], self.input.bias.new_zeros(channels)  # the residual biases below, summed
         for layer in self.layers:
             blocks = layer.dilated.weight.split(channels, dim=1)  # taps oldest first: x_t-(k-1)d, ..., x_t

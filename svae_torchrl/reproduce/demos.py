@@ -86,6 +86,12 @@ def _caveat(card: dict) -> str:
     return (" Caveat: " + "; ".join(out) + ".") if out else ""
 
 
+def _noise(card: dict) -> str:
+    """The action noise's std with its unit."""
+    per_entry = collected_with(card)["noise_scale"] == "a_norm" and card["noise_std"]
+    return f"{card['noise_std']:g}" + (" x DeepMimic's action-normaliser std per entry" if per_entry else "")
+
+
 def _stored(card: dict) -> str:
     """Which action the dataset stores, where noise makes it matter."""
     if not card["noise_std"]:
@@ -106,5 +112,5 @@ def dataset_notes(root: Path, skills: tuple[str, ...]) -> list[str]:
         notes.append(f"{skill}: expert {c['expert']} {assist}; {len(lengths)} episodes of {min(lengths)}-"
                      f"{max(lengths)} steps (mean {sum(lengths) / len(lengths) * CONTROL_TIMESTEP:.2f} s of "
                      f"{c['time_limit']:.2f} s), {c['falls']} falls, mean reward {c['mean_reward']:.3f}, "
-                     f"seed {c['seed']}, action noise {c['noise_std']:g}{_stored(c)}." + _caveat(c))
+                     f"seed {c['seed']}, action noise {_noise(c)}{_stored(c)}." + _caveat(c))
     return notes
