@@ -23,7 +23,7 @@ from svae_torchrl.config import OBJECTIVES
 from svae_torchrl.data import STORED_ACTIONS
 from svae_torchrl.envs import NOISE_SCALES
 
-__all__ = ["EXPERT_SPECS", "DemoSpec", "Preset", "PRESETS", "default_expert", "parse_expert"]
+__all__ = ["EXPERT_SPECS", "NOISY_DEMOS", "DemoSpec", "Preset", "PRESETS", "default_expert", "parse_expert"]
 
 #: Expert specs a skill may name: the collect_demos expert, with the root-assist wrench on or off.
 EXPERT_SPECS = {"deepmimic_finetuned": ("deepmimic_finetuned", False), "deepmimic": ("deepmimic", False),
@@ -169,6 +169,15 @@ class Preset:
         return dataclasses.replace(self, **changes)
 
 
+#: The demonstrations' action noise in the quick, sweep and paper presets: 0.015 x DeepMimic's action-normaliser
+#: std per entry (0.3 x its exploration noise), the level measured to leave the experts' falls as without noise
+#: (0.025 already makes spinkick fall in 4 of 16 episodes of 4 s, backflip in 9); with it a window's future is
+#: more than a function of its first state, so there is something for z to encode (docs/reproduce.md).
+NOISY_DEMOS = {"noise_std": 0.015, "noise_scale": "a_norm"}
+#: The model of those presets: windows of 32 transitions, lr 5e-3, and a state decoder that does not read the
+#: clip phase (it reaches the decoder only through z; measured in docs/reproduce.md).
+_QUICK_MODEL = ("--complex_window", "32", "--subskill_window", "32", "--lr", "5e-3", "--decoder_reads_phase", "false")
+
 _TINY_MODEL = ("--latent_dim", "4", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
                "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "8",
                "--subskill_window", "8", "--eval_windows", "8", "--checkpoint_interval", "3")
@@ -185,18 +194,18 @@ PRESETS: dict[str, Preset] = {
     # is 39 steps, backflip's 53): the measured cost choice. 16 episodes of 4 s per skill: the test split holds
     # 4 episodes per skill (the z test needs windows of 2 or more; 8 x 10 s left spinkick one after its falls).
     "quick": Preset("quick", seeds=(0, 1), steps=150, eval_interval=25, protocol_steps=100, threshold=0.8,
-                    train_args=("--complex_window", "32", "--subskill_window", "32", "--lr", "5e-3"),
-                    demos=DemoSpec(episodes=16, time_limit=4.0, workers=1), video_size=(640, 480)),
+                    train_args=_QUICK_MODEL, demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS),
+                    video_size=(640, 480)),
     # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of
     # one clip cycle, videos of every objective.
     "paper": Preset("paper", seeds=(0, 1, 2, 3, 4), steps=1500, eval_interval=100,
-                    train_args=("--subskill_window", "32"),
+                    train_args=("--subskill_window", "32", "--decoder_reads_phase", "false"),
                     windows=(("spinkick", cycle_steps("spinkick")), ("backflip", cycle_steps("backflip"))),
-                    demos=DemoSpec(episodes=32, workers=2), video_objectives=OBJECTIVES, video_steps=90,
-                    video_size=(640, 480), interpolation_points=5),
+                    demos=DemoSpec(episodes=32, workers=2, **NOISY_DEMOS), video_objectives=OBJECTIVES,
+                    video_steps=90, video_size=(640, 480), interpolation_points=5),
     # Lambda sweep of the shaping objectives (cvae as the reference), main protocol only.
     "sweep": Preset("sweep", seeds=(0, 1), steps=200, eval_interval=25, protocols=("main",),
                     lambdas=(0.01, 0.1, 1.0, 10.0),
-                    train_args=("--complex_window", "32", "--subskill_window", "32", "--lr", "5e-3"),
-                    demos=DemoSpec(episodes=16, time_limit=4.0, workers=1), video_objectives=("composition_kl",)),
+                    train_args=_QUICK_MODEL, demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS),
+                    video_objectives=("composition_kl",)),
 }

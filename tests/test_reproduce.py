@@ -170,6 +170,22 @@ def test_presets_fit_the_question():
     assert {f"backflip/composition_kl@lmbda{v:g}/seed0" for v in PRESETS["sweep"].lambdas} <= sweep
 
 
+def test_the_full_presets_collect_noisy_demos_and_their_decoders_do_not_read_the_phase():
+    """quick, sweep and paper: demos with 0.015 x DeepMimic's per-entry action std of noise in the executed action
+    (the measured level, docs/reproduce.md), and every run's state decoder blind to the phase entry."""
+    from svae_torchrl.reproduce.runs import plan_runs
+
+    for name in ("quick", "sweep", "paper"):
+        preset = PRESETS[name]
+        assert (preset.demos.noise_std, preset.demos.noise_scale, preset.demos.stored_action) == (
+            0.015, "a_norm", "executed")
+        assert preset.demos.collect_config("spinkick")["noise_scale"] == "a_norm"
+        specs = plan_runs(preset, Path("o"), Path("d"))
+        assert specs and all(not s.config.decoder_reads_phase for s in specs)
+        assert all(s.config.wavenet_config().unread_inputs == (0,) for s in specs)
+    assert PRESETS["smoke"].demos.noise_std == 0 and TrainConfig().decoder_reads_phase
+
+
 def test_a_rerun_spelled_relative_from_the_parent_keeps_every_finished_run(first):
     """``--out /abs/dir`` then ``--out dir`` from its parent: the same runs, skipped, none deleted or crashed."""
     out, _ = first
