@@ -4,6 +4,7 @@
     python scripts/reproduce.py --preset paper --out runs/paper       # 2 tasks x 4 objectives x 5 seeds
     python scripts/reproduce.py --preset quick --out runs/q2 --demos runs/quick/demos --seeds 1 \\
         --expert kick=tracking --override 'spinkick/*/*' '--lmbda 0.5'
+    python scripts/reproduce.py --preset quick --out runs/z0 --objectives cvae --protocols main --noise-std 0
 
 Rerun with the same --out to continue: finished stages and runs are skipped, interrupted runs resume. Exits 1
 when a training run crashed (the others still finish; the report lists it), 2 on a usage error.
@@ -20,6 +21,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from svae_torchrl.arg_types import positive_int  # noqa: E402
+from svae_torchrl.envs import NOISE_SCALES  # noqa: E402
 from svae_torchrl.presets import EXPERT_SPECS, PRESETS  # noqa: E402
 from svae_torchrl.reproduce import reproduce  # noqa: E402
 from svae_torchrl.run_folder import FolderLockedError  # noqa: E402
@@ -45,6 +47,11 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--workers", type=positive_int, help="training runs in parallel (default: the preset's)")
     parser.add_argument("--expert", type=_expert, action="append", default=[], metavar="SKILL=EXPERT",
                         help=f"expert of a skill's demonstrations: {', '.join(EXPERT_SPECS)}")
+    parser.add_argument("--protocols", nargs="+", choices=("main", "zeroshot", "bootstrap"),
+                        help="protocols to run (default: the preset's; main is required)")
+    parser.add_argument("--noise-std", type=float, help="action noise of the demonstrations (default: the preset's)")
+    parser.add_argument("--noise-scale", choices=NOISE_SCALES,
+                        help="its unit: action (every entry alike) or a_norm (DeepMimic's per-entry action std)")
     parser.add_argument("--train-arg", action="append", default=[], metavar="'--key value'",
                         help="training flags (python -m svae_torchrl.training --help) on top of every run's "
                              "config (repeatable)")
@@ -55,7 +62,7 @@ def main(argv: list[str]) -> int:
 
     preset = PRESETS[args.preset]
     changes: dict[str, object] = {}
-    for name in ("tasks", "objectives"):
+    for name in ("tasks", "objectives", "protocols"):
         if getattr(args, name):
             changes[name] = tuple(getattr(args, name))
     if args.seeds is not None:
@@ -65,8 +72,11 @@ def main(argv: list[str]) -> int:
             changes[name] = getattr(args, name)
     if args.train_arg:
         changes["train_args"] = (*preset.train_args, *(a for text in args.train_arg for a in text.split()))
+    demos = {name: getattr(args, name) for name in ("noise_std", "noise_scale") if getattr(args, name) is not None}
     if args.expert:
-        changes["demos"] = dataclasses.replace(preset.demos, experts=(*preset.demos.experts, *args.expert))
+        demos["experts"] = (*preset.demos.experts, *args.expert)
+    if demos:
+        changes["demos"] = dataclasses.replace(preset.demos, **demos)
     try:
         preset = preset.replace(**changes)
         return 1 if reproduce(preset, args.out, demos=args.demos, overrides=[tuple(o) for o in args.override]) else 0

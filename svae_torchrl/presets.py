@@ -62,6 +62,8 @@ class DemoSpec:
     experts: tuple[tuple[str, str], ...] = ()  # (skill, expert spec) overrides of default_expert
 
     def __post_init__(self) -> None:
+        if not self.noise_std >= 0:
+            raise ValueError(f"noise_std must be >= 0, got {self.noise_std}")
         if self.noise_scale not in NOISE_SCALES:
             raise ValueError(f"unknown noise_scale {self.noise_scale!r}; choose one of {', '.join(NOISE_SCALES)}")
         if self.stored_action not in STORED_ACTIONS:

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SMOKE = PRESETS["smoke"]
 BROKEN = "backflip/nonvariational_mi/seed0"
 ARGS = ["--preset", "smoke", "--objectives", "cvae", "composition_kl", "nonvariational_mi",
-        "--override", "*/nonvariational_mi/*", "--objective bogus"]
+        "--override", "*/nonvariational_mi/*", "--objective bogus", "--noise-std", "0.015", "--noise-scale", "a_norm"]
 STAGES = {"demos", "train", "figure", "render", "report"}
 
 
@@ -75,6 +75,7 @@ def test_every_stage_writes_a_valid_output(first):
     report = (out / "report.html").read_text()
     assert report.count("<video") == 2 and "data:image/png;base64," in report
     assert "jump: expert deepmimic without root assist" in report
+    assert "action noise 0.015 x DeepMimic&#x27;s action-normaliser std per entry (stored: the noisy" in report
     assert "roll: expert tracking with the labelled root-assist wrench" in report
     assert "Stage wall times of this invocation: demos" in report and "frames/s" in report
     assert "The paper&#x27;s claim" in report and "<td>composition_kl</td>" in report
