@@ -20,7 +20,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
-from svae_torchrl.arg_types import positive_int  # noqa: E402
+from svae_torchrl.arg_types import non_negative_float, positive_int  # noqa: E402
 from svae_torchrl.envs import NOISE_SCALES  # noqa: E402
 from svae_torchrl.presets import EXPERT_SPECS, PRESETS  # noqa: E402
 from svae_torchrl.reproduce import reproduce  # noqa: E402
@@ -49,7 +49,8 @@ def main(argv: list[str]) -> int:
                         help=f"expert of a skill's demonstrations: {', '.join(EXPERT_SPECS)}")
     parser.add_argument("--protocols", nargs="+", choices=("main", "zeroshot", "bootstrap"),
                         help="protocols to run (default: the preset's; main is required)")
-    parser.add_argument("--noise-std", type=float, help="action noise of the demonstrations (default: the preset's)")
+    parser.add_argument("--noise-std", type=non_negative_float,
+                        help="action noise of the demonstrations (default: the preset's)")
     parser.add_argument("--noise-scale", choices=NOISE_SCALES,
                         help="its unit: action (every entry alike) or a_norm (DeepMimic's per-entry action std)")
     parser.add_argument("--train-arg", action="append", default=[], metavar="'--key value'",

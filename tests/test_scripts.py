@@ -75,3 +75,10 @@ def test_finetune_policy_refuses_to_ship_a_run_that_did_not_improve(tmp_path):
 def test_transfer_policies_runs_the_finetuned_walk():
     out = _run("scripts/transfer_policies.py", "--skills", "walk", "--seconds", "1", "--no-pybullet", "--finetuned")
     assert out.splitlines()[1].startswith("walk*") and "target met in 1 of 1 runs" in out
+
+
+def test_probe_action_noise_finds_deterministic_experts_without_noise_and_divergence_with_it():
+    out = _run("scripts/probe_action_noise.py", "--skills", "jump", "--noise", "0", "0.05", "--episodes", "2",
+               "--steps", "4")
+    lines = [line.split("rollouts ")[1].split()[0] for line in out.splitlines() if line.startswith("jump")]
+    assert len(lines) == 2 and float(lines[0]) == 0.0 and float(lines[1]) > 0, out
