@@ -60,7 +60,7 @@ from svae_torchrl.envs import (
     make_worker_env,
     skill_names,
 )
-from svae_torchrl.ray_backend import BACKENDS, ray_init_config
+from svae_torchrl.ray_backend import BACKENDS, UNBOUNDED_FRAMES, ray_init_config
 from svae_torchrl.run_folder import FolderLockedError, lock_folder
 from svae_torchrl.safe_files import DiskFullError, atomic_write_json
 
@@ -70,7 +70,6 @@ StoredAction = Annotated[str, one_of(STORED_ACTIONS, "stored action")]
 PARTIAL = ".partial"
 FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per humanoid
 DEFAULT_NUM_ENVS = 4  # humanoids per collecting process
-_UNREACHED_FRAMES = 2**62  # "no limit" for collectors that need a finite total_frames
 
 
 def episode_record(traj: TensorDict, *, skill_id: int, expert_id: int, seed: int,
@@ -113,12 +112,11 @@ def _make_collector(skill: str, todo: list[int], config: dict, workers: int, num
     env_fns = [functools.partial(make_worker_env, skill, episode_ids=todo[w::workers], **env_kwargs)
                for w in range(workers)]
     if backend == "ray":
-        # torchrl 0.15's Ray collector yields nothing with total_frames=-1, and any finite bound can run out while
-        # a worker done with its shard plays surplus episodes: give it one no run reaches; collection stops as soon
-        # as the last missing episode is saved.
+        # Any finite bound can run out while a worker done with its shard plays surplus episodes: give it one no
+        # run reaches; collection stops as soon as the last missing episode is saved.
         ray_init = ray_init if ray_init is not None else ray_init_config(num_cpus=workers)
         return Collector(env_fns, policy_factory=policy, backend="ray", num_collectors=workers,
-                         frames_per_batch=frames, total_frames=_UNREACHED_FRAMES,
+                         frames_per_batch=frames, total_frames=UNBOUNDED_FRAMES,
                          trajs_per_batch=1, backend_options={
                              "ray_init_config": ray_init, "remote_configs": {"num_cpus": 1},
                              "collector_kwargs": {"traj_format": "cat", "auto_register_policy_transforms": False}})

@@ -6,7 +6,9 @@ terms decay. This module continues DeepMimic's own PPO in mjhumanoid, from the p
 
 - episodes under RSI from a ``MultiSyncCollector`` whose workers each step ``envs_per_worker`` humanoids as one
   batched env (:func:`svae_torchrl.envs.make_batched_env`, the actor's forward batched over them), each worker
-  playing its own seeded episodes;
+  playing its own seeded episodes; with ``backend="ray"`` the workers are Ray actors (TorchRL's
+  ``Collector(backend="ray")``, weights sent by its ``RayWeightSyncScheme``) with the same episodes and seeds, so
+  the batches are the process workers' (tested);
 - DeepMimic's exploration: at each step, with probability ``exploration_rate`` (0.2, DeepMimic's rate at the
   end of its annealing, which the shipped policies were last trained under), an action sampled from a Gaussian
   around the actor's mean with the fixed std ``0.05 a_norm.std`` (:data:`mjhumanoid.experts.EXPLORATION_NOISE`),
@@ -40,17 +42,18 @@ import io
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import Tensor, nn
-from torchrl.collectors import MultiSyncCollector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
-from torchrl.weight_update import SharedMemWeightSyncScheme
+from torchrl.weight_update import RayWeightSyncScheme, SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 import mjhumanoid
@@ -58,6 +61,7 @@ from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import EXPLORATION_NOISE, SKILLS, DeepMimicCritic, DeepMimicPolicy
 from mjhumanoid.experts.residual_policy import ResidualPolicy
 from svae_torchrl import keys
+from svae_torchrl.arg_types import one_of
 from svae_torchrl.checkpoint import (
     check_finite,
     global_rng_state,
@@ -67,6 +71,7 @@ from svae_torchrl.checkpoint import (
 )
 from svae_torchrl.config_cli import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, check_fields
 from svae_torchrl.envs import make_worker_env
+from svae_torchrl.ray_backend import BACKENDS, UNBOUNDED_FRAMES, ray_init_config
 from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json
 
 __all__ = ["EXPLORATORY", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead", "evaluate_policy",
@@ -76,6 +81,8 @@ EXPLORATORY = "exploratory"  # bool [..., 1]: the step's action was sampled, not
 CHECKPOINT = "checkpoint.pt"  # the run's resumable state, in out_dir
 _EVAL_STREAM = 7  # seed stream of the evaluation start times
 _EPISODES_PER_WORKER = 1_000_000  # length of each worker's episode schedule: far more than any run plays
+
+Backend = Annotated[str, one_of(BACKENDS, "backend")]
 
 
 @dataclass
@@ -87,7 +94,10 @@ class FinetuneConfig:
     init_from: str = "deepmimic"  # "deepmimic", "deepmimic:SKILL" or "residual:SKILL" (see the module doc)
     iterations: PositiveInt = 40
     frames_per_batch: PositiveInt = 4096  # DeepMimic's BatchSize
-    workers: PositiveInt = 2  # collector worker processes
+    workers: PositiveInt = 2  # collector workers (processes, or Ray actors)
+    backend: Backend = "process"  # process (local worker processes) or ray (Ray actors; pip install ray==2.60.0)
+    ray_address: str = ""  # the ray backend's cluster (auto, HOST:PORT, ray://HOST:10001); empty: RAY_ADDRESS, else
+    # a local Ray on 127.0.0.1
     envs_per_worker: PositiveInt = 16  # humanoids each worker steps together (one batched env)
     epochs: PositiveInt = 4  # passes over each batch
     minibatch: PositiveInt = 256  # DeepMimic's MiniBatchSize
@@ -213,25 +223,52 @@ def _evaluation(policy: DeepMimicPolicy, config: FinetuneConfig, starts: list[fl
             "min_up": min(up for up, _ in runs[1:])}
 
 
-def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: int) -> MultiSyncCollector:
-    """Workers playing episodes of their own id shards; each resume (``generation``) moves to unplayed ids."""
+class SeededWorkerCollector(Collector):
+    """A Ray actor's collector, seeded as TorchRL seeds a process worker: its env, then torch's and numpy's global
+    generators (the exploration draws from torch's), then a reset, so its batches are the process worker's."""
+
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        out = super().set_seed(seed, static_seed=static_seed)
+        torch.manual_seed(seed)
+        np.random.seed(seed)
+        self.reset()
+        return out
+
+
+def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: int
+               ) -> MultiSyncCollector | Collector:
+    """Workers playing episodes of their own id shards (processes, or Ray actors); each resume (``generation``)
+    moves to unplayed ids. A batch is [workers, envs_per_worker, steps] whatever the backend."""
     gate = TensorDictModule(ExplorationGate(config.exploration_rate), in_keys=["loc", keys.ACTION],
                             out_keys=[keys.ACTION, EXPLORATORY])
     w, first = config.workers, generation * config.workers * _EPISODES_PER_WORKER
     env_fns = [functools.partial(make_worker_env, config.skill, num_envs=config.envs_per_worker, seed=config.seed,
                                  rsi=True, time_limit=config.time_limit, end_with_clip=True,
                                  episode_ids=range(first + i, first + w * _EPISODES_PER_WORKER, w)) for i in range(w)]
-    collector = MultiSyncCollector(env_fns, TensorDictSequential(actor, gate),
-                                   frames_per_batch=config.frames_per_batch, total_frames=-1, cat_results="stack",
-                                   auto_register_policy_transforms=False,
-                                   # workers see new weights only at update_policy_weights_(), never mid-step
-                                   weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+    policy = TensorDictSequential(actor, gate)
+    if config.backend == "ray":
+        # sync: one batch from every actor per iteration, stacked; between iterations no actor is collecting, so
+        # update_policy_weights_() reaches every one before the next batch starts.
+        collector = Collector(env_fns, policy, backend="ray", num_collectors=w, sync=True,
+                              frames_per_batch=config.frames_per_batch, total_frames=UNBOUNDED_FRAMES,
+                              weight_sync_schemes={"policy": RayWeightSyncScheme()}, backend_options={
+                                  "ray_init_config": ray_init_config(config.ray_address or None, num_cpus=w),
+                                  "remote_configs": {"num_cpus": 1}, "collector_class": SeededWorkerCollector,
+                                  "collector_kwargs": {"auto_register_policy_transforms": False}})
+        collector.update_policy_weights_()  # joins the actors to the weight sync, which sends the weights
+    else:
+        collector = MultiSyncCollector(env_fns, policy, frames_per_batch=config.frames_per_batch, total_frames=-1,
+                                       cat_results="stack", auto_register_policy_transforms=False,
+                                       # workers see new weights only at update_policy_weights_(), never mid-step
+                                       weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
     collector.set_seed(config.seed + generation)
     return collector
 
 
-#: Config fields a resumed run may change: how long it runs, how often it saves, what it shows.
-_RESUMABLE_CHANGES = ("iterations", "checkpoint_interval", "resume", "progress", "out_dir")
+#: Config fields a resumed run may change: how long it runs, how often it saves, what it shows, and where its
+#: workers run (both backends play the same episodes with the same seeds and weights, so their batches are equal).
+_RESUMABLE_CHANGES = ("iterations", "checkpoint_interval", "resume", "progress", "out_dir", "backend",
+                      "ray_address")
 
 
 @dataclass

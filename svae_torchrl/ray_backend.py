@@ -12,9 +12,12 @@ from __future__ import annotations
 import importlib.util
 import os
 
-__all__ = ["BACKENDS", "ray_init_config", "require_ray"]
+__all__ = ["BACKENDS", "UNBOUNDED_FRAMES", "ray_init_config", "require_ray"]
 
 BACKENDS = ("process", "ray")  # collector backends: local processes (MultiSyncCollector), or Ray actors
+#: ``total_frames`` of a Ray collector meant to run until its user stops: torchrl 0.15's Ray collector yields
+#: nothing with ``total_frames=-1`` (the other collectors' "no limit").
+UNBOUNDED_FRAMES = 2**62
 
 
 def require_ray() -> None:

@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import pytest
@@ -112,23 +110,15 @@ def test_the_batched_env_stores_the_single_env_dataset_bit_for_bit(tmp_path, ski
     assert bool(stored["next", "terminated"].any()), "the settings should make falls"
 
 
-def test_ray_workers_store_the_dataset_one_process_stores(tmp_path):
+def test_ray_workers_store_the_dataset_one_process_stores(tmp_path, local_ray):
     """Two Ray actors (a local Ray on 127.0.0.1, dashboard and usage statistics off), each with its shard of the
-    episode ids, store the dataset this process stores; Ray's files are removed afterwards."""
+    episode ids, store the dataset this process stores; Ray's processes and files are gone afterwards."""
     pytest.importorskip("ray")
     from svae_torchrl.ray_backend import ray_init_config
 
-    home_ray = Path.home() / ".ray"
-    had_home_ray = home_ray.exists()
-    ray_tmp = Path(tempfile.mkdtemp(prefix="ray_", dir="/tmp"))  # short: Ray's socket paths must stay < 108 chars
     config = {**CONFIG, "noise_std": 0.3, "time_limit": 0.6, "episodes": 5}
-    try:
-        collect_skill(tmp_path / "ray", "kick", config, workers=2, num_envs=2, backend="ray",
-                      ray_init=ray_init_config(num_cpus=2, temp_dir=str(ray_tmp)))
-    finally:
-        shutil.rmtree(ray_tmp, ignore_errors=True)
-        if not had_home_ray:
-            shutil.rmtree(home_ray, ignore_errors=True)
+    collect_skill(tmp_path / "ray", "kick", config, workers=2, num_envs=2, backend="ray",
+                  ray_init=ray_init_config(num_cpus=2, temp_dir=str(local_ray)))
     collect_skill(tmp_path / "local", "kick", config, num_envs=3)
     _assert_identical(_storage(tmp_path / "ray", "kick"), _storage(tmp_path / "local", "kick"))
 

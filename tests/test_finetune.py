@@ -11,7 +11,17 @@ import torch
 from tensordict import TensorDict
 
 from mjhumanoid.experts import DeepMimicCritic, DeepMimicPolicy, read_checkpoint, skill_checkpoint
-from svae_torchrl.finetune import EXPLORATORY, ExplorationGate, FinetuneConfig, _normalise_advantage, finetune
+from svae_torchrl import keys
+from svae_torchrl.finetune import (
+    EXPLORATORY,
+    ExplorationGate,
+    FinetuneConfig,
+    _collector,
+    _normalise_advantage,
+    finetune,
+    initial_networks,
+    make_actor,
+)
 
 CRITIC = "agent/main/critic"
 NORM = "agent/resource"
@@ -122,3 +132,70 @@ def test_a_stopped_run_resumes_from_its_checkpoint_and_refuses_other_settings(tm
     resumed = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert resumed["iteration"] == 3 and resumed["generation"] == 1
     assert not torch.equal(resumed["policy"]["output.weight"], saved["policy"]["output.weight"])
+
+
+def _small_config(tmp_path, **kw) -> FinetuneConfig:
+    return FinetuneConfig(**{**dict(skill="walk", iterations=2, frames_per_batch=128, workers=2, envs_per_worker=4,
+                                    epochs=1, minibatch=64, critic_warmup=0, actor_lr=1e-4, eval_interval=2,
+                                    eval_seconds=0.3, eval_random_starts=1, checkpoint_interval=1,
+                                    out_dir=str(tmp_path), progress=False), **kw})
+
+
+def test_ray_actors_collect_the_process_workers_batches_and_receive_every_update(tmp_path, local_ray):
+    """The ray backend (two Ray actors of a local Ray on 127.0.0.1) plays the process backend's episodes with its
+    seeds: the first batch is the same bit for bit; after the learner's weights change and
+    update_policy_weights_(), both backends' second batches are the same again and were acted with the new
+    weights. The one entry that differs is TorchRL's own trajectory counter (a MultiSyncCollector numbers
+    trajectories over all its workers and batches, the Ray collector stacks each actor's own count): it groups
+    the same steps into the same trajectories."""
+    pytest.importorskip("ray")
+    batches = {}
+    for backend in ("process", "ray"):
+        config = _small_config(tmp_path / backend, backend=backend)
+        torch.manual_seed(0)
+        policy, _ = initial_networks(config)
+        collector = _collector(config, make_actor(policy, config.noise), generation=0)
+        try:
+            batch_iter = iter(collector)
+            first = next(batch_iter)
+            with torch.no_grad():
+                for p in policy.parameters():
+                    p.add_(0.01 * torch.randn_like(p))  # the same change on both (seeded)
+            collector.update_policy_weights_()
+            second = next(batch_iter)
+        finally:
+            collector.shutdown()
+        with torch.no_grad():  # who acted with which weights: the workers' mean action against the learner's
+            flat = second.reshape(-1)
+            lag = float((flat["loc"] - policy(flat[keys.STATE])).abs().max())
+            moved = float((flat["loc"] - initial_networks(config)[0](flat[keys.STATE])).abs().max())
+        # float32 rounding only: the workers' forward runs on [envs] rows, the learner's on the whole batch.
+        assert lag < 1e-5 and moved > 1e-2, (backend, lag, moved)
+        batches[backend] = (first, second)
+    traj = ("collector", "traj_ids")
+    for got, want in zip(batches["ray"], batches["process"], strict=True):
+        assert got.shape == want.shape == (2, 4, 16)  # [workers, envs, steps]
+        for key in want.keys(True, True):
+            if key != traj:
+                assert torch.equal(got[key], want[key]), key
+        for worker in range(2):  # the same steps grouped into the same trajectories, in the same order
+            assert torch.equal(torch.unique(got[traj][worker], return_inverse=True)[1],
+                               torch.unique(want[traj][worker], return_inverse=True)[1])
+
+
+def test_a_ray_backend_run_logs_no_policy_lag_and_resumes_on_processes(tmp_path, local_ray):
+    """Two PPO iterations with Ray actors as the workers: every batch acted with the learner's weights of its
+    time (the actor moved in iteration 1 and iteration 2's batch shows it); the run resumes on the process
+    backend (both play the same episodes with the same seeds and weights)."""
+    pytest.importorskip("ray")
+    finetune(_small_config(tmp_path, backend="ray"))
+    with (tmp_path / "log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2]
+    assert all(float(r["policy_lag"]) < 1e-5 for r in rows[1:])
+    assert float(rows[1]["drift_from_pretrained"]) < 1e-5 < 1e-3 < float(rows[2]["drift_from_pretrained"])
+    finetune(_small_config(tmp_path, backend="process", iterations=3, resume=True))
+    with (tmp_path / "log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3] and float(rows[3]["policy_lag"]) < 1e-5
+    assert json.loads((tmp_path / "card.json").read_text())["resumed"] == 1
