@@ -4,6 +4,7 @@
     python scripts/reproduce.py --preset paper --out runs/paper       # 2 tasks x 4 objectives x 5 seeds
     python scripts/reproduce.py --preset quick --out runs/q2 --demos runs/quick/demos --seeds 1 \\
         --expert kick=tracking --override 'spinkick/*/*' '--lmbda 0.5'
+    python scripts/reproduce.py --preset paper --out /shared/runs/paper --ray-address HEAD:6379   # runs on a cluster
 
 Rerun with the same --out to continue: finished stages and runs are skipped, interrupted runs resume. Exits 1
 when a training run crashed (the others still finish; the report lists it), 2 on a usage error.
@@ -21,6 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 from svae_torchrl.arg_types import positive_int  # noqa: E402
 from svae_torchrl.presets import EXPERT_SPECS, PRESETS  # noqa: E402
+from svae_torchrl.ray_backend import BACKENDS, ray_init_config  # noqa: E402
 from svae_torchrl.reproduce import reproduce  # noqa: E402
 from svae_torchrl.run_folder import FolderLockedError  # noqa: E402
 
@@ -43,6 +45,13 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--steps", type=positive_int,
                         help="optimiser steps per run (a multiple of the eval interval)")
     parser.add_argument("--workers", type=positive_int, help="training runs in parallel (default: the preset's)")
+    parser.add_argument("--backend", choices=BACKENDS, default=None,
+                        help="ray: each training run is a Ray task (pip install ray==2.60.0); default process, or "
+                             "ray with --ray-address")
+    parser.add_argument("--ray-address", default=None,
+                        help="the Ray cluster of the training runs (HOST:PORT of `ray start --head`, or auto; its "
+                             "nodes must share this checkout and --out); default RAY_ADDRESS, else a local Ray on "
+                             "127.0.0.1 with --workers CPUs")
     parser.add_argument("--expert", type=_expert, action="append", default=[], metavar="SKILL=EXPERT",
                         help=f"expert of a skill's demonstrations: {', '.join(EXPERT_SPECS)}")
     parser.add_argument("--train-arg", action="append", default=[], metavar="'--key value'",
@@ -67,9 +76,19 @@ def main(argv: list[str]) -> int:
         changes["train_args"] = (*preset.train_args, *(a for text in args.train_arg for a in text.split()))
     if args.expert:
         changes["demos"] = dataclasses.replace(preset.demos, experts=(*preset.demos.experts, *args.expert))
+    backend = args.backend or ("ray" if args.ray_address else "process")
+    if backend == "process" and args.ray_address:
+        parser.error("--ray-address needs --backend ray")
+    ray_init = None
+    if backend == "ray":
+        try:
+            ray_init = ray_init_config(args.ray_address, num_cpus=changes.get("workers", preset.workers))
+        except ImportError as err:  # Ray is not installed
+            parser.error(str(err))
     try:
         preset = preset.replace(**changes)
-        return 1 if reproduce(preset, args.out, demos=args.demos, overrides=[tuple(o) for o in args.override]) else 0
+        return 1 if reproduce(preset, args.out, demos=args.demos, overrides=[tuple(o) for o in args.override],
+                              ray_init=ray_init) else 0
     except (ValueError, KeyError, FileNotFoundError, FolderLockedError) as err:
         print(f"reproduce.py: {err}", file=sys.stderr)
         return 2

@@ -1,4 +1,5 @@
-"""Ray as the collectors' backend: the ``ray.init`` settings this project joins or starts a Ray cluster with.
+"""Ray as a backend: the ``ray.init`` settings this project joins or starts a Ray cluster with, for the collectors'
+workers (Ray actors) and for functions run as Ray tasks (the reproduction's training runs).
 
 TorchRL's ``Collector(backend="ray")`` runs each collector worker as a Ray actor. Point it at an existing cluster
 with its address (``--ray-address auto`` on a node of the cluster, ``ray://head:10001`` from outside, or the
@@ -11,8 +12,11 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future
+from contextlib import contextmanager
 
-__all__ = ["BACKENDS", "UNBOUNDED_FRAMES", "ray_init_config", "require_ray"]
+__all__ = ["BACKENDS", "UNBOUNDED_FRAMES", "ray_init_config", "ray_tasks", "require_ray"]
 
 BACKENDS = ("process", "ray")  # collector backends: local processes (MultiSyncCollector), or Ray actors
 #: ``total_frames`` of a Ray collector meant to run until its user stops: torchrl 0.15's Ray collector yields
@@ -41,3 +45,28 @@ def ray_init_config(address: str | None = None, *, num_cpus: int | None = None,
     if temp_dir is not None:
         config["_temp_dir"] = str(temp_dir)
     return config
+
+
+@contextmanager
+def ray_tasks(ray_init: dict) -> Iterator[Callable[..., Future]]:
+    """``submit(fn, *args)``: run ``fn(*args)`` as a Ray task holding one CPU, as a ``concurrent.futures.Future``.
+    Joins the running Ray, else calls ``ray.init(**ray_init)`` and shuts that Ray down on exit. ``fn`` must be
+    importable by the workers (a module-level function of this project)."""
+    require_ray()
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(**ray_init)
+    remote = {}
+
+    def submit(fn: Callable, *args) -> Future:
+        if fn not in remote:
+            remote[fn] = ray.remote(num_cpus=1, max_retries=0)(fn)
+        return remote[fn].remote(*args).future()
+
+    try:
+        yield submit
+    finally:
+        if started:
+            ray.shutdown()

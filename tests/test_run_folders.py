@@ -13,14 +13,25 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from clip_windows import COMPLEX, SUBSKILLS, TINY_TRAIN_ARGS, clip_episode
 
 from svae_torchrl.batches import CompositionBatches, EpisodeWindows
+from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.collect import collect_skill
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.config_cli import write_config_file
 from svae_torchrl.presets import PRESETS
-from svae_torchrl.reproduce.runs import CONFIG, DONE, RunSpec, _finished_before, execute, plan_runs
+from svae_torchrl.reproduce.runs import (
+    CHECKPOINT,
+    CONFIG,
+    DONE,
+    RunSpec,
+    _finished_before,
+    execute,
+    plan_runs,
+    run_all,
+)
 from svae_torchrl.run_folder import FolderLockedError, lock_folder
 from svae_torchrl.training import train
 
@@ -141,3 +152,46 @@ def test_a_rerun_with_an_invalid_override_is_refused_before_it_starts_and_delete
     assert result.status == "failed" and "expected an integer >= 1" in result.tail
     assert "not started" in result.where
     assert {p: p.read_bytes() for p in spec.out_dir.rglob("*") if p.is_file()} == kept
+
+
+def _assert_same(got, want, where: str) -> None:
+    """Nested dicts / lists of tensors and plain values, equal bit for bit."""
+    if isinstance(want, dict):
+        assert got.keys() == want.keys(), where
+        for key in want:
+            _assert_same(got[key], want[key], f"{where}.{key}")
+    elif isinstance(want, (list, tuple)):
+        assert len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            _assert_same(g, w, f"{where}[{i}]")
+    elif isinstance(want, torch.Tensor):
+        assert torch.equal(got, want), where
+    else:
+        assert got == want, where
+
+
+def test_a_run_as_a_ray_task_trains_what_it_trains_inline(two_datasets, tmp_path, local_ray):
+    """The reproduction's training stage given a Ray (here a local one on 127.0.0.1) runs each run as a Ray task:
+    the same seeded run ends with the same checkpoint and the same logged metrics as one started inline."""
+    pytest.importorskip("ray")
+    from svae_torchrl.ray_backend import ray_init_config
+
+    def spec(where: str) -> RunSpec:
+        run = tmp_path / where / "runs" / "kick" / "cvae" / "seed0"
+        config = TrainConfig.from_args([*TINY, "--complex_skill", "kick", "--subskills", "spin", "--steps", "4",
+                                        "--data", str(two_datasets[0] / "demos"), "--out_dir", str(run)])
+        return RunSpec("kick", "cvae", 0, run, config)
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    (inline,) = run_all([spec("inline")], 1, env)
+    (remote,) = run_all([spec("ray")], 1, env, ray_init=ray_init_config(num_cpus=1))
+    assert inline.status == remote.status == "done", (inline.tail, remote.tail)
+    assert remote.spec.out_dir == tmp_path / "ray" / "runs" / "kick" / "cvae" / "seed0"
+    want, got = (load_checkpoint(r.spec.out_dir / CHECKPOINT) for r in (inline, remote))
+    assert want["step"] == got["step"] == 4
+    for name in ("model", "optimiser", "rng", "sampler"):
+        _assert_same(got[name], want[name], name)
+    metrics = sorted(p.relative_to(inline.spec.out_dir) for p in (inline.spec.out_dir / "logs").rglob("*.csv"))
+    assert metrics
+    for path in metrics:
+        assert (remote.spec.out_dir / path).read_text() == (inline.spec.out_dir / path).read_text(), path

@@ -137,14 +137,16 @@ def _video_note(preset: Preset) -> str:
             "from that first state.")
 
 
-def reproduce(preset: Preset, out: Path, *, demos: Path | None = None, overrides: Sequence[tuple[str, str]] = ()
-              ) -> int:
-    """Run every stage of ``preset`` under ``out`` (holding its lock); returns the number of crashed training runs."""
+def reproduce(preset: Preset, out: Path, *, demos: Path | None = None, overrides: Sequence[tuple[str, str]] = (),
+              ray_init: dict | None = None) -> int:
+    """Run every stage of ``preset`` under ``out`` (holding its lock); returns the number of crashed training runs.
+    With ``ray_init`` (``ray.init`` arguments) the training runs are Ray tasks (:func:`runs.run_all`)."""
     with lock_folder(out):
-        return _reproduce(preset, Path(out), demos=demos, overrides=overrides)
+        return _reproduce(preset, Path(out), demos=demos, overrides=overrides, ray_init=ray_init)
 
 
-def _reproduce(preset: Preset, out: Path, *, demos: Path | None, overrides: Sequence[tuple[str, str]]) -> int:
+def _reproduce(preset: Preset, out: Path, *, demos: Path | None, overrides: Sequence[tuple[str, str]],
+               ray_init: dict | None) -> int:
     start = time.perf_counter()
     demos = Path(demos) if demos is not None else out / "demos"
     configs = {task: base_config(preset, task, demos) for task in preset.tasks}  # checks train_args up front
@@ -157,7 +159,7 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None, overrides: Sequ
         for task, config in configs.items():
             check_windows(demos, task, config.complex_window, config.subskill_window)
     with timings.stage("train"):
-        results = run_all(plan_runs(preset, out, demos, overrides), preset.workers, env)
+        results = run_all(plan_runs(preset, out, demos, overrides), preset.workers, env, ray_init=ray_init)
     with timings.stage("figure"):
         records = records_of(results)
         summary = build_results(preset, results, out / "results.json")

@@ -1,5 +1,6 @@
 """Training stage: every (task, objective, seed) run as its own ``python -m svae_torchrl.training`` process,
-``workers`` at a time, each from a typed config file.
+``workers`` at a time, or each started by a Ray task (``ray_init``: a local Ray, or a cluster's nodes sharing this
+checkout and ``out``), each from a typed config file.
 
 Each run's :class:`~svae_torchrl.config.TrainConfig` is planned in process (the preset's and the command line's
 overrides checked there, a run with an invalid one recorded as failed with the reason) and written to
@@ -20,8 +21,9 @@ import shlex
 import subprocess
 import sys
 import time
-from collections.abc import Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +32,7 @@ from tqdm import tqdm
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.config_cli import write_config_file
 from svae_torchrl.presets import Preset
+from svae_torchrl.ray_backend import ray_tasks
 from svae_torchrl.run_folder import PATH_FIELDS, portable_config
 from svae_torchrl.safe_files import atomic_write_json
 
@@ -206,28 +209,39 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
     return RunResult(spec, "done", wall)
 
 
-def run_all(specs: Sequence[RunSpec], workers: int, env: Mapping[str, str]) -> list[RunResult]:
-    """Every run, ``workers`` processes at a time (the costliest first); bootstrap runs in a second wave, after
-    the zero-shot runs they start from. Results in the order of ``specs``."""
+@contextmanager
+def _threads(workers: int) -> Iterator[Callable[..., Future]]:
+    pool = ThreadPoolExecutor(max_workers=workers)
+    try:
+        yield pool.submit
+    finally:  # on Ctrl-C start no further run (the running ones get the terminal's SIGINT themselves)
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def run_all(specs: Sequence[RunSpec], workers: int, env: Mapping[str, str], *, ray_init: dict | None = None
+            ) -> list[RunResult]:
+    """Every run, ``workers`` processes at a time (the costliest first), or as Ray tasks of one CPU each with
+    ``ray_init`` (``ray.init`` arguments, :func:`~svae_torchrl.ray_backend.ray_init_config`: as many at a time as
+    the cluster has CPUs); bootstrap runs in a second wave, after the zero-shot runs they start from. Results in
+    the order of ``specs``."""
     results: dict[str, RunResult] = {}
     waves = [[s for s in specs if s.protocol != "bootstrap"], [s for s in specs if s.protocol == "bootstrap"]]
-    with tqdm(total=len(specs), desc="training runs", unit="run") as bar:
+    executor = _threads(workers) if ray_init is None else ray_tasks(ray_init)
+    with tqdm(total=len(specs), desc="training runs", unit="run") as bar, executor as submit:
         for wave in waves:
             order = sorted(wave, key=lambda s: -_RELATIVE_STEP_COST.get(s.objective, 1.0))
-            pool = ThreadPoolExecutor(max_workers=workers)
-            try:
-                futures = {pool.submit(execute, spec, env): spec for spec in order}
-                for future in as_completed(futures):
-                    spec = futures[future]
-                    try:
-                        result = future.result()
-                    except Exception as err:  # an orchestration error in one run must not stop the others
-                        result = RunResult(spec, "failed", 0.0, -1, f"{type(err).__name__}: {err}")
-                    results[spec.id] = result
-                    bar.write(_message(result))
-                    bar.update(1)
-            finally:  # on Ctrl-C start no further run (the running ones get the terminal's SIGINT themselves)
-                pool.shutdown(wait=True, cancel_futures=True)
+            # a Ray task's working directory is not this one: the run's folder is passed absolute
+            futures = {submit(execute, dataclasses.replace(spec, out_dir=spec.out_dir.absolute()), env): spec
+                       for spec in order}
+            for future in as_completed(futures):
+                spec = futures[future]
+                try:
+                    result = dataclasses.replace(future.result(), spec=spec)
+                except Exception as err:  # an orchestration error in one run must not stop the others
+                    result = RunResult(spec, "failed", 0.0, -1, f"{type(err).__name__}: {err}")
+                results[spec.id] = result
+                bar.write(_message(result))
+                bar.update(1)
     return [results[s.id] for s in specs]
 
 
