@@ -96,7 +96,7 @@ def _episode_dir(partial: Path, episode: int) -> Path:
     return partial / f"episode_{episode:06d}"
 
 
-def _make_collector(skill: str, todo: list[int], config: dict, workers: int, num_envs: int, backend: str,
+def make_episode_collector(skill: str, todo: list[int], config: dict, workers: int, num_envs: int, backend: str,
                     ray_init: dict | None):
     """A collector of whole episodes: ``workers`` workers (one: this process; else processes, or Ray actors with
     ``backend="ray"``), each stepping ``num_envs`` humanoids as one batched env over its shard of the episode ids.
@@ -140,7 +140,7 @@ def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 
         return
     skill_id, expert_id = skill_names().index(skill), EXPERTS.index(config["expert"])
     action_key = keys.EXPERT_ACTION if config["stored_action"] == "expert" else keys.ACTION
-    collector = _make_collector(skill, todo, config, workers, num_envs, backend, ray_init)
+    collector = make_episode_collector(skill, todo, config, workers, num_envs, backend, ray_init)
     remaining = set(todo)
     try:
         with tqdm(total=len(todo), desc=f"{skill} episodes", unit="ep") as bar:

@@ -1,0 +1,120 @@
+"""Demonstration collection frames/s with 1 and 2 workers: local processes, and Ray actors (issue 13's targets).
+
+Four contenders, each collecting episodes as ``python -m svae_torchrl.collect`` does (the same skill and expert, as
+many episodes, ``--envs`` humanoids per worker as one batched env): 1 and 2 processes (``--backend process``), 1 and
+2 Ray actors (``--backend ray``, one local Ray on 127.0.0.1 started once, dashboard and usage statistics off); every
+worker, and this process when it is the 1 process, runs one torch thread. Each round runs every contender once, the
+order rotating from round to round; a contender's start-up (worker processes or actors, their imports and first
+episodes: one per humanoid per worker) is not timed, then ``--episodes`` episodes are. Printed per round: each
+contender's frames/s, the ratios 2 processes / 1 process and Ray 2 / Ray 1, and the load average; then the median
+and range of each over the rounds. Targets: 2 processes >= 1.8x 1; Ray 2 workers >= 1.6x 1. Ratios mean something
+only on a machine with 2 idle cores: read them next to the load average.
+
+    python scripts/bench_scaleout.py                 # about 2-3 minutes
+    python scripts/bench_scaleout.py --quick         # a check that it runs (1 round, few episodes)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from svae_torchrl import keys
+from svae_torchrl.arg_types import one_of, positive_float, positive_int
+from svae_torchrl.collect import CollectConfig, make_episode_collector
+from svae_torchrl.data import collected_with
+from svae_torchrl.envs import EXPERTS, skill_names
+from svae_torchrl.ray_backend import ray_init_config
+
+CONTENDERS = (("process", 1), ("process", 2), ("ray", 1), ("ray", 2))
+RATIOS = {"2 processes / 1": (("process", 2), ("process", 1)), "Ray 2 / Ray 1": (("ray", 2), ("ray", 1))}
+
+
+def frames_per_second(skill: str, config: dict, backend: str, workers: int, num_envs: int, episodes: int) -> float:
+    """Frames/s of ``episodes`` whole episodes, after every worker delivered its first ``num_envs`` (start-up)."""
+    warmup = workers * num_envs
+    collector = make_episode_collector(skill, list(range(2 * (warmup + episodes))), config, workers, num_envs,
+                                       backend, None)
+    try:
+        seen, frames, start = 0, 0, None
+        for batch in collector:
+            ids = batch[keys.EPISODE_ID].reshape(-1)
+            ids = ids[ids >= 0]  # surplus episodes of a worker done with its shard: not counted
+            seen += int(torch.unique(ids).numel())
+            if start is None:
+                if seen >= warmup:
+                    start = time.perf_counter()
+                continue
+            frames += ids.numel()
+            if seen >= warmup + episodes:
+                return frames / (time.perf_counter() - start)
+    finally:
+        collector.shutdown()
+    raise RuntimeError("the collector stopped early")
+
+
+def _summary(values: list[float]) -> str:
+    return f"{statistics.median(values):.2f} [{min(values):.2f}-{max(values):.2f}]"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--skill", type=one_of(skill_names(), "skill"), default="walk")
+    parser.add_argument("--expert", type=one_of(EXPERTS, "expert"), default="deepmimic")
+    parser.add_argument("--episodes", type=positive_int, default=32, help="timed episodes per contender and round")
+    parser.add_argument("--envs", type=positive_int, default=4, help="humanoids per worker (one batched env)")
+    parser.add_argument("--time-limit", type=positive_float, default=2.0, help="seconds per episode")
+    parser.add_argument("--rounds", type=positive_int, default=3)
+    parser.add_argument("--quick", action="store_true", help="1 round of 8 episodes of 1 s: checks that it runs")
+    args = parser.parse_args()
+    if args.quick:
+        args.rounds, args.episodes, args.time_limit = 1, 8, 1.0
+    torch.set_num_threads(1)  # the 1-process contender collects here: one torch thread, as every worker has
+    config = collected_with(asdict(CollectConfig(expert=args.expert, time_limit=args.time_limit)))
+
+    import ray  # one local Ray for every Ray contender: its start is not part of any measurement
+
+    home_ray = Path.home() / ".ray"
+    had_home_ray = home_ray.exists()
+    ray_tmp = tempfile.mkdtemp(prefix="ray_", dir="/tmp")  # short: Ray's socket paths must stay < 108 characters
+    ray.init(**ray_init_config(num_cpus=max(w for _, w in CONTENDERS), temp_dir=ray_tmp))
+    print(f"{args.skill}, expert {args.expert}, {args.envs} humanoids per worker, {args.episodes} timed episodes "
+          f"of {args.time_limit:g} s per contender, {args.rounds} round(s), {os.cpu_count()} cores")
+    rates: dict[tuple[str, int], list[float]] = {c: [] for c in CONTENDERS}
+    ratios: dict[str, list[float]] = {name: [] for name in RATIOS}
+    loads = []
+    try:
+        for r in range(args.rounds):
+            order = CONTENDERS[r % len(CONTENDERS):] + CONTENDERS[:r % len(CONTENDERS)]
+            for backend, workers in order:
+                rates[backend, workers].append(frames_per_second(args.skill, config, backend, workers, args.envs,
+                                                                 args.episodes))
+            loads.append(os.getloadavg()[0])
+            for name, (a, b) in RATIOS.items():
+                ratios[name].append(rates[a][-1] / rates[b][-1])
+            line = "  ".join(f"{b} {w}: {rates[b, w][-1]:6.0f}" for b, w in CONTENDERS)
+            print(f"round {r + 1}: frames/s {line}  |  " + "  ".join(f"{n} {v[-1]:.2f}x" for n, v in ratios.items())
+                  + f"  |  load {loads[-1]:.2f}", flush=True)
+    finally:
+        ray.shutdown()
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+        if not had_home_ray:
+            shutil.rmtree(home_ray, ignore_errors=True)
+    print("median [range] over rounds:")
+    for backend, workers in CONTENDERS:
+        print(f"  {backend} x{workers}: {_summary(rates[backend, workers])} frames/s")
+    for name, values in ratios.items():
+        print(f"  {name}: {_summary(values)}x")
+    print(f"  load average (1 min) {_summary(loads)}; targets: 2 processes >= 1.8x, Ray 2 workers >= 1.6x")
+
+
+if __name__ == "__main__":
+    main()
