@@ -35,12 +35,15 @@ from svae_torchrl.envs import EXPERTS, skill_names
 from svae_torchrl.ray_backend import ray_init_config
 
 CONTENDERS = (("process", 1), ("process", 2), ("ray", 1), ("ray", 2))
+SETTLE_S = 2.0  # pause after each contender, so that its workers have exited before the next one starts
 RATIOS = {"2 processes / 1": (("process", 2), ("process", 1)), "Ray 2 / Ray 1": (("ray", 2), ("ray", 1))}
 
 
 def frames_per_second(skill: str, config: dict, backend: str, workers: int, num_envs: int, episodes: int) -> float:
     """Frames/s of ``episodes`` whole episodes, after every worker delivered its first ``num_envs`` (start-up)."""
     warmup = workers * num_envs
+    torch.set_num_threads(1)  # the 1-process contender runs here as a worker does; a MultiSyncCollector's
+    # shutdown raises this process's thread count again
     collector = make_episode_collector(skill, list(range(2 * (warmup + episodes))), config, workers, num_envs,
                                        backend, None)
     try:
@@ -77,10 +80,11 @@ def main() -> None:
     args = parser.parse_args()
     if args.quick:
         args.rounds, args.episodes, args.time_limit = 1, 8, 1.0
-    torch.set_num_threads(1)  # the 1-process contender collects here: one torch thread, as every worker has
     config = collected_with(asdict(CollectConfig(expert=args.expert, time_limit=args.time_limit)))
 
     import ray  # one local Ray for every Ray contender: its start is not part of any measurement
+
+    os.environ["RAY_enable_worker_prestart"] = "0"  # no idle workers starting up while another contender runs
 
     home_ray = Path.home() / ".ray"
     had_home_ray = home_ray.exists()
@@ -97,6 +101,7 @@ def main() -> None:
             for backend, workers in order:
                 rates[backend, workers].append(frames_per_second(args.skill, config, backend, workers, args.envs,
                                                                  args.episodes))
+                time.sleep(SETTLE_S)
             loads.append(os.getloadavg()[0])
             for name, (a, b) in RATIOS.items():
                 ratios[name].append(rates[a][-1] / rates[b][-1])
