@@ -74,8 +74,8 @@ from svae_torchrl.envs import make_worker_env
 from svae_torchrl.ray_backend import BACKENDS, UNBOUNDED_FRAMES, ray_init_config
 from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json
 
-__all__ = ["EXPLORATORY", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead", "evaluate_policy",
-           "finetune", "initial_networks", "make_actor", "make_critic"]
+__all__ = ["EXPLORATORY", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead",
+           "SeededWorkerCollector", "evaluate_policy", "finetune", "initial_networks", "make_actor", "make_critic"]
 
 EXPLORATORY = "exploratory"  # bool [..., 1]: the step's action was sampled, not the mean
 CHECKPOINT = "checkpoint.pt"  # the run's resumable state, in out_dir
@@ -96,8 +96,8 @@ class FinetuneConfig:
     frames_per_batch: PositiveInt = 4096  # DeepMimic's BatchSize
     workers: PositiveInt = 2  # collector workers (processes, or Ray actors)
     backend: Backend = "process"  # process (local worker processes) or ray (Ray actors; pip install ray==2.60.0)
-    ray_address: str = ""  # the ray backend's cluster (auto, HOST:PORT, ray://HOST:10001); empty: RAY_ADDRESS, else
-    # a local Ray on 127.0.0.1
+    ray_address: str = ""  # the ray backend's cluster (HOST:PORT of its head, or auto on one of its nodes); empty:
+    # RAY_ADDRESS, else a local Ray on 127.0.0.1
     envs_per_worker: PositiveInt = 16  # humanoids each worker steps together (one batched env)
     epochs: PositiveInt = 4  # passes over each batch
     minibatch: PositiveInt = 256  # DeepMimic's MiniBatchSize
