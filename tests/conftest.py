@@ -21,8 +21,24 @@ def layout(physics):
     return physics.layout
 
 
+@pytest.fixture(scope="session")
+def ray_auth_token():
+    """One token for every local Ray of the session (``RAY_AUTH_TOKEN``), so that none writes ``~/.ray/auth_token``:
+    Ray's driver caches the first token it loads, and a later Ray of the same process whose file was removed
+    could not start."""
+    import secrets
+
+    before = os.environ.get("RAY_AUTH_TOKEN")
+    os.environ["RAY_AUTH_TOKEN"] = secrets.token_hex(32)
+    yield
+    if before is None:
+        del os.environ["RAY_AUTH_TOKEN"]
+    else:
+        os.environ["RAY_AUTH_TOKEN"] = before
+
+
 @pytest.fixture
-def local_ray(monkeypatch):
+def local_ray(monkeypatch, ray_auth_token):
     """A short temporary folder a local Ray started in the test writes its session files under (``RAY_TMPDIR``;
     Ray's socket paths must stay < 108 characters). Afterwards: no process of that Ray may be left (waiting a
     bounded time for them to exit), and its files, and ``~/.ray`` if the test made it, are removed."""
