@@ -64,6 +64,14 @@ def frames_per_second(skill: str, config: dict, backend: str, workers: int, num_
     raise RuntimeError("the collector stopped early")
 
 
+def _remove(folder: Path, wait_s: float = 10.0) -> None:
+    """Remove Ray's session folder, retrying while its exiting processes still write into it."""
+    deadline = time.monotonic() + wait_s
+    while folder.exists() and time.monotonic() < deadline:
+        shutil.rmtree(folder, ignore_errors=True)
+        time.sleep(0.5)
+
+
 def _summary(values: list[float]) -> str:
     return f"{statistics.median(values):.2f} [{min(values):.2f}-{max(values):.2f}]"
 
@@ -86,8 +94,6 @@ def main() -> None:
 
     os.environ["RAY_enable_worker_prestart"] = "0"  # no idle workers starting up while another contender runs
 
-    home_ray = Path.home() / ".ray"
-    had_home_ray = home_ray.exists()
     ray_tmp = tempfile.mkdtemp(prefix="ray_", dir="/tmp")  # short: Ray's socket paths must stay < 108 characters
     ray.init(**ray_init_config(num_cpus=max(w for _, w in CONTENDERS), temp_dir=ray_tmp))
     print(f"{args.skill}, expert {args.expert}, {args.envs} humanoids per worker, {args.episodes} timed episodes "
@@ -110,9 +116,7 @@ def main() -> None:
                   + f"  |  load {loads[-1]:.2f}", flush=True)
     finally:
         ray.shutdown()
-        shutil.rmtree(ray_tmp, ignore_errors=True)
-        if not had_home_ray:
-            shutil.rmtree(home_ray, ignore_errors=True)
+        _remove(Path(ray_tmp))
     print("median [range] over rounds:")
     for backend, workers in CONTENDERS:
         print(f"  {backend} x{workers}: {_summary(rates[backend, workers])} frames/s")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import secrets
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from contextlib import contextmanager
@@ -34,13 +35,18 @@ def ray_init_config(address: str | None = None, *, num_cpus: int | None = None,
                     temp_dir: str | None = None) -> dict:
     """``ray.init`` keyword arguments: join the cluster at ``address`` (default ``RAY_ADDRESS``, if set), else a
     local Ray on 127.0.0.1 with ``num_cpus`` CPUs, writing its session files under ``temp_dir`` (Ray's default:
-    /tmp/ray). Usage statistics are switched off in both cases (``RAY_USAGE_STATS_ENABLED=0``)."""
+    /tmp/ray, or ``RAY_TMPDIR``) and authenticating with a token of this process (``RAY_AUTH_TOKEN``, unless
+    set). Usage statistics are switched off in both cases (``RAY_USAGE_STATS_ENABLED=0``)."""
     require_ray()
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
     address = address or os.environ.get("RAY_ADDRESS") or None
     quiet = {"log_to_driver": False, "logging_level": "warning"}
     if address is not None:
         return {"address": address, **quiet}
+    # The local Ray's authentication token lives in this process's environment (one per process, inherited by
+    # the Ray it starts), so that it writes no ~/.ray/auth_token, and every Ray this process starts takes the
+    # token its driver cached from the first.
+    os.environ.setdefault("RAY_AUTH_TOKEN", secrets.token_hex(32))
     config = {"_node_ip_address": "127.0.0.1", "include_dashboard": False, "num_cpus": num_cpus, **quiet}
     if temp_dir is not None:
         config["_temp_dir"] = str(temp_dir)
