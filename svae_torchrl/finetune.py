@@ -365,9 +365,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             flat = batch.reshape(-1)
             _normalise_advantage(flat, config.advantage_clip)
             with torch.no_grad():  # did the workers act with the current weights? how far has the actor moved?
-                states = flat[keys.STATE]
-                policy_lag = float((flat["loc"] - policy(states)).abs().max())
-                drift = float((flat["loc"] - pretrained(states)).abs().max())
+                policy_lag = _policy_lag(batch, policy)
+                drift = float((flat["loc"] - pretrained(flat[keys.STATE])).abs().max())
             explored = torch.nonzero(flat[EXPLORATORY].reshape(-1)).reshape(-1)
             actor_moves = iteration > config.critic_warmup
             critic_losses, objectives, explained = [], [], []
@@ -434,6 +433,16 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         "frames": config.iterations * config.frames_per_batch, "wall_s": run.wall_s,
     })
     return result
+
+
+def _policy_lag(batch: TensorDictBase, policy: nn.Module) -> float:
+    """Largest gap between the mean actions the workers took at the first and last step of a batch [workers,
+    envs, steps] and the learner's ``policy`` at the same states, computed as a worker did (one forward over its
+    envs' rows), so that it is 0 exactly when they acted with the learner's weights (a forward over other rows
+    rounds differently). Weights change only between batches, so those steps stand for the batch."""
+    states, loc = batch[keys.STATE], batch["loc"]
+    return max(float((loc[w, :, t] - policy(states[w, :, t])).abs().max())
+               for w in range(batch.shape[0]) for t in {0, batch.shape[-1] - 1})
 
 
 def _normalise_advantage(batch: TensorDictBase, clip: float) -> None:

@@ -11,13 +11,13 @@ import torch
 from tensordict import TensorDict
 
 from mjhumanoid.experts import DeepMimicCritic, DeepMimicPolicy, read_checkpoint, skill_checkpoint
-from svae_torchrl import keys
 from svae_torchrl.finetune import (
     EXPLORATORY,
     ExplorationGate,
     FinetuneConfig,
     _collector,
     _normalise_advantage,
+    _policy_lag,
     finetune,
     initial_networks,
     make_actor,
@@ -85,7 +85,7 @@ def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path
         assert 0.05 < float(r["exploratory"]) < 0.45  # DeepMimic's rate 0.2 over 256 steps
         assert 0.0 < float(r["batch_reward"]) <= 1.0 and np.isfinite(float(r["loss_critic"]))
         # The workers acted with the weights the learner has at collection time (synced every iteration).
-        assert float(r["policy_lag"]) < 1e-4
+        assert float(r["policy_lag"]) == 0.0
     # Only the critic learns in the warm-up iteration: the deterministic evaluation is unchanged, and the
     # workers' actions in iteration 2 are still the pre-trained actor's. From iteration 2 the actor moves, and
     # iteration 3's workers act with the moved actor.
@@ -166,11 +166,8 @@ def test_ray_actors_collect_the_process_workers_batches_and_receive_every_update
         finally:
             collector.shutdown()
         with torch.no_grad():  # who acted with which weights: the workers' mean action against the learner's
-            flat = second.reshape(-1)
-            lag = float((flat["loc"] - policy(flat[keys.STATE])).abs().max())
-            moved = float((flat["loc"] - initial_networks(config)[0](flat[keys.STATE])).abs().max())
-        # float32 rounding only: the workers' forward runs on [envs] rows, the learner's on the whole batch.
-        assert lag < 1e-5 and moved > 1e-2, (backend, lag, moved)
+            lag, before = _policy_lag(second, policy), _policy_lag(second, initial_networks(config)[0])
+        assert lag == 0.0 and before > 1e-2, (backend, lag, before)
         batches[backend] = (first, second)
     traj = ("collector", "traj_ids")
     for got, want in zip(batches["ray"], batches["process"], strict=True):
@@ -192,10 +189,10 @@ def test_a_ray_backend_run_logs_no_policy_lag_and_resumes_on_processes(tmp_path,
     with (tmp_path / "log.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [int(r["iteration"]) for r in rows] == [0, 1, 2]
-    assert all(float(r["policy_lag"]) < 1e-5 for r in rows[1:])
+    assert all(float(r["policy_lag"]) == 0.0 for r in rows[1:])
     assert float(rows[1]["drift_from_pretrained"]) < 1e-5 < 1e-3 < float(rows[2]["drift_from_pretrained"])
     finetune(_small_config(tmp_path, backend="process", iterations=3, resume=True))
     with (tmp_path / "log.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3] and float(rows[3]["policy_lag"]) < 1e-5
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3] and float(rows[3]["policy_lag"]) == 0.0
     assert json.loads((tmp_path / "card.json").read_text())["resumed"] == 1
