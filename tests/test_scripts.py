@@ -75,3 +75,13 @@ def test_finetune_policy_refuses_to_ship_a_run_that_did_not_improve(tmp_path):
 def test_transfer_policies_runs_the_finetuned_walk():
     out = _run("scripts/transfer_policies.py", "--skills", "walk", "--seconds", "1", "--no-pybullet", "--finetuned")
     assert out.splitlines()[1].startswith("walk*") and "target met in 1 of 1 runs" in out
+
+
+def test_bench_scaleout_prints_both_ratios():
+    """Four contenders (1 and 2 processes, 1 and 2 Ray actors on a local Ray on 127.0.0.1), one short round."""
+    pytest.importorskip("ray")
+    out = _run("scripts/bench_scaleout.py", "--quick", "--envs", "2")
+    rates = out.split("median [range] over rounds:")[1]
+    for contender in ("process x1", "process x2", "ray x1", "ray x2"):
+        assert float(rates.split(f"{contender}: ")[1].split()[0]) > 0
+    assert "2 processes / 1: " in rates and "Ray 2 / Ray 1: " in rates
