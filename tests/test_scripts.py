@@ -82,3 +82,13 @@ def test_probe_action_noise_finds_deterministic_experts_without_noise_and_diverg
                "--steps", "4")
     lines = [line.split("rollouts ")[1].split()[0] for line in out.splitlines() if line.startswith("jump")]
     assert len(lines) == 2 and float(lines[0]) == 0.0 and float(lines[1]) > 0, out
+
+
+def test_bench_scaleout_prints_both_ratios():
+    """Four contenders (1 and 2 processes, 1 and 2 Ray actors on a local Ray on 127.0.0.1), one short round."""
+    pytest.importorskip("ray")
+    out = _run("scripts/bench_scaleout.py", "--quick", "--envs", "2")
+    rates = out.split("median [range] over rounds:")[1]
+    for contender in ("process x1", "process x2", "ray x1", "ray x2"):
+        assert float(rates.split(f"{contender}: ")[1].split()[0]) > 0
+    assert "2 processes / 1: " in rates and "Ray 2 / Ray 1: " in rates
