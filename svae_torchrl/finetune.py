@@ -257,8 +257,11 @@ def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: in
                                   "collector_kwargs": {"auto_register_policy_transforms": False}})
         collector.update_policy_weights_()  # joins the actors to the weight sync, which sends the weights
     else:
+        # num_threads: TorchRL would leave this process one thread per core not taken by a worker (one, on two
+        # cores), but the update runs while the workers wait, so it keeps all of torch's threads
         collector = MultiSyncCollector(env_fns, policy, frames_per_batch=config.frames_per_batch, total_frames=-1,
                                        cat_results="stack", auto_register_policy_transforms=False,
+                                       num_threads=torch.get_num_threads(),
                                        # workers see new weights only at update_policy_weights_(), never mid-step
                                        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
     collector.set_seed(config.seed + generation)
