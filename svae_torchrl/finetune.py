@@ -345,8 +345,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     # separately (loss_critic), on other minibatches.
     loss_fn = ClipPPOLoss(actor, value, clip_epsilon=config.clip_epsilon, entropy_bonus=False,
                           loss_critic_type="l2", critic_coeff=None)
-    actor_opt = torch.optim.Adam(policy.parameters(), lr=config.actor_lr)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=config.critic_lr)
+    actor_opt = torch.optim.Adam(policy.parameters(), lr=config.actor_lr, fused=True)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=config.critic_lr, fused=True)
     pretrained = copy.deepcopy(policy)
     starts = _eval_starts(config)
     if config.resume and checkpoint.exists():
