@@ -42,7 +42,7 @@ RATIOS = {"2 processes / 1": (("process", 2), ("process", 1)), "Ray 2 / Ray 1": 
 def frames_per_second(skill: str, config: dict, backend: str, workers: int, num_envs: int, episodes: int) -> float:
     """Frames/s of ``episodes`` whole episodes, after every worker delivered its first ``num_envs`` (start-up)."""
     warmup = workers * num_envs
-    torch.set_num_threads(1)  # the 1-process contender runs here as a worker does; a MultiSyncCollector's
+    torch.set_num_threads(1)  # the 1-process contender runs here as a worker does; a multi-process collector's
     # shutdown raises this process's thread count again
     collector = make_episode_collector(skill, list(range(2 * (warmup + episodes))), config, workers, num_envs,
                                        backend, None)

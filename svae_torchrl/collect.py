@@ -30,7 +30,7 @@ from typing import Annotated
 
 import torch
 from tensordict import NestedKey, TensorDict
-from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors import Collector, MultiAsyncCollector
 from tqdm import tqdm
 
 from svae_torchrl import keys
@@ -126,7 +126,9 @@ def make_episode_collector(skill: str, todo: list[int], config: dict, workers: i
     if workers == 1:
         return Collector(make_batched_env(skill, episode_ids=todo, **env_kwargs), policy(), frames_per_batch=frames,
                          **common)
-    return MultiSyncCollector(env_fns, policy_factory=policy, frames_per_batch=frames * workers, **common)
+    # Asynchronous: a worker hands over each finished episode and plays on, never waiting for the others (episodes
+    # are saved by id, so the order they arrive in changes nothing)
+    return MultiAsyncCollector(env_fns, policy_factory=policy, frames_per_batch=frames, **common)
 
 
 def collect_episodes(partial: Path, skill: str, config: dict, *, workers: int = 1, num_envs: int = DEFAULT_NUM_ENVS,
@@ -269,7 +271,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--skills", nargs="*", type=one_of(skill_names(), "skill"), default=list(skill_names()),
                         help="catalogue skills")
     parser.add_argument("--workers", type=positive_int, default=1,
-                        help="collector processes (MultiSyncCollector if > 1)")
+                        help="collector processes (MultiAsyncCollector if > 1)")
     parser.add_argument("--backend", choices=BACKENDS, default="process",
                         help="ray: the workers are Ray actors (pip install ray==2.60.0)")
     parser.add_argument("--ray-address", default=None, help="an existing Ray cluster (default RAY_ADDRESS, else a "
