@@ -1,7 +1,7 @@
 """Budgets of ``scripts/reproduce.py``: which tasks, objectives, seeds, demonstrations, steps and videos a run does.
 
 ``smoke`` exercises every stage in seconds (tests); ``quick`` is the README default (both tasks, 2 seeds, every
-objective, 150 steps; its wall time is in docs/reproduce.md); ``paper`` is the paper's comparison (both tasks,
+objective, 600 steps; its wall time is in docs/reproduce.md); ``paper`` is the paper's comparison (both tasks,
 5 seeds, every objective, 1500 steps).
 The expert of each skill is part of the preset (:func:`default_expert`): the policy fine-tuned in mjhumanoid where
 one is shipped, else DeepMimic's (walk, jump, spinkick, backflip), else the clip-tracking expert held up by the
@@ -191,11 +191,12 @@ PRESETS: dict[str, Preset] = {
                     video_objectives=("composition_kl",), video_steps=8, video_size=(96, 72),
                     interpolation_points=2),
     # README default: both tasks, 2 seeds, every objective at the default model size, all three protocols;
-    # 150 steps (100 for zero-shot and bootstrap) at lr 5e-3: at lr 1e-3 held-out generation was still falling
-    # steeply at 100 steps (measured in docs/reproduce.md). Windows of 32 transitions (1.07 s; spinkick's cycle
-    # is 39 steps, backflip's 53): the measured cost choice. 16 episodes of 4 s per skill: the test split holds
-    # 4 episodes per skill (the z test needs windows of 2 or more; 8 x 10 s left spinkick one after its falls).
-    "quick": Preset("quick", seeds=(0, 1), steps=150, eval_interval=25, protocol_steps=100, threshold=0.8,
+    # 600 steps (100 for zero-shot and bootstrap) at lr 5e-3: the decoder learns to read z slowly (cvae own /
+    # shuffled z on backflip 0.81 at 150 steps, 0.58 at 600; README). Windows of 32 transitions (1.07 s;
+    # spinkick's cycle is 39 steps, backflip's 53): the measured cost choice. 16 episodes of 4 s per skill: the
+    # test split holds 4 episodes per skill (the z test needs windows of 2 or more; 8 x 10 s left spinkick one
+    # after its falls).
+    "quick": Preset("quick", seeds=(0, 1), steps=600, eval_interval=50, protocol_steps=100, threshold=0.8,
                     train_args=_QUICK_MODEL, demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS),
                     video_size=(640, 480)),
     # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of
