@@ -196,7 +196,7 @@ PRESETS: dict[str, Preset] = {
     # spinkick's cycle is 39 steps, backflip's 53): the measured cost choice. 16 episodes of 4 s per skill: the
     # test split holds 4 episodes per skill (the z test needs windows of 2 or more; 8 x 10 s left spinkick one
     # after its falls).
-    "quick": Preset("quick", seeds=(0, 1), steps=600, eval_interval=50, protocol_steps=100, threshold=0.8,
+    "quick": Preset("quick", seeds=(0, 1), steps=600, eval_interval=25, protocol_steps=100, threshold=0.8,
                     train_args=_QUICK_MODEL, demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS),
                     video_size=(640, 480)),
     # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of
