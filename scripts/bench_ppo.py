@@ -2,10 +2,11 @@
 
 Each round runs ``scripts/finetune_policy.py`` in both checkouts, one after the other, with the same settings and
 no evaluations but the compulsory first and last, and reads the frames/s of collection plus updates from their
-``log.csv`` (iteration 1, which includes the workers' start-up, left out).
+``log.csv``, from iteration 3 on: iteration 1 includes the workers' start-up, and iterations 1-2 update only the
+critic (``critic_warmup``), so they would flatter both builds.
 
     git archive <commit> | tar -x -C /tmp/before
-    python scripts/bench_ppo.py --baseline /tmp/before --iterations 4 --repeats 2
+    python scripts/bench_ppo.py --baseline /tmp/before --iterations 6 --repeats 3
 """
 
 from __future__ import annotations
@@ -23,10 +24,11 @@ import numpy as np
 from svae_torchrl.arg_types import positive_int
 
 ROOT = Path(__file__).resolve().parents[1]
+FIRST_TIMED = 3  # after the start-up (1) and the critic-only warm-up (1-2) of FinetuneConfig.critic_warmup
 
 
 def ppo_rate(checkout: Path, iterations: int, extra: list[str]) -> tuple[float, float]:
-    """Frames per second of iterations 2.. of one short fine-tuning run: of collection and updates, and of the
+    """Frames per second of iterations 3.. of one short fine-tuning run: of collection and updates, and of the
     collection alone."""
     with tempfile.TemporaryDirectory() as out:
         command = [sys.executable, "scripts/finetune_policy.py", "--skill", "walk", "--iterations", str(iterations),
@@ -35,7 +37,7 @@ def ppo_rate(checkout: Path, iterations: int, extra: list[str]) -> tuple[float, 
         env = {**os.environ, "PYTHONPATH": str(checkout)}
         subprocess.run(command, cwd=checkout, env=env, check=True, capture_output=True, timeout=1800)
         with (Path(out) / "log.csv").open() as f:
-            rows = [r for r in csv.DictReader(f) if int(r["iteration"]) >= 2]
+            rows = [r for r in csv.DictReader(f) if int(r["iteration"]) >= FIRST_TIMED]
     frames = len(rows) * (int(rows[0]["frames"]) // int(rows[0]["iteration"]))  # frames_per_batch each
     collect = sum(float(r["collect_s"]) for r in rows)
     return frames / (collect + sum(float(r["update_s"]) for r in rows)), frames / collect
@@ -44,16 +46,18 @@ def ppo_rate(checkout: Path, iterations: int, extra: list[str]) -> tuple[float, 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", type=Path, required=True, help="the other checkout (its repository root)")
-    parser.add_argument("--iterations", type=positive_int, default=4)
+    parser.add_argument("--iterations", type=positive_int, default=6)
     parser.add_argument("--repeats", type=positive_int, default=2)
     parser.add_argument("--envs_per_worker", type=positive_int, default=16,
                         help="this checkout's batched envs per worker")
     args = parser.parse_args()
+    if args.iterations < FIRST_TIMED:
+        parser.error(f"--iterations must be >= {FIRST_TIMED}: the timed iterations start at {FIRST_TIMED}")
     rates: dict[str, list[tuple[float, float]]] = {"before": [], "now": []}
     for _ in range(args.repeats):
         rates["before"].append(ppo_rate(args.baseline.resolve(), args.iterations, []))
         rates["now"].append(ppo_rate(ROOT, args.iterations, ["--envs_per_worker", str(args.envs_per_worker)]))
-    print(f"PPO fine-tuning, walk, 4096 frames per iteration, 2 workers, iterations 2-{args.iterations}, "
+    print(f"PPO fine-tuning, walk, 4096 frames per iteration, 2 workers, iterations {FIRST_TIMED}-{args.iterations}, "
           f"{args.repeats} rounds; load {os.getloadavg()}")
     for k, what, target in ((0, "collection + updates", 4.0), (1, "collection alone", None)):
         before, now = (np.array([r[k] for r in rates[name]]) for name in ("before", "now"))
