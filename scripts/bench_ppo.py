@@ -22,9 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from svae_torchrl.arg_types import positive_int
+from svae_torchrl.finetune import FinetuneConfig
 
 ROOT = Path(__file__).resolve().parents[1]
-FIRST_TIMED = 3  # after the start-up (1) and the critic-only warm-up (1-2) of FinetuneConfig.critic_warmup
+FIRST_TIMED = FinetuneConfig.critic_warmup + 1  # after the start-up (1) and the critic-only warm-up iterations
 
 
 def ppo_rate(checkout: Path, iterations: int, extra: list[str]) -> tuple[float, float]:

@@ -191,8 +191,8 @@ PRESETS: dict[str, Preset] = {
                     video_objectives=("composition_kl",), video_steps=8, video_size=(96, 72),
                     interpolation_points=2),
     # README default: both tasks, 2 seeds, every objective at the default model size, all three protocols;
-    # 600 steps (100 for zero-shot and bootstrap) at lr 5e-3: the decoder learns to read z slowly (cvae own /
-    # shuffled z on backflip 0.81 at 150 steps, 0.58 at 600; README). Windows of 32 transitions (1.07 s;
+    # 600 steps (100 for zero-shot and bootstrap) at lr 5e-3: the decoder learns to read z only after several
+    # hundred steps (measured in the README). Windows of 32 transitions (1.07 s;
     # spinkick's cycle is 39 steps, backflip's 53): the measured cost choice. 16 episodes of 4 s per skill: the
     # test split holds 4 episodes per skill (the z test needs windows of 2 or more; 8 x 10 s left spinkick one
     # after its falls).
