@@ -220,11 +220,12 @@ class SummaryRow:
 
 @dataclass(frozen=True)
 class Summary:
-    """The table and the one-sentence verdict on the paper's claim."""
+    """The table and a sentence reading its seed means against the reference: a description, not a test (the
+    verdict on the paper's claim comes from paired statistics over seeds, in the reproduction's results.json)."""
 
     rows: tuple[SummaryRow, ...]
     reference: str
-    claim: str
+    reading: str
 
     _HEADER = ("task", "objective", "seeds", "final MSE", "iterations to {ref}'s final MSE", "composition MSE",
                "additivity error")
@@ -244,7 +245,7 @@ class Summary:
     def to_markdown(self) -> str:
         lines = ["| " + " | ".join(self.header()) + " |", "|" + "---|" * len(self._HEADER)]
         lines += ["| " + " | ".join(c) + " |" for c in self._cells()]
-        return "\n".join(lines) + f"\n\n{self.claim}\n"
+        return "\n".join(lines) + f"\n\n{self.reading}\n"
 
     def to_html(self) -> str:
         from html import escape
@@ -252,7 +253,7 @@ class Summary:
         head = "".join(f"<th>{escape(h)}</th>" for h in self.header())
         body = "".join("<tr>" + "".join(f"<td>{escape(c)}</td>" for c in row) + "</tr>" for row in self._cells())
         return (f'<table class="summary"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>\n'
-                f'<p class="claim">{escape(self.claim)}</p>')
+                f'<p class="reading">{escape(self.reading)}</p>')
 
 
 def _save(fig, path: str | Path, *, dpi: int) -> Path:
@@ -278,14 +279,15 @@ def _last_value(runs: list[EvalRecord], field: str) -> float:
 
 
 def summarize(records: Iterable[EvalRecord], *, reference: str = REFERENCE) -> Summary:
-    """The table per (task, objective) and the verdict on the paper's claim, from the numbers.
+    """The table per (task, objective) and the reading of its means against the reference's.
 
-    The claim ("regularised objectives train faster and end lower") holds for an objective on a task when
-    its mean final MSE is below the reference's and its seed-mean curve reaches the reference's mean final
-    MSE at an earlier iteration than the reference's own seed-mean curve does. Every task needs the reference.
+    For each other objective on a task: whether its mean final MSE is below the reference's, and whether its
+    seed-mean curve reaches the reference's mean final MSE at an earlier iteration than the reference's own
+    seed-mean curve does (the paper's "train faster and end lower", read off the means, spread ignored: not a
+    verdict). Every task needs the reference.
     """
     groups = _group(records)
-    rows, failures, checked = [], [], 0
+    rows, readings = [], []
     for task, objs in groups.items():
         if reference not in objs:
             raise ValueError(f"task {task!r} has no {reference!r} runs to compare with; objectives: {list(objs)}")
@@ -310,31 +312,22 @@ def summarize(records: Iterable[EvalRecord], *, reference: str = REFERENCE) -> S
             rows.append(row)
             if objective == reference:
                 continue
-            checked += 1
             lower = row.final_mse.mean < ref.final_mse.mean
-            faster = row.mean_curve_iterations < ref.mean_curve_iterations  # False when NaN (never reached)
-            if not (lower and faster):
-                why = [f"ends {'lower' if lower else 'higher'} ({row.final_mse.mean:.3g} vs "
-                       f"{ref.final_mse.mean:.3g})"]
-                if not faster:
-                    reached = row.mean_curve_iterations
-                    why.append(f"never reaches {reference}'s final MSE" if math.isnan(reached) else
-                               f"reaches {reference}'s final MSE no sooner ({reached:.0f} vs "
-                               f"{ref.mean_curve_iterations:.0f} iterations)")
-                failures.append(f"on {task}, {objective} " + " and ".join(why))
-    return Summary(tuple(rows), reference, _claim(reference, checked, failures))
+            reached, ref_reached = row.mean_curve_iterations, ref.mean_curve_iterations
+            when = (f"never reaches {reference}'s final MSE" if math.isnan(reached) else
+                    f"reaches {reference}'s final MSE {'sooner' if reached < ref_reached else 'no sooner'} "
+                    f"({reached:.0f} vs {ref_reached:.0f} iterations)")
+            readings.append(f"on {task}, {objective} ends {'lower' if lower else 'higher'} "
+                            f"({row.final_mse} vs {ref.final_mse}) and {when}")
+    return Summary(tuple(rows), reference, _reading(reference, readings))
 
 
-def _claim(reference: str, checked: int, failures: list[str]) -> str:
-    stem = f"The paper's claim (regularised objectives train faster and end lower than {reference})"
-    if checked == 0:
-        return f"{stem} cannot be judged: no objective other than {reference} was run."
-    if not failures:
-        return (f"{stem} holds: on every task, every other objective ends with a lower mean final MSE and its "
-                f"mean curve reaches {reference}'s final MSE in fewer iterations.")
-    verdict = ("does not hold" if len(failures) == checked
-               else f"holds for only {checked - len(failures)} of {checked} (task, objective) pairs")
-    return f"{stem} {verdict}: " + "; ".join(failures) + "."
+def _reading(reference: str, readings: list[str]) -> str:
+    stem = (f"Seed means against {reference} (a reading of the means with their spread, not a verdict: the "
+            "verdict on the paper's claim is the reproduction's, from paired statistics over seeds)")
+    if not readings:
+        return f"{stem}: no objective other than {reference} was run."
+    return f"{stem}: " + "; ".join(readings) + "."
 
 
 #: Panels of the held-out Figure 3: (scalar logged by training, axis label, baseline keys of results.json).

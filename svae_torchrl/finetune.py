@@ -40,7 +40,7 @@ import csv
 import functools
 import io
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Annotated
 
@@ -99,7 +99,8 @@ class FinetuneConfig:
     ray_address: str = ""  # the ray backend's cluster (HOST:PORT of its head, or auto on one of its nodes); empty:
     # RAY_ADDRESS, else a local Ray on 127.0.0.1
     envs_per_worker: PositiveInt = 16  # humanoids each worker steps together (one batched env)
-    epochs: PositiveInt = 4  # passes over each batch
+    epochs: PositiveInt = 4  # the actor's passes over each batch
+    critic_epochs: PositiveInt = 4  # the critic's
     minibatch: PositiveInt = 256  # DeepMimic's MiniBatchSize
     actor_lr: NonNegativeFloat = 1e-5  # Adam
     critic_lr: NonNegativeFloat = 1e-4  # Adam
@@ -303,7 +304,8 @@ def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Mo
             actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer) -> _RunState:
     payload = load_checkpoint(path)
     saved, asked = payload["config"], asdict(config)
-    changed = sorted(k for k in asked if k not in _RESUMABLE_CHANGES and saved.get(k) != asked[k])
+    defaults = {f.name: f.default for f in fields(FinetuneConfig)}  # a field added since was at its default
+    changed = sorted(k for k in asked if k not in _RESUMABLE_CHANGES and saved.get(k, defaults[k]) != asked[k])
     if changed:
         settings = ", ".join(f"{k}={saved.get(k)!r}" for k in changed)
         raise ValueError(f"{path} was written with other settings ({settings}); resume with those, or start a new "
@@ -373,15 +375,15 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             explored = torch.nonzero(flat[EXPLORATORY].reshape(-1)).reshape(-1)
             actor_moves = iteration > config.critic_warmup
             critic_losses, objectives, explained = [], [], []
-            for _ in range(config.epochs):
-                for idx in torch.randperm(len(flat)).split(config.minibatch):
+            for epoch in range(max(config.epochs, config.critic_epochs)):
+                for idx in torch.randperm(len(flat)).split(config.minibatch) if epoch < config.critic_epochs else ():
                     loss, _, variance = loss_fn.loss_critic(flat[idx])
                     critic_opt.zero_grad()
                     loss.mean().backward()
                     critic_opt.step()
                     critic_losses.append(loss.mean().item())
                     explained.append(float(variance.mean()) if variance is not None else float("nan"))
-                if not actor_moves:
+                if not actor_moves or epoch >= config.epochs:
                     continue
                 for idx in explored[torch.randperm(len(explored))].split(config.minibatch):
                     objective = loss_fn(flat[idx])["loss_objective"]
@@ -396,6 +398,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                    "falls": int(batch[keys.NEXT, "terminated"].sum()),
                    "loss_objective": float(np.mean(objectives)) if objectives else float("nan"),
                    "loss_critic": float(np.mean(critic_losses)), "explained_variance": float(np.mean(explained)),
+                   "critic_steps": len(critic_losses), "actor_steps": len(objectives),
                    "policy_lag": policy_lag, "drift_from_pretrained": drift, "collect_s": collect_s,
                    "update_s": time.perf_counter() - started - collect_s}
             if iteration % config.eval_interval == 0 or iteration == config.iterations:

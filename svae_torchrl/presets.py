@@ -111,6 +111,9 @@ class Preset:
     steps: int = 300  # optimiser steps per run
     eval_interval: int = 25  # evaluation every this many steps (must divide steps: the last one is final)
     train_args: tuple[str, ...] = ()  # extra TrainConfig overrides for every run (``--key value`` pairs)
+    # (objective, overrides) on top of train_args for that objective's runs, e.g. its own lambda (a sweep's
+    # lambdas still override it)
+    objective_args: tuple[tuple[str, tuple[str, ...]], ...] = ()
     demos: DemoSpec = field(default_factory=DemoSpec)
     workers: int = 2  # training runs in parallel (one torch thread each)
     video_seed: int = 0  # seed of the model rendered (the first finished seed if that one failed)
@@ -136,7 +139,8 @@ class Preset:
             if task not in catalogue or not catalogue[task].subskills:
                 raise ValueError(f"task {task!r} is not a composite skill of the catalogue "
                                  f"({', '.join(k for k, v in catalogue.items() if v.subskills)})")
-        for objective in (*self.objectives, *self.video_objectives, self.interpolation_objective):
+        for objective in (*self.objectives, *self.video_objectives, self.interpolation_objective,
+                          *dict(self.objective_args)):
             if objective not in OBJECTIVES:
                 raise ValueError(f"unknown objective {objective!r}; choose from {', '.join(OBJECTIVES)}")
         if not (self.tasks and self.objectives and self.seeds):
@@ -196,8 +200,10 @@ PRESETS: dict[str, Preset] = {
     # spinkick's cycle is 39 steps, backflip's 53): the measured cost choice. 16 episodes of 4 s per skill: the
     # test split holds 4 episodes per skill (the z test needs windows of 2 or more; 8 x 10 s left spinkick one
     # after its falls).
+    # nonvariational_mi at lambda 0.05: at 0.1 its term took 71% of the encoder's gradient on spinkick and the
+    # decoder ignored z (measured in docs/reproduce.md).
     "quick": Preset("quick", seeds=(0, 1), steps=600, eval_interval=25, protocol_steps=100, threshold=0.8,
-                    train_args=_QUICK_MODEL, demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS),
+                    train_args=_QUICK_MODEL, objective_args=(("nonvariational_mi", ("--lmbda", "0.05")),), demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS),
                     video_size=(640, 480)),
     # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of
     # one clip cycle, videos of every objective.

@@ -24,7 +24,7 @@ img, video { max-width: 100%; }
 table.summary { border-collapse: collapse; font-size: 0.9em; }
 table.summary th, table.summary td { border: 1px solid #bbb; padding: 0.3em 0.6em; text-align: left; }
 table.summary th { background: #eee; }
-p.claim { font-weight: bold; }
+p.reading { font-weight: bold; }
 figure { margin: 1.5em 0; }
 """
 

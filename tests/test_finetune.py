@@ -73,7 +73,7 @@ def test_missing_finetuned_weights_say_how_to_make_them(tmp_path):
 
 def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path):
     config = FinetuneConfig(skill="walk", iterations=3, frames_per_batch=256, workers=2, envs_per_worker=4, epochs=1,
-                            minibatch=64,
+                            critic_epochs=2, minibatch=64,
                             critic_warmup=1, actor_lr=1e-4, eval_interval=1, eval_seconds=0.5, eval_random_starts=1,
                             out_dir=str(tmp_path), progress=False)
     result = finetune(config)
@@ -86,6 +86,11 @@ def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path
         assert 0.0 < float(r["batch_reward"]) <= 1.0 and np.isfinite(float(r["loss_critic"]))
         # The workers acted with the weights the learner has at collection time (synced every iteration).
         assert float(r["policy_lag"]) == 0.0
+        # Minibatch steps: the critic's 2 epochs over all 256 frames; the actor's 1 over the exploratory ones,
+        # none in the warm-up iteration.
+        explored = round(float(r["exploratory"]) * 256)
+        assert int(r["critic_steps"]) == 2 * 256 // 64
+        assert int(r["actor_steps"]) == (0 if r["iteration"] == "1" else -(-explored // 64))
     # Only the critic learns in the warm-up iteration: the deterministic evaluation is unchanged, and the
     # workers' actions in iteration 2 are still the pre-trained actor's. From iteration 2 the actor moves, and
     # iteration 3's workers act with the moved actor.

@@ -78,13 +78,14 @@ def test_summary_numbers_and_the_verdict():
     assert rows["variational_mi"].additivity == Stat(pytest.approx(0.15), pytest.approx(0.05), 2)
     assert rows["nonvariational_mi"].iterations_to_reference.n == 0
     assert math.isnan(rows["nonvariational_mi"].mean_curve_iterations)
-    assert "holds for only 1 of 2" in summary.claim
-    assert "nonvariational_mi ends higher (0.4 vs 0.3) and never reaches cvae's final MSE" in summary.claim
+    # The sentence reads the means, with their spread, and passes no verdict.
+    assert ("on spinkick, variational_mi ends lower (0.1 ± 0 vs 0.3 ± 0.1) and reaches cvae's final MSE sooner "
+            "(100 vs 200 iterations)") in summary.reading
+    assert ("on spinkick, nonvariational_mi ends higher (0.4 ± 0.05 vs 0.3 ± 0.1) and never reaches cvae's final "
+            "MSE") in summary.reading
+    assert "not a verdict" in summary.reading and "holds" not in summary.reading
     assert "not reached" in summary.to_markdown() and "100 ± 0 (2/2 seeds)" in summary.to_markdown()
-
-    assert " holds: " in summarize(_records(("cvae", "variational_mi"))).claim
-    assert "does not hold" in summarize(_records(("cvae", "nonvariational_mi"))).claim
-    assert "cannot be judged" in summarize(_records(("cvae",))).claim
+    assert "no objective other than cvae" in summarize(_records(("cvae",))).reading
     with pytest.raises(ValueError, match="no 'cvae' runs"):
         summarize(_records(("variational_mi",)))
 
@@ -160,7 +161,7 @@ def test_self_contained_report_plays_in_chromium(assets, tmp_path):
                         "First paragraph.\n\nSecond <paragraph> & more.")
     html = page.read_text()
     assert html.count("data:video/mp4;base64,") == 2 and "data:image/png;base64," in html
-    assert "Second &lt;paragraph&gt; &amp; more." in html and escape(summary.claim) in html
+    assert "Second &lt;paragraph&gt; &amp; more." in html and escape(summary.reading) in html
     assert sorted(p.name for p in page.parent.iterdir()) == ["report.html"]  # nothing else needed
     probe = _open_in_chromium(page, tmp_path / "profile")
     assert probe["figure"] == 600  # one task: one 5-inch panel at 120 dpi

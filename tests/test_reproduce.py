@@ -11,6 +11,7 @@ import json
 import os
 import subprocess
 import sys
+from html import escape
 from pathlib import Path
 
 import cv2
@@ -21,6 +22,7 @@ from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.presets import PRESETS
 from svae_torchrl.reproduce.demos import check_windows
+from svae_torchrl.reproduce.results_json import verdict_text
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = PRESETS["smoke"]
@@ -78,9 +80,13 @@ def test_every_stage_writes_a_valid_output(first):
     assert "action noise 0.015 x DeepMimic&#x27;s action-normaliser std per entry (stored: the noisy" in report
     assert "roll: expert tracking with the labelled root-assist wrench" in report
     assert "Stage wall times of this invocation: demos" in report and "frames/s" in report
-    assert "The paper&#x27;s claim" in report and "<td>composition_kl</td>" in report
+    assert "Seed means against cvae" in report and "<td>composition_kl</td>" in report
     summary = (out / "summary.md").read_text()
     assert "| backflip | cvae | 1 |" in summary and "| backflip | composition_kl | 1 |" in summary
+    # The verdict, computed from paired statistics, is in the report and the summary alike (none here:
+    # composition_kl has no zero-shot form, so no paired comparison on both protocols).
+    verdict = verdict_text(json.loads((out / "results.json").read_text()))
+    assert verdict.endswith(": none") and verdict in summary and escape(verdict) in report
 
     run = out / "runs" / "backflip" / "composition_kl" / "seed0"  # its config.json is the record of the run
     recorded = TrainConfig.from_args(["--config", str(run / "config.json")])
@@ -167,6 +173,9 @@ def test_presets_fit_the_question():
     assert specs["spinkick/cvae/seed0"].config.control_subskills == ("roll",)  # the wrong-subskill control set
     assert specs["spinkick/cvae/seed0"].config.complex_window == 32  # the preset's train_args
     assert not any("zeroshot/composition_kl" in i for i in specs)
+    lmbda = {(s.protocol, s.objective): s.config.lmbda for s in specs.values()}  # per-objective lambda
+    assert lmbda["main", "nonvariational_mi"] == lmbda["bootstrap", "nonvariational_mi"] == 0.05
+    assert lmbda["main", "variational_mi"] == lmbda["zeroshot", "variational_mi"] == TrainConfig().lmbda == 0.1
     sweep = {s.id for s in plan_runs(PRESETS["sweep"], Path("o"), Path("d"))}
     assert {f"backflip/composition_kl@lmbda{v:g}/seed0" for v in PRESETS["sweep"].lambdas} <= sweep
 

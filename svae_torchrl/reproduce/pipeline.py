@@ -21,7 +21,7 @@ from svae_torchrl.presets import Preset
 from svae_torchrl.report import write_report
 from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
 from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_heldout_figure
-from svae_torchrl.reproduce.results_json import build_results, results_html
+from svae_torchrl.reproduce.results_json import build_results, results_html, verdict_text
 from svae_torchrl.reproduce.runs import CHECKPOINT, RunResult, base_config, plan_runs, run_all
 from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
 from svae_torchrl.run_folder import lock_folder
@@ -123,8 +123,8 @@ def _preset_note(preset: Preset, demos: Path) -> str:
     return (f"Preset {preset.name!r}: tasks {', '.join(preset.tasks)}; objectives {', '.join(preset.objectives)} "
             f"(cvae = eq. 1, variational_mi = eq. 6, nonvariational_mi = eq. 7, composition_kl = ours); seeds "
             f"{', '.join(map(str, preset.seeds))}; {preset.steps} optimiser steps per run, evaluated every "
-            f"{preset.eval_interval}; extra training arguments: {' '.join(preset.train_args) or 'none'}; "
-            f"{preset.workers} runs in parallel on {os.cpu_count()} CPU cores ({platform.processor() or 'cpu'}). "
+            f"{preset.eval_interval}; extra training arguments: {' '.join(preset.train_args) or 'none'}"
+            f"{''.join(f', {o}: ' + ' '.join(a) for o, a in preset.objective_args)}; {preset.workers} runs in parallel on {os.cpu_count()} CPU cores ({platform.processor() or 'cpu'}). "
             f"Demonstrations: {demos}.")
 
 
@@ -165,6 +165,7 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None, overrides: Sequ
         summary = build_results(preset, results, out / "results.json")
         figure = write_heldout_figure(results, summary, out / "figure3.png")
         table, markdown = summary_html(records)
+        markdown += "\n" + verdict_text(summary) + "\n"
         table += results_html(summary)
         (out / "summary.md").write_text(markdown)
         table += extra_metrics_html(results)

@@ -20,7 +20,7 @@ import numpy as np
 from svae_torchrl.presets import Preset
 from svae_torchrl.reproduce.runs import RunResult
 
-__all__ = ["build_results", "curve", "paired", "first_reaching"]
+__all__ = ["build_results", "curve", "paired", "first_reaching", "verdict_text"]
 
 FINAL_EVAL = "final_eval.json"
 REFERENCE = "cvae"
@@ -293,6 +293,13 @@ def _fmt(value: object) -> str:
     return f"{value:.3g}" if isinstance(value, float) else "n/a" if value is None else str(value)
 
 
+def verdict_text(summary: dict) -> str:
+    """One line: each objective's verdict on the paper's claim, from results.json's paired statistics."""
+    verdicts = "; ".join(f"{k}: {v['verdict']} ({v['n_seeds']} seed{'s' * (v['n_seeds'] != 1)})"
+                         for k, v in summary["verdict"].items())
+    return f"Verdict (paired over seeds, objective - cvae, zero-shot and bootstrap): {verdicts or 'none'}"
+
+
 def results_html(summary: dict) -> str:
     """The report's view of results.json: baselines, per-objective held-out measures, verdict and targets."""
     from html import escape
@@ -322,7 +329,5 @@ def results_html(summary: dict) -> str:
             rows.append("<tr>" + "".join(f"<td>{escape(_fmt(c))}</td>" for c in cells) + "</tr>")
         parts.append('<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
                      + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
-    parts.append("<p>Verdict (paired over seeds, objective - cvae): "
-                 + escape("; ".join(f"{k}: {v['verdict']}" for k, v in summary["verdict"].items()) or "none")
-                 + "</p><p>Targets: " + escape(json.dumps(summary["targets"])) + "</p>")
+    parts.append("<p>" + escape(verdict_text(summary)) + "</p><p>Targets: " + escape(json.dumps(summary["targets"])) + "</p>")
     return "".join(parts)

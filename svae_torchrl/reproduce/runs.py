@@ -145,8 +145,10 @@ def plan_runs(preset: Preset, out: Path, demos: Path, overrides: Sequence[tuple[
                         extra = [a for pattern, args in overrides if fnmatch.fnmatchcase(spec.id, pattern)
                                  for a in shlex.split(args)]
                         try:
+                            base = TrainConfig.from_args(dict(preset.objective_args).get(objective, ()),
+                                                         base=bases[task])
                             config = dataclasses.replace(
-                                bases[task], objective=objective, seed=seed, **variant_changes,
+                                base, objective=objective, seed=seed, **variant_changes,
                                 **_protocol_changes(preset, protocol, zeroshot_dir), out_dir=str(run_dir))
                             config = _absolute_paths(TrainConfig.from_args(extra, base=config))
                         except ValueError as err:
