@@ -3,10 +3,11 @@
 Each round runs ``scripts/finetune_policy.py`` in both checkouts, one after the other, with the same settings and
 no evaluations but the compulsory first and last, and reads the frames/s of collection plus updates from their
 ``log.csv``, from iteration 3 on: iteration 1 includes the workers' start-up, and iterations 1-2 update only the
-critic (``critic_warmup``), so they would flatter both builds.
+critic (``critic_warmup``), so they would flatter both builds. ``--contender NAME ARGS`` adds this checkout run
+with other settings (e.g. another recipe) to each round.
 
     git archive <commit> | tar -x -C /tmp/before
-    python scripts/bench_ppo.py --baseline /tmp/before --iterations 6 --repeats 3
+    python scripts/bench_ppo.py --baseline /tmp/before --iterations 6 --repeats 3 [--contender critic1 "--critic_epochs 1"]
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -51,23 +53,33 @@ def main() -> None:
     parser.add_argument("--repeats", type=positive_int, default=2)
     parser.add_argument("--envs_per_worker", type=positive_int, default=16,
                         help="this checkout's batched envs per worker")
+    parser.add_argument("--contender", nargs=2, action="append", default=[], metavar=("NAME", "ARGS"),
+                        help="also run this checkout with these finetune_policy.py arguments (repeatable)")
     args = parser.parse_args()
     if args.iterations < FIRST_TIMED:
         parser.error(f"--iterations must be >= {FIRST_TIMED}: the timed iterations start at {FIRST_TIMED}")
-    rates: dict[str, list[tuple[float, float]]] = {"before": [], "now": []}
+    now = ["--envs_per_worker", str(args.envs_per_worker)]
+    contenders = {"before": (args.baseline.resolve(), []), "now": (ROOT, now),
+                  **{name: (ROOT, now + shlex.split(extra)) for name, extra in args.contender}}
+    if len(contenders) != 2 + len(args.contender):
+        parser.error("contender names must differ from each other and from 'before' and 'now'")
+    rates: dict[str, list[tuple[float, float]]] = {name: [] for name in contenders}
     for _ in range(args.repeats):
-        rates["before"].append(ppo_rate(args.baseline.resolve(), args.iterations, []))
-        rates["now"].append(ppo_rate(ROOT, args.iterations, ["--envs_per_worker", str(args.envs_per_worker)]))
+        for name, (checkout, extra) in contenders.items():
+            rates[name].append(ppo_rate(checkout, args.iterations, extra))
     print(f"PPO fine-tuning, walk, 4096 frames per iteration, 2 workers, iterations {FIRST_TIMED}-{args.iterations}, "
           f"{args.repeats} rounds; load {os.getloadavg()}")
     for k, what, target in ((0, "collection + updates", 4.0), (1, "collection alone", None)):
-        before, now = (np.array([r[k] for r in rates[name]]) for name in ("before", "now"))
-        ratios = now / before
-        line = (f"  {what}: before {np.median(before):.0f} frames/s, now {np.median(now):.0f} frames/s: "
-                f"{np.median(ratios):.2f}x [{ratios.min():.2f} - {ratios.max():.2f}]")
-        if target is not None:
-            line += f" (target >= {target:g}: {'met' if np.median(ratios) >= target else 'NOT met'})"
-        print(line)
+        before = np.array([r[k] for r in rates["before"]])
+        print(f"  {what}: before {np.median(before):.0f} frames/s")
+        for name in list(contenders)[1:]:
+            rate = np.array([r[k] for r in rates[name]])
+            ratios = rate / before
+            line = (f"    {name}: {np.median(rate):.0f} frames/s, {np.median(ratios):.2f}x before "
+                    f"[{ratios.min():.2f} - {ratios.max():.2f}]")
+            if target is not None:
+                line += f" (target >= {target:g}: {'met' if np.median(ratios) >= target else 'NOT met'})"
+            print(line)
 
 
 if __name__ == "__main__":
