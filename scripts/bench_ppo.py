@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from svae_torchrl.arg_types import positive_int
+from svae_torchrl.config_cli import ConfigError, ConfigParser
 from svae_torchrl.finetune import FinetuneConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,6 +64,11 @@ def main() -> None:
                   **{name: (ROOT, now + shlex.split(extra)) for name, extra in args.contender}}
     if len(contenders) != 2 + len(args.contender):
         parser.error("contender names must differ from each other and from 'before' and 'now'")
+    for name, extra in args.contender:  # refused now, not after the first rounds
+        try:
+            ConfigParser(FinetuneConfig).parse(shlex.split(extra))
+        except (ConfigError, ValueError) as err:
+            parser.error(f"--contender {name}: {err}")
     rates: dict[str, list[tuple[float, float]]] = {name: [] for name in contenders}
     for _ in range(args.repeats):
         for name, (checkout, extra) in contenders.items():

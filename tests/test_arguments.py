@@ -22,6 +22,8 @@ CASES = [
     (["scripts/bench_collector.py", "--frames", "-5"], "--frames: expected an integer >= 1"),
     (["scripts/bench_batched.py", "--num-envs", "-5"], "--num-envs: expected an integer >= 1"),
     (["scripts/bench_ppo.py", "--baseline", ".", "--iterations", "0"], "--iterations: expected an integer >= 1"),
+    (["scripts/bench_ppo.py", "--baseline", ".", "--contender", "c1", "--critic_epochs 0"],
+     "--contender c1: argument --critic_epochs: expected an integer >= 1"),
     (["scripts/probe_decoder.py", "--data", "x", "--window", "0"], "--window: expected an integer >= 1"),
     (["scripts/finetune_policy.py", "--progress", "maybe"], "--progress: expected true or false, got 'maybe'"),
     (["scripts/sweep_physics_rate.py", "--rates", "0"], "--rates: expected a number > 0"),
