@@ -40,7 +40,7 @@ import csv
 import functools
 import io
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated
 
@@ -275,6 +275,10 @@ _RESUMABLE_CHANGES = ("iterations", "checkpoint_interval", "resume", "progress",
                       "ray_address")
 
 
+#: Fields split off another since checkpoints were first written: (new field, the field whose value it had).
+_SPLIT_FIELDS = {"critic_epochs": "epochs"}
+
+
 @dataclass
 class _RunState:
     """What a checkpoint restores: the networks, optimisers, selection, log and random generators."""
@@ -304,8 +308,8 @@ def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Mo
             actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer) -> _RunState:
     payload = load_checkpoint(path)
     saved, asked = payload["config"], asdict(config)
-    defaults = {f.name: f.default for f in fields(FinetuneConfig)}  # a field added since was at its default
-    changed = sorted(k for k in asked if k not in _RESUMABLE_CHANGES and saved.get(k, defaults[k]) != asked[k])
+    saved = {**{new: saved[old] for new, old in _SPLIT_FIELDS.items() if new not in saved and old in saved}, **saved}
+    changed = sorted(k for k in asked if k not in _RESUMABLE_CHANGES and saved.get(k) != asked[k])
     if changed:
         settings = ", ".join(f"{k}={saved.get(k)!r}" for k in changed)
         raise ValueError(f"{path} was written with other settings ({settings}); resume with those, or start a new "

@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDict
 
 from mjhumanoid.experts import DeepMimicCritic, DeepMimicPolicy, read_checkpoint, skill_checkpoint
+from svae_torchrl.checkpoint import save_checkpoint
 from svae_torchrl.finetune import (
     EXPLORATORY,
     ExplorationGate,
@@ -137,6 +138,16 @@ def test_a_stopped_run_resumes_from_its_checkpoint_and_refuses_other_settings(tm
     resumed = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert resumed["iteration"] == 3 and resumed["generation"] == 1
     assert not torch.equal(resumed["policy"]["output.weight"], saved["policy"]["output.weight"])
+    # A checkpoint from before critic_epochs was split off epochs: its critic ran `epochs` passes, and a resume
+    # must say so, not take today's default.
+    resumed["config"].pop("critic_epochs")
+    resumed["config"]["epochs"] = 2
+    save_checkpoint(tmp_path / "checkpoint.pt", resumed)
+    assert FinetuneConfig.critic_epochs != 2
+    with pytest.raises(ValueError, match="critic_epochs=2"):
+        finetune(config(iterations=4, epochs=2, resume=True))
+    finetune(config(iterations=4, epochs=2, critic_epochs=2, resume=True))
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["iteration"] == 4
 
 
 def _small_config(tmp_path, **kw) -> FinetuneConfig:
