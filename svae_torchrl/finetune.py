@@ -17,7 +17,8 @@ terms decay. This module continues DeepMimic's own PPO in mjhumanoid, from the p
   the exploratory steps only, with their advantages normalised over those steps and clipped to 4 standard
   deviations, and the critic's from all steps;
 - unlike DeepMimic (momentum SGD at 2.5e-6 / 0.01, one epoch, actor weight decay), Adam at 1e-5 / 1e-4 for
-  4 epochs, with a few iterations that fit only the critic to the new dynamics before the actor moves.
+  4 epochs (``critic_epochs`` sets the critic's apart: 1 runs 1.5x faster on 2 cores), with a few iterations
+  that fit only the critic to the new dynamics before the actor moves.
 
 ``init_from`` says where the actor and critic start: ``"deepmimic"`` (the skill's own DeepMimic actor and
 critic), ``"deepmimic:SKILL"`` (another skill's, for a clip DeepMimic ships no policy for), or
