@@ -222,3 +222,33 @@ def test_exact_wilcoxon_matches_scipy():
         d = rng.normal(0.3, 1.0, n)
         assert wilcoxon_p(d) == pytest.approx(scipy_stats.wilcoxon(d).pvalue, rel=1e-9), n
     assert wilcoxon_p(np.zeros(4)) is None
+
+
+def _objective(zero_shot: list[float], own_z: float, boot: list[int]) -> dict:
+    seeds = [str(s) for s in range(len(zero_shot))]
+    return {"generation_mse": {"per_seed": dict(zip(seeds, [0.4] * len(seeds)))},
+            "zero_shot_mse": {"per_seed": dict(zip(seeds, zero_shot))},
+            "zero_shot_controls": {"own_z": {"mean": own_z}},
+            "iterations_to_threshold": {"bootstrap": dict(zip(seeds, boot))}}
+
+
+def test_a_zero_shot_difference_without_headroom_is_no_evidence():
+    """Subskill-only models that cannot generate the complex skill even from its own z (own-z control above the
+    dataset-mean baseline) leave the subskill sum nothing to win: a consistent 0.02 there is not 'better'."""
+    from svae_torchrl.presets import PRESETS
+    from svae_torchrl.reproduce.results_json import _comparisons, _verdict
+
+    preset = PRESETS["quick"].replace(seeds=(0, 1, 2, 3, 4))
+    baselines = {"hold_still": 2.1, "dataset_mean": 1.0}
+    cvae_shots, mi_shots = [2.02, 2.05, 2.01, 2.04, 2.03], [2.0, 2.03, 1.99, 2.02, 2.01]
+    for own_z, reading, verdict in ((2.0, "no headroom", "inconclusive: zero-shot has no headroom"),
+                                    (0.5, "better", "supported")):
+        objectives = {"cvae": _objective(cvae_shots, own_z, [100] * 5),
+                      "variational_mi": _objective(mi_shots, own_z, [75] * 5)}
+        comparisons = _comparisons(objectives, preset, baselines)
+        zero_shot = comparisons["variational_mi"]["zero_shot_mse"]
+        assert zero_shot["ci95"][1] < 0 and zero_shot["reading"] == reading
+        assert zero_shot["headroom"]["has_headroom"] == (own_z < 1.0)
+        result = _verdict({"spinkick": {"comparisons": comparisons}}, preset)["variational_mi"]
+        assert result["verdict"] == verdict
+        assert result["statistics"]["spinkick/zero_shot_mse"]["headroom"]["own_z"] == own_z

@@ -188,7 +188,7 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
                 "iterations_to_threshold": steps_to if boots else {"scratch": steps_to["scratch"]},
                 "grad_share": share, "grad_share_note": share_note,
             }
-        entry["comparisons"] = _comparisons(entry["objectives"], preset)
+        entry["comparisons"] = _comparisons(entry["objectives"], preset, entry["baselines"])
         out["tasks"][task] = entry
     out["verdict"] = _verdict(out["tasks"], preset)
     out["targets"] = _targets(out["tasks"])
@@ -214,8 +214,19 @@ def _pair(mine: dict[str, float | None], theirs: dict[str, float | None], preset
     return {**stat, "reading": _reading(stat)}
 
 
-def _comparisons(objectives: dict[str, dict], preset: Preset) -> dict[str, dict]:
-    """Paired (objective - cvae) statistics per measure, over the seeds both have."""
+def _zero_shot_headroom(mine: dict, ref: dict, baselines: dict[str, float]) -> dict[str, object]:
+    """Whether the zero-shot protocol can show a difference: at least one of the two subskill-only models
+    generates the complex skill from its own z (the upper-bound control) better than the dataset-mean baseline.
+    When neither does, decoding the subskill sum cannot do better either, and their difference is noise."""
+    own = [c["own_z"]["mean"] for c in (mine["zero_shot_controls"], ref["zero_shot_controls"])]
+    best = min((v for v in own if v is not None), default=None)
+    return {"own_z": own[0], "reference_own_z": own[1], "dataset_mean": baselines["dataset_mean"],
+            "has_headroom": best is not None and best < baselines["dataset_mean"]}
+
+
+def _comparisons(objectives: dict[str, dict], preset: Preset, baselines: dict[str, float]) -> dict[str, dict]:
+    """Paired (objective - cvae) statistics per measure, over the seeds both have; a zero-shot measure without
+    headroom (:func:`_zero_shot_headroom`) reads 'no headroom' whatever its statistics."""
     ref = objectives.get(REFERENCE)
     if ref is None:
         return {}
@@ -229,6 +240,10 @@ def _comparisons(objectives: dict[str, dict], preset: Preset) -> dict[str, dict]
         if entry["zero_shot_mse"] and ref["zero_shot_mse"]:
             measures["zero_shot_mse"] = _pair(entry["zero_shot_mse"]["per_seed"], ref["zero_shot_mse"]["per_seed"],
                                               preset)
+            headroom = _zero_shot_headroom(entry, ref, baselines)
+            measures["zero_shot_mse"]["headroom"] = headroom
+            if not headroom["has_headroom"]:
+                measures["zero_shot_mse"]["reading"] = "no headroom"
         if "bootstrap" in entry["iterations_to_threshold"] and "bootstrap" in ref["iterations_to_threshold"]:
             measures["iterations_to_threshold"] = _pair(entry["iterations_to_threshold"]["bootstrap"],
                                                         ref["iterations_to_threshold"]["bootstrap"], preset,
@@ -240,8 +255,8 @@ def _comparisons(objectives: dict[str, dict], preset: Preset) -> dict[str, dict]
 def _verdict(tasks: dict[str, dict], preset: Preset) -> dict[str, object]:
     """The claim (a shaping objective beats cvae zero-shot and trains faster when bootstrapped), per objective:
     'supported' when every paired CI on both protocols and every task lies below 0, 'contradicted' when one
-    lies above 0, else 'inconclusive' (with the statistics it rests on); never judged on fewer than
-    :data:`MIN_SEEDS` seeds."""
+    lies above 0, else 'inconclusive' (with the statistics it rests on; saying so when a zero-shot measure had
+    no headroom); never judged on fewer than :data:`MIN_SEEDS` seeds."""
     by_objective: dict[str, dict[str, object]] = {}
     for task, entry in tasks.items():
         for label, measures in entry.get("comparisons", {}).items():
@@ -255,10 +270,11 @@ def _verdict(tasks: dict[str, dict], preset: Preset) -> dict[str, object]:
         complete = protocols == {"zero_shot_mse", "iterations_to_threshold"} and len(stats) == 2 * len(tasks)
         word = ("inconclusive: too few seeds" if "too few seeds" in readings else
                 "contradicted" if "worse" in readings else
-                "supported" if complete and all(r == "better" for r in readings) else "inconclusive")
+                "supported" if complete and all(r == "better" for r in readings) else
+                "inconclusive: zero-shot has no headroom" if "no headroom" in readings else "inconclusive")
         verdict[label] = {"verdict": word, "n_seeds": len(preset.seeds),
                           "statistics": {k: {f: s[f] for f in ("mean_difference", "ci95", "wilcoxon_p", "n",
-                                                                "reading")}
+                                                                "reading", "headroom") if f in s}
                                          for k, s in stats.items()}}
     return verdict
 
