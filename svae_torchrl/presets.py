@@ -203,8 +203,8 @@ PRESETS: dict[str, Preset] = {
     # nonvariational_mi at lambda 0.05: at 0.1 its term took 71% of the encoder's gradient on spinkick and the
     # decoder ignored z (measured in docs/reproduce.md).
     "quick": Preset("quick", seeds=(0, 1), steps=600, eval_interval=25, protocol_steps=100, threshold=0.8,
-                    train_args=_QUICK_MODEL, objective_args=(("nonvariational_mi", ("--lmbda", "0.05")),), demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS),
-                    video_size=(640, 480)),
+                    train_args=_QUICK_MODEL, objective_args=(("nonvariational_mi", ("--lmbda", "0.05")),),
+                    demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS), video_size=(640, 480)),
     # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of
     # one clip cycle, videos of every objective.
     "paper": Preset("paper", seeds=(0, 1, 2, 3, 4), steps=1500, eval_interval=100,
