@@ -7,7 +7,8 @@ critic (``critic_warmup``), so they would flatter both builds. ``--contender NAM
 with other settings (e.g. another recipe) to each round.
 
     git archive <commit> | tar -x -C /tmp/before
-    python scripts/bench_ppo.py --baseline /tmp/before --iterations 6 --repeats 3 [--contender critic1 "--critic_epochs 1"]
+    python scripts/bench_ppo.py --baseline /tmp/before --iterations 6 --repeats 3 \
+        [--contender critic1 "--critic_epochs 1"]
 """
 
 from __future__ import annotations

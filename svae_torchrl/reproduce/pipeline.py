@@ -124,7 +124,8 @@ def _preset_note(preset: Preset, demos: Path) -> str:
             f"(cvae = eq. 1, variational_mi = eq. 6, nonvariational_mi = eq. 7, composition_kl = ours); seeds "
             f"{', '.join(map(str, preset.seeds))}; {preset.steps} optimiser steps per run, evaluated every "
             f"{preset.eval_interval}; extra training arguments: {' '.join(preset.train_args) or 'none'}"
-            f"{''.join(f', {o}: ' + ' '.join(a) for o, a in preset.objective_args)}; {preset.workers} runs in parallel on {os.cpu_count()} CPU cores ({platform.processor() or 'cpu'}). "
+            f"{''.join(f', {o}: ' + ' '.join(a) for o, a in preset.objective_args)}; {preset.workers} runs in "
+            f"parallel on {os.cpu_count()} CPU cores ({platform.processor() or 'cpu'}). "
             f"Demonstrations: {demos}.")
 
 

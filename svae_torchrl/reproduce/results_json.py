@@ -345,5 +345,5 @@ def results_html(summary: dict) -> str:
             rows.append("<tr>" + "".join(f"<td>{escape(_fmt(c))}</td>" for c in cells) + "</tr>")
         parts.append('<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
                      + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
-    parts.append("<p>" + escape(verdict_text(summary)) + "</p><p>Targets: " + escape(json.dumps(summary["targets"])) + "</p>")
+    parts.append(f"<p>{escape(verdict_text(summary))}</p><p>Targets: {escape(json.dumps(summary['targets']))}</p>")
     return "".join(parts)
