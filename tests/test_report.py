@@ -29,7 +29,7 @@ from svae_torchrl.figures import (
     summarize,
 )
 from svae_torchrl.report import write_report
-from svae_torchrl.reproduce.results_json import first_reaching, paired
+from svae_torchrl.reproduce.results_json import curve_mean, first_reaching, paired
 
 #: (objective, seed) -> MSE at iterations 0, 100, 200 on one task.
 CURVES = {
@@ -205,6 +205,7 @@ def test_paired_statistics_read_the_sign_of_the_confidence_interval():
     assert mixed["ci95"][0] < 0 < mixed["ci95"][1]
     assert paired([None, float("nan")])["n"] == 0
     assert first_reaching([0, 25, 50], [2.0, 0.9, 0.5], 1.0) == 25 and first_reaching([0], [2.0], 1.0) is None
+    assert curve_mean([0, 25, 50], [2.0, 0.9, 0.5]) == pytest.approx(0.7) and curve_mean([0], [2.0]) is None
 
 
 def test_a_verdict_needs_five_paired_seeds():
@@ -224,12 +225,13 @@ def test_exact_wilcoxon_matches_scipy():
     assert wilcoxon_p(np.zeros(4)) is None
 
 
-def _objective(zero_shot: list[float], own_z: float, boot: list[int]) -> dict:
+def _objective(zero_shot: list[float], own_z: float, boot: list[int], curve: list[float]) -> dict:
     seeds = [str(s) for s in range(len(zero_shot))]
     return {"generation_mse": {"per_seed": dict(zip(seeds, [0.4] * len(seeds)))},
             "zero_shot_mse": {"per_seed": dict(zip(seeds, zero_shot))},
             "zero_shot_controls": {"own_z": {"mean": own_z}},
-            "iterations_to_threshold": {"bootstrap": dict(zip(seeds, boot))}}
+            "iterations_to_threshold": {"bootstrap": dict(zip(seeds, boot))},
+            "bootstrap_curve_mse": {"per_seed": dict(zip(seeds, curve))}}
 
 
 def test_a_zero_shot_difference_without_headroom_is_no_evidence():
@@ -243,12 +245,15 @@ def test_a_zero_shot_difference_without_headroom_is_no_evidence():
     cvae_shots, mi_shots = [2.02, 2.05, 2.01, 2.04, 2.03], [2.0, 2.03, 1.99, 2.02, 2.01]
     for own_z, reading, verdict in ((2.0, "no headroom", "inconclusive: zero-shot has no headroom"),
                                     (0.5, "better", "supported")):
-        objectives = {"cvae": _objective(cvae_shots, own_z, [100] * 5),
-                      "variational_mi": _objective(mi_shots, own_z, [75] * 5)}
+        objectives = {"cvae": _objective(cvae_shots, own_z, [75] * 5, [0.9, 0.95, 0.92, 0.91, 0.93]),
+                      "variational_mi": _objective(mi_shots, own_z, [75] * 5, [0.85, 0.9, 0.88, 0.86, 0.87])}
         comparisons = _comparisons(objectives, preset, baselines)
         zero_shot = comparisons["variational_mi"]["zero_shot_mse"]
         assert zero_shot["ci95"][1] < 0 and zero_shot["reading"] == reading
         assert zero_shot["headroom"]["has_headroom"] == (own_z < 1.0)
+        # Iterations to the threshold tie (one evaluation interval is their resolution); the curve mean does not.
+        assert comparisons["variational_mi"]["iterations_to_threshold"]["mean_difference"] == 0
+        assert comparisons["variational_mi"]["bootstrap_curve_mse"]["reading"] == "better"
         result = _verdict({"spinkick": {"comparisons": comparisons}}, preset)["variational_mi"]
         assert result["verdict"] == verdict
         assert result["statistics"]["spinkick/zero_shot_mse"]["headroom"]["own_z"] == own_z

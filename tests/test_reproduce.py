@@ -111,6 +111,7 @@ def test_results_json_holds_the_held_out_protocol(first):
     assert cvae["z_sensitivity"]["zero"]["mean"] > 0 and cvae["zero_shot_mse"]["mean"] > 0
     assert cvae["zero_shot_controls"]["own_z"]["mean"] > 0
     assert set(cvae["iterations_to_threshold"]) == {"bootstrap", "scratch"}
+    assert set(cvae["bootstrap_curve_mse"]["per_seed"]) == {"0"} and cvae["bootstrap_curve_mse"]["mean"] > 0
     assert "grad_share" in cvae and cvae["grad_share_note"]
     assert task["objectives"]["composition_kl"]["zero_shot_mse"] is None  # no subskill-only form
     assert results["targets"]["backflip"]["best_objective"] in ("cvae", "composition_kl")

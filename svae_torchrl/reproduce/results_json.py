@@ -20,12 +20,16 @@ import numpy as np
 from svae_torchrl.presets import Preset
 from svae_torchrl.reproduce.runs import RunResult
 
-__all__ = ["build_results", "curve", "paired", "first_reaching", "verdict_text"]
+__all__ = ["build_results", "curve", "curve_mean", "paired", "first_reaching", "verdict_text"]
 
 FINAL_EVAL = "final_eval.json"
 REFERENCE = "cvae"
 BOOTSTRAP_RESAMPLES = 10_000
 MIN_SEEDS = 5  # paired seeds a reading needs (Wilcoxon's smallest two-sided p at n = 5 is 0.0625)
+#: The verdict's measures: zero-shot MSE, and the bootstrap protocol's held-out curve mean. Iterations to the
+#: threshold are reported with their statistics but left out: counted in evaluation intervals, they tie
+#: (every objective at 75 steps on spinkick in the quick preset) and a tie reads as no evidence either way.
+VERDICT_MEASURES = ("zero_shot_mse", "bootstrap_curve_mse")
 
 
 def curve(run: RunResult, name: str) -> tuple[list[int], list[float]]:
@@ -36,6 +40,13 @@ def curve(run: RunResult, name: str) -> tuple[list[int], list[float]]:
     with path.open(newline="") as f:
         rows = [(int(float(s)), float(v)) for s, v in csv.reader(f)]
     return [s for s, _ in rows], [v for _, v in rows]
+
+
+def curve_mean(steps: Sequence[int], values: Sequence[float]) -> float | None:
+    """Mean of a held-out curve over its evaluations after step 0 (None: none): lower is faster and lower, and
+    unlike iterations-to-threshold it is not quantised to the evaluation interval."""
+    after = [v for s, v in zip(steps, values) if s > 0]
+    return float(np.mean(after)) if after else None
 
 
 def first_reaching(steps: Sequence[int], values: Sequence[float], level: float) -> int | None:
@@ -186,6 +197,8 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
                     "wrong_subskills": _summary(_per_seed(shots, "composition_wrong_mse_normalized")),
                     "own_z": _summary(_per_seed(shots, "generation_mse_normalized"))} if shots else None,
                 "iterations_to_threshold": steps_to if boots else {"scratch": steps_to["scratch"]},
+                "bootstrap_curve_mse": _summary({str(r.spec.seed): curve_mean(
+                    *curve(r, "eval/generation_mse_normalized")) for r in boots}) if boots else None,
                 "grad_share": share, "grad_share_note": share_note,
             }
         entry["comparisons"] = _comparisons(entry["objectives"], preset, entry["baselines"])
@@ -248,26 +261,30 @@ def _comparisons(objectives: dict[str, dict], preset: Preset, baselines: dict[st
             measures["iterations_to_threshold"] = _pair(entry["iterations_to_threshold"]["bootstrap"],
                                                         ref["iterations_to_threshold"]["bootstrap"], preset,
                                                         censor=True)
+        if entry["bootstrap_curve_mse"] and ref["bootstrap_curve_mse"]:
+            measures["bootstrap_curve_mse"] = _pair(entry["bootstrap_curve_mse"]["per_seed"],
+                                                    ref["bootstrap_curve_mse"]["per_seed"], preset)
         out[label] = measures
     return out
 
 
 def _verdict(tasks: dict[str, dict], preset: Preset) -> dict[str, object]:
-    """The claim (a shaping objective beats cvae zero-shot and trains faster when bootstrapped), per objective:
-    'supported' when every paired CI on both protocols and every task lies below 0, 'contradicted' when one
+    """The claim (a shaping objective beats cvae zero-shot and trains faster when bootstrapped: a lower mean
+    held-out curve, :data:`VERDICT_MEASURES`), per objective: 'supported' when every paired CI on both
+    protocols and every task lies below 0, 'contradicted' when one
     lies above 0, else 'inconclusive' (with the statistics it rests on; saying so when a zero-shot measure had
     no headroom); never judged on fewer than :data:`MIN_SEEDS` seeds."""
     by_objective: dict[str, dict[str, object]] = {}
     for task, entry in tasks.items():
         for label, measures in entry.get("comparisons", {}).items():
-            for name in ("zero_shot_mse", "iterations_to_threshold"):
+            for name in VERDICT_MEASURES:
                 if name in measures:
                     by_objective.setdefault(label, {})[f"{task}/{name}"] = measures[name]
     verdict = {}
     for label, stats in by_objective.items():
         readings = [s["reading"] for s in stats.values()]
         protocols = {k.split("/", 1)[1] for k in stats}
-        complete = protocols == {"zero_shot_mse", "iterations_to_threshold"} and len(stats) == 2 * len(tasks)
+        complete = protocols == set(VERDICT_MEASURES) and len(stats) == 2 * len(tasks)
         word = ("inconclusive: too few seeds" if "too few seeds" in readings else
                 "contradicted" if "worse" in readings else
                 "supported" if complete and all(r == "better" for r in readings) else
@@ -323,7 +340,7 @@ def results_html(summary: dict) -> str:
     parts = ["<h3>Held-out evaluation (results.json)</h3>"]
     head = ("objective", "generation (norm.)", "pose (norm.)", "raw", "own z", "shuffled z", "zero z",
             "zero-shot", "wrong subskills", "own z (zero-shot run)", "iterations to threshold (bootstrap)",
-            "grad share")
+            "bootstrap curve mean", "grad share")
     for task, entry in summary["tasks"].items():
         if "objectives" not in entry:
             parts.append(f"<p>{escape(task)}: {escape(entry.get('note', ''))}</p>")
@@ -341,6 +358,7 @@ def results_html(summary: dict) -> str:
                      o["z_sensitivity"]["shuffled"]["mean"], o["z_sensitivity"]["zero"]["mean"],
                      zs["mean"] if zs else None, zc["wrong_subskills"]["mean"] if zc else None,
                      zc["own_z"]["mean"] if zc else None, json.dumps(boot) if boot else None,
+                     (o["bootstrap_curve_mse"] or {}).get("mean"),
                      json.dumps(o["grad_share"]) if o["grad_share"] else None]
             rows.append("<tr>" + "".join(f"<td>{escape(_fmt(c))}</td>" for c in cells) + "</tr>")
         parts.append('<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
