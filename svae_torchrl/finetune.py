@@ -41,6 +41,7 @@ import csv
 import functools
 import io
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated
@@ -84,6 +85,10 @@ _EVAL_STREAM = 7  # seed stream of the evaluation start times
 _EPISODES_PER_WORKER = 1_000_000  # length of each worker's episode schedule: far more than any run plays
 
 Backend = Annotated[str, one_of(BACKENDS, "backend")]
+#: Number formats of the update's matrix products: bfloat16 runs them under CPU autocast (AMX where the CPU has
+#: it); parameters, optimiser state and log-probabilities stay float32.
+PRECISIONS = ("float32", "bfloat16")
+Precision = Annotated[str, one_of(PRECISIONS, "precision")]
 
 
 @dataclass
@@ -102,6 +107,7 @@ class FinetuneConfig:
     envs_per_worker: PositiveInt = 16  # humanoids each worker steps together (one batched env)
     epochs: PositiveInt = 4  # the actor's passes over each batch
     critic_epochs: PositiveInt = 4  # the critic's
+    precision: Precision = "float32"  # of the update's matrix products: float32 or bfloat16 (CPU autocast)
     minibatch: PositiveInt = 256  # DeepMimic's MiniBatchSize
     actor_lr: NonNegativeFloat = 1e-5  # Adam
     critic_lr: NonNegativeFloat = 1e-4  # Adam
@@ -276,8 +282,9 @@ _RESUMABLE_CHANGES = ("iterations", "checkpoint_interval", "resume", "progress",
                       "ray_address")
 
 
-#: Fields split off another since checkpoints were first written: (new field, the field whose value it had).
-_SPLIT_FIELDS = {"critic_epochs": "epochs"}
+#: Fields added since checkpoints were first written, and the value each had then, read off an older config.
+_IMPLIED_BEFORE: dict[str, Callable[[dict], object]] = {"critic_epochs": lambda saved: saved["epochs"],
+                                                        "precision": lambda saved: "float32"}
 
 
 @dataclass
@@ -309,7 +316,7 @@ def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Mo
             actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer) -> _RunState:
     payload = load_checkpoint(path)
     saved, asked = payload["config"], asdict(config)
-    saved = {**{new: saved[old] for new, old in _SPLIT_FIELDS.items() if new not in saved and old in saved}, **saved}
+    saved = {**{k: implied(saved) for k, implied in _IMPLIED_BEFORE.items() if k not in saved}, **saved}
     changed = sorted(k for k in asked if k not in _RESUMABLE_CHANGES and saved.get(k) != asked[k])
     if changed:
         settings = ", ".join(f"{k}={saved.get(k)!r}" for k in changed)
@@ -380,9 +387,12 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             explored = torch.nonzero(flat[EXPLORATORY].reshape(-1)).reshape(-1)
             actor_moves = iteration > config.critic_warmup
             critic_losses, objectives, explained = [], [], []
+            autocast = functools.partial(torch.autocast, "cpu", dtype=torch.bfloat16,
+                                         enabled=config.precision == "bfloat16")
             for epoch in range(max(config.epochs, config.critic_epochs)):
                 for idx in torch.randperm(len(flat)).split(config.minibatch) if epoch < config.critic_epochs else ():
-                    loss, _, variance = loss_fn.loss_critic(flat[idx])
+                    with autocast():
+                        loss, _, variance = loss_fn.loss_critic(flat[idx])
                     critic_opt.zero_grad()
                     loss.mean().backward()
                     critic_opt.step()
@@ -391,7 +401,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                 if not actor_moves or epoch >= config.epochs:
                     continue
                 for idx in explored[torch.randperm(len(explored))].split(config.minibatch):
-                    objective = loss_fn(flat[idx])["loss_objective"]
+                    with autocast():
+                        objective = loss_fn(flat[idx])["loss_objective"]
                     actor_opt.zero_grad()
                     objective.backward()
                     actor_opt.step()

@@ -14,6 +14,7 @@ from mjhumanoid.experts import DeepMimicCritic, DeepMimicPolicy, read_checkpoint
 from svae_torchrl.checkpoint import save_checkpoint
 from svae_torchrl.finetune import (
     EXPLORATORY,
+    PRECISIONS,
     ExplorationGate,
     FinetuneConfig,
     _collector,
@@ -212,3 +213,21 @@ def test_a_ray_backend_run_logs_no_policy_lag_and_resumes_on_processes(tmp_path,
         rows = list(csv.DictReader(f))
     assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3] and float(rows[3]["policy_lag"]) == 0.0
     assert json.loads((tmp_path / "card.json").read_text())["resumed"] == 1
+
+
+def test_bfloat16_updates_compute_the_float32_losses_to_rounding(tmp_path):
+    """The same seeded batches under --precision bfloat16: the critic's loss of the critic-only iteration 1 is the
+    float32 run's to within bf16 rounding (but not bit-equal: autocast did run); the actor moves in 2, which
+    iteration 3's workers act on."""
+    logs = {}
+    for precision in PRECISIONS:
+        out = tmp_path / precision
+        finetune(_small_config(out, workers=1, iterations=3, critic_warmup=1, precision=precision,
+                               eval_interval=1000))
+        with (out / "log.csv").open() as f:
+            logs[precision] = list(csv.DictReader(f))
+    first = {p: float(rows[1]["loss_critic"]) for p, rows in logs.items()}
+    assert first["bfloat16"] != first["float32"]
+    assert first["bfloat16"] == pytest.approx(first["float32"], rel=0.02)
+    assert np.isfinite(float(logs["bfloat16"][2]["loss_objective"]))
+    assert float(logs["bfloat16"][3]["drift_from_pretrained"]) > 1e-4
