@@ -17,8 +17,8 @@ terms decay. This module continues DeepMimic's own PPO in mjhumanoid, from the p
   the exploratory steps only, with their advantages normalised over those steps and clipped to 4 standard
   deviations, and the critic's from all steps;
 - unlike DeepMimic (momentum SGD at 2.5e-6 / 0.01, one epoch, actor weight decay), Adam at 1e-5 / 1e-4 for
-  4 epochs (``critic_epochs`` sets the critic's apart: 1 runs 1.5x faster on 2 cores), with a few iterations
-  that fit only the critic to the new dynamics before the actor moves.
+  4 epochs (``critic_epochs`` sets the critic's apart), with a few iterations that fit only the critic to the
+  new dynamics before the actor moves; ``precision`` may run the update's matrix products in bfloat16.
 
 ``init_from`` says where the actor and critic start: ``"deepmimic"`` (the skill's own DeepMimic actor and
 critic), ``"deepmimic:SKILL"`` (another skill's, for a clip DeepMimic ships no policy for), or
@@ -373,6 +373,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     collector = _collector(config, actor, run.generation) if run.iteration < config.iterations else None
     bar = tqdm(total=config.iterations, initial=run.iteration, desc=f"PPO {config.skill}", unit="it",
                disable=not config.progress)
+    autocast = functools.partial(torch.autocast, "cpu", dtype=torch.bfloat16, enabled=config.precision == "bfloat16")
     started = time.perf_counter()
     try:
         for iteration, batch in enumerate(collector if collector is not None else (), start=run.iteration + 1):
@@ -387,8 +388,6 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             explored = torch.nonzero(flat[EXPLORATORY].reshape(-1)).reshape(-1)
             actor_moves = iteration > config.critic_warmup
             critic_losses, objectives, explained = [], [], []
-            autocast = functools.partial(torch.autocast, "cpu", dtype=torch.bfloat16,
-                                         enabled=config.precision == "bfloat16")
             for epoch in range(max(config.epochs, config.critic_epochs)):
                 for idx in torch.randperm(len(flat)).split(config.minibatch) if epoch < config.critic_epochs else ():
                     with autocast():

@@ -178,10 +178,10 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
                 continue
             shots, boots = runs_of(task, "zeroshot", label), runs_of(task, "bootstrap", label)
             share, share_note = _grad_share(runs)
-            steps_to = {}
-            for kind, group in (("bootstrap", boots), ("scratch", runs)):
-                steps_to[kind] = {str(r.spec.seed): first_reaching(*curve(r, "eval/generation_mse_normalized"),
-                                                                   preset.threshold) for r in group}
+            curves = {kind: {str(r.spec.seed): curve(r, "eval/generation_mse_normalized") for r in group}
+                      for kind, group in (("bootstrap", boots), ("scratch", runs))}
+            steps_to = {kind: {seed: first_reaching(*c, preset.threshold) for seed, c in by_seed.items()}
+                        for kind, by_seed in curves.items()}
             entry["objectives"][label] = {
                 "generation_mse": _summary(_per_seed(runs, "generation_mse_normalized")),
                 "generation_mse_pose": _summary(_per_seed(runs, "generation_mse_pose_normalized")),
@@ -197,8 +197,8 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
                     "wrong_subskills": _summary(_per_seed(shots, "composition_wrong_mse_normalized")),
                     "own_z": _summary(_per_seed(shots, "generation_mse_normalized"))} if shots else None,
                 "iterations_to_threshold": steps_to if boots else {"scratch": steps_to["scratch"]},
-                "bootstrap_curve_mse": _summary({str(r.spec.seed): curve_mean(
-                    *curve(r, "eval/generation_mse_normalized")) for r in boots}) if boots else None,
+                "bootstrap_curve_mse": _summary({seed: curve_mean(*c) for seed, c in curves["bootstrap"].items()})
+                if boots else None,
                 "grad_share": share, "grad_share_note": share_note,
             }
         entry["comparisons"] = _comparisons(entry["objectives"], preset, entry["baselines"])
@@ -271,9 +271,9 @@ def _comparisons(objectives: dict[str, dict], preset: Preset, baselines: dict[st
 def _verdict(tasks: dict[str, dict], preset: Preset) -> dict[str, object]:
     """The claim (a shaping objective beats cvae zero-shot and trains faster when bootstrapped: a lower mean
     held-out curve, :data:`VERDICT_MEASURES`), per objective: 'supported' when every paired CI on both
-    protocols and every task lies below 0, 'contradicted' when one
-    lies above 0, else 'inconclusive' (with the statistics it rests on; saying so when a zero-shot measure had
-    no headroom); never judged on fewer than :data:`MIN_SEEDS` seeds."""
+    protocols and every task lies below 0, 'contradicted' when one lies above 0, else 'inconclusive' (with the
+    statistics it rests on; saying so when a zero-shot measure had no headroom); never judged on fewer than
+    :data:`MIN_SEEDS` seeds."""
     by_objective: dict[str, dict[str, object]] = {}
     for task, entry in tasks.items():
         for label, measures in entry.get("comparisons", {}).items():
