@@ -106,8 +106,9 @@ class TrainConfig:
     split_seed: NonNegativeInt = 0  # seeds the episode split; the same for every training seed, so seeds pair
     fall_margin: NonNegativeInt = 15  # steps cut from the end of an episode that ends in a fall (0.5 s: already
     #   going down)
-    train_on_complex: bool = True  # false = zero-shot protocol: no complex-skill demo reaches training; the
-    #   complex slot of each batch row holds pooled subskill windows
+    train_on_complex: bool = True  # false = zero-shot protocol: no complex-skill demo reaches training or
+    #   model selection (selected on the subskills' validation windows); the complex slot of each batch row
+    #   holds pooled subskill windows
     control_subskills: tuple[str, ...] = ()  # the zero-shot control: a wrong subskill set (held-out demos)
     init_from: str = ""  # checkpoint whose model weights (normaliser included) start this run (bootstrap)
     eval_interval: NonNegativeInt = 50  # evaluate on the test and validation windows every this many steps

@@ -286,12 +286,22 @@ def evaluate(loss: CVAELoss, eval_set: EvalSet, *, seed: int = 0, physics: bool 
         loss.train(was_training)
 
 
-def generation_score(loss: CVAELoss, eval_set: EvalSet) -> float:
-    """Normalised generation MSE under the windows' own encodings (what model selection minimises)."""
+def generation_score(loss: CVAELoss, eval_set: EvalSet, *, on_subskills: bool = False) -> float:
+    """Normalised generation MSE under the windows' own encodings (what model selection minimises): on the
+    complex-skill windows, or with ``on_subskills`` the mean over the subskills of it on each subskill's windows
+    (normalised by their own variance), so that a run trained without the complex skill is selected without
+    its demos too."""
     was_training = loss.training
     loss.eval()
     try:
-        errors = rollout_errors(loss, eval_set.complex, encode(loss, eval_set.complex))
-        return float((errors / eval_variance(eval_set)).mean())
+        if not on_subskills:
+            errors = rollout_errors(loss, eval_set.complex, encode(loss, eval_set.complex))
+            return float((errors / eval_variance(eval_set)).mean())
+        scores = []
+        for windows in eval_set.subskills:
+            states = windows.get(keys.STATE)
+            variance = StateNormalizer(states.shape[-1]).fit_(states).scale.pow(2)
+            scores.append(float((rollout_errors(loss, windows, encode(loss, windows)) / variance).mean()))
+        return float(np.mean(scores))
     finally:
         loss.train(was_training)

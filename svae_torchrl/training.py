@@ -287,7 +287,7 @@ def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_afte
         result.evaluations[step] = evaluate(loss, eval_set, seed=config.seed)
         for name, value in result.evaluations[step].items():
             logger.log_scalar(f"eval/{name}", value, step=step)
-        score = generation_score(loss, validation_set)
+        score = generation_score(loss, validation_set, on_subskills=not config.train_on_complex)
         logger.log_scalar("validation/generation_mse_normalized", score, step=step)
         selection.offer(step, score, loss)
 
@@ -357,6 +357,7 @@ def write_final_evaluation(config: TrainConfig, batches: CompositionBatches, los
     splits = batches.splits or {}
     record = {
         "selected_step": selection.step, "validation_mse_normalized": selection.score,
+        "selected_on": "complex" if config.train_on_complex else "subskills",
         "horizon": eval_set.horizon, "test_windows": len(eval_set.complex),
         "held_out": bool(splits) and all(s.held_out for s in splits.values()),
         "train_on_complex": config.train_on_complex, "init_from": config.init_from,

@@ -28,6 +28,7 @@ from svae_torchrl.evaluate import (
     encode,
     eval_variance,
     evaluate,
+    generation_score,
     policy_in_physics,
     rollout_errors,
     rollout_mse,
@@ -98,6 +99,23 @@ def test_generation_mse_is_the_cached_rollout_error_in_raw_and_normalised_units(
     assert result["generation_mse"] == pytest.approx(expected.mean().item())
     std = windows[keys.STATE].reshape(-1, 197).std(0, correction=0).clamp_min(DEFAULT_MIN_STD)
     assert result["generation_mse_normalized"] == pytest.approx((expected / std.pow(2)).mean().item(), rel=1e-5)
+
+
+def test_a_zero_shot_run_is_selected_without_reading_the_complex_skill(eval_set):
+    """on_subskills: each subskill's own-z generation over its windows' variance, averaged; the complex
+    windows (here poisoned with NaN) are never read, as a run trained without them must be selected without
+    them too."""
+    loss = fresh_loss()
+    poisoned = dataclasses.replace(eval_set, complex=eval_set.complex.apply(lambda x: torch.full_like(x, float("nan"))
+                                                                             if x.is_floating_point() else x))
+    per_subskill = []
+    for windows in eval_set.subskills:
+        std = windows[keys.STATE].reshape(-1, 197).std(0, correction=0).clamp_min(DEFAULT_MIN_STD)
+        per_subskill.append((rollout_errors(loss, windows, encode(loss, windows)) / std.pow(2)).mean().item())
+    assert generation_score(loss, poisoned, on_subskills=True) == pytest.approx(sum(per_subskill) / 3, rel=1e-5)
+    assert generation_score(loss, eval_set) == pytest.approx(evaluate(loss, eval_set)["generation_mse_normalized"])
+    with pytest.raises(ValueError, match="NaN"):  # the complex path does read them
+        generation_score(loss, poisoned)
 
 
 def test_the_state_normaliser_lowers_the_raw_generation_mse_of_a_short_run(episodes, eval_set):

@@ -197,10 +197,11 @@ def test_heldout_figure_draws_baselines_and_a_z_sensitivity_panel(tmp_path):
         plot_heldout_figure({}, {}, {}, tmp_path / "none.png")
 
 
-def test_paired_statistics_read_the_sign_of_the_confidence_interval():
+def test_paired_statistics_describe_the_difference_with_its_interval_and_exact_tails():
     better = paired([-0.3, -0.2, -0.25, -0.35, -0.28])
     assert better["ci95"][1] < 0 and better["mean_difference"] == pytest.approx(-0.276)
     assert better["wilcoxon_p"] == pytest.approx(0.0625)  # n = 5, all negative: the smallest two-sided p
+    assert better["p_better"] == pytest.approx(1 / 32) and better["p_worse"] == 1.0
     mixed = paired([-0.3, 0.2, -0.1, 0.25])
     assert mixed["ci95"][0] < 0 < mixed["ci95"][1]
     assert paired([None, float("nan")])["n"] == 0
@@ -208,11 +209,20 @@ def test_paired_statistics_read_the_sign_of_the_confidence_interval():
     assert curve_mean([0, 25, 50], [2.0, 0.9, 0.5]) == pytest.approx(0.7) and curve_mean([0], [2.0]) is None
 
 
-def test_a_verdict_needs_five_paired_seeds():
+def test_a_reading_needs_five_seeds_and_a_test_of_its_size():
+    """'better' rests on the one-sided exact signed-rank test at 0.05, not on the percentile interval, which
+    at n = 5 lies below 0 for 3 of 5 seeds better (p = 0.125-0.31): with 5 seeds, all 5 must be better."""
     from svae_torchrl.reproduce.results_json import _reading
-    assert _reading(paired([0.3, 0.2])) == "too few seeds"  # CI of two values is their range: no evidence
+    assert _reading(paired([0.3, 0.2])) == "too few seeds"
     assert _reading(paired([-0.3, -0.2, -0.25, -0.35, -0.28])) == "better"
     assert _reading(paired([0.3, 0.2, 0.25, 0.35, 0.28])) == "worse"
+    for d in ([-5, -5, -5, 0.1, 0.1], [-3, -2, -1, 0.2, 0.1], [-1, -1, -1, -1, 0.5]):
+        stat = paired(d)
+        assert stat["ci95"][1] < 0 and stat["p_better"] > 0.05 and _reading(stat) == "inconclusive", d
+    # Its size under no effect: about 1/32 per side at n = 5 (the percentile interval read 7-8% per side).
+    rng = np.random.default_rng(1)
+    readings = [_reading(paired(rng.normal(0, 1, 5))) for _ in range(400)]
+    assert readings.count("better") / 400 < 0.06 and readings.count("worse") / 400 < 0.06
 
 
 def test_exact_wilcoxon_matches_scipy():
@@ -225,35 +235,89 @@ def test_exact_wilcoxon_matches_scipy():
     assert wilcoxon_p(np.zeros(4)) is None
 
 
-def _objective(zero_shot: list[float], own_z: float, boot: list[int], curve: list[float]) -> dict:
+def _objective(zero_shot: list[float], own_z: float, boot: list[int], curve: list[float],
+               wrong: float = 2.5) -> dict:
     seeds = [str(s) for s in range(len(zero_shot))]
     return {"generation_mse": {"per_seed": dict(zip(seeds, [0.4] * len(seeds)))},
             "zero_shot_mse": {"per_seed": dict(zip(seeds, zero_shot))},
-            "zero_shot_controls": {"own_z": {"mean": own_z}},
+            "zero_shot_controls": {"own_z": {"per_seed": dict.fromkeys(seeds, own_z)},
+                                   "wrong_subskills": {"per_seed": dict.fromkeys(seeds, wrong)}},
             "iterations_to_threshold": {"bootstrap": dict(zip(seeds, boot))},
             "bootstrap_curve_mse": {"per_seed": dict(zip(seeds, curve))}}
 
 
-def test_a_zero_shot_difference_without_headroom_is_no_evidence():
-    """Subskill-only models that cannot generate the complex skill even from its own z (own-z control above the
-    dataset-mean baseline) leave the subskill sum nothing to win: a consistent 0.02 there is not 'better'."""
-    from svae_torchrl.presets import PRESETS
+def _judge(cvae: dict, other: dict, preset, baselines: dict, tasks=("spinkick",)) -> tuple[dict, dict]:
     from svae_torchrl.reproduce.results_json import _comparisons, _verdict
+    comparisons = _comparisons({"cvae": cvae, "variational_mi": other}, preset, baselines)
+    tasks = {task: {"comparisons": comparisons} for task in tasks}
+    return comparisons["variational_mi"], _verdict(tasks, preset, ["cvae", "variational_mi"])["variational_mi"]
+
+
+CVAE_SHOTS, MI_SHOTS = [2.02, 2.05, 2.01, 2.04, 2.03], [2.0, 2.03, 1.99, 2.02, 2.01]
+CVAE_CURVE, MI_CURVE = [0.9, 0.95, 0.92, 0.91, 0.93], [0.85, 0.9, 0.88, 0.86, 0.87]
+
+
+def test_a_zero_shot_difference_without_headroom_or_composition_is_no_evidence():
+    """Subskill-only models that cannot generate the complex skill even from its own z (own-z control above the
+    dataset-mean baseline) leave the subskill sum nothing to win; sums that decode no better than the dataset
+    mean or a wrong subskill set carry nothing of it. Either way a consistent 0.02 there is not 'better'."""
+    from svae_torchrl.presets import PRESETS
 
     preset = PRESETS["quick"].replace(seeds=(0, 1, 2, 3, 4))
     baselines = {"hold_still": 2.1, "dataset_mean": 1.0}
-    cvae_shots, mi_shots = [2.02, 2.05, 2.01, 2.04, 2.03], [2.0, 2.03, 1.99, 2.02, 2.01]
-    for own_z, reading, verdict in ((2.0, "no headroom", "inconclusive: zero-shot has no headroom"),
-                                    (0.5, "better", "supported")):
-        objectives = {"cvae": _objective(cvae_shots, own_z, [75] * 5, [0.9, 0.95, 0.92, 0.91, 0.93]),
-                      "variational_mi": _objective(mi_shots, own_z, [75] * 5, [0.85, 0.9, 0.88, 0.86, 0.87])}
-        comparisons = _comparisons(objectives, preset, baselines)
-        zero_shot = comparisons["variational_mi"]["zero_shot_mse"]
-        assert zero_shot["ci95"][1] < 0 and zero_shot["reading"] == reading
-        assert zero_shot["headroom"]["has_headroom"] == (own_z < 1.0)
+    for own_z, reading, verdict in ((2.0, "no headroom", "inconclusive: zero-shot has no headroom; better on "
+                                     "spinkick/bootstrap_curve_mse"),
+                                    (0.5, "no composition", "inconclusive: zero-shot sums do not compose; better on "
+                                     "spinkick/bootstrap_curve_mse")):
+        measures, result = _judge(_objective(CVAE_SHOTS, own_z, [75] * 5, CVAE_CURVE),
+                                  _objective(MI_SHOTS, own_z, [75] * 5, MI_CURVE), preset, baselines)
+        zero_shot = measures["zero_shot_mse"]
+        assert zero_shot["ci95"][1] < 0 and zero_shot["p_better"] == pytest.approx(1 / 32)
+        assert zero_shot["reading"] == reading and zero_shot["headroom"]["has_headroom"] == (own_z < 1.0)
+        assert not zero_shot["headroom"]["composes"]
         # Iterations to the threshold tie (one evaluation interval is their resolution); the curve mean does not.
-        assert comparisons["variational_mi"]["iterations_to_threshold"]["mean_difference"] == 0
-        assert comparisons["variational_mi"]["bootstrap_curve_mse"]["reading"] == "better"
-        result = _verdict({"spinkick": {"comparisons": comparisons}}, preset)["variational_mi"]
-        assert result["verdict"] == verdict
-        assert result["statistics"]["spinkick/zero_shot_mse"]["headroom"]["own_z"] == own_z
+        assert measures["iterations_to_threshold"]["mean_difference"] == 0
+        assert measures["bootstrap_curve_mse"]["reading"] == "better"
+        assert result["verdict"] == verdict and result["n_seeds"] == 5 and result["missing_seeds"] == []
+        assert result["statistics"]["spinkick/zero_shot_mse"]["headroom"]["objective"]["own_z"] == own_z
+    # Sums that beat the dataset mean and the wrong set: a difference there is evidence, and all 5 seeds agree.
+    measures, result = _judge(_objective([x - 1.5 for x in CVAE_SHOTS], 0.4, [75] * 5, CVAE_CURVE),
+                              _objective([x - 1.5 for x in MI_SHOTS], 0.4, [75] * 5, MI_CURVE), preset, baselines)
+    assert measures["zero_shot_mse"]["reading"] == "better" and result["verdict"] == "supported"
+
+
+def test_verdict_words_follow_every_task_and_measure():
+    """'contradicted' only when every testable measure reads worse, 'mixed' when readings disagree, and a lost
+    seed is counted, not dropped: it leaves too few seeds."""
+    from svae_torchrl.presets import PRESETS
+
+    preset = PRESETS["quick"].replace(seeds=(0, 1, 2, 3, 4))
+    baselines = {"hold_still": 2.1, "dataset_mean": 1.0}
+    good = [x - 1.5 for x in CVAE_SHOTS]
+    worse_shots, worse_curve = [x + 0.05 for x in good], [x + 0.05 for x in CVAE_CURVE]
+    cvae = _objective(good, 0.4, [75] * 5, CVAE_CURVE)
+    _, result = _judge(cvae, _objective(worse_shots, 0.4, [75] * 5, worse_curve), preset, baselines,
+                       tasks=("spinkick", "backflip"))
+    assert result["verdict"] == "contradicted"
+    _, result = _judge(cvae, _objective(worse_shots, 0.4, [75] * 5, MI_CURVE), preset, baselines)
+    assert result["verdict"].startswith("mixed: better on spinkick/bootstrap_curve_mse; worse on spinkick/zero")
+    no_headroom = _objective(good, 2.0, [75] * 5, CVAE_CURVE)
+    _, result = _judge(no_headroom, _objective(worse_shots, 2.0, [75] * 5, worse_curve), preset, baselines)
+    assert result["verdict"] == "contradicted (zero-shot has no headroom)"
+    lost = _objective(worse_shots, 0.4, [75] * 5, worse_curve)
+    lost["bootstrap_curve_mse"]["per_seed"]["4"] = float("nan")  # a diverged bootstrap run
+    measures, result = _judge(cvae, lost, preset, baselines)
+    assert measures["bootstrap_curve_mse"]["missing_seeds"] == ["4"] and measures["bootstrap_curve_mse"]["n"] == 4
+    assert result["verdict"] == "inconclusive: too few seeds" and result["n_seeds"] == 4
+    assert result["missing_seeds"] == ["4"]
+
+
+def test_an_objective_without_statistics_is_not_judged_and_says_why():
+    from svae_torchrl.presets import PRESETS
+    from svae_torchrl.reproduce.results_json import _verdict
+
+    preset = PRESETS["quick"]
+    verdict = _verdict({"spinkick": {"comparisons": {}}}, preset, ["cvae", "composition_kl", "variational_mi"])
+    assert verdict["composition_kl"]["verdict"] == "not judged: no zero-shot form (its term needs complex demos)"
+    assert verdict["variational_mi"]["verdict"].startswith("not judged: no finished zero-shot or bootstrap runs")
+    assert "cvae" not in verdict

@@ -83,10 +83,14 @@ def test_every_stage_writes_a_valid_output(first):
     assert "Seed means against cvae" in report and "<td>composition_kl</td>" in report
     summary = (out / "summary.md").read_text()
     assert "| backflip | cvae | 1 |" in summary and "| backflip | composition_kl | 1 |" in summary
-    # The verdict, computed from paired statistics, is in the report and the summary alike (none here:
-    # composition_kl has no zero-shot form, so no paired comparison on both protocols).
+    # The verdict, computed from paired statistics, is in the report and the summary alike. Neither objective
+    # is judged, and the line says why: composition_kl has no zero-shot form, and the broken objective's runs
+    # all crashed (it is listed, not dropped).
     verdict = verdict_text(json.loads((out / "results.json").read_text()))
-    assert verdict.endswith(": none") and verdict in summary and escape(verdict) in report
+    assert verdict.endswith(": composition_kl: not judged: no zero-shot form (its term needs complex demos); "
+                            "nonvariational_mi: not judged: no finished zero-shot or bootstrap runs of it and of "
+                            "cvae")
+    assert verdict in summary and escape(verdict) in report
 
     run = out / "runs" / "backflip" / "composition_kl" / "seed0"  # its config.json is the record of the run
     recorded = TrainConfig.from_args(["--config", str(run / "config.json")])
@@ -127,11 +131,32 @@ def test_a_crashed_run_is_reported_and_the_others_finish(first):
         "backflip/zeroshot/cvae/seed0": "done", "backflip/bootstrap/cvae/seed0": "done",
         "backflip/zeroshot/nonvariational_mi/seed0": "failed", "backflip/bootstrap/nonvariational_mi/seed0": "failed"}
     assert f"[train] FAILED {BROKEN}" in proc.stdout + proc.stderr
+    # A bootstrap run whose zero-shot run failed never starts, from whatever weights that run may have left.
+    assert ("not started: its zero-shot run backflip/zeroshot/nonvariational_mi/seed0 did not finish"
+            in proc.stdout + proc.stderr)
     assert "unknown objective &#x27;bogus&#x27;" in (out / "report.html").read_text()
     assert not (out / "runs" / BROKEN).exists()  # refused while planning: never started, nothing written
     assert f"CRASHED RUN {BROKEN}" in (out / "report.html").read_text()
     for objective in ("cvae", "composition_kl"):
         assert (out / "runs" / "backflip" / objective / "seed0" / "done.json").is_file()
+
+
+def test_a_bootstrap_run_is_finished_only_from_the_weights_it_started_from(first):
+    """done.json records the SHA-256 of a bootstrap run's init_from weights: retraining its zero-shot run
+    (other selected weights) retrains it on the next invocation."""
+    from svae_torchrl.reproduce import runs
+
+    out, _ = first
+    boot = next(s for s in runs.plan_runs(SMOKE, out, out / "demos") if s.id == "backflip/bootstrap/cvae/seed0")
+    parent = Path(boot.config.init_from)
+    assert runs._finished_before(boot) is not None  # as trained: finished
+    original = parent.read_bytes()
+    try:
+        parent.write_bytes(original + b"\0")  # the zero-shot run retrained: its selected weights differ
+        assert runs._finished_before(boot) is None
+    finally:
+        parent.write_bytes(original)
+    assert runs._finished_before(boot) is not None
 
 
 def test_windows_longer_than_every_episode_are_a_clear_error(first):

@@ -139,6 +139,7 @@ def test_zero_shot_trains_without_complex_demos_and_bootstrap_starts_from_its_se
     final = json.loads((tmp_path / "zeroshot" / "final_eval.json").read_text())
     scores = csv_rows(tmp_path / "zeroshot", "validation/generation_mse_normalized")
     assert final["selected_step"] == min(scores, key=scores.get) and not final["train_on_complex"]
+    assert final["selected_on"] == "subskills"  # no complex demo in its selection either
     assert final["validation_mse_normalized"] == pytest.approx(min(scores.values()))
     assert not final["held_out"]  # 2 episodes per skill cannot be split three ways: said, not hidden
     assert set(final["test"]) >= {"generation_mse_normalized", "hold_still_mse_normalized", "z_zero_mse"}

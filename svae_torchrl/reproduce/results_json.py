@@ -4,7 +4,9 @@ seeds against cvae, the verdict computed from them, and the issue's targets met 
 Read from each finished run's ``final_eval.json`` (the validation-selected model on the test windows) and its
 CSV logs (curves, ``train/grad_share*``). All MSEs are held-out normalised MSE unless a key says ``pose`` or
 ``raw``. Paired statistics: per seed, objective minus cvae; the mean difference with a seeded percentile
-bootstrap 95% confidence interval, and Wilcoxon's exact signed-rank p-value (two-sided).
+bootstrap 95% confidence interval (a description), and Wilcoxon's exact signed-rank p-values, two-sided and
+one-sided each way. A reading rests on a one-sided test of size :data:`ALPHA` (the claim is directional): with
+5 seeds "better" needs all 5 differences below 0 (p = 1/32), which a percentile interval of 5 values does not.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ __all__ = ["build_results", "curve", "curve_mean", "paired", "first_reaching", "
 FINAL_EVAL = "final_eval.json"
 REFERENCE = "cvae"
 BOOTSTRAP_RESAMPLES = 10_000
-MIN_SEEDS = 5  # paired seeds a reading needs (Wilcoxon's smallest two-sided p at n = 5 is 0.0625)
+MIN_SEEDS = 5  # paired seeds a reading needs (at n = 5 Wilcoxon's smallest one-sided p is 1/32)
+ALPHA = 0.05  # size of each one-sided signed-rank test a reading rests on
 #: The verdict's measures: zero-shot MSE, and the bootstrap protocol's held-out curve mean. Iterations to the
 #: threshold are reported with their statistics but left out: counted in evaluation intervals, they tie
 #: (every objective at 75 steps on spinkick in the quick preset) and a tie reads as no evidence either way.
@@ -55,21 +58,33 @@ def first_reaching(steps: Sequence[int], values: Sequence[float], level: float) 
 
 
 def paired(differences: Sequence[float], *, seed: int = 0) -> dict[str, object]:
-    """Mean of paired differences, its bootstrap 95% CI and Wilcoxon's signed-rank p-value."""
+    """Mean of paired differences, its bootstrap 95% CI and Wilcoxon's signed-rank p-values: two-sided, and
+    one-sided for a difference below 0 (``p_better``) and above 0 (``p_worse``)."""
     d = np.asarray([x for x in differences if x is not None and not math.isnan(x)], dtype=float)
     if d.size == 0:
-        return {"n": 0, "mean_difference": None, "ci95": None, "wilcoxon_p": None}
+        return {"n": 0, "mean_difference": None, "ci95": None, "wilcoxon_p": None, "p_better": None,
+                "p_worse": None}
     rng = np.random.default_rng(seed)
     means = d[rng.integers(0, d.size, (BOOTSTRAP_RESAMPLES, d.size))].mean(1)
+    tails = signed_rank_tails(d)
     return {"n": int(d.size), "mean_difference": float(d.mean()),
             "ci95": [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))],
-            "wilcoxon_p": wilcoxon_p(d),
+            "wilcoxon_p": wilcoxon_p(d), "p_better": tails and tails[0], "p_worse": tails and tails[1],
             "differences": d.tolist()}
 
 
 def wilcoxon_p(differences: np.ndarray) -> float | None:
-    """Two-sided Wilcoxon signed-rank p-value, exact: zeros dropped, average ranks for ties, every sign
-    assignment enumerated (up to 20 non-zero differences; a normal approximation beyond). None if all zero."""
+    """Two-sided Wilcoxon signed-rank p-value (twice the smaller of :func:`signed_rank_tails`); None if all
+    differences are zero."""
+    tails = signed_rank_tails(differences)
+    return None if tails is None else float(min(1.0, 2 * min(tails)))
+
+
+def signed_rank_tails(differences: np.ndarray) -> tuple[float, float] | None:
+    """One-sided Wilcoxon signed-rank p-values (P(T+ <= observed), P(T+ >= observed)), T+ the rank sum of the
+    positive differences: small for differences mostly below 0, and above 0. Exact: zeros dropped, average
+    ranks for ties, every sign assignment enumerated (up to 20 non-zero differences; a normal approximation with
+    continuity correction beyond). None if all zero."""
     d = np.asarray(differences, dtype=float)
     d = d[d != 0]
     n = d.size
@@ -83,24 +98,25 @@ def wilcoxon_p(differences: np.ndarray) -> float | None:
         ranks[tied] = ranks[tied].mean()
     observed = ranks[d > 0].sum()
     if n > 20:
-        mean, var = ranks.sum() / 2, (ranks ** 2).sum() / 4
-        z = (abs(observed - mean) - 0.5) / math.sqrt(var)
-        return float(min(1.0, math.erfc(z / math.sqrt(2))))
+        mean, sd = ranks.sum() / 2, math.sqrt((ranks ** 2).sum() / 4)
+        below = 0.5 * math.erfc(-(observed - mean + 0.5) / sd / math.sqrt(2))  # normal P(T+ <= observed)
+        above = 0.5 * math.erfc((observed - mean - 0.5) / sd / math.sqrt(2))
+        return float(min(1.0, below)), float(min(1.0, above))
     signs = (np.arange(2 ** n)[:, None] >> np.arange(n)) & 1  # every subset of positive signs
     totals = signs @ ranks
-    low, high = np.mean(totals <= observed + 1e-9), np.mean(totals >= observed - 1e-9)
-    return float(min(1.0, 2 * min(low, high)))
+    return float(np.mean(totals <= observed + 1e-9)), float(np.mean(totals >= observed - 1e-9))
 
 
 def _reading(stat: dict[str, object]) -> str:
-    """'better' when the CI of (objective - cvae) lies below 0, 'worse' above, else 'inconclusive'; 'too few
-    seeds' under :data:`MIN_SEEDS` (a bootstrap CI of 2 values is just their range)."""
-    ci = stat.get("ci95")
-    if not ci:
+    """'better' when the one-sided signed-rank test of (objective - cvae) < 0 rejects at :data:`ALPHA`, 'worse'
+    when the test the other way does, else 'inconclusive'; 'too few seeds' under :data:`MIN_SEEDS`."""
+    if not stat.get("n"):
         return "not measured"
     if stat["n"] < MIN_SEEDS:
         return "too few seeds"
-    return "better" if ci[1] < 0 else "worse" if ci[0] > 0 else "inconclusive"
+    if stat["p_better"] is None:  # every difference 0
+        return "inconclusive"
+    return "better" if stat["p_better"] <= ALPHA else "worse" if stat["p_worse"] <= ALPHA else "inconclusive"
 
 
 def _final(run: RunResult) -> dict | None:
@@ -203,7 +219,7 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
             }
         entry["comparisons"] = _comparisons(entry["objectives"], preset, entry["baselines"])
         out["tasks"][task] = entry
-    out["verdict"] = _verdict(out["tasks"], preset)
+    out["verdict"] = _verdict(out["tasks"], preset, labels)
     out["targets"] = _targets(out["tasks"])
     path.write_text(json.dumps(out, indent=1))
     return out
@@ -215,31 +231,57 @@ def _censored(value: int | None, preset: Preset) -> float:
     return float(value) if value is not None else float(steps + preset.eval_interval)
 
 
+def _measured(value: float | None) -> bool:
+    return value is not None and not math.isnan(value)
+
+
 def _pair(mine: dict[str, float | None], theirs: dict[str, float | None], preset: Preset, *, censor: bool = False
           ) -> dict[str, object]:
-    """Paired statistics of mine - theirs over the seeds both have (censored iterations when ``censor``)."""
-    seeds = sorted(set(mine) & set(theirs))
+    """Paired statistics of mine - theirs over the seeds both measured (censored iterations when ``censor``);
+    ``seeds`` lists them and ``missing_seeds`` the preset's seeds left out (a crashed, unfinished or NaN run on
+    either side), so a lost seed is seen, not silently dropped."""
+    seeds = sorted(set(mine) & set(theirs), key=int)
     if censor:
-        diffs = [_censored(mine[s], preset) - _censored(theirs[s], preset) for s in seeds]
+        diffs = {s: _censored(mine[s], preset) - _censored(theirs[s], preset) for s in seeds}
     else:
-        diffs = [mine[s] - theirs[s] for s in seeds if mine[s] is not None and theirs[s] is not None]
-    stat = paired(diffs)
-    return {**stat, "reading": _reading(stat)}
+        diffs = {s: mine[s] - theirs[s] for s in seeds if _measured(mine[s]) and _measured(theirs[s])}
+    stat = paired(list(diffs.values()))
+    return {**stat, "reading": _reading(stat), "seeds": list(diffs),
+            "missing_seeds": [str(s) for s in preset.seeds if str(s) not in diffs]}
 
 
-def _zero_shot_headroom(mine: dict, ref: dict, baselines: dict[str, float]) -> dict[str, object]:
-    """Whether the zero-shot protocol can show a difference: at least one of the two subskill-only models
-    generates the complex skill from its own z (the upper-bound control) better than the dataset-mean baseline.
-    When neither does, decoding the subskill sum cannot do better either, and their difference is noise."""
-    own = [c["own_z"]["mean"] for c in (mine["zero_shot_controls"], ref["zero_shot_controls"])]
-    best = min((v for v in own if v is not None), default=None)
-    return {"own_z": own[0], "reference_own_z": own[1], "dataset_mean": baselines["dataset_mean"],
-            "has_headroom": best is not None and best < baselines["dataset_mean"]}
+def _median(per_seed: dict[str, float | None], seeds: Sequence[str]) -> float | None:
+    values = [per_seed[s] for s in seeds if s in per_seed and _measured(per_seed[s])]
+    return float(np.median(values)) if values else None
+
+
+def _zero_shot_headroom(mine: dict, ref: dict, baselines: dict[str, float], seeds: Sequence[str]
+                        ) -> dict[str, object]:
+    """Whether the zero-shot protocol can show a difference, from each side's medians over the paired
+    ``seeds``. ``has_headroom``: at least one of the two subskill-only models generates the complex skill from
+    its own z (the upper-bound control) better than the dataset-mean baseline; when neither does, decoding the
+    subskill sum cannot do better either. ``composes``: at least one side's subskill sum decodes the complex
+    skill better than both the dataset-mean baseline and the wrong subskill set; when neither does, the sums
+    carry nothing of the complex skill and their difference is noise."""
+    mean = baselines["dataset_mean"]
+    sides = {}
+    for name, entry in (("objective", mine), ("reference", ref)):
+        controls = entry["zero_shot_controls"]
+        own, composition = _median(controls["own_z"]["per_seed"], seeds), _median(entry["zero_shot_mse"]["per_seed"],
+                                                                                  seeds)
+        wrong = _median(controls["wrong_subskills"]["per_seed"], seeds)
+        sides[name] = {"own_z": own, "composition": composition, "wrong_subskills": wrong,
+                       "composes": composition is not None and composition < mean
+                       and (wrong is None or composition < wrong)}
+    return {**sides, "dataset_mean": mean, "statistic": "median over the paired seeds",
+            "has_headroom": any(v["own_z"] is not None and v["own_z"] < mean for v in sides.values()),
+            "composes": any(v["composes"] for v in sides.values())}
 
 
 def _comparisons(objectives: dict[str, dict], preset: Preset, baselines: dict[str, float]) -> dict[str, dict]:
     """Paired (objective - cvae) statistics per measure, over the seeds both have; a zero-shot measure without
-    headroom (:func:`_zero_shot_headroom`) reads 'no headroom' whatever its statistics."""
+    headroom or whose subskill sums compose on neither side (:func:`_zero_shot_headroom`) reads 'no headroom'
+    or 'no composition' whatever its statistics."""
     ref = objectives.get(REFERENCE)
     if ref is None:
         return {}
@@ -253,10 +295,12 @@ def _comparisons(objectives: dict[str, dict], preset: Preset, baselines: dict[st
         if entry["zero_shot_mse"] and ref["zero_shot_mse"]:
             measures["zero_shot_mse"] = _pair(entry["zero_shot_mse"]["per_seed"], ref["zero_shot_mse"]["per_seed"],
                                               preset)
-            headroom = _zero_shot_headroom(entry, ref, baselines)
+            headroom = _zero_shot_headroom(entry, ref, baselines, measures["zero_shot_mse"]["seeds"])
             measures["zero_shot_mse"]["headroom"] = headroom
             if not headroom["has_headroom"]:
                 measures["zero_shot_mse"]["reading"] = "no headroom"
+            elif not headroom["composes"]:
+                measures["zero_shot_mse"]["reading"] = "no composition"
         if "bootstrap" in entry["iterations_to_threshold"] and "bootstrap" in ref["iterations_to_threshold"]:
             measures["iterations_to_threshold"] = _pair(entry["iterations_to_threshold"]["bootstrap"],
                                                         ref["iterations_to_threshold"]["bootstrap"], preset,
@@ -268,30 +312,54 @@ def _comparisons(objectives: dict[str, dict], preset: Preset, baselines: dict[st
     return out
 
 
-def _verdict(tasks: dict[str, dict], preset: Preset) -> dict[str, object]:
+_UNTESTABLE = {"no headroom": "zero-shot has no headroom", "no composition": "zero-shot sums do not compose"}
+
+
+def _verdict(tasks: dict[str, dict], preset: Preset, labels: Sequence[str]) -> dict[str, object]:
     """The claim (a shaping objective beats cvae zero-shot and trains faster when bootstrapped: a lower mean
-    held-out curve, :data:`VERDICT_MEASURES`), per objective: 'supported' when every paired CI on both
-    protocols and every task lies below 0, 'contradicted' when one lies above 0, else 'inconclusive' (with the
-    statistics it rests on; saying so when a zero-shot measure had no headroom); never judged on fewer than
-    :data:`MIN_SEEDS` seeds."""
-    by_objective: dict[str, dict[str, object]] = {}
-    for task, entry in tasks.items():
-        for label, measures in entry.get("comparisons", {}).items():
-            for name in VERDICT_MEASURES:
-                if name in measures:
-                    by_objective.setdefault(label, {})[f"{task}/{name}"] = measures[name]
+    held-out curve, :data:`VERDICT_MEASURES`), per objective of ``labels``, from the readings of every task x
+    measure: 'supported' when all read 'better' and 'contradicted' when all that can be tested read 'worse'
+    (each an intersection of one-sided tests of size :data:`ALPHA`, so the verdict has that size too); 'mixed'
+    when some read better and some worse; else 'inconclusive', saying why: too few seeds, a zero-shot
+    measure that cannot be tested (no headroom, no composition), missing measures, and which measures read
+    better or worse. An objective with no statistics is 'not judged', with the reason."""
+    expected = [f"{task}/{name}" for task in tasks for name in VERDICT_MEASURES]
     verdict = {}
-    for label, stats in by_objective.items():
-        readings = [s["reading"] for s in stats.values()]
-        protocols = {k.split("/", 1)[1] for k in stats}
-        complete = protocols == set(VERDICT_MEASURES) and len(stats) == 2 * len(tasks)
-        word = ("inconclusive: too few seeds" if "too few seeds" in readings else
-                "contradicted" if "worse" in readings else
-                "supported" if complete and all(r == "better" for r in readings) else
-                "inconclusive: zero-shot has no headroom" if "no headroom" in readings else "inconclusive")
-        verdict[label] = {"verdict": word, "n_seeds": len(preset.seeds),
-                          "statistics": {k: {f: s[f] for f in ("mean_difference", "ci95", "wilcoxon_p", "n",
-                                                                "reading", "headroom") if f in s}
+    for label in labels:
+        if label == REFERENCE:
+            continue
+        stats = {f"{task}/{name}": entry["comparisons"][label][name] for task, entry in tasks.items()
+                 for name in VERDICT_MEASURES if name in entry.get("comparisons", {}).get(label, {})}
+        if not stats:
+            why = ("no zero-shot form (its term needs complex demos)"
+                   if label.split("@")[0] not in preset.zeroshot_objectives
+                   else f"no finished zero-shot or bootstrap runs of it and of {REFERENCE}")
+            verdict[label] = {"verdict": f"not judged: {why}", "n_seeds": 0, "statistics": {}}
+            continue
+        readings = {k: s["reading"] for k, s in stats.items()}
+        better = [k for k in expected if readings.get(k) == "better"]
+        worse = [k for k in expected if readings.get(k) == "worse"]
+        untestable = sorted({_UNTESTABLE[r] for r in readings.values() if r in _UNTESTABLE})
+        missing = [k for k in expected if k not in stats]
+        if any(r in ("too few seeds", "not measured") for r in readings.values()):
+            word = "inconclusive: too few seeds"
+        elif len(better) == len(expected):
+            word = "supported"
+        elif better and worse:
+            word = f"mixed: better on {', '.join(better)}; worse on {', '.join(worse)}"
+        elif worse and len(worse) + sum(r in _UNTESTABLE for r in readings.values()) == len(expected):
+            word = "contradicted" + (f" ({'; '.join(untestable)})" if untestable else "")
+        else:
+            reasons = [*untestable, *([f"missing {', '.join(missing)}"] if missing else []),
+                       *([f"better on {', '.join(better)}"] if better else []),
+                       *([f"worse on {', '.join(worse)}"] if worse else [])]
+            word = "inconclusive" + (f": {'; '.join(reasons)}" if reasons else "")
+        lost = {seed for s in stats.values() for seed in s.get("missing_seeds", [])}
+        verdict[label] = {"verdict": word, "n_seeds": min(s["n"] for s in stats.values()),
+                          "missing_seeds": sorted(lost, key=int),
+                          "statistics": {k: {f: s[f] for f in ("mean_difference", "ci95", "wilcoxon_p", "p_better",
+                                                                "p_worse", "n", "seeds", "reading", "headroom")
+                                             if f in s}
                                          for k, s in stats.items()}}
     return verdict
 
@@ -328,7 +396,8 @@ def _fmt(value: object) -> str:
 
 def verdict_text(summary: dict) -> str:
     """One line: each objective's verdict on the paper's claim, from results.json's paired statistics."""
-    verdicts = "; ".join(f"{k}: {v['verdict']} ({v['n_seeds']} seed{'s' * (v['n_seeds'] != 1)})"
+    verdicts = "; ".join(f"{k}: {v['verdict']}" + (f" ({v['n_seeds']} paired seed{'s' * (v['n_seeds'] != 1)})"
+                                                   if v["n_seeds"] else "")
                          for k, v in summary["verdict"].items())
     return f"Verdict (paired over seeds, objective - cvae, zero-shot and bootstrap): {verdicts or 'none'}"
 

@@ -34,7 +34,7 @@ from svae_torchrl.config_cli import write_config_file
 from svae_torchrl.presets import Preset
 from svae_torchrl.ray_backend import ray_tasks
 from svae_torchrl.run_folder import PATH_FIELDS, portable_config
-from svae_torchrl.safe_files import atomic_write_json
+from svae_torchrl.safe_files import atomic_write_json, sha256_of
 
 __all__ = ["RunSpec", "RunResult", "plan_runs", "base_config", "run_all", "DONE", "CONFIG"]
 
@@ -72,6 +72,13 @@ class RunSpec:
     def record(self) -> dict[str, object]:
         """The config as ``done.json`` keeps it: JSON types, paths relative to the run folder."""
         return portable_config(self.config.to_dict(), self.out_dir)
+
+    @property
+    def parent_id(self) -> str | None:
+        """The zero-shot run a bootstrap run starts from (None for the other protocols)."""
+        if self.protocol != "bootstrap":
+            return None
+        return RunSpec(self.task, self.objective, self.seed, Path(), None, "zeroshot", self.variant).id
 
 
 @dataclass(frozen=True)
@@ -170,13 +177,23 @@ def _recorded_config(done: Mapping[str, object], run_dir: Path) -> dict[str, obj
         return None
 
 
+def _init_digest(config: TrainConfig) -> str | None:
+    """SHA-256 of the weights a run starts from (``init_from``; None without, or when the file is absent)."""
+    path = Path(config.init_from) if config.init_from else None
+    return sha256_of(path.read_bytes()) if path is not None and path.is_file() else None
+
+
 def _finished_before(spec: RunSpec) -> dict | None:
-    """The run's ``done.json`` if it records this config (paths compared relative to the run folder)."""
+    """The run's ``done.json`` if it records this config (paths compared relative to the run folder) and, for a
+    run that starts from other weights, those same weights (a retrained zero-shot parent retrains its
+    bootstrap run)."""
     try:
         done = json.loads((spec.out_dir / DONE).read_text())
     except (OSError, json.JSONDecodeError):
         return None  # absent or cut: not finished
-    return done if isinstance(done, dict) and _recorded_config(done, spec.out_dir) == spec.record() else None
+    if not isinstance(done, dict) or _recorded_config(done, spec.out_dir) != spec.record():
+        return None
+    return done if done.get("init_from_sha256") == _init_digest(spec.config) else None
 
 
 def _tail(path: Path, offset: int) -> str:
@@ -206,7 +223,8 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
     wall = time.perf_counter() - start
     if code:
         return RunResult(spec, "failed", wall, code, _tail(spec.out_dir / LOG, offset))
-    done = {"config": spec.record(), "wall_s": wall, "resumed": resume == "--resume"}
+    done = {"config": spec.record(), "wall_s": wall, "resumed": resume == "--resume",
+            "init_from_sha256": _init_digest(spec.config)}
     atomic_write_json(spec.out_dir / DONE, done)
     return RunResult(spec, "done", wall)
 
@@ -231,7 +249,15 @@ def run_all(specs: Sequence[RunSpec], workers: int, env: Mapping[str, str], *, r
     executor = _threads(workers) if ray_init is None else ray_tasks(ray_init)
     with tqdm(total=len(specs), desc="training runs", unit="run") as bar, executor as submit:
         for wave in waves:
-            order = sorted(wave, key=lambda s: -_RELATIVE_STEP_COST.get(s.objective, 1.0))
+            orphans = [s for s in wave if s.parent_id is not None
+                       and not (s.parent_id in results and results[s.parent_id].finished)]
+            for spec in orphans:  # never from the stale or partial weights a failed parent may have left
+                results[spec.id] = RunResult(spec, "failed", 0.0, -1,
+                                             f"not started: its zero-shot run {spec.parent_id} did not finish")
+                bar.write(_message(results[spec.id]))
+                bar.update(1)
+            order = sorted((s for s in wave if s.id not in results),
+                           key=lambda s: -_RELATIVE_STEP_COST.get(s.objective, 1.0))
             # a Ray task's working directory is not this one: the run's folder is passed absolute
             futures = {submit(execute, dataclasses.replace(spec, out_dir=spec.out_dir.absolute()), env): spec
                        for spec in order}
