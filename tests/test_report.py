@@ -227,12 +227,16 @@ def test_a_reading_needs_five_seeds_and_a_test_of_its_size():
 
 def test_exact_wilcoxon_matches_scipy():
     scipy_stats = pytest.importorskip("scipy.stats", reason="scipy (dev extra) cross-checks the exact test")
-    from svae_torchrl.reproduce.results_json import wilcoxon_p
+    from svae_torchrl.reproduce.results_json import signed_rank_tails, wilcoxon_p
     rng = np.random.default_rng(0)
     for n in (3, 5, 8, 12):
         d = rng.normal(0.3, 1.0, n)
         assert wilcoxon_p(d) == pytest.approx(scipy_stats.wilcoxon(d).pvalue, rel=1e-9), n
-    assert wilcoxon_p(np.zeros(4)) is None
+        # One-sided each way; scipy's statistic is the positive-rank sum too.
+        below, above = signed_rank_tails(d)
+        assert below == pytest.approx(scipy_stats.wilcoxon(d, alternative="less").pvalue, rel=1e-9), n
+        assert above == pytest.approx(scipy_stats.wilcoxon(d, alternative="greater").pvalue, rel=1e-9), n
+    assert wilcoxon_p(np.zeros(4)) is None and signed_rank_tails(np.zeros(4)) is None
 
 
 def _objective(zero_shot: list[float], own_z: float, boot: list[int], curve: list[float],
