@@ -7,7 +7,8 @@ overrides checked there, a run with an invalid one recorded as failed with the r
 ``config.json`` in its folder: the record of the run, which ``python -m svae_torchrl.training --config
 <run>/config.json`` reads back (paths in it are absolute). The run writes ``train.log`` (its whole output) and,
 when it exits cleanly, ``done.json`` (the config that finished, its paths relative to the run folder, and its wall
-time). A run whose ``done.json`` holds the same config is skipped; one with a checkpoint but no ``done.json``
+time; for a bootstrap run, the SHA-256 of the weights it started from). A run whose ``done.json`` holds the
+same config (and starting weights) is skipped; one with a checkpoint but no ``done.json``
 (interrupted) continues with ``--resume``. A run that fails is recorded with the tail of its log and does not
 stop the others.
 """
@@ -242,8 +243,8 @@ def run_all(specs: Sequence[RunSpec], workers: int, env: Mapping[str, str], *, r
             ) -> list[RunResult]:
     """Every run, ``workers`` processes at a time (the costliest first), or as Ray tasks of one CPU each with
     ``ray_init`` (``ray.init`` arguments, :func:`~svae_torchrl.ray_backend.ray_init_config`: as many at a time as
-    the cluster has CPUs); bootstrap runs in a second wave, after the zero-shot runs they start from. Results in
-    the order of ``specs``."""
+    the cluster has CPUs); bootstrap runs in a second wave, after the zero-shot runs they start from (one whose
+    zero-shot run failed is reported failed, not started). Results in the order of ``specs``."""
     results: dict[str, RunResult] = {}
     waves = [[s for s in specs if s.protocol != "bootstrap"], [s for s in specs if s.protocol == "bootstrap"]]
     executor = _threads(workers) if ray_init is None else ray_tasks(ray_init)
