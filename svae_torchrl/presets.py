@@ -206,8 +206,10 @@ PRESETS: dict[str, Preset] = {
                     train_args=_QUICK_MODEL, objective_args=(("nonvariational_mi", ("--lmbda", "0.05")),),
                     demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS), video_size=(640, 480)),
     # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of
-    # one clip cycle, videos of every objective.
-    "paper": Preset("paper", seeds=(0, 1, 2, 3, 4), steps=1500, eval_interval=100,
+    # one clip cycle, videos of every objective. Zero-shot and bootstrap runs train 500 steps: main runs from
+    # scratch reach the threshold (1.0) by step 200-300, and 1500 would make these 60 of the 100 runs most of
+    # the preset's cost (docs/reproduce.md).
+    "paper": Preset("paper", seeds=(0, 1, 2, 3, 4), steps=1500, eval_interval=100, protocol_steps=500,
                     train_args=("--subskill_window", "32", "--decoder_reads_phase", "false"),
                     windows=(("spinkick", cycle_steps("spinkick")), ("backflip", cycle_steps("backflip"))),
                     demos=DemoSpec(episodes=32, workers=2, **NOISY_DEMOS), video_objectives=OBJECTIVES,
