@@ -266,6 +266,7 @@ def test_a_zero_shot_difference_without_headroom_or_composition_is_no_evidence()
     dataset-mean baseline) leave the subskill sum nothing to win; sums that decode no better than the dataset
     mean or a wrong subskill set carry nothing of it. Either way a consistent 0.02 there is not 'better'."""
     from svae_torchrl.presets import PRESETS
+    from svae_torchrl.reproduce.results_json import _verdict_table
 
     preset = PRESETS["quick"].replace(seeds=(0, 1, 2, 3, 4))
     baselines = {"hold_still": 2.1, "dataset_mean": 1.0}
@@ -284,6 +285,8 @@ def test_a_zero_shot_difference_without_headroom_or_composition_is_no_evidence()
         assert measures["bootstrap_curve_mse"]["reading"] == "better"
         assert result["verdict"] == verdict and result["n_seeds"] == 5 and result["missing_seeds"] == []
         assert result["statistics"]["spinkick/zero_shot_mse"]["headroom"]["objective"]["own_z"] == own_z
+        table = _verdict_table({"variational_mi": result})  # the report's view of what the verdict rests on
+        assert f"<td>{reading}: -0.02 (p better 0.0312, worse 1; n 5)</td>" in table
     # Sums that beat the dataset mean and the wrong set: a difference there is evidence, and all 5 seeds agree.
     measures, result = _judge(_objective([x - 1.5 for x in CVAE_SHOTS], 0.4, [75] * 5, CVAE_CURVE),
                               _objective([x - 1.5 for x in MI_SHOTS], 0.4, [75] * 5, MI_CURVE), preset, baselines)

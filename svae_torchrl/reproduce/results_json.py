@@ -432,5 +432,28 @@ def results_html(summary: dict) -> str:
             rows.append("<tr>" + "".join(f"<td>{escape(_fmt(c))}</td>" for c in cells) + "</tr>")
         parts.append('<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
                      + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
-    parts.append(f"<p>{escape(verdict_text(summary))}</p><p>Targets: {escape(json.dumps(summary['targets']))}</p>")
+    parts.append(f"<p>{escape(verdict_text(summary))}</p>")
+    parts.append(_verdict_table(summary["verdict"]))
+    parts.append(f"<p>Targets: {escape(json.dumps(summary['targets']))}</p>")
     return "".join(parts)
+
+
+def _verdict_table(verdict: dict) -> str:
+    """What each verdict rests on: per objective and task x measure, the reading, the mean paired difference
+    (objective - cvae), the one-sided p-values and the seeds paired."""
+    from html import escape
+
+    measures = list(dict.fromkeys(k for v in verdict.values() for k in v["statistics"]))
+    if not measures:
+        return ""
+    head = "".join(f"<th>{escape(m)}</th>" for m in ("objective", *measures))
+    rows = []
+    for label, v in verdict.items():
+        cells = [escape(label)]
+        for m in measures:
+            s = v["statistics"].get(m)
+            cells.append("" if s is None else escape(
+                f"{s['reading']}: {_fmt(s['mean_difference'])} (p better {_fmt(s.get('p_better'))}, "
+                f"worse {_fmt(s.get('p_worse'))}; n {s['n']})"))
+        rows.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    return (f'<table class="summary"><thead><tr>{head}</tr></thead><tbody>{"".join(rows)}</tbody></table>')
