@@ -238,7 +238,11 @@ def baselines(eval_set: EvalSet) -> dict[str, float]:
 def eval_variance(eval_set: EvalSet) -> Tensor:
     """Per-entry variance of the evaluation windows' states (std floored at DEFAULT_MIN_STD): normalised MSEs
     divide by it, so predicting the windows' own mean scores 1."""
-    states = eval_set.complex.get(keys.STATE)
+    return _window_variance(eval_set.complex)
+
+
+def _window_variance(windows: TensorDictBase) -> Tensor:
+    states = windows.get(keys.STATE)
     return StateNormalizer(states.shape[-1]).fit_(states).scale.pow(2)
 
 
@@ -297,11 +301,7 @@ def generation_score(loss: CVAELoss, eval_set: EvalSet, *, on_subskills: bool = 
         if not on_subskills:
             errors = rollout_errors(loss, eval_set.complex, encode(loss, eval_set.complex))
             return float((errors / eval_variance(eval_set)).mean())
-        scores = []
-        for windows in eval_set.subskills:
-            states = windows.get(keys.STATE)
-            variance = StateNormalizer(states.shape[-1]).fit_(states).scale.pow(2)
-            scores.append(float((rollout_errors(loss, windows, encode(loss, windows)) / variance).mean()))
-        return float(np.mean(scores))
+        return float(np.mean([float((rollout_errors(loss, w, encode(loss, w)) / _window_variance(w)).mean())
+                              for w in eval_set.subskills]))
     finally:
         loss.train(was_training)

@@ -267,8 +267,8 @@ def _zero_shot_headroom(mine: dict, ref: dict, baselines: dict[str, float], seed
     sides = {}
     for name, entry in (("objective", mine), ("reference", ref)):
         controls = entry["zero_shot_controls"]
-        own, composition = _median(controls["own_z"]["per_seed"], seeds), _median(entry["zero_shot_mse"]["per_seed"],
-                                                                                  seeds)
+        own = _median(controls["own_z"]["per_seed"], seeds)
+        composition = _median(entry["zero_shot_mse"]["per_seed"], seeds)
         wrong = _median(controls["wrong_subskills"]["per_seed"], seeds)
         sides[name] = {"own_z": own, "composition": composition, "wrong_subskills": wrong,
                        "composes": composition is not None and composition < mean
@@ -456,4 +456,4 @@ def _verdict_table(verdict: dict) -> str:
                 f"{s['reading']}: {_fmt(s['mean_difference'])} (p better {_fmt(s.get('p_better'))}, "
                 f"worse {_fmt(s.get('p_worse'))}; n {s['n']})"))
         rows.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-    return (f'<table class="summary"><thead><tr>{head}</tr></thead><tbody>{"".join(rows)}</tbody></table>')
+    return f'<table class="summary"><thead><tr>{head}</tr></thead><tbody>{"".join(rows)}</tbody></table>'
