@@ -45,6 +45,7 @@ def install_run(run_dir: Path) -> None:
         sys.exit(f"finetune_policy.py: no iteration of {run_dir} beat the pre-trained actor; nothing installed")
     skill = card["skill"]
     held_out = evaluate_expert(skill, "deepmimic_finetuned", weights=run_dir / "best.pt", progress=True)
+    card["weights_sha256"] = held_out.weights_sha256  # what a dataset card collected with it records
     card["held_out"] = {"command": f"python -m mjhumanoid.experts.evaluate --skill {skill} --expert "
                                    "deepmimic_finetuned", **held_out.summary()}
     print(markdown_table([held_out]))

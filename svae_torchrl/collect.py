@@ -33,6 +33,7 @@ from tensordict import NestedKey, TensorDict
 from torchrl.collectors import Collector, MultiAsyncCollector
 from tqdm import tqdm
 
+from mjhumanoid.experts.acting import expert_weights_sha256
 from svae_torchrl import keys
 from svae_torchrl.arg_types import one_of, positive_int
 from svae_torchrl.config_cli import (
@@ -46,7 +47,9 @@ from svae_torchrl.config_cli import (
 from svae_torchrl.data import (
     CARD,
     STORED_ACTIONS,
+    WEIGHTS_DIGEST,
     card_entry,
+    check_expert_weights,
     collected_with,
     read_card,
     save_episode,
@@ -224,18 +227,20 @@ def _collect_skill(out: Path, skill: str, config: dict, *, workers: int, num_env
                    ray_init: dict | None, on_episode: Callable[[int], None] | None) -> dict:
     card = _card_or_empty(out)
     previous = card["skills"].get(skill)
+    digest = expert_weights_sha256(config["expert"], skill)
     if previous is not None:
         before = collected_with(previous, config)
         if before != config:
             raise ValueError(f"{out}: {skill!r} was collected with {before}, not {config}; use another --out")
+        check_expert_weights(previous, digest, f"{out}: {skill!r}")
         return previous
     partial = out / PARTIAL / skill
-    _claim_partial(partial, config)
+    _claim_partial(partial, {**config, WEIGHTS_DIGEST: digest})
     collect_episodes(partial, skill, config, workers=workers, num_envs=num_envs, backend=backend, ray_init=ray_init,
                      on_episode=on_episode)
     episode_dirs = [_episode_dir(partial, e) for e in range(config["episodes"])]
     data, storage = write_storage(episode_dirs, out / skill, partial / "scratch")
-    entry = card_entry(data, config, storage)
+    entry = card_entry(data, {**config, WEIGHTS_DIGEST: digest}, storage)
     card = _card_or_empty(out)
     card["skills"][skill] = entry
     write_card(out, card)

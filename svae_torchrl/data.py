@@ -38,9 +38,9 @@ from mjhumanoid.tasks import RootAssist
 from svae_torchrl import keys
 from svae_torchrl.safe_files import CorruptFileError, atomic_write_json, read_tensors, write_tensors
 
-__all__ = ["CARD", "CONFIG_DEFAULTS", "FORMAT", "STORED_ACTIONS", "CorruptFileError", "DemoWindows",
-           "DemosExperienceReplay", "card_entry", "collected_with", "load_skill", "read_card", "read_episode",
-           "save_episode", "write_card", "write_storage"]
+__all__ = ["CARD", "CONFIG_DEFAULTS", "FORMAT", "STORED_ACTIONS", "WEIGHTS_DIGEST", "CorruptFileError",
+           "DemoWindows", "DemosExperienceReplay", "card_entry", "check_expert_weights", "collected_with",
+           "load_skill", "read_card", "read_episode", "save_episode", "write_card", "write_storage"]
 
 CARD = "card.json"
 FORMAT = "svae_torchrl.demos/2"  # version 1: torchrl ReplayBuffer.dumps folders (read through pickle)
@@ -55,6 +55,9 @@ _TED_FLAGS = ("done", "terminated", "truncated")
 STORED_ACTIONS = ("executed", "expert")
 #: Collection settings added after datasets were first written, with the value every earlier dataset had.
 CONFIG_DEFAULTS = {"stored_action": "executed", "end_with_clip": False, "noise_scale": "action"}
+#: The card entry naming the expert's weights (``DeepMimicPolicy.weights_sha256``; null for the tracker). Cards
+#: written before it was recorded lack it: their weights are unknown.
+WEIGHTS_DIGEST = "expert_weights_sha256"
 
 
 def collected_with(config: dict, names: Sequence[str] | None = None) -> dict:
@@ -62,6 +65,14 @@ def collected_with(config: dict, names: Sequence[str] | None = None) -> dict:
     value earlier datasets had (:data:`CONFIG_DEFAULTS`)."""
     full = {**CONFIG_DEFAULTS, **config}
     return {k: full.get(k) for k in (full if names is None else names)}
+
+
+def check_expert_weights(entry: dict, digest: str | None, where: str) -> None:
+    """Refuse a card entry that records other expert weights than ``digest`` (those that would act now), so a
+    dataset is never reused after its expert changed; an entry from before the digest was recorded passes."""
+    if WEIGHTS_DIGEST in entry and entry[WEIGHTS_DIGEST] != digest:
+        raise ValueError(f"{where} was collected by {entry['expert']} weights {entry[WEIGHTS_DIGEST]}, but those "
+                         f"now shipped are {digest}; use another --out (or --demos) to collect with them")
 
 
 def read_card(root: str | Path) -> dict:

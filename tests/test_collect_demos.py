@@ -178,3 +178,29 @@ def test_end_with_clip_ends_kick_episodes_where_the_clip_ends(tmp_path):
     assert ended["end_with_clip"] is True and all(0 < n <= 46 for n in ended["lengths"])  # 1.53 s clip, RSI starts
     data, _ = load_skill(tmp_path / "ended", "kick")
     assert float(data["clip_time"].max()) <= 1.53 + 1 / 30
+
+
+def test_the_card_names_the_expert_weights_and_other_weights_are_refused(tmp_path):
+    """A dataset is the record of the weights that acted: the card holds their digest, a card naming other weights
+    than those that would act now is refused (a re-shipped expert), and a card from before the digest is reused
+    with the report saying its weights were not recorded."""
+    from mjhumanoid.experts import DeepMimicPolicy
+    from svae_torchrl.data import WEIGHTS_DIGEST
+    from svae_torchrl.reproduce.demos import dataset_notes
+
+    config = {**CONFIG, "expert": "deepmimic", "noise_std": 0.0, "time_limit": 0.2, "episodes": 1}
+    entry = collect_skill(tmp_path, "jump", config)
+    digest = DeepMimicPolicy.from_skill("jump").weights_sha256()
+    assert entry[WEIGHTS_DIGEST] == digest
+    assert f"weights sha256 {digest[:12]}" in dataset_notes(tmp_path, ("jump",))[0]
+    card_path = tmp_path / "card.json"
+    card = json.loads(card_path.read_text())
+    card["skills"]["jump"][WEIGHTS_DIGEST] = "0" * 64
+    card_path.write_text(json.dumps(card))
+    with pytest.raises(ValueError, match=f"weights {'0' * 64}, but those now shipped are {digest}"):
+        collect_skill(tmp_path, "jump", config)
+    del card["skills"]["jump"][WEIGHTS_DIGEST]
+    card_path.write_text(json.dumps(card))
+    assert collect_skill(tmp_path, "jump", config)["num_steps"] == entry["num_steps"]
+    assert "weights not recorded" in dataset_notes(tmp_path, ("jump",))[0]
+    assert collect_skill(tmp_path / "tracked", "kick", {**config, "expert": "tracking"})[WEIGHTS_DIGEST] is None

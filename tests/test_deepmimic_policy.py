@@ -163,3 +163,20 @@ def test_from_checkpoint_errors_name_the_checkpoint(tmp_path: Path, monkeypatch:
     (tmp_path / "cut.ckpt.data-00000-of-00001").write_bytes(b"")
     with pytest.raises(ValueError, match="cut.ckpt.data-00000-of-00001: tensor .* but the shard has only 0"):
         DeepMimicPolicy.from_checkpoint(tmp_path / "cut.ckpt")
+
+
+def test_weights_digest_names_the_weights_whatever_file_they_came_from(walk: DeepMimicPolicy, tmp_path: Path) -> None:
+    """The digest a dataset card records: equal for the same weights read from a TF checkpoint or a ``.pt``,
+    changed by one float32 step in one weight, and the one every shipped fine-tuned card states."""
+    from mjhumanoid.experts import FINETUNED_DIR, finetuned_skills
+
+    torch.save(walk.state_dict(), tmp_path / "walk.pt")
+    assert DeepMimicPolicy.from_finetuned("walk", tmp_path / "walk.pt").weights_sha256() == walk.weights_sha256()
+    nudged = DeepMimicPolicy.from_skill("walk")
+    with torch.no_grad():
+        nudged.output.bias[0] = torch.nextafter(nudged.output.bias[0], torch.tensor(np.inf))
+    assert nudged.weights_sha256() != walk.weights_sha256()
+    assert finetuned_skills()
+    for skill in finetuned_skills():
+        card = json.loads((FINETUNED_DIR / f"{skill}.json").read_text())
+        assert card["weights_sha256"] == DeepMimicPolicy.from_finetuned(skill).weights_sha256(), skill

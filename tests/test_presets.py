@@ -15,7 +15,7 @@ from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
 from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
 from mjhumanoid.experts import deepmimic_policy as weights
 from svae_torchrl.collect import collect_skill
-from svae_torchrl.data import load_skill, read_card
+from svae_torchrl.data import WEIGHTS_DIGEST, load_skill, read_card, write_card
 from svae_torchrl.presets import EXPERT_SPECS, PRESETS, DemoSpec, default_expert, parse_expert
 
 
@@ -73,6 +73,12 @@ def test_the_reproduction_passes_noise_and_the_stored_action_to_the_card(tmp_pat
     assert all("0.1 x DeepMimic's action-normaliser std per entry (stored: the expert's clean action)" in note
                for note in dataset_notes(tmp_path, preset.skills()))
     assert collect(tmp_path, preset, env) == []  # the card's settings are the preset's: nothing to redo
+    network = next(s for s in preset.skills() if card[s]["expert"] != "tracking")
+    tampered = read_card(tmp_path)
+    tampered["skills"][network][WEIGHTS_DIGEST] = "0" * 64  # collected by other weights than those shipped now
+    write_card(tmp_path, tampered)
+    with pytest.raises(ValueError, match="now shipped"):
+        collect(tmp_path, preset, env)
     with pytest.raises(ValueError, match="preset asks for"):
         collect(tmp_path, preset.replace(demos=DemoSpec(episodes=1, time_limit=0.2, noise_std=0.1,
                                                         stored_action="expert")), env)  # noise in action units

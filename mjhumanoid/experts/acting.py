@@ -21,7 +21,7 @@ from mjhumanoid.experts.deepmimic_policy import SKILLS, DeepMimicPolicy, finetun
 from mjhumanoid.experts.tracking import TrackingExpert
 from mjhumanoid.rollout import RowByRow
 
-__all__ = ["EXPERTS", "BatchedExpert", "batched_expert", "dm_control_policy", "expert_actor"]
+__all__ = ["EXPERTS", "BatchedExpert", "batched_expert", "dm_control_policy", "expert_actor", "expert_weights_sha256"]
 
 #: Expert names, the tracker first: it plays every clip. Append only: datasets store indices into it ("expert_id").
 EXPERTS = ("tracking", "deepmimic", "deepmimic_finetuned")
@@ -44,6 +44,12 @@ def expert_actor(expert: str, skill: str, weights: str | os.PathLike[str] | None
             raise ValueError(f"no fine-tuned policy for {skill!r}; there are: {', '.join(finetuned_skills())}")
         return DeepMimicPolicy.from_finetuned(skill)
     raise ValueError(f"unknown expert {expert!r}; choose one of {', '.join(EXPERTS)}")
+
+
+def expert_weights_sha256(expert: str, skill: str, weights: str | os.PathLike[str] | None = None) -> str | None:
+    """:meth:`DeepMimicPolicy.weights_sha256` of a network expert's actor for ``skill``; None for the tracker,
+    which has no weights (its clip is the dataset card's record)."""
+    return None if expert == "tracking" else expert_actor(expert, skill, weights).weights_sha256()
 
 
 def dm_control_policy(expert: str, env) -> Callable[[dm_env.TimeStep], np.ndarray]:

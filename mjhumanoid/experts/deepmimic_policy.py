@@ -14,6 +14,7 @@ action the agent takes when not training (``_enable_stoch_policy`` is false).
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -202,6 +203,15 @@ class DeepMimicPolicy(nn.Module):
         if not bool((policy.state_std > 0).all()):
             raise ValueError("s_norm/std has non-positive entries")
         return policy
+
+    def weights_sha256(self) -> str:
+        """SHA-256 of the state dict (every entry's name, dtype, shape and bytes, in name order): which weights
+        acted, whatever file they were read from (a TensorFlow checkpoint or a fine-tuned ``.pt``)."""
+        digest = hashlib.sha256()
+        for name, value in sorted(self.state_dict().items()):
+            digest.update(f"{name}|{value.dtype}|{list(value.shape)}|".encode())
+            digest.update(value.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+        return digest.hexdigest()
 
     def forward(self, state: Tensor) -> Tensor:
         """Mean action for ``state`` of shape ``[..., state_size]``."""

@@ -30,7 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mjhumanoid.catalogue import load_catalogue
-from mjhumanoid.experts.acting import EXPERTS, batched_expert
+from mjhumanoid.experts.acting import EXPERTS, batched_expert, expert_weights_sha256
 from mjhumanoid.experts.deepmimic_policy import SKILLS, finetuned_skills
 from mjhumanoid.motion import Clip
 from mjhumanoid.physics import Physics
@@ -56,6 +56,7 @@ class ExpertEvaluation:
     seconds: float
     phase0: RolloutRecord
     runs: list[RolloutRecord]
+    weights_sha256: str | None  # the actor's DeepMimicPolicy.weights_sha256 (None: the tracker)
 
     def summary(self) -> dict[str, float | int | str | bool | None]:
         up = [r.time_up for r in self.runs]
@@ -65,7 +66,7 @@ class ExpertEvaluation:
                    "time_up_min": float(np.min(up)), "reward": float(np.mean([r.reward for r in self.runs])),
                    "reward_while_up": float(np.mean([r.reward_while_up for r in self.runs])),
                    "phase0_reward": self.phase0.reward, "phase0_time_up": self.phase0.time_up,
-                   "phase0_fell": self.phase0.fell}
+                   "phase0_fell": self.phase0.fell, "weights_sha256": self.weights_sha256}
         judged = len(self.runs) == _TARGET_STARTS and self.seconds >= _TARGET_SECONDS
         return {**summary, "target": target_text(self.skill), "target_met": target_met(summary) if judged else None}
 
@@ -119,7 +120,8 @@ def evaluate_expert(skill: str, expert: str, *, starts: int = 20, seconds: float
     times = [0.0, *held_out_starts(clip, starts, seed)]
     records = rollout(policy.policy, clip, times, seconds, reads=policy.reads, progress=progress,
                       desc=f"{skill} {expert}")
-    return ExpertEvaluation(skill, expert, seconds, records[0], records[1:])
+    digest = expert_weights_sha256(expert, skill, weights)
+    return ExpertEvaluation(skill, expert, seconds, records[0], records[1:], digest)
 
 
 def markdown_table(evaluations: list[ExpertEvaluation]) -> str:

@@ -15,10 +15,11 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from mjhumanoid.catalogue import load_catalogue
+from mjhumanoid.experts.acting import expert_weights_sha256
 from mjhumanoid.tasks import CONTROL_TIMESTEP
 from svae_torchrl.collect import CollectConfig
 from svae_torchrl.config_cli import write_config_file
-from svae_torchrl.data import CARD, collected_with, read_card
+from svae_torchrl.data import CARD, WEIGHTS_DIGEST, check_expert_weights, collected_with, read_card
 from svae_torchrl.presets import Preset, parse_expert
 
 __all__ = ["collect", "check_windows", "dataset_notes"]
@@ -36,6 +37,8 @@ def _missing(root: Path, preset: Preset) -> list[str]:
         elif collected_with(have, want) != want:
             raise ValueError(f"{root}: {skill!r} was collected with {collected_with(have, want)}, but the "
                              f"preset asks for {want}; use another --out or --demos")
+        else:
+            check_expert_weights(have, expert_weights_sha256(want["expert"], skill), f"{root}: {skill!r}")
     return missing
 
 
@@ -100,6 +103,14 @@ def _stored(card: dict) -> str:
     return " (stored: the expert's clean action)" if stored == "expert" else " (stored: the noisy executed action)"
 
 
+def _weights(card: dict) -> str:
+    """Which weights acted: a network expert's digest, or that the card predates recording it."""
+    if WEIGHTS_DIGEST not in card:
+        return ", weights not recorded (collected before cards named them)" if card["expert"] != "tracking" else ""
+    digest = card[WEIGHTS_DIGEST]
+    return f", weights sha256 {digest[:12]}" if digest is not None else ""
+
+
 def dataset_notes(root: Path, skills: tuple[str, ...]) -> list[str]:
     """One sentence per skill: which expert (and root assist) produced its dataset, and how it went."""
     card = read_card(root)["skills"]
@@ -109,8 +120,9 @@ def dataset_notes(root: Path, skills: tuple[str, ...]) -> list[str]:
         assist = (f"with the labelled root-assist wrench (mean {c['mean_root_assist_force_N']:.0f} N, "
                   f"{c['mean_root_assist_torque_Nm']:.0f} N m)") if c["root_assist"] else "without root assist"
         lengths = c["lengths"]
-        notes.append(f"{skill}: expert {c['expert']} {assist}; {len(lengths)} episodes of {min(lengths)}-"
-                     f"{max(lengths)} steps (mean {sum(lengths) / len(lengths) * CONTROL_TIMESTEP:.2f} s of "
+        mean_s = sum(lengths) / len(lengths) * CONTROL_TIMESTEP
+        notes.append(f"{skill}: expert {c['expert']}{_weights(c)} {assist}; {len(lengths)} episodes of "
+                     f"{min(lengths)}-{max(lengths)} steps (mean {mean_s:.2f} s of "
                      f"{c['time_limit']:.2f} s), {c['falls']} falls, mean reward {c['mean_reward']:.3f}, "
                      f"seed {c['seed']}, action noise {_noise(c)}{_stored(c)}." + _caveat(c))
     return notes
