@@ -14,6 +14,7 @@ from it learns to return from the perturbed states); the card records both setti
 
     python -m svae_torchrl.collect --out demos --skills walk jump --episodes 10 --expert tracking --root-assist
     python -m svae_torchrl.collect --out demos --skills kick --config collect.json   # CollectConfig keys, JSON/TOML
+    python -m svae_torchrl.collect --out demos --verify-weights   # name the weights of a card from before digests
 """
 
 from __future__ import annotations
@@ -22,9 +23,10 @@ import functools
 import json
 import shutil
 import sys
+import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Annotated
 
@@ -51,7 +53,9 @@ from svae_torchrl.data import (
     card_entry,
     check_expert_weights,
     collected_with,
+    load_skill,
     read_card,
+    read_episode,
     save_episode,
     write_card,
     write_storage,
@@ -250,6 +254,30 @@ def _collect_skill(out: Path, skill: str, config: dict, *, workers: int, num_env
     return entry
 
 
+def verify_expert_weights(out: Path, skill: str) -> str | None:
+    """Replay episode 0 of a collected skill with the expert that would act now and compare every stored entry
+    bit for bit (collection is deterministic): on a match, record the weights' digest in the card (so a card from
+    before the digest gains it) and return it (None: the tracker); otherwise raise, naming the first entry that
+    differs. A card naming other weights than those that replayed is refused."""
+    data, entry = load_skill(out, skill)
+    config = {**collected_with(entry, [f.name for f in fields(CollectConfig)]), "episodes": 1}
+    digest = expert_weights_sha256(config["expert"], skill)
+    check_expert_weights(entry, digest, f"{out}: {skill!r}")
+    with lock_folder(out), tempfile.TemporaryDirectory(dir=out, prefix=".verify-") as folder:
+        collect_episodes(Path(folder), skill, config, num_envs=1)
+        replay = read_episode(_episode_dir(Path(folder), 0))
+    stored = data[data[keys.EPISODE_ID] == 0]
+    for key in sorted(stored.keys(True, True), key=str):
+        if key not in replay.keys(True, True) or not torch.equal(replay[key], stored[key]):
+            raise ValueError(f"{out}: {skill!r} episode 0 replayed by the {config['expert']} expert that acts now "
+                             f"(weights {digest}) differs from the stored one in {key!r}: the dataset was collected "
+                             "by other weights or another version of the env")
+    card = read_card(out)
+    card["skills"][skill] = {**card["skills"][skill], WEIGHTS_DIGEST: digest}
+    write_card(out, card)
+    return digest
+
+
 @dataclass(frozen=True)
 class CollectConfig:
     """How each skill's demonstrations are collected: what the dataset card records per skill."""
@@ -270,6 +298,19 @@ class CollectConfig:
         check_fields(self)
 
 
+def verify_card(out: Path, skills: list[str]) -> None:
+    """``--verify-weights``: :func:`verify_expert_weights` for each of ``skills`` the card holds."""
+    collected = [skill for skill in skills if skill in read_card(out)["skills"]]
+    if not collected:
+        sys.exit(f"collect: none of {', '.join(skills)} is in {out / CARD}")
+    for skill in collected:
+        try:
+            digest = verify_expert_weights(out, skill)
+        except (ValueError, FolderLockedError) as err:
+            sys.exit(f"collect: {err}")
+        print(f"{skill:10s} episode 0 replays bit for bit; weights {digest or 'none (the tracker)'} recorded")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = ConfigParser(CollectConfig, description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="dataset folder (rerun to resume)")
@@ -283,7 +324,13 @@ def main(argv: list[str] | None = None) -> None:
                         "local Ray on 127.0.0.1)")
     parser.add_argument("--envs", type=positive_int, default=DEFAULT_NUM_ENVS,
                         help="humanoids each process steps together (one batched env; the data do not depend on it)")
+    parser.add_argument("--verify-weights", action="store_true",
+                        help="collect nothing: replay episode 0 of each collected skill with the expert that acts "
+                        "now, and record its weights' digest in the card if it matches the stored one bit for bit")
     settings, args = parser.parse_or_exit(sys.argv[1:] if argv is None else argv)
+    if args.verify_weights:
+        verify_card(args.out, args.skills)
+        return
     args.out.mkdir(parents=True, exist_ok=True)
     config = asdict(settings)
     start = time.perf_counter()

@@ -180,11 +180,12 @@ def test_end_with_clip_ends_kick_episodes_where_the_clip_ends(tmp_path):
     assert float(data["clip_time"].max()) <= 1.53 + 1 / 30
 
 
-def test_the_card_names_the_expert_weights_and_other_weights_are_refused(tmp_path):
+def test_the_card_names_the_expert_weights_and_other_weights_are_refused(tmp_path, monkeypatch):
     """A dataset is the record of the weights that acted: the card holds their digest, a card naming other weights
-    than those that would act now is refused (a re-shipped expert), and a card from before the digest is reused
-    with the report saying its weights were not recorded."""
+    than those that would act now is refused (a re-shipped expert), a card from before the digest is reused with
+    the report saying its weights were not recorded, and --verify-weights names them by replaying episode 0."""
     from mjhumanoid.experts import DeepMimicPolicy
+    from svae_torchrl.collect import main, verify_expert_weights
     from svae_torchrl.data import WEIGHTS_DIGEST
     from svae_torchrl.reproduce.demos import dataset_notes
 
@@ -204,3 +205,21 @@ def test_the_card_names_the_expert_weights_and_other_weights_are_refused(tmp_pat
     assert collect_skill(tmp_path, "jump", config)["num_steps"] == entry["num_steps"]
     assert "weights not recorded" in dataset_notes(tmp_path, ("jump",))[0]
     assert collect_skill(tmp_path / "tracked", "kick", {**config, "expert": "tracking"})[WEIGHTS_DIGEST] is None
+
+    # --verify-weights: episode 0 replays bit for bit with the weights acting now, so their digest is recorded
+    main(["--out", str(tmp_path), "--skills", "jump", "kick", "--verify-weights"])
+    assert json.loads(card_path.read_text())["skills"]["jump"][WEIGHTS_DIGEST] == digest
+    card_path.write_text(json.dumps(card))  # the card from before the digest, again
+    pretrained = DeepMimicPolicy.from_skill.__func__
+
+    def retrained(cls, skill):  # other weights: one output bias moved by 1e-3
+        actor = pretrained(cls, skill)
+        with torch.no_grad():
+            actor.output.bias[0] += 1e-3
+        return actor
+
+    monkeypatch.setattr(DeepMimicPolicy, "from_skill", classmethod(retrained))
+    with pytest.raises(ValueError, match="episode 0 replayed by the deepmimic expert that acts now .* differs"):
+        verify_expert_weights(tmp_path, "jump")
+    assert WEIGHTS_DIGEST not in json.loads(card_path.read_text())["skills"]["jump"]
+    assert not list(tmp_path.glob(".verify-*"))
