@@ -13,6 +13,7 @@ import json
 import random
 import shutil
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -65,6 +66,18 @@ class TrainResult:
     losses: dict[int, float] = field(default_factory=dict)
     evaluations: dict[int, dict[str, float]] = field(default_factory=dict)
     checkpoint: Path | None = None
+
+
+class TrainingClock:
+    """A run's training seconds summed over all its starts (each checkpoint carries those before it), so that a
+    resumed run's cost is the whole computation it kept; None once a start's time is unknown (a checkpoint from
+    before they were recorded)."""
+
+    def __init__(self, before: float | None = 0.0) -> None:
+        self.before, self.start = before, time.perf_counter()
+
+    def seconds(self) -> float | None:
+        return None if self.before is None else self.before + time.perf_counter() - self.start
 
 
 def seed_everything(seed: int) -> None:
@@ -263,6 +276,7 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
 
 
 def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_after: int | None) -> TrainResult:
+    clock = TrainingClock()
     seed_everything(config.seed)
     batches = batches or make_batches(config)
     loss = build_loss(config, batches.state_dim, batches.action_dim, fit_normalizer(config, batches),
@@ -274,7 +288,7 @@ def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_afte
     validation_set = make_eval_set(config, batches, "validation") if config.eval_interval else None
     path = Path(config.out_dir) / CHECKPOINT
     data_id = dataset_fingerprint(config.data, config.skills()) if config.data else ""
-    start = _restore(path, config, loss, optimiser, batches, data_id) if config.resume else 0
+    start, clock.before = _restore(path, config, loss, optimiser, batches, data_id) if config.resume else (0, 0.0)
     if config.resume:
         _truncate_csv_logs(Path(config.out_dir) / "logs" / "scalars", start)
     elif config.overwrite:  # only now, with the config and the data checked
@@ -321,9 +335,11 @@ def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_afte
         if (config.checkpoint_interval and step % config.checkpoint_interval == 0) or step == config.steps:
             save_checkpoint(path, {"step": step, "config": config.to_dict(), "model": loss.state_dict(),
                                    "optimiser": optimiser.state_dict(), "rng": global_rng_state(),
-                                   "sampler": batches.state_dict(), "data_fingerprint": data_id})
+                                   "sampler": batches.state_dict(), "data_fingerprint": data_id,
+                                   "train_s": clock.seconds()})
     if eval_set is not None:
-        write_final_evaluation(config, batches, loss, selection, eval_set, result.evaluations.get(config.steps))
+        write_final_evaluation(config, batches, loss, selection, eval_set, result.evaluations.get(config.steps),
+                               clock.seconds())
     return result
 
 
@@ -349,9 +365,10 @@ class Selection:
 
 
 def write_final_evaluation(config: TrainConfig, batches: CompositionBatches, loss: CVAELoss, selection: Selection,
-                           eval_set: EvalSet, last: dict[str, float] | None) -> Path:
+                           eval_set: EvalSet, last: dict[str, float] | None, train_s: float | None) -> Path:
     """``out_dir/final_eval.json``: the selected model's measures on the test windows (what the reproduction
-    reports), the last step's beside them, the selection and each skill's split, falls and drops."""
+    reports), the last step's beside them, the selection, each skill's split, falls and drops, and the training
+    seconds over all the run's starts (``train_s``, :class:`TrainingClock`)."""
     selected = build_loss(config, batches.state_dim, batches.action_dim)
     selected.load_state_dict(selection.model())
     splits = batches.splits or {}
@@ -362,7 +379,7 @@ def write_final_evaluation(config: TrainConfig, batches: CompositionBatches, los
         "held_out": bool(splits) and all(s.held_out for s in splits.values()),
         "train_on_complex": config.train_on_complex, "init_from": config.init_from,
         "test": evaluate(selected, eval_set, seed=config.seed), "last_step_test": last,
-        "splits": {skill: split.summary() for skill, split in splits.items()},
+        "splits": {skill: split.summary() for skill, split in splits.items()}, "train_s": train_s,
     }
     path = Path(config.out_dir) / FINAL_EVAL
     path.write_text(json.dumps(record, indent=1))
@@ -370,8 +387,9 @@ def write_final_evaluation(config: TrainConfig, batches: CompositionBatches, los
 
 
 def _restore(path: Path, config: TrainConfig, loss: CVAELoss, optimiser: torch.optim.Optimizer,
-             batches: CompositionBatches, data_id: str) -> int:
-    """Load the checkpoint into the model, optimiser, generators and sampler; returns its step."""
+             batches: CompositionBatches, data_id: str) -> tuple[int, float | None]:
+    """Load the checkpoint into the model, optimiser, generators and sampler; returns its step and the training
+    seconds before it (None: a checkpoint from before they were recorded)."""
     state = load_checkpoint(path)
     if state.get("data_fingerprint") != data_id:
         raise ValueError(f"{path} was trained on another dataset than --data {config.data!r} (its files' checksums "
@@ -389,7 +407,7 @@ def _restore(path: Path, config: TrainConfig, loss: CVAELoss, optimiser: torch.o
     optimiser.load_state_dict(state["optimiser"])
     set_global_rng_state(state["rng"])
     batches.load_state_dict(state["sampler"])
-    return int(state["step"])
+    return int(state["step"]), state.get("train_s")
 
 
 def _truncate_csv_logs(folder: Path, step: int) -> None:

@@ -18,6 +18,7 @@ import cv2
 import pytest
 from matplotlib.image import imread
 
+from mjhumanoid.experts import DeepMimicPolicy
 from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.presets import PRESETS
@@ -73,13 +74,17 @@ def test_every_stage_writes_a_valid_output(first):
     assert set(timings["stages"]) == STAGES and all(t >= 0 for t in timings["stages"].values())
     assert timings["render"]["render_fps"] > 0 and timings["render"]["frames"] == 5 * SMOKE.video_steps
     assert timings["total_s"] >= sum(timings["stages"].values())
+    trained = [v for v in timings["runs"].values() if v["status"] == "done"]
+    assert trained and all(0 < v["train_s"] <= v["wall_s"] for v in trained)  # the training process's own clock
 
     report = (out / "report.html").read_text()
     assert report.count("<video") == 2 and "data:image/png;base64," in report
-    assert "jump: expert deepmimic without root assist" in report
+    jump = DeepMimicPolicy.from_skill("jump").weights_sha256()[:12]
+    assert f"jump: expert deepmimic, weights sha256 {jump} without root assist" in report
     assert "action noise 0.015 x DeepMimic&#x27;s action-normaliser std per entry (stored: the noisy" in report
     assert "roll: expert tracking with the labelled root-assist wrench" in report
     assert "Stage wall times of this invocation: demos" in report and "frames/s" in report
+    assert f"core-hours over the {len(trained)} of {len(trained)} finished runs whose every start was timed" in report
     assert "Seed means against cvae" in report and "<td>composition_kl</td>" in report
     summary = (out / "summary.md").read_text()
     assert "| backflip | cvae | 1 |" in summary and "| backflip | composition_kl | 1 |" in summary
@@ -177,6 +182,8 @@ def test_a_rerun_skips_what_finished(first):
         "backflip/cvae/seed0", "backflip/composition_kl/seed0", "backflip/zeroshot/cvae/seed0",
         "backflip/bootstrap/cvae/seed0"]
     assert runs[BROKEN]["status"] == "failed"
+    assert all(v["train_s"] == json.loads((out / "runs" / k / "done.json").read_text())["train_s"] > 0
+               for k, v in runs.items() if v["skipped"])  # a skipped run keeps the time it was trained in
     assert (out / "report.html").is_file()
 
 

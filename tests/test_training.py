@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 import warnings
@@ -15,7 +16,7 @@ import torch
 from clip_windows import COMPLEX, SUBSKILLS, clip_episode
 
 from svae_torchrl.batches import CompositionBatches, EpisodeWindows
-from svae_torchrl.checkpoint import load_checkpoint
+from svae_torchrl.checkpoint import load_checkpoint, save_checkpoint
 from svae_torchrl.collect import collect_skill
 from svae_torchrl.config import OBJECTIVES, TrainConfig
 from svae_torchrl.config_cli import write_config_file
@@ -116,8 +117,18 @@ def test_a_resumed_run_on_collected_demos_repeats_the_uninterrupted_one_exactly(
     full = train(tiny(tmp_path / "full", *common))
     killed_config = tiny(tmp_path / "killed", *common)
     killed = train(killed_config, stop_after=3)
+    before = load_checkpoint(killed.checkpoint)
+    shutil.copytree(tmp_path / "killed", tmp_path / "untimed")
     resumed = train(dataclasses.replace(killed_config, resume=True))
     assert sorted(killed.losses) == [1, 2, 3] and resumed.losses == {s: full.losses[s] for s in (3, 4)}
+    # The training time counts every start: the resumed run's total includes the seconds before its checkpoint.
+    final = json.loads((tmp_path / "killed" / "final_eval.json").read_text())
+    assert final["train_s"] > before["train_s"] > 0
+    # A checkpoint from before the time was recorded: the total is unknown, not the last start's alone.
+    del before["train_s"]
+    save_checkpoint(tmp_path / "untimed" / "checkpoint.pt", before)
+    train(dataclasses.replace(killed_config, out_dir=str(tmp_path / "untimed"), resume=True))
+    assert json.loads((tmp_path / "untimed" / "final_eval.json").read_text())["train_s"] is None
     assert resumed.evaluations[4] == full.evaluations[4]
     state = load_checkpoint(resumed.checkpoint)
     assert len(state["sampler"]) == 4  # one generator per skill

@@ -113,9 +113,15 @@ def _run_notes(results: Sequence[RunResult]) -> list[str]:
     notes = [f"Training runs: {len(results)} planned, {len(done)} trained now, {len(skipped)} finished before "
              f"(skipped), {len(failed)} crashed."]
     notes += [f"CRASHED RUN {r.spec.id} ({r.where}): {r.tail}" for r in failed]
-    times = ", ".join(f"{r.spec.id} {r.wall_s:.0f} s" for r in results if r.finished)
-    if times:
-        notes.append(f"Training wall time per run (one process and one torch thread each): {times}.")
+    finished = [r for r in results if r.finished]
+    if finished:
+        times = ", ".join(f"{r.spec.id} " + (f"{r.train_s:.0f} s" if r.train_s is not None else
+                                             f"{r.wall_s:.0f} s after a resume (before it: not recorded)")
+                          for r in finished)
+        known = [r.train_s for r in finished if r.train_s is not None]
+        notes.append(f"Training time per run, summed over its starts (one process and one torch thread each): "
+                     f"{times}. In all {sum(known) / 3600:.2f} core-hours over the {len(known)} of "
+                     f"{len(finished)} finished runs whose every start was timed.")
     return notes
 
 
@@ -184,7 +190,8 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None, overrides: Sequ
 
     failed = [r for r in results if r.status == "failed"]
     timing = {"preset": preset.name, "stages": timings.stages, "total_s": time.perf_counter() - start,
-              "runs": {r.spec.id: {"status": r.status, "wall_s": r.wall_s, "skipped": r.status == "skipped"}
+              "runs": {r.spec.id: {"status": r.status, "wall_s": r.wall_s, "train_s": r.train_s,
+                                   "skipped": r.status == "skipped"}
                        for r in results},
               "render": {"frames": stats.frames, "render_s": stats.render_s, "encode_s": stats.encode_s,
                          "render_fps": stats.render_fps}}

@@ -20,11 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from svae_torchrl.presets import Preset
-from svae_torchrl.reproduce.runs import RunResult
+from svae_torchrl.reproduce.runs import FINAL_EVAL, RunResult
 
 __all__ = ["build_results", "curve", "curve_mean", "paired", "first_reaching", "verdict_text"]
 
-FINAL_EVAL = "final_eval.json"
 REFERENCE = "cvae"
 BOOTSTRAP_RESAMPLES = 10_000
 MIN_SEEDS = 5  # paired seeds a reading needs (at n = 5 Wilcoxon's smallest one-sided p is 1/32)

@@ -41,6 +41,7 @@ __all__ = ["RunSpec", "RunResult", "plan_runs", "base_config", "run_all", "DONE"
 
 TRAIN_MODULE = "svae_torchrl.training"  # run as python -m, so an installed package needs no checkout
 DONE, LOG, CHECKPOINT, SELECTED, CONFIG = "done.json", "train.log", "checkpoint.pt", "selected.pt", "config.json"
+FINAL_EVAL = "final_eval.json"  # written by svae_torchrl.training when a run finishes
 #: Rough time per step relative to cvae at the default model (measured here): longest runs start first.
 _RELATIVE_STEP_COST = {"cvae": 1.0, "composition_kl": 2.0, "variational_mi": 2.5, "nonvariational_mi": 3.0}
 _TAIL_LINES = 12
@@ -89,6 +90,7 @@ class RunResult:
     wall_s: float  # this run's training time (for a skipped run: when it was trained)
     returncode: int = 0
     tail: str = ""  # last lines of the log of a failed run
+    train_s: float | None = None  # training seconds over all the run's starts (None: unknown, see _train_s)
 
     @property
     def finished(self) -> bool:
@@ -211,7 +213,7 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
         return RunResult(spec, "failed", 0.0, 2, spec.error)
     done = _finished_before(spec)
     if done is not None:
-        return RunResult(spec, "skipped", float(done["wall_s"]))
+        return RunResult(spec, "skipped", float(done["wall_s"]), train_s=_train_s(done))
     config = write_config_file(spec.config, spec.out_dir / CONFIG)  # a stale done.json stays until replaced
     resume = "--resume" if (spec.out_dir / CHECKPOINT).is_file() else "--overwrite"
     cmd = [sys.executable, "-m", TRAIN_MODULE, "--config", str(config), resume]
@@ -224,10 +226,20 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
     wall = time.perf_counter() - start
     if code:
         return RunResult(spec, "failed", wall, code, _tail(spec.out_dir / LOG, offset))
+    final_eval = spec.out_dir / FINAL_EVAL
+    final = json.loads(final_eval.read_text()) if final_eval.is_file() else {}  # none without evaluations
     done = {"config": spec.record(), "wall_s": wall, "resumed": resume == "--resume",
-            "init_from_sha256": _init_digest(spec.config)}
+            "init_from_sha256": _init_digest(spec.config), "train_s": final.get("train_s")}
     atomic_write_json(spec.out_dir / DONE, done)
-    return RunResult(spec, "done", wall)
+    return RunResult(spec, "done", wall, train_s=_train_s(done))
+
+
+def _train_s(done: Mapping[str, object]) -> float | None:
+    """A finished run's training seconds over all its starts: as its training recorded them, or, for a run
+    finished before they were, its one start's wall time (None if it was resumed: the earlier starts are lost)."""
+    if "train_s" in done:
+        return done["train_s"]
+    return None if done.get("resumed") else float(done["wall_s"])
 
 
 @contextmanager
