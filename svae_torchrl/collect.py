@@ -51,11 +51,11 @@ from svae_torchrl.data import (
     STORED_ACTIONS,
     WEIGHTS_DIGEST,
     card_entry,
-    check_expert_weights,
     collected_with,
     load_skill,
     read_card,
     read_episode,
+    reuse_problem,
     save_episode,
     write_card,
     write_storage,
@@ -196,10 +196,14 @@ def _claim_partial(partial: Path, config: dict) -> None:
     settings = partial / "config.json"
     if settings.is_file():
         try:
-            before = collected_with(json.loads(settings.read_text()))
+            before = {WEIGHTS_DIGEST: None, **collected_with(json.loads(settings.read_text()))}  # the tracker's
         except json.JSONDecodeError:
             before = None  # cut by a crash while written before writes were atomic: nothing to trust
         saved = any(partial.glob("episode_*"))
+        if before is not None and saved and {**before, WEIGHTS_DIGEST: config[WEIGHTS_DIGEST]} == config != before:
+            raise ValueError(f"{partial} holds episodes collected by {config['expert']} weights "
+                             f"{before[WEIGHTS_DIGEST] or '(not recorded)'}, not by those acting now "
+                             f"({config[WEIGHTS_DIGEST]}); delete {partial} to start over")
         if before != config and saved:
             raise ValueError(f"{partial} holds episodes collected with {before}, not {config}; rerun with those "
                              f"settings to finish them, or delete {partial} to start over")
@@ -233,10 +237,8 @@ def _collect_skill(out: Path, skill: str, config: dict, *, workers: int, num_env
     previous = card["skills"].get(skill)
     digest = expert_weights_sha256(config["expert"], skill)
     if previous is not None:
-        before = collected_with(previous, config)
-        if before != config:
-            raise ValueError(f"{out}: {skill!r} was collected with {before}, not {config}; use another --out")
-        check_expert_weights(previous, digest, f"{out}: {skill!r}")
+        if problem := reuse_problem(previous, config, digest):
+            raise ValueError(f"{out}: {skill!r} {problem}; use another --out")
         return previous
     partial = out / PARTIAL / skill
     _claim_partial(partial, {**config, WEIGHTS_DIGEST: digest})
@@ -254,27 +256,43 @@ def _collect_skill(out: Path, skill: str, config: dict, *, workers: int, num_env
     return entry
 
 
+def _replay_matches(out: Path, skill: str, config: dict, data: TensorDict, digest: str | None) -> None:
+    """Replay every episode of ``config`` in scratch under ``out/.partial``; raise at the first stored entry that
+    differs from its replay."""
+    with tempfile.TemporaryDirectory(dir=out / PARTIAL, prefix=f"verify-{skill}-") as folder:
+        collect_episodes(Path(folder), skill, config)
+        ids = data[keys.EPISODE_ID]
+        for episode in range(config["episodes"]):
+            replay, stored = read_episode(_episode_dir(Path(folder), episode)), data[ids == episode]
+            differs = next((key for key in sorted(stored.keys(True, True), key=str)
+                            if key not in replay.keys(True, True) or not torch.equal(replay[key], stored[key])), None)
+            if differs is not None:
+                raise ValueError(f"{out}: {skill!r} episode {episode} replayed by the {config['expert']} expert "
+                                 f"that acts now (weights {digest}) differs from the stored one in {differs!r}: the "
+                                 "dataset was collected by other weights or another version of the env")
+
+
 def verify_expert_weights(out: Path, skill: str) -> str | None:
-    """Replay episode 0 of a collected skill with the expert that would act now and compare every stored entry
-    bit for bit (collection is deterministic): on a match, record the weights' digest in the card (so a card from
-    before the digest gains it) and return it (None: the tracker); otherwise raise, naming the first entry that
-    differs. A card naming other weights than those that replayed is refused."""
-    data, entry = load_skill(out, skill)
-    config = {**collected_with(entry, [f.name for f in fields(CollectConfig)]), "episodes": 1}
-    digest = expert_weights_sha256(config["expert"], skill)
-    check_expert_weights(entry, digest, f"{out}: {skill!r}")
-    with lock_folder(out), tempfile.TemporaryDirectory(dir=out, prefix=".verify-") as folder:
-        collect_episodes(Path(folder), skill, config, num_envs=1)
-        replay = read_episode(_episode_dir(Path(folder), 0))
-    stored = data[data[keys.EPISODE_ID] == 0]
-    for key in sorted(stored.keys(True, True), key=str):
-        if key not in replay.keys(True, True) or not torch.equal(replay[key], stored[key]):
-            raise ValueError(f"{out}: {skill!r} episode 0 replayed by the {config['expert']} expert that acts now "
-                             f"(weights {digest}) differs from the stored one in {key!r}: the dataset was collected "
-                             "by other weights or another version of the env")
-    card = read_card(out)
-    card["skills"][skill] = {**card["skills"][skill], WEIGHTS_DIGEST: digest}
-    write_card(out, card)
+    """Replay every episode of a collected skill with the expert that would act now and compare each stored
+    entry bit for bit (collection is deterministic): on a match, record the weights' digest in the card (so a card
+    from before the digest gains it) and return it (None: the tracker); otherwise raise, naming the first episode
+    and entry that differ. A match shows every stored action is what these weights give at its state (weights
+    that differ only where no stored state reaches would match too); a card naming other weights is refused."""
+    with lock_folder(out):
+        data, entry = load_skill(out, skill)
+        config = collected_with(entry, [f.name for f in fields(CollectConfig)])
+        digest = expert_weights_sha256(config["expert"], skill)
+        if problem := reuse_problem(entry, config, digest):
+            raise ValueError(f"{out}: {skill!r} {problem}")
+        (out / PARTIAL).mkdir(exist_ok=True)
+        try:
+            _replay_matches(out, skill, config, data, digest)
+        finally:
+            if not any((out / PARTIAL).iterdir()):
+                (out / PARTIAL).rmdir()
+        card = read_card(out)
+        card["skills"][skill] = {**entry, WEIGHTS_DIGEST: digest}
+        write_card(out, card)
     return digest
 
 
@@ -300,15 +318,16 @@ class CollectConfig:
 
 def verify_card(out: Path, skills: list[str]) -> None:
     """``--verify-weights``: :func:`verify_expert_weights` for each of ``skills`` the card holds."""
-    collected = [skill for skill in skills if skill in read_card(out)["skills"]]
-    if not collected:
-        sys.exit(f"collect: none of {', '.join(skills)} is in {out / CARD}")
-    for skill in collected:
-        try:
+    try:
+        collected = [skill for skill in skills if skill in read_card(out)["skills"]]
+        if not collected:
+            sys.exit(f"collect: none of {', '.join(skills)} is in {out / CARD}")
+        for skill in collected:
             digest = verify_expert_weights(out, skill)
-        except (ValueError, FolderLockedError) as err:
-            sys.exit(f"collect: {err}")
-        print(f"{skill:10s} episode 0 replays bit for bit; weights {digest or 'none (the tracker)'} recorded")
+            print(f"{skill:10s} every episode replays bit for bit; weights {digest or 'none (the tracker)'} "
+                  "recorded")
+    except (ValueError, OSError, FolderLockedError, RuntimeError) as err:  # corrupt files included
+        sys.exit(f"collect: {err}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -325,10 +344,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--envs", type=positive_int, default=DEFAULT_NUM_ENVS,
                         help="humanoids each process steps together (one batched env; the data do not depend on it)")
     parser.add_argument("--verify-weights", action="store_true",
-                        help="collect nothing: replay episode 0 of each collected skill with the expert that acts "
-                        "now, and record its weights' digest in the card if it matches the stored one bit for bit")
+                        help="collect nothing: replay every episode of each collected skill with the expert that "
+                        "acts now; record its weights' digest in the card if they match the stored ones bit for bit")
     settings, args = parser.parse_or_exit(sys.argv[1:] if argv is None else argv)
     if args.verify_weights:
+        if settings != CollectConfig():
+            sys.exit("collect: --verify-weights replays the settings the card records; give only --out and --skills")
         verify_card(args.out, args.skills)
         return
     args.out.mkdir(parents=True, exist_ok=True)

@@ -39,8 +39,8 @@ from svae_torchrl import keys
 from svae_torchrl.safe_files import CorruptFileError, atomic_write_json, read_tensors, write_tensors
 
 __all__ = ["CARD", "CONFIG_DEFAULTS", "FORMAT", "STORED_ACTIONS", "WEIGHTS_DIGEST", "CorruptFileError",
-           "DemoWindows", "DemosExperienceReplay", "card_entry", "check_expert_weights", "collected_with",
-           "load_skill", "read_card", "read_episode", "save_episode", "write_card", "write_storage"]
+           "DemoWindows", "DemosExperienceReplay", "card_entry", "collected_with",
+           "load_skill", "read_card", "read_episode", "reuse_problem", "save_episode", "write_card", "write_storage"]
 
 CARD = "card.json"
 FORMAT = "svae_torchrl.demos/2"  # version 1: torchrl ReplayBuffer.dumps folders (read through pickle)
@@ -67,12 +67,17 @@ def collected_with(config: dict, names: Sequence[str] | None = None) -> dict:
     return {k: full.get(k) for k in (full if names is None else names)}
 
 
-def check_expert_weights(entry: dict, digest: str | None, where: str) -> None:
-    """Refuse a card entry that records other expert weights than ``digest`` (those that would act now), so a
-    dataset is never reused after its expert changed; an entry from before the digest was recorded passes."""
+def reuse_problem(entry: dict, want: dict, digest: str | None) -> str | None:
+    """Why a collected skill's card ``entry`` cannot stand for a collection with the settings ``want`` by the
+    expert whose weights' digest is ``digest`` (other settings, or other recorded weights; an entry from before
+    the digest was recorded passes), else None."""
+    have = collected_with(entry, want)
+    if have != want:
+        return f"was collected with {have}, not {want}"
     if WEIGHTS_DIGEST in entry and entry[WEIGHTS_DIGEST] != digest:
-        raise ValueError(f"{where} was collected by {entry['expert']} weights {entry[WEIGHTS_DIGEST]}, but those "
-                         f"now shipped are {digest}; use another --out (or --demos) to collect with them")
+        return (f"was collected by {entry['expert']} weights {entry[WEIGHTS_DIGEST]}, not by those acting now "
+                f"({digest})")
+    return None
 
 
 def read_card(root: str | Path) -> dict:

@@ -27,10 +27,14 @@ from pathlib import Path
 
 from svae_torchrl.data import read_card
 
-__all__ = ["FolderLockedError", "LOCK", "PATH_FIELDS", "dataset_fingerprint", "lock_folder", "portable_config",
-           "used_output"]
+__all__ = ["CHECKPOINT", "FINAL_EVAL", "FolderLockedError", "LOCK", "PATH_FIELDS", "SELECTED", "dataset_fingerprint",
+           "lock_folder", "portable_config", "used_output"]
 
 LOCK = ".lock"
+#: What a training run leaves in its folder besides its logs.
+CHECKPOINT = "checkpoint.pt"  # the latest state (model, optimiser, generators, sampler, training seconds)
+SELECTED = "selected.pt"  # weights of the evaluation with the lowest validation generation MSE
+FINAL_EVAL = "final_eval.json"  # the selected model on the test windows (written when a run finishes)
 PATH_FIELDS = ("out_dir", "data", "init_from")  # the TrainConfig fields that are paths
 
 

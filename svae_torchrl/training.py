@@ -46,12 +46,17 @@ from svae_torchrl.modules import (
 )
 from svae_torchrl.normalizer import StateNormalizer
 from svae_torchrl.objectives import CompositionKLLoss, CVAELoss, NonVariationalMILoss, VariationalMILoss
-from svae_torchrl.run_folder import FolderLockedError, dataset_fingerprint, lock_folder, used_output
+from svae_torchrl.run_folder import (
+    CHECKPOINT,
+    FINAL_EVAL,
+    SELECTED,
+    FolderLockedError,
+    dataset_fingerprint,
+    lock_folder,
+    used_output,
+)
 from svae_torchrl.safe_files import DiskFullError, atomic_write_text
 
-CHECKPOINT = "checkpoint.pt"
-SELECTED = "selected.pt"  # weights of the evaluation with the lowest validation generation MSE
-FINAL_EVAL = "final_eval.json"  # the selected model on the test windows (written when a run finishes)
 # Fields a resumed run may change: they do not alter what is computed at a given step.
 # out_dir and data are where the run and its dataset lie, not what they are (the dataset is compared by content).
 _RESUMABLE_CHANGES = frozenset({"steps", "resume", "progress", "log_interval", "checkpoint_interval", "logger",
@@ -338,8 +343,7 @@ def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_afte
                                    "sampler": batches.state_dict(), "data_fingerprint": data_id,
                                    "train_s": clock.seconds()})
     if eval_set is not None:
-        write_final_evaluation(config, batches, loss, selection, eval_set, result.evaluations.get(config.steps),
-                               clock.seconds())
+        write_final_evaluation(config, batches, loss, selection, eval_set, result.evaluations.get(config.steps))
     return result
 
 
@@ -365,10 +369,9 @@ class Selection:
 
 
 def write_final_evaluation(config: TrainConfig, batches: CompositionBatches, loss: CVAELoss, selection: Selection,
-                           eval_set: EvalSet, last: dict[str, float] | None, train_s: float | None) -> Path:
+                           eval_set: EvalSet, last: dict[str, float] | None) -> Path:
     """``out_dir/final_eval.json``: the selected model's measures on the test windows (what the reproduction
-    reports), the last step's beside them, the selection, each skill's split, falls and drops, and the training
-    seconds over all the run's starts (``train_s``, :class:`TrainingClock`)."""
+    reports), the last step's beside them, the selection and each skill's split, falls and drops."""
     selected = build_loss(config, batches.state_dim, batches.action_dim)
     selected.load_state_dict(selection.model())
     splits = batches.splits or {}
@@ -379,7 +382,7 @@ def write_final_evaluation(config: TrainConfig, batches: CompositionBatches, los
         "held_out": bool(splits) and all(s.held_out for s in splits.values()),
         "train_on_complex": config.train_on_complex, "init_from": config.init_from,
         "test": evaluate(selected, eval_set, seed=config.seed), "last_step_test": last,
-        "splits": {skill: split.summary() for skill, split in splits.items()}, "train_s": train_s,
+        "splits": {skill: split.summary() for skill, split in splits.items()},
     }
     path = Path(config.out_dir) / FINAL_EVAL
     path.write_text(json.dumps(record, indent=1))

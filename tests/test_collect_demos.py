@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -183,13 +184,13 @@ def test_end_with_clip_ends_kick_episodes_where_the_clip_ends(tmp_path):
 def test_the_card_names_the_expert_weights_and_other_weights_are_refused(tmp_path, monkeypatch):
     """A dataset is the record of the weights that acted: the card holds their digest, a card naming other weights
     than those that would act now is refused (a re-shipped expert), a card from before the digest is reused with
-    the report saying its weights were not recorded, and --verify-weights names them by replaying episode 0."""
+    the report saying its weights were not recorded, and --verify-weights names them by replaying every episode."""
     from mjhumanoid.experts import DeepMimicPolicy
     from svae_torchrl.collect import main, verify_expert_weights
     from svae_torchrl.data import WEIGHTS_DIGEST
     from svae_torchrl.reproduce.demos import dataset_notes
 
-    config = {**CONFIG, "expert": "deepmimic", "noise_std": 0.0, "time_limit": 0.2, "episodes": 1}
+    config = {**CONFIG, "expert": "deepmimic", "noise_std": 0.0, "time_limit": 0.2, "episodes": 2}
     entry = collect_skill(tmp_path, "jump", config)
     digest = DeepMimicPolicy.from_skill("jump").weights_sha256()
     assert entry[WEIGHTS_DIGEST] == digest
@@ -198,17 +199,26 @@ def test_the_card_names_the_expert_weights_and_other_weights_are_refused(tmp_pat
     card = json.loads(card_path.read_text())
     card["skills"]["jump"][WEIGHTS_DIGEST] = "0" * 64
     card_path.write_text(json.dumps(card))
-    with pytest.raises(ValueError, match=f"weights {'0' * 64}, but those now shipped are {digest}"):
+    with pytest.raises(ValueError, match=re.escape(f"weights {'0' * 64}, not by those acting now ({digest})")):
         collect_skill(tmp_path, "jump", config)
     del card["skills"]["jump"][WEIGHTS_DIGEST]
     card_path.write_text(json.dumps(card))
     assert collect_skill(tmp_path, "jump", config)["num_steps"] == entry["num_steps"]
     assert "weights not recorded" in dataset_notes(tmp_path, ("jump",))[0]
-    assert collect_skill(tmp_path / "tracked", "kick", {**config, "expert": "tracking"})[WEIGHTS_DIGEST] is None
 
-    # --verify-weights: episode 0 replays bit for bit with the weights acting now, so their digest is recorded
-    main(["--out", str(tmp_path), "--skills", "jump", "kick", "--verify-weights"])
+    # --verify-weights: every episode replays bit for bit with the weights acting now, so their digest is recorded
+    main(["--out", str(tmp_path), "--skills", "jump", "--verify-weights"])
     assert json.loads(card_path.read_text())["skills"]["jump"][WEIGHTS_DIGEST] == digest
+    with pytest.raises(SystemExit, match="give only --out and --skills"):
+        main(["--out", str(tmp_path), "--verify-weights", "--seed", "4"])  # the card's settings are replayed
+    tracked = tmp_path / "tracked"
+    collect_skill(tracked, "kick", {**config, "expert": "tracking"})
+    untimed = json.loads((tracked / "card.json").read_text())
+    del untimed["skills"]["kick"][WEIGHTS_DIGEST]
+    (tracked / "card.json").write_text(json.dumps(untimed))
+    main(["--out", str(tracked), "--verify-weights"])
+    assert json.loads((tracked / "card.json").read_text())["skills"]["kick"][WEIGHTS_DIGEST] is None  # no weights
+
     card_path.write_text(json.dumps(card))  # the card from before the digest, again
     pretrained = DeepMimicPolicy.from_skill.__func__
 
@@ -222,4 +232,31 @@ def test_the_card_names_the_expert_weights_and_other_weights_are_refused(tmp_pat
     with pytest.raises(ValueError, match="episode 0 replayed by the deepmimic expert that acts now .* differs"):
         verify_expert_weights(tmp_path, "jump")
     assert WEIGHTS_DIGEST not in json.loads(card_path.read_text())["skills"]["jump"]
-    assert not list(tmp_path.glob(".verify-*"))
+    assert not (tmp_path / ".partial").exists()  # the replay's scratch is gone
+
+
+def test_a_partial_collection_by_other_weights_is_refused_and_the_trackers_resumes(tmp_path):
+    """Episodes saved before the card recorded weights: the tracker's (no weights) resume; a network expert's
+    partial naming other weights is refused with what to do."""
+    from svae_torchrl.data import WEIGHTS_DIGEST
+
+    def interrupt(episode: int) -> None:
+        raise KeyboardInterrupt
+
+    for skill, expert, recorded in (("kick", "tracking", None), ("jump", "deepmimic", "0" * 64)):
+        config = {**CONFIG, "expert": expert, "noise_std": 0.0, "time_limit": 0.2, "episodes": 2}
+        with pytest.raises(KeyboardInterrupt):
+            collect_skill(tmp_path, skill, config, on_episode=interrupt)
+        settings = tmp_path / ".partial" / skill / "config.json"
+        saved = json.loads(settings.read_text())
+        if recorded is None:
+            del saved[WEIGHTS_DIGEST]  # written before partial collections recorded the digest
+        else:
+            saved[WEIGHTS_DIGEST] = recorded
+        settings.write_text(json.dumps(saved))
+        if recorded is None:
+            assert collect_skill(tmp_path, skill, config)["lengths"] == [6, 6]
+        else:
+            with pytest.raises(ValueError, match=f"collected by deepmimic weights {recorded}, not by those acting "
+                                                 "now .*; delete .* to start over"):
+                collect_skill(tmp_path, skill, config)

@@ -77,7 +77,7 @@ def test_the_reproduction_passes_noise_and_the_stored_action_to_the_card(tmp_pat
     tampered = read_card(tmp_path)
     tampered["skills"][network][WEIGHTS_DIGEST] = "0" * 64  # collected by other weights than those shipped now
     write_card(tmp_path, tampered)
-    with pytest.raises(ValueError, match="now shipped"):
+    with pytest.raises(ValueError, match="not by those acting now"):
         collect(tmp_path, preset, env)
     with pytest.raises(ValueError, match="preset asks for"):
         collect(tmp_path, preset.replace(demos=DemoSpec(episodes=1, time_limit=0.2, noise_std=0.1,

@@ -23,16 +23,16 @@ from svae_torchrl.config import TrainConfig
 from svae_torchrl.config_cli import write_config_file
 from svae_torchrl.presets import PRESETS
 from svae_torchrl.reproduce.runs import (
-    CHECKPOINT,
     CONFIG,
     DONE,
     RunSpec,
     _finished_before,
+    _train_s,
     execute,
     plan_runs,
     run_all,
 )
-from svae_torchrl.run_folder import FolderLockedError, lock_folder
+from svae_torchrl.run_folder import CHECKPOINT, FolderLockedError, lock_folder
 from svae_torchrl.training import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -195,3 +195,11 @@ def test_a_run_as_a_ray_task_trains_what_it_trains_inline(two_datasets, tmp_path
     assert metrics
     for path in metrics:
         assert (remote.spec.out_dir / path).read_text() == (inline.spec.out_dir / path).read_text(), path
+
+
+def test_a_runs_training_time_counts_every_start_or_is_unknown():
+    """done.json from before train_s: one start's wall time is the whole run's, a resumed run's is unknown."""
+    assert _train_s({"wall_s": 12.0, "resumed": False}) == 12.0
+    assert _train_s({"wall_s": 12.0, "resumed": True}) is None
+    assert _train_s({"wall_s": 12.0, "resumed": True, "train_s": 30.5}) == 30.5  # its checkpoints' record
+    assert _train_s({"wall_s": 12.0, "resumed": True, "train_s": None}) is None  # resumed from an untimed one

@@ -122,13 +122,12 @@ def test_a_resumed_run_on_collected_demos_repeats_the_uninterrupted_one_exactly(
     resumed = train(dataclasses.replace(killed_config, resume=True))
     assert sorted(killed.losses) == [1, 2, 3] and resumed.losses == {s: full.losses[s] for s in (3, 4)}
     # The training time counts every start: the resumed run's total includes the seconds before its checkpoint.
-    final = json.loads((tmp_path / "killed" / "final_eval.json").read_text())
-    assert final["train_s"] > before["train_s"] > 0
+    assert load_checkpoint(resumed.checkpoint)["train_s"] > before["train_s"] > 0
     # A checkpoint from before the time was recorded: the total is unknown, not the last start's alone.
     del before["train_s"]
     save_checkpoint(tmp_path / "untimed" / "checkpoint.pt", before)
-    train(dataclasses.replace(killed_config, out_dir=str(tmp_path / "untimed"), resume=True))
-    assert json.loads((tmp_path / "untimed" / "final_eval.json").read_text())["train_s"] is None
+    untimed = train(dataclasses.replace(killed_config, out_dir=str(tmp_path / "untimed"), resume=True))
+    assert load_checkpoint(untimed.checkpoint)["train_s"] is None
     assert resumed.evaluations[4] == full.evaluations[4]
     state = load_checkpoint(resumed.checkpoint)
     assert len(state["sampler"]) == 4  # one generator per skill
@@ -189,7 +188,8 @@ def test_checkpoints_are_plain_and_resuming_with_another_config_fails(tmp_path):
     train(config, clip_batches(config))
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert state["step"] == 2 and TrainConfig.from_dict(state["config"]) == config
-    assert set(state) == {"step", "config", "model", "optimiser", "rng", "sampler", "data_fingerprint", "sha256"}
+    assert set(state) == {"step", "config", "model", "optimiser", "rng", "sampler", "data_fingerprint", "train_s",
+                          "sha256"}
     assert not list(tmp_path.glob(".checkpoint.pt.*"))  # no temporary file left behind
     changed = dataclasses.replace(config, lr=1e-2, resume=True)
     with pytest.raises(ValueError, match=r"different config: \['lr'\] differ"):

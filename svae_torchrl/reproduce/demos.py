@@ -19,7 +19,7 @@ from mjhumanoid.experts.acting import expert_weights_sha256
 from mjhumanoid.tasks import CONTROL_TIMESTEP
 from svae_torchrl.collect import CollectConfig
 from svae_torchrl.config_cli import write_config_file
-from svae_torchrl.data import CARD, WEIGHTS_DIGEST, check_expert_weights, collected_with, read_card
+from svae_torchrl.data import CARD, WEIGHTS_DIGEST, collected_with, read_card, reuse_problem
 from svae_torchrl.presets import Preset, parse_expert
 
 __all__ = ["collect", "check_windows", "dataset_notes"]
@@ -34,11 +34,9 @@ def _missing(root: Path, preset: Preset) -> list[str]:
         want, have = preset.demos.collect_config(skill), card.get(skill)
         if have is None:
             missing.append(skill)
-        elif collected_with(have, want) != want:
-            raise ValueError(f"{root}: {skill!r} was collected with {collected_with(have, want)}, but the "
-                             f"preset asks for {want}; use another --out or --demos")
-        else:
-            check_expert_weights(have, expert_weights_sha256(want["expert"], skill), f"{root}: {skill!r}")
+        elif problem := reuse_problem(have, want, expert_weights_sha256(want["expert"], skill)):
+            raise ValueError(f"{root}: {skill!r} {problem}, but the preset asks for those; use another --out or "
+                             "--demos")
     return missing
 
 

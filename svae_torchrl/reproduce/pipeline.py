@@ -22,9 +22,9 @@ from svae_torchrl.report import write_report
 from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
 from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_heldout_figure
 from svae_torchrl.reproduce.results_json import build_results, results_html, verdict_text
-from svae_torchrl.reproduce.runs import CHECKPOINT, RunResult, base_config, plan_runs, run_all
+from svae_torchrl.reproduce.runs import RunResult, base_config, plan_runs, run_all
 from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
-from svae_torchrl.run_folder import lock_folder
+from svae_torchrl.run_folder import CHECKPOINT, lock_folder
 
 __all__ = ["reproduce", "child_env"]
 
@@ -116,7 +116,7 @@ def _run_notes(results: Sequence[RunResult]) -> list[str]:
     finished = [r for r in results if r.finished]
     if finished:
         times = ", ".join(f"{r.spec.id} " + (f"{r.train_s:.0f} s" if r.train_s is not None else
-                                             f"{r.wall_s:.0f} s after a resume (before it: not recorded)")
+                                             f"{r.wall_s:.0f} s in its last start (earlier starts not timed)")
                           for r in finished)
         known = [r.train_s for r in finished if r.train_s is not None]
         notes.append(f"Training time per run, summed over its starts (one process and one torch thread each): "

@@ -30,18 +30,18 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.config import TrainConfig
 from svae_torchrl.config_cli import write_config_file
 from svae_torchrl.presets import Preset
 from svae_torchrl.ray_backend import ray_tasks
-from svae_torchrl.run_folder import PATH_FIELDS, portable_config
+from svae_torchrl.run_folder import CHECKPOINT, PATH_FIELDS, SELECTED, portable_config
 from svae_torchrl.safe_files import atomic_write_json, sha256_of
 
 __all__ = ["RunSpec", "RunResult", "plan_runs", "base_config", "run_all", "DONE", "CONFIG"]
 
 TRAIN_MODULE = "svae_torchrl.training"  # run as python -m, so an installed package needs no checkout
-DONE, LOG, CHECKPOINT, SELECTED, CONFIG = "done.json", "train.log", "checkpoint.pt", "selected.pt", "config.json"
-FINAL_EVAL = "final_eval.json"  # written by svae_torchrl.training when a run finishes
+DONE, LOG, CONFIG = "done.json", "train.log", "config.json"
 #: Rough time per step relative to cvae at the default model (measured here): longest runs start first.
 _RELATIVE_STEP_COST = {"cvae": 1.0, "composition_kl": 2.0, "variational_mi": 2.5, "nonvariational_mi": 3.0}
 _TAIL_LINES = 12
@@ -226,17 +226,17 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
     wall = time.perf_counter() - start
     if code:
         return RunResult(spec, "failed", wall, code, _tail(spec.out_dir / LOG, offset))
-    final_eval = spec.out_dir / FINAL_EVAL
-    final = json.loads(final_eval.read_text()) if final_eval.is_file() else {}  # none without evaluations
     done = {"config": spec.record(), "wall_s": wall, "resumed": resume == "--resume",
-            "init_from_sha256": _init_digest(spec.config), "train_s": final.get("train_s")}
+            "init_from_sha256": _init_digest(spec.config),
+            "train_s": load_checkpoint(spec.out_dir / CHECKPOINT).get("train_s")}  # the final step's checkpoint
     atomic_write_json(spec.out_dir / DONE, done)
     return RunResult(spec, "done", wall, train_s=_train_s(done))
 
 
 def _train_s(done: Mapping[str, object]) -> float | None:
-    """A finished run's training seconds over all its starts: as its training recorded them, or, for a run
-    finished before they were, its one start's wall time (None if it was resumed: the earlier starts are lost)."""
+    """A finished run's training seconds over all its starts, as its final checkpoint recorded them (None: one
+    start was from a checkpoint written before they were); for a run finished before then, its one start's wall
+    time, or None if it was resumed (the earlier starts' time is lost)."""
     if "train_s" in done:
         return done["train_s"]
     return None if done.get("resumed") else float(done["wall_s"])
