@@ -200,10 +200,11 @@ def _claim_partial(partial: Path, config: dict) -> None:
         except json.JSONDecodeError:
             before = None  # cut by a crash while written before writes were atomic: nothing to trust
         saved = any(partial.glob("episode_*"))
-        if before is not None and saved and {**before, WEIGHTS_DIGEST: config[WEIGHTS_DIGEST]} == config != before:
+        digest = config.get(WEIGHTS_DIGEST)
+        if before is not None and saved and {**before, WEIGHTS_DIGEST: digest} == config != before:
             raise ValueError(f"{partial} holds episodes collected by {config['expert']} weights "
-                             f"{before[WEIGHTS_DIGEST] or '(not recorded)'}, not by those acting now "
-                             f"({config[WEIGHTS_DIGEST]}); delete {partial} to start over")
+                             f"{before[WEIGHTS_DIGEST] or '(not recorded)'}, not by those acting now ({digest}); "
+                             f"delete {partial} to start over")
         if before != config and saved:
             raise ValueError(f"{partial} holds episodes collected with {before}, not {config}; rerun with those "
                              f"settings to finish them, or delete {partial} to start over")
