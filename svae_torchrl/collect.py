@@ -196,16 +196,16 @@ def _claim_partial(partial: Path, config: dict) -> None:
     settings = partial / "config.json"
     if settings.is_file():
         try:
-            before = {WEIGHTS_DIGEST: None, **collected_with(json.loads(settings.read_text()))}  # the tracker's
+            # settings from before the digest was recorded read as the tracker's (no weights)
+            before = {WEIGHTS_DIGEST: None, **collected_with(json.loads(settings.read_text()))}
         except json.JSONDecodeError:
             before = None  # cut by a crash while written before writes were atomic: nothing to trust
-        saved = any(partial.glob("episode_*"))
-        digest = config.get(WEIGHTS_DIGEST)
-        if before is not None and saved and {**before, WEIGHTS_DIGEST: digest} == config != before:
-            raise ValueError(f"{partial} holds episodes collected by {config['expert']} weights "
-                             f"{before[WEIGHTS_DIGEST] or '(not recorded)'}, not by those acting now ({digest}); "
-                             f"delete {partial} to start over")
-        if before != config and saved:
+        if before != config and any(partial.glob("episode_*")):
+            digest = config.get(WEIGHTS_DIGEST)
+            if before is not None and {**before, WEIGHTS_DIGEST: digest} == config:  # only the weights differ
+                raise ValueError(f"{partial} holds episodes collected by {config['expert']} weights "
+                                 f"{before[WEIGHTS_DIGEST] or '(not recorded)'}, not by those acting now ({digest}); "
+                                 f"delete {partial} to start over")
             raise ValueError(f"{partial} holds episodes collected with {before}, not {config}; rerun with those "
                              f"settings to finish them, or delete {partial} to start over")
     partial.mkdir(parents=True, exist_ok=True)
