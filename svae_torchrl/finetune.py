@@ -23,8 +23,10 @@ terms decay. This module continues DeepMimic's own PPO in mjhumanoid, from the p
 ``init_from`` says where the actor and critic start: ``"deepmimic"`` (the skill's own DeepMimic actor and
 critic), ``"deepmimic:SKILL"`` (another skill's, for a clip DeepMimic ships no policy for), or
 ``"residual:SKILL"`` (a :class:`~mjhumanoid.experts.residual_policy.ResidualPolicy`: the clip tracker's action
-plus a correction network that starts at zero, its hidden layers and the critic from SKILL's). Episodes of a
-clip that does not loop (kick) end where the clip ends, as in DeepMimic.
+plus a correction network that starts at zero, its hidden layers and the critic from SKILL's). ``init_actor`` /
+``init_critic`` then load state-dict files into those networks (a run's ``best.pt``, a shipped expert's ``.pt``),
+to continue from a selected actor in a new run. Episodes of a clip that does not loop (kick) end where the clip
+ends, as in DeepMimic.
 
 Every ``eval_interval`` iterations the deterministic (mean) actor runs ``eval_seconds`` from phase 0 and from
 ``eval_random_starts`` seeded clip times; a run's reward is summed and divided by the full horizon, so a fall
@@ -74,7 +76,7 @@ from svae_torchrl.checkpoint import (
 from svae_torchrl.config_cli import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, check_fields
 from svae_torchrl.envs import make_worker_env
 from svae_torchrl.ray_backend import BACKENDS, UNBOUNDED_FRAMES, ray_init_config
-from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json
+from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json, sha256_of
 
 __all__ = ["EXPLORATORY", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead",
            "SeededWorkerCollector", "evaluate_policy", "finetune", "initial_networks", "make_actor", "make_critic"]
@@ -98,6 +100,8 @@ class FinetuneConfig:
 
     skill: str = "walk"
     init_from: str = "deepmimic"  # "deepmimic", "deepmimic:SKILL" or "residual:SKILL" (see the module doc)
+    init_actor: str = ""  # a state-dict file loaded into init_from's actor (a run's best.pt); empty: none
+    init_critic: str = ""  # the same for its critic
     iterations: PositiveInt = 40
     frames_per_batch: PositiveInt = 4096  # DeepMimic's BatchSize
     workers: PositiveInt = 2  # collector workers (processes, or Ray actors)
@@ -139,6 +143,10 @@ class FinetuneConfig:
                              f"got {self.init_from!r}")
         if source not in SKILLS:
             raise ValueError(f"init_from {self.init_from!r}: DeepMimic ships actors for {', '.join(SKILLS)} only")
+        for name in ("init_actor", "init_critic"):
+            path = getattr(self, name)
+            if path and not Path(path).is_file():
+                raise ValueError(f"{name} {path!r} is not a file")
         if self.frames_per_batch % (self.workers * self.envs_per_worker):
             raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must divide among {self.workers} workers x "
                              f"{self.envs_per_worker} envs")
@@ -192,6 +200,13 @@ def initial_networks(config: FinetuneConfig) -> tuple[DeepMimicPolicy, DeepMimic
     actor, critic = DeepMimicPolicy.from_skill(source), DeepMimicCritic.from_skill(source)
     if kind == "residual":
         actor = ResidualPolicy.for_clip(load_catalogue()[config.skill].clip, warm_start=actor)
+    for network, path in ((actor, config.init_actor), (critic, config.init_critic)):
+        if path:
+            try:
+                network.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+            except RuntimeError as err:  # other keys or shapes: say which network init_from built
+                raise ValueError(f"{path} does not fit the {type(network).__name__} of init_from "
+                                 f"{config.init_from!r}: {err}") from None
     return actor, critic
 
 
@@ -284,7 +299,9 @@ _RESUMABLE_CHANGES = ("iterations", "checkpoint_interval", "resume", "progress",
 
 #: Fields added since checkpoints were first written, and the value each had then, read off an older config.
 _IMPLIED_BEFORE: dict[str, Callable[[dict], object]] = {"critic_epochs": lambda saved: saved["epochs"],
-                                                        "precision": lambda saved: "float32"}
+                                                        "precision": lambda saved: "float32",
+                                                        "init_actor": lambda saved: "",
+                                                        "init_critic": lambda saved: ""}
 
 
 @dataclass
@@ -370,6 +387,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
         run = _RunState(0, 0, first["score"], copy.deepcopy(policy.state_dict()),
                         [{"iteration": 0, "frames": 0, **first}], {0: first})
     wall_before = run.wall_s
+    _write_state(out / "best.pt", run.best_state)  # a run stopped mid-way still has its selected actor
     collector = _collector(config, actor, run.generation) if run.iteration < config.iterations else None
     bar = tqdm(total=config.iterations, initial=run.iteration, desc=f"PPO {config.skill}", unit="it",
                disable=not config.progress)
@@ -423,6 +441,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                 if evaluation["score"] > run.best_score:
                     run.best_score, run.best_state = evaluation["score"], copy.deepcopy(policy.state_dict())
                     run.best_iteration = iteration
+                    _write_state(out / "best.pt", run.best_state)
             run.rows.append(row)
             run.iteration, run.wall_s = iteration, wall_before + time.perf_counter() - launched
             _write_log(out / "log.csv", run.rows)
@@ -439,21 +458,27 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             collector.shutdown()
     result = FinetuneResult(evaluations=run.evaluations, best_iteration=run.best_iteration,
                             best_weights=out / "best.pt", last_weights=out / "last.pt", card=out / "card.json")
-    for path, state in ((result.best_weights, run.best_state), (result.last_weights, policy.state_dict())):
-        buffer = io.BytesIO()
-        torch.save(state, buffer)
-        atomic_write_bytes(path, buffer.getbuffer())
+    _write_state(result.last_weights, policy.state_dict())
     atomic_write_json(result.card, {
         "skill": config.skill, "policy": type(policy).__name__,
         "command": "python scripts/finetune_policy.py " + " ".join(
             f"--{k} {v}" for k, v in asdict(config).items() if v != getattr(FinetuneConfig, k)
             and k not in ("resume", "progress")),
         "config": asdict(config), "eval_starts": starts, "resumed": run.generation,
+        **{f"{name}_sha256": sha256_of(Path(path).read_bytes()) for name in ("init_actor", "init_critic")
+           if (path := getattr(config, name))},
         "pretrained": run.evaluations[0], "best_iteration": run.best_iteration,
         "best": run.evaluations.get(run.best_iteration, run.evaluations[0]),
         "frames": config.iterations * config.frames_per_batch, "wall_s": run.wall_s,
     })
     return result
+
+
+def _write_state(path: Path, state: dict) -> None:
+    """A state dict to ``path``, atomically (a reader never sees half a file)."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(path, buffer.getbuffer())
 
 
 def _policy_lag(batch: TensorDictBase, policy: nn.Module) -> float:

@@ -127,6 +127,14 @@ def test_a_stopped_run_resumes_from_its_checkpoint_and_refuses_other_settings(tm
         finetune(config(iterations=3))
     with pytest.raises(ValueError, match="actor_lr"):
         finetune(config(iterations=3, actor_lr=1e-3, resume=True))
+    # best.pt is written whenever the selection changes, and again from a checkpoint: a run stopped between
+    # checkpoints still has its selected actor.
+    assert torch.equal(torch.load(tmp_path / "best.pt", weights_only=True)["output.weight"],
+                       saved["best_state"]["output.weight"])
+    (tmp_path / "best.pt").unlink()
+    finetune(config(resume=True))  # at its last iteration already: nothing to train
+    assert torch.equal(torch.load(tmp_path / "best.pt", weights_only=True)["output.weight"],
+                       saved["best_state"]["output.weight"])
     result = finetune(config(iterations=3, resume=True))
     with (tmp_path / "log.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -231,3 +239,22 @@ def test_bfloat16_updates_compute_the_float32_losses_to_rounding(tmp_path):
     assert first["bfloat16"] == pytest.approx(first["float32"], rel=0.02)
     assert np.isfinite(float(logs["bfloat16"][2]["loss_objective"]))
     assert float(logs["bfloat16"][3]["drift_from_pretrained"]) > 1e-4
+
+
+def test_init_actor_and_critic_load_state_dict_files_into_the_networks_init_from_builds(tmp_path):
+    actor, critic = initial_networks(FinetuneConfig(skill="backflip"))
+    with torch.no_grad():
+        actor.output.bias.add_(0.25)
+        critic.output.bias.add_(1.0)
+    torch.save(actor.state_dict(), tmp_path / "actor.pt")
+    torch.save(critic.state_dict(), tmp_path / "critic.pt")
+    config = FinetuneConfig(skill="backflip", init_actor=str(tmp_path / "actor.pt"),
+                            init_critic=str(tmp_path / "critic.pt"))
+    loaded_actor, loaded_critic = initial_networks(config)
+    assert loaded_actor.weights_sha256() == actor.weights_sha256()
+    assert torch.equal(loaded_critic.output.bias, critic.output.bias)
+    assert not torch.equal(loaded_actor.output.bias, DeepMimicPolicy.from_skill("backflip").output.bias)
+    with pytest.raises(ValueError, match="not a file"):
+        FinetuneConfig(skill="backflip", init_actor=str(tmp_path / "missing.pt"))
+    with pytest.raises(ValueError, match="does not fit the DeepMimicPolicy"):  # a critic's weights for the actor
+        initial_networks(FinetuneConfig(skill="backflip", init_actor=str(tmp_path / "critic.pt")))
