@@ -10,6 +10,10 @@ contender's frames/s, the ratios 2 processes / 1 process and Ray 2 / Ray 1, and 
 and range of each over the rounds. Targets: 2 processes >= 1.8x 1; Ray 2 workers >= 1.6x 1. Ratios mean something
 only on a machine with 2 idle cores: read them next to the load average.
 
+Each round also measures the machine's own ceiling: bare physics (``mj_step`` x 8 per control step from clip
+states, no env, no policy, no torch) in 1 and 2 processes started together; "bare physics 2 / 1" is how far two
+cores scale for this work whatever the code around it (shared caches and memory, a VM's cores).
+
     python scripts/bench_scaleout.py                 # about 2-3 minutes
     python scripts/bench_scaleout.py --quick         # a check that it runs (1 round, few episodes)
 """
@@ -17,6 +21,7 @@ only on a machine with 2 idle cores: read them next to the load average.
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import shutil
 import statistics
@@ -25,8 +30,12 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+import mujoco
+import numpy as np
 import torch
 
+import mjhumanoid
+from mjhumanoid.catalogue import load_catalogue
 from svae_torchrl import keys
 from svae_torchrl.arg_types import one_of, positive_float, positive_int
 from svae_torchrl.collect import CollectConfig, make_episode_collector
@@ -37,6 +46,7 @@ from svae_torchrl.ray_backend import ray_init_config
 CONTENDERS = (("process", 1), ("process", 2), ("ray", 1), ("ray", 2))
 SETTLE_S = 2.0  # pause after each contender, so that its workers have exited before the next one starts
 RATIOS = {"2 processes / 1": (("process", 2), ("process", 1)), "Ray 2 / Ray 1": (("ray", 2), ("ray", 1))}
+CEILING = "bare physics 2 / 1"  # the machine's own scaling for this work
 
 
 def frames_per_second(skill: str, config: dict, backend: str, workers: int, num_envs: int, episodes: int) -> float:
@@ -64,6 +74,35 @@ def frames_per_second(skill: str, config: dict, backend: str, workers: int, num_
     raise RuntimeError("the collector stopped early")
 
 
+def _bare_physics(clip: str, steps: int, start, seconds) -> None:  # runs in a spawned process
+    """``steps`` control steps of bare physics from clip states, timed from ``start`` (a barrier) into ``seconds``."""
+    env = mjhumanoid.load(clip)
+    m, d, c = env.physics.model.ptr, env.physics.data.ptr, env.task.clip
+    times = np.arange(steps) * env.control_timestep() % c.cycle_time
+    states = [(c.qpos(t), c.qvel(t)) for t in times]
+    start.wait(timeout=120)
+    began = time.perf_counter()
+    for qpos, qvel in states:
+        d.qpos[:], d.qvel[:] = qpos, qvel
+        mujoco.mj_step(m, d, env._n_sub_steps)
+    seconds.put(time.perf_counter() - began)
+
+
+def bare_physics_rate(clip: str, processes: int, steps: int) -> float:
+    """Control steps/s of bare physics summed over ``processes`` processes running at once."""
+    ctx = multiprocessing.get_context("spawn")
+    start, seconds = ctx.Barrier(processes), ctx.Queue()
+    workers = [ctx.Process(target=_bare_physics, args=(clip, steps, start, seconds)) for _ in range(processes)]
+    for w in workers:
+        w.start()
+    try:
+        elapsed = [seconds.get(timeout=600) for _ in workers]
+    finally:
+        for w in workers:
+            w.join(timeout=60)
+    return processes * steps / max(elapsed)
+
+
 def _remove(folder: Path, wait_s: float = 10.0) -> None:
     """Remove Ray's session folder, retrying while its exiting processes still write into it."""
     deadline = time.monotonic() + wait_s
@@ -84,10 +123,13 @@ def main() -> None:
     parser.add_argument("--envs", type=positive_int, default=4, help="humanoids per worker (one batched env)")
     parser.add_argument("--time-limit", type=positive_float, default=2.0, help="seconds per episode")
     parser.add_argument("--rounds", type=positive_int, default=3)
+    parser.add_argument("--physics-steps", type=positive_int, default=10000,
+                        help="control steps per process of the bare-physics ceiling")
     parser.add_argument("--quick", action="store_true", help="1 round of 8 episodes of 1 s: checks that it runs")
     args = parser.parse_args()
     if args.quick:
-        args.rounds, args.episodes, args.time_limit = 1, 8, 1.0
+        args.rounds, args.episodes, args.time_limit, args.physics_steps = 1, 8, 1.0, 1000
+    clip = load_catalogue()[args.skill].clip
     config = collected_with(asdict(CollectConfig(expert=args.expert, time_limit=args.time_limit)))
 
     import ray  # one local Ray for every Ray contender: its start is not part of any measurement
@@ -99,7 +141,8 @@ def main() -> None:
     print(f"{args.skill}, expert {args.expert}, {args.envs} humanoids per worker, {args.episodes} timed episodes "
           f"of {args.time_limit:g} s per contender, {args.rounds} round(s), {os.cpu_count()} cores")
     rates: dict[tuple[str, int], list[float]] = {c: [] for c in CONTENDERS}
-    ratios: dict[str, list[float]] = {name: [] for name in RATIOS}
+    ratios: dict[str, list[float]] = {name: [] for name in (*RATIOS, CEILING)}
+    bare: dict[int, list[float]] = {1: [], 2: []}  # control steps/s of bare physics in 1 and 2 processes
     loads = []
     try:
         for r in range(args.rounds):
@@ -108,10 +151,14 @@ def main() -> None:
                 rates[backend, workers].append(frames_per_second(args.skill, config, backend, workers, args.envs,
                                                                  args.episodes))
                 time.sleep(SETTLE_S)
+            for n in (1, 2) if r % 2 else (2, 1):
+                bare[n].append(bare_physics_rate(clip, n, args.physics_steps))
             loads.append(os.getloadavg()[0])
             for name, (a, b) in RATIOS.items():
                 ratios[name].append(rates[a][-1] / rates[b][-1])
+            ratios[CEILING].append(bare[2][-1] / bare[1][-1])
             line = "  ".join(f"{b} {w}: {rates[b, w][-1]:6.0f}" for b, w in CONTENDERS)
+            line += f"  bare physics 1: {bare[1][-1]:6.0f}  2: {bare[2][-1]:6.0f}"
             print(f"round {r + 1}: frames/s {line}  |  " + "  ".join(f"{n} {v[-1]:.2f}x" for n, v in ratios.items())
                   + f"  |  load {loads[-1]:.2f}", flush=True)
     finally:
@@ -120,6 +167,8 @@ def main() -> None:
     print("median [range] over rounds:")
     for backend, workers in CONTENDERS:
         print(f"  {backend} x{workers}: {_summary(rates[backend, workers])} frames/s")
+    for n, values in bare.items():
+        print(f"  bare physics x{n}: {_summary(values)} control steps/s")
     for name, values in ratios.items():
         print(f"  {name}: {_summary(values)}x")
     print(f"  load average (1 min) {_summary(loads)}; targets: 2 processes >= 1.8x, Ray 2 workers >= 1.6x")

@@ -85,10 +85,13 @@ def test_probe_action_noise_finds_deterministic_experts_without_noise_and_diverg
 
 
 def test_bench_scaleout_prints_both_ratios():
-    """Four contenders (1 and 2 processes, 1 and 2 Ray actors on a local Ray on 127.0.0.1), one short round."""
+    """Four contenders (1 and 2 processes, 1 and 2 Ray actors on a local Ray on 127.0.0.1) and the bare-physics
+    ceiling, one short round."""
     pytest.importorskip("ray")
     out = _run("scripts/bench_scaleout.py", "--quick", "--envs", "2")
     rates = out.split("median [range] over rounds:")[1]
     for contender in ("process x1", "process x2", "ray x1", "ray x2"):
         assert float(rates.split(f"{contender}: ")[1].split()[0]) > 0
     assert "2 processes / 1: " in rates and "Ray 2 / Ray 1: " in rates
+    for ceiling in ("bare physics x1: ", "bare physics x2: ", "bare physics 2 / 1: "):  # the machine's own scaling
+        assert float(rates.split(ceiling)[1].split()[0].rstrip("x")) > 0
