@@ -6,8 +6,11 @@ in the same process. The target (issue 3): no fall in 10 s and a mean reward of 
 ``--finetuned`` runs, in mjhumanoid only, the actors fine-tuned there (``scripts/finetune_policy.py``,
 shipped in mjhumanoid/experts/finetuned/) where one exists; pybullet keeps the original, the reference.
 
+``--phases`` runs from those clip phases (fractions of the cycle) instead, e.g. to map where a policy falls.
+
     python scripts/transfer_policies.py --seconds 10 --rsi 4
     python scripts/transfer_policies.py --skills walk --rsi 3 --finetuned
+    python scripts/transfer_policies.py --skills backflip --phases 0.30 0.33 0.36 0.39 0.42 --seconds 3
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from mjhumanoid.rollout import RowByRow, rollout
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's pybullet_reference
 from pybullet_reference import PybulletDeepMimic  # noqa: E402
-from svae_torchrl.arg_types import non_negative_int, positive_float, positive_int  # noqa: E402
+from svae_torchrl.arg_types import non_negative_int, positive_float, positive_int, unit_interval  # noqa: E402
 
 SKILLS = ("walk", "jump", "spinkick", "backflip")
 TARGET_RATIO = 0.9
@@ -59,6 +62,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=positive_float, default=10.0)
     parser.add_argument("--rsi", type=non_negative_int, default=0, help="extra random start times per skill (seeded)")
     parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument("--phases", type=unit_interval, nargs="+", default=None,
+                        help="start at these clip phases in [0, 1) instead of phase 0 and --rsi random times")
     parser.add_argument("--no-pybullet", action="store_true", help="skip the pybullet reference runs")
     parser.add_argument("--finetuned", action="store_true",
                         help="in mjhumanoid, run the actor fine-tuned there where one is shipped")
@@ -75,7 +80,10 @@ def main() -> None:
         tuned = args.finetuned and skill in finetuned_skills()
         mj_policy = DeepMimicPolicy.from_finetuned(skill) if tuned else policy
         cycle = mjhumanoid.load(skill).task.clip.cycle_time
-        starts = [0.0] + [float(t) for t in rng.uniform(0.0, cycle, size=args.rsi)]
+        if args.phases is not None:
+            starts = [phase * cycle for phase in args.phases]
+        else:
+            starts = [0.0] + [float(t) for t in rng.uniform(0.0, cycle, size=args.rsi)]
         for start in starts:
             t0 = time.perf_counter()
             up, reward = run_mujoco(mj_policy, skill, start, args.seconds)

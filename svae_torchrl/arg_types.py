@@ -13,7 +13,7 @@ import math
 from collections.abc import Callable, Iterable
 
 __all__ = ["finite_float", "non_negative_float", "non_negative_int", "one_of", "positive_float", "positive_int",
-           "strict_bool"]
+           "strict_bool", "unit_interval"]
 
 
 def _number(text: str, kind: type, what: str, within: Callable[[float], bool] = math.isfinite) -> int | float:
@@ -52,6 +52,11 @@ def positive_float(text: str) -> float:
 def non_negative_float(text: str) -> float:
     """A finite number >= 0 (noise levels, times)."""
     return _number(text, float, "a number >= 0", lambda v: v >= 0)
+
+
+def unit_interval(text: str) -> float:
+    """A number in [0, 1) (clip phases)."""
+    return _number(text, float, "a number in [0, 1)", lambda v: 0 <= v < 1)
 
 
 def strict_bool(text: str) -> bool:

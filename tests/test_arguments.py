@@ -17,6 +17,7 @@ CASES = [
     (["scripts/collect_demos.py", "--out", "{tmp}/demos", "--episodes", "0"], "--episodes: expected an integer >= 1"),
     (["scripts/transfer_policies.py", "--seconds", "-1"], "--seconds: expected a number > 0"),
     (["scripts/transfer_policies.py", "--rsi", "-1"], "--rsi: expected an integer >= 0"),
+    (["scripts/transfer_policies.py", "--phases", "1"], "--phases: expected a number in [0, 1)"),
     (["scripts/play_clips.py", "--seconds", "-1"], "--seconds: expected a number > 0"),
     (["scripts/play_clips.py", "--seconds", "nan"], "not finite"),
     (["scripts/bench_collector.py", "--frames", "-5"], "--frames: expected an integer >= 1"),

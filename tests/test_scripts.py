@@ -77,6 +77,17 @@ def test_transfer_policies_runs_the_finetuned_walk():
     assert out.splitlines()[1].startswith("walk*") and "target met in 1 of 1 runs" in out
 
 
+def test_backflip_starts_at_takeoff_fall_in_pybullet_as_in_mjhumanoid():
+    """DeepMimic's backflip policy started at phase 0.36 (take-off, one foot on the floor) falls within a second
+    in pybullet's DeepMimic env as in mjhumanoid; from phase 0.42 (in the air) it stays up in both."""
+    pytest.importorskip("pybullet")
+    out = _run("scripts/transfer_policies.py", "--skills", "backflip", "--phases", "0.36", "0.42", "--seconds", "3")
+    rows = [line.split() for line in out.splitlines() if line.startswith("backflip")]
+    (_, _, mj_up, _, pb_up, *_), (_, _, mj_up2, _, pb_up2, *_) = rows
+    assert float(mj_up) < 1.0 and float(pb_up) < 1.0, out
+    assert float(mj_up2) == float(pb_up2) == 3.0, out
+
+
 def test_probe_action_noise_finds_deterministic_experts_without_noise_and_divergence_with_it():
     out = _run("scripts/probe_action_noise.py", "--skills", "jump", "--noise", "0", "0.05", "--episodes", "2",
                "--steps", "4")
