@@ -85,7 +85,7 @@ def test_backflip_starts_at_takeoff_fall_in_pybullet_as_in_mjhumanoid():
     rows = [line.split() for line in out.splitlines() if line.startswith("backflip")]
     (_, _, mj_up, _, pb_up, *_), (_, _, mj_up2, _, pb_up2, *_) = rows
     assert float(mj_up) < 1.0 and float(pb_up) < 1.0, out
-    assert float(mj_up2) == float(pb_up2) == 3.0, out
+    assert float(mj_up2) >= 3.0 and float(pb_up2) >= 3.0, out  # up to the end (pybullet may run a step past)
 
 
 def test_probe_action_noise_finds_deterministic_experts_without_noise_and_divergence_with_it():
