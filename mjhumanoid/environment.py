@@ -7,8 +7,9 @@ state: compiled kernels with Python in between, and a call from Python costs 0.2
 cold after the physics). :class:`ImitationEnvironment` hands the whole step to ``Imitation.control_step``, the
 compiled control step of :mod:`mjhumanoid.control_step` that the vector env runs too, and is otherwise
 dm_control's environment: same reset, specs, time limit and TimeSteps, bit for bit (``tests/test_tasks.py``).
-With a root wrench set (the root assist, Python before every physics step), or for a task subclass that
-overrides any of the hooks, it steps as dm_control does.
+The task's root assist runs inside that call too. With a root-wrench hook of the caller's own on the physics
+(Python before every physics step), or for a task subclass that overrides any of the hooks, it steps as
+dm_control does.
 """
 
 from __future__ import annotations
@@ -25,8 +26,9 @@ __all__ = ["ImitationEnvironment"]
 class ImitationEnvironment(control.Environment):
     """A ``control.Environment`` for a task with ``control_step(action, physics, nstep) -> (reward, observation,
     termination)`` (``before_step``, ``physics.step(nstep)``, ``after_step``, then the results of ``get_reward``,
-    ``get_observation`` and ``get_termination``) and ``fuses_its_hooks()`` (whether that stands for the task's
-    hooks). Relies on ``control.Environment``'s private step counters, as of dm-control 1.0.52."""
+    ``get_observation`` and ``get_termination``), ``fuses_its_hooks()`` (whether that stands for the task's
+    hooks) and ``fuses_physics_hooks(physics)`` (and for the physics'). Relies on ``control.Environment``'s
+    private step counters, as of dm-control 1.0.52."""
 
     def __init__(self, physics, task, **kwargs) -> None:
         super().__init__(physics, task, **kwargs)
@@ -41,7 +43,7 @@ class ImitationEnvironment(control.Environment):
 
     def step(self, action: np.ndarray) -> dm_env.TimeStep:
         """``control.Environment.step``, with the task's hooks and the physics made one ``control_step``."""
-        if not self._fused or self._physics.root_wrench is not None:  # a hook to run every physics step
+        if not (self._fused and self._task.fuses_physics_hooks(self._physics)):
             time_step = super().step(action)
             if self._task.visualize_reward and time_step.reward is not None:
                 colour_by_reward(self._physics, time_step.reward)

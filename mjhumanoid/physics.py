@@ -19,7 +19,7 @@ from mjhumanoid.compiled_record import compiled_record
 from mjhumanoid.layout import Layout
 from mjhumanoid.stable_pd import StablePD, advance_kernel
 
-__all__ = ["Physics", "PhysicsRecord", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE", "act_kernel",
+__all__ = ["Physics", "PhysicsRecord", "SCENE_XML", "STATE_SIZE", "ACTION_SIZE", "act_kernel", "set_targets_kernel",
            "deepmimic_state_kernel", "diverged_kernel", "fall_contact_kernel"]
 
 SCENE_XML = Path(__file__).resolve().parent / "assets" / "scene.xml"
@@ -182,13 +182,20 @@ def _new_act_record(*fields):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
+def set_targets_kernel(action, rec):  # pragma: no cover - compiled
+    """The action as the PD targets of the _ActRecord ``rec``; False (and nothing set) for an action that is not
+    finite."""
+    pd = rec.pd
+    return _targets_kernel(action, rec.ball_action, rec.hinge_action, pd.target_quat, pd.target_angle)
+
+
+@numba.njit(cache=True)
 def act_kernel(action, nstep, rec):  # pragma: no cover - compiled
     """The action as PD targets, then ``nstep`` stable-PD physics steps; False (and nothing done) for an action
     that is not finite."""
-    pd = rec.pd
-    if not _targets_kernel(action, rec.ball_action, rec.hinge_action, pd.target_quat, pd.target_angle):
+    if not set_targets_kernel(action, rec):
         return False
-    advance_kernel(nstep, pd)
+    advance_kernel(nstep, rec.pd)
     return True
 
 

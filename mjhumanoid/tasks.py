@@ -11,7 +11,6 @@ from __future__ import annotations
 import collections
 import functools
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
@@ -21,16 +20,22 @@ from dm_control.suite import base
 from dm_control.utils import containers
 from dm_env import specs
 
-from mjhumanoid import quaternion as quat
 from mjhumanoid.compiled_record import PicklesWithoutRecords
-from mjhumanoid.control_step import StepRecord, control_step_kernel, new_step_record
+from mjhumanoid.control_step import StepRecord, assist_kernel, control_step_kernel, new_step_record
 from mjhumanoid.environment import ImitationEnvironment
 from mjhumanoid.motion import Clip, available_clips
 from mjhumanoid.physics import ACTION_SIZE, DEFAULT_FALL_CONTACT_BODIES, STATE_SIZE, Physics
 from mjhumanoid.reward import ImitationReward
+from mjhumanoid.root_assist import (
+    STEP_SUBSTEPS,
+    TOTAL_FORCE,
+    TOTAL_STEPS,
+    TOTAL_TORQUE,
+    RootAssist,
+    new_assist_record,
+)
 
-__all__ = ["SUITE", "ALL_TASKS", "load", "Imitation", "RootAssist", "CONTROL_TIMESTEP", "DEFAULT_TIME_LIMIT",
-           "clip_pose_action"]
+__all__ = ["SUITE", "ALL_TASKS", "load", "Imitation", "CONTROL_TIMESTEP", "DEFAULT_TIME_LIMIT", "clip_pose_action"]
 
 CONTROL_TIMESTEP = 1 / 30  # seconds per action, DeepMimic's UpdateRate
 DEFAULT_TIME_LIMIT = 20.0  # seconds, as pybullet's DeepMimic env
@@ -55,56 +60,13 @@ def clip_pose_action(physics: Physics, clip: Clip, clip_time: float, lookahead: 
     return physics.pd_targets_as_action(clip.qpos(float(clip_time) + lookahead))
 
 
-@dataclass(frozen=True)
-class RootAssist:
-    """A non-physical PD wrench on the root body toward the clip's root pose: off unless asked for.
-
-    Recomputed before every physics step from the error to the clip's root pose one physics step ahead
-    (``data.xfrc_applied``, world frame, at the root's centre of mass); held over a whole 1/30 s control step
-    instead, it drives the light root (6 kg, 0.02 kg m^2) unstable. The defaults keep every clip up for 10 s
-    under :class:`~mjhumanoid.experts.tracking.TrackingExpert` (``scripts/track_clips.py``).
-    """
-
-    kp_pos: float = 3000.0  # N/m, root position error
-    kd_pos: float = 300.0  # N s/m, root linear velocity error
-    kp_rot: float = 600.0  # N m/rad, root orientation error (rotation vector)
-    kd_rot: float = 2.0  # N m s/rad, root angular velocity error (20 is explicitly unstable on the light root)
-
-    def __post_init__(self) -> None:
-        gains = (self.kp_pos, self.kd_pos, self.kp_rot, self.kd_rot)
-        if not all(np.isfinite(g) and g >= 0 for g in gains):
-            raise ValueError(f"root assist gains must be finite and non-negative, got {gains}")
-
-    @classmethod
-    def coerce(cls, value: RootAssist | dict | bool | None) -> RootAssist | None:
-        """``True`` or a dict of gains -> a RootAssist; ``False`` / ``None`` -> no assistance."""
-        if value is None or value is False:
-            return None
-        if value is True:
-            return cls()
-        if isinstance(value, dict):
-            return cls(**value)
-        if isinstance(value, cls):
-            return value
-        raise TypeError(f"root_assist must be a bool, a dict of gains or a RootAssist, got {type(value).__name__}")
-
-    def wrench(self, physics: Physics, qpos_ref: np.ndarray, qvel_ref: np.ndarray) -> np.ndarray:
-        """(6,) world force (N) and torque (N m) pulling the root toward ``qpos_ref[:7]`` / ``qvel_ref[:6]``."""
-        q, v = physics.data.qpos, physics.data.qvel
-        force = self.kp_pos * (qpos_ref[:3] - q[:3]) + self.kd_pos * (qvel_ref[:3] - v[:3])
-        q_err = quat.mul(qpos_ref[3:7], quat.conj(q[3:7]))  # to_rotvec takes the short way round
-        omega = quat.rotate(q[3:7], v[3:6])  # free-joint angular velocity is in the body frame
-        omega_ref = quat.rotate(qpos_ref[3:7], qvel_ref[3:6])
-        torque = self.kp_rot * quat.to_rotvec(q_err) + self.kd_rot * (omega_ref - omega)
-        return np.concatenate([force, torque])
-
-
 class Imitation(PicklesWithoutRecords, base.Task):
     """Track one clip; ``clip`` answers ``qpos(t)``, ``qvel(t)``, ``cycle_time`` and ``phase(t)``.
 
-    ``root_assist`` (a :class:`RootAssist`, ``True`` for its default gains; default off) adds a labelled,
-    non-physical wrench on the root; ``assist_force`` / ``assist_torque`` sum the magnitudes it applied per
-    physics step over the episode (``assist_steps`` steps). ``extra_observations`` adds ``"clip_time"`` (1,), the
+    ``root_assist`` (a :class:`~mjhumanoid.root_assist.RootAssist`, ``True`` for its default gains; default off)
+    adds a labelled, non-physical wrench on the root (:mod:`mjhumanoid.root_assist`), scaled by
+    ``root_assist_scale``; :meth:`mean_assist` gives its mean magnitudes this episode. ``extra_observations``
+    adds ``"clip_time"`` (1,), the
     clip time of the observation in s, and ``"root_assist"`` (6,), the mean wrench over the last control step
     (zeros when off), so that policies and datasets outside the process can read them. ``start_time`` starts
     every episode at that clip time (overriding RSI).
@@ -123,11 +85,13 @@ class Imitation(PicklesWithoutRecords, base.Task):
         self.fixed_start_time = start_time
         self.root_assist = RootAssist.coerce(root_assist)
         self.extra_observations = extra_observations
-        self._wrench = np.zeros(6)
-        self.assist_force = self.assist_torque = 0.0
-        self.assist_steps = 0
+        # The assist's arrays, shared with the compiled control step's AssistRecord (see step_record).
+        self._assist_on = np.array([self.root_assist is not None])
+        self._assist_gains = np.array(self.root_assist.gains if self.root_assist else (0.0,) * 4)
+        self._assist_scale = np.ones(1)
+        self._assist_step_wrench = np.zeros(6)  # the last control step's mean wrench
+        self._assist_totals = np.zeros(4)  # indexed by mjhumanoid.root_assist.TOTAL_FORCE, ...
         self.clip = Clip.load(clip_name, physics.layout)
-        self._substeps = 0
         physics.root_wrench = None if self.root_assist is None else self._assist_wrench
         if fall_contact_bodies is None:
             fall_contact_bodies = deepmimic_fall_contact_bodies(self.clip.name)
@@ -156,38 +120,51 @@ class Imitation(PicklesWithoutRecords, base.Task):
             self.start_time = float(self.random.uniform(0.0, self.clip.cycle_time)) if self.rsi else 0.0
         self.diverged = False
         self.fallen = False
-        self._wrench = np.zeros(6)
-        self.assist_force = self.assist_torque = 0.0
-        self.assist_steps = 0
+        self._assist_step_wrench[:] = 0.0
+        self._assist_totals[:] = 0.0
         qpos, qvel = self.clip.reference(self.start_time)
         physics.data.qpos[:] = qpos
         physics.data.qvel[:] = qvel
         physics.set_pd_targets(physics.pd_targets_as_action(qpos))
 
+    @property
+    def root_assist_scale(self) -> float:
+        """The factor on the root assist's wrench (1: the gains as given; 0: none), for this and later steps."""
+        return float(self._assist_scale[0])
+
+    @root_assist_scale.setter
+    def root_assist_scale(self, scale: float) -> None:
+        if self.root_assist is None:
+            raise ValueError("this task has no root assist to scale; make it with root_assist=True")
+        if not (np.isfinite(scale) and scale >= 0):
+            raise ValueError(f"root_assist_scale must be finite and non-negative, got {scale}")
+        self._assist_scale[0] = scale
+
     def _assist_wrench(self, physics: Physics) -> np.ndarray:
-        """The root-assist wrench for the coming physics step (``Physics.root_wrench``), with its statistics."""
-        reference = self.clip.reference(self.clip_time(physics) + float(physics.model.opt.timestep))
-        wrench = self.root_assist.wrench(physics, *reference)
-        self.assist_force += float(np.linalg.norm(wrench[:3]))
-        self.assist_torque += float(np.linalg.norm(wrench[3:]))
-        self.assist_steps += 1
-        self._wrench += wrench
-        self._substeps += 1
-        return wrench
+        """The root-assist wrench for the coming physics step (``Physics.root_wrench``, dm_control's own step):
+        the compiled control step's :func:`~mjhumanoid.control_step.assist_kernel`, which also writes it."""
+        assist_kernel(self.step_record(physics), self.start_time)
+        return physics.data.xfrc_applied[physics.layout.body_id[0]].copy()
+
+    def fuses_physics_hooks(self, physics: Physics) -> bool:
+        """Whether ``control_step`` stands for the physics' hooks too: it has no root-wrench hook but this task's
+        own assist, which the control step runs compiled."""
+        return physics.root_wrench is None or physics.root_wrench == self._assist_wrench
 
     def before_step(self, action: np.ndarray, physics: Physics) -> None:
         physics.set_pd_targets(action)
-        self._wrench = np.zeros(6)
-        self._substeps = 0
+        self._assist_step_wrench[:] = 0.0
+        self._assist_totals[STEP_SUBSTEPS] = 0.0
 
     def mean_assist(self) -> tuple[float, float]:
         """Mean root-assist force (N) and torque (N m) magnitude per physics step this episode (0 when off)."""
-        steps = max(self.assist_steps, 1)
-        return self.assist_force / steps, self.assist_torque / steps
+        totals = self._assist_totals
+        steps = max(totals[TOTAL_STEPS], 1.0)
+        return float(totals[TOTAL_FORCE] / steps), float(totals[TOTAL_TORQUE] / steps)
 
     def after_step(self, physics: Physics) -> None:
-        if self._substeps:
-            self._wrench /= self._substeps  # the mean root-assist wrench over the control step
+        if self._assist_totals[STEP_SUBSTEPS]:  # the mean root-assist wrench over the control step
+            self._assist_step_wrench /= self._assist_totals[STEP_SUBSTEPS]
         self.diverged = self.diverged or physics.diverged()
         self.fallen = self.fallen or physics.fall_contact()
 
@@ -195,8 +172,8 @@ class Imitation(PicklesWithoutRecords, base.Task):
                      nstep: int) -> tuple[float, collections.OrderedDict, float | None]:
         """dm_control's ``before_step``, ``physics.step(nstep)``, ``after_step`` and the results of
         ``get_reward``, ``get_observation`` and ``get_termination``, as one compiled call
-        (:func:`mjhumanoid.control_step.control_step_kernel`), bit for bit (``tests/test_tasks.py``). Only for a
-        physics without a root wrench (whose hook runs Python every physics step)."""
+        (:func:`mjhumanoid.control_step.control_step_kernel`), bit for bit (``tests/test_tasks.py``), the root
+        assist included. Only where :meth:`fuses_physics_hooks`."""
         action = physics.as_action(action)
         state = np.empty(STATE_SIZE)
         valid, diverged, fallen, reward = control_step_kernel(action, nstep, self.step_record(physics),
@@ -216,9 +193,12 @@ class Imitation(PicklesWithoutRecords, base.Task):
         step, data = self._step, physics.data.ptr
         if step is None or step[0] is not data or step[1].timestep != step[2]:
             reward, opt = self._reward, physics.model.ptr.opt
+            assist = new_assist_record(self._assist_on, self._assist_gains, self._assist_scale,
+                                       int(physics.layout.body_id[0]), float(opt.timestep), data.xfrc_applied,
+                                       self._assist_step_wrench, self._assist_totals)
             record = new_step_record(physics.kernel_record, physics.act_record, self.clip.kernel_record,
                                      reward.reference_views, reward.kernel_record, np.empty(physics.model.nq),
-                                     np.empty(physics.model.nv))
+                                     np.empty(physics.model.nv), assist)
             self._step = step = (data, opt, opt.timestep, record)
         return step[3]
 
@@ -248,7 +228,7 @@ class Imitation(PicklesWithoutRecords, base.Task):
         obs = collections.OrderedDict((("state", state),))  # a third faster than state=state
         if self.extra_observations:
             obs["clip_time"] = np.array([t])
-            obs["root_assist"] = self._wrench.copy()
+            obs["root_assist"] = self._assist_step_wrench.copy()
         return obs
 
     def get_reward(self, physics: Physics) -> float:
@@ -300,9 +280,9 @@ def load(task_name: str, task_kwargs: dict | None = None, environment_kwargs: di
     ``task_kwargs``: ``random`` (seed or RandomState), ``rsi`` (reference state initialisation, default on),
     ``physics_timestep`` (seconds, default 1/240), ``fall_contact_bodies`` (DeepMimic link ids; default: the
     clip's DeepMimic arguments file, else every link but the ankles), ``root_assist`` (``True``, a dict of
-    :class:`RootAssist` gains, or a RootAssist; default off), ``extra_observations`` (add ``"clip_time"`` and
-    ``"root_assist"`` to the observation; default off), ``start_time`` (clip time in s to start every episode
-    at, overriding RSI; default none). ``environment_kwargs``: ``time_limit``
+    :class:`~mjhumanoid.root_assist.RootAssist` gains, or a RootAssist; default off), ``extra_observations``
+    (add ``"clip_time"`` and ``"root_assist"`` to the observation; default off), ``start_time`` (clip time in s
+    to start every episode at, overriding RSI; default none). ``environment_kwargs``: ``time_limit``
     (seconds, default 20) and anything else ``control.Environment`` takes.
     """
     if task_name not in SUITE:

@@ -11,10 +11,11 @@ Per env, ``step`` leaves ``state`` (N, 197), ``reward``, ``discount``, ``termina
 ``clip_time`` and ``step_count`` in the env's arrays (float64 and bool; written in place, so copy what you keep).
 ``reset(mask, seeds)`` restarts the selected envs, each from its own seed (RSI draws from it), and
 ``step(actions, auto_reset=True)`` restarts the envs whose episode ended, keeping their last state in
-``final_state``. With the root assist on (a Python hook every physics step), each env steps on its own, through
-its dm_control env. ``end_with_clip`` also truncates an episode of a clip that does not loop (kick) once the
-clip time reaches the clip's end: past it the reference holds the last frame while the state's phase restarts
-at 0, so a phase-reading policy would be asked for two motions at one phase.
+``final_state``. The root assist, where the task has it, runs in the same call (:mod:`mjhumanoid.root_assist`;
+``root_assist`` holds each env's mean wrench over the last step, :meth:`set_root_assist_scale` scales it).
+``end_with_clip`` also truncates an episode of a clip that does not loop (kick) once the clip time reaches the
+clip's end: past it the reference holds the last frame while the state's phase restarts at 0, so a
+phase-reading policy would be asked for two motions at one phase.
 
 >>> from mjhumanoid.vector import VectorImitation
 >>> envs = VectorImitation("walk", 4, seeds=[0, 1, 2, 3])
@@ -69,7 +70,6 @@ class VectorImitation:
         self._nstep = first._n_sub_steps
         self._step_limit = first._step_limit  # dm_control's: time_limit / control_timestep (float, inf if none)
         self._time_limit, self._end_with_clip = float(time_limit), end_with_clip
-        self._fused = first.physics.root_wrench is None
         self._limits = np.full(num_envs, self._step_limit)  # per episode: shorter where it ends with the clip
         self.state = np.zeros((num_envs, STATE_SIZE))
         self.final_state = np.zeros((num_envs, STATE_SIZE))
@@ -78,7 +78,13 @@ class VectorImitation:
         self.terminated, self.truncated, self.diverged, self.fallen = (np.zeros(num_envs, bool) for _ in range(4))
         self.step_count = np.zeros(num_envs, np.int64)
         self.reset(seeds=seeds)
-        self._records = List([env.task.step_record(env.physics) for env in self.envs]) if self._fused else None
+        self._records = List([env.task.step_record(env.physics) for env in self.envs])
+
+    def set_root_assist_scale(self, scale: float) -> None:
+        """Scale every env's root-assist wrench by ``scale`` (1: its gains as given; 0: none) from the next step
+        on; for envs made with ``task_kwargs={"root_assist": ...}``."""
+        for env in self.envs:
+            env.task.root_assist_scale = scale
 
     @property
     def done(self) -> np.ndarray:
@@ -133,13 +139,10 @@ class VectorImitation:
         actions = np.ascontiguousarray(actions, dtype=np.float64)
         if actions.shape != (self.num_envs, ACTION_SIZE):
             raise ValueError(f"actions must have shape ({self.num_envs}, {ACTION_SIZE}), got {actions.shape}")
-        if self._fused:
-            bad = batch_control_step_kernel(actions, self._nstep, self._records, self.start_time, self.state,
-                                            self.clip_time, self.reward, self.diverged, self.fallen)
-            if bad >= 0:
-                raise ValueError(f"env {bad}'s action holds non-finite values: {actions[bad]}")
-        else:
-            self._step_each(actions)
+        bad = batch_control_step_kernel(actions, self._nstep, self._records, self.start_time, self.state,
+                                        self.clip_time, self.reward, self.diverged, self.fallen, self.root_assist)
+        if bad >= 0:
+            raise ValueError(f"env {bad}'s action holds non-finite values: {actions[bad]}")
         self.step_count += 1
         self.truncated[:] = self.step_count >= self._limits
         self.terminated[:] = (self.diverged | self.fallen) & ~self.truncated
@@ -150,13 +153,3 @@ class VectorImitation:
             self.final_state[done] = self.state[done]
             self.reset(done, seeds)
             self.reward[:], self.discount[:], self.terminated[:], self.truncated[:] = outcome
-
-    def _step_each(self, actions: np.ndarray) -> None:
-        """The root-assist path: each env's dm_control step, whose hook runs every physics step."""
-        for i, env in enumerate(self.envs):
-            ts = env.step(actions[i])
-            self.state[i] = ts.observation["state"]
-            self.clip_time[i] = ts.observation["clip_time"][0]
-            self.root_assist[i] = ts.observation["root_assist"]
-            self.reward[i] = ts.reward
-            self.diverged[i], self.fallen[i] = env.task.diverged, env.task.fallen

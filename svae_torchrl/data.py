@@ -34,7 +34,7 @@ from torchrl.data.datasets.common import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs import Transform
 
-from mjhumanoid.tasks import RootAssist
+from mjhumanoid.root_assist import RootAssist
 from svae_torchrl import keys
 from svae_torchrl.safe_files import CorruptFileError, atomic_write_json, read_tensors, write_tensors
 

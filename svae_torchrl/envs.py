@@ -114,7 +114,9 @@ class EpisodeSeededDMControl(DMControlWrapper):
 class BatchedImitationEnv(EnvBase):
     """``num_envs`` humanoids imitating ``skill``'s clip as one TorchRL env of ``batch_size=[num_envs]`` (see
     :func:`make_batched_env`). Rows reset where ``"_reset"`` says (all on a plain ``reset()``), each row's next
-    episode taken from the schedule; the step runs every row, one compiled call."""
+    episode taken from the schedule; the step runs every row, one compiled call. A step's
+    ``"root_assist_scale"`` (``keys.ROOT_ASSIST_SCALE``, where given: its first row's) scales every row's root
+    assist from that step on."""
 
     def __init__(self, skill: str, num_envs: int, *, seed: int, rsi: bool = True,
                  time_limit: float = DEFAULT_TIME_LIMIT, root_assist: bool | dict = False,
@@ -127,6 +129,7 @@ class BatchedImitationEnv(EnvBase):
         self._episode = np.full(num_envs, SURPLUS_EPISODE, dtype=np.int64)
         self._vec = VectorImitation(clip, num_envs, seeds=[0] * num_envs, time_limit=time_limit,
                                     task_kwargs={"rsi": rsi, "root_assist": root_assist}, end_with_clip=end_with_clip)
+        self._assist_scale = 1.0
         n, f32 = (num_envs,), torch.float32
         self.observation_spec = Composite(
             {keys.STATE: Unbounded((*n, STATE_SIZE), dtype=f32), keys.CLIP_TIME: Unbounded((*n, 1), dtype=f32),
@@ -168,6 +171,10 @@ class BatchedImitationEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         vec = self._vec
+        scale = tensordict.get(keys.ROOT_ASSIST_SCALE, None)
+        if scale is not None and float(scale.reshape(-1)[0]) != self._assist_scale:
+            self._assist_scale = float(scale.reshape(-1)[0])
+            vec.set_root_assist_scale(self._assist_scale)
         vec.step(tensordict.get(keys.ACTION).detach().cpu().numpy().astype(np.float64))
         terminated = torch.from_numpy(vec.terminated.copy()).unsqueeze(-1)
         truncated = torch.from_numpy(vec.truncated.copy()).unsqueeze(-1)
@@ -189,7 +196,8 @@ def make_batched_env(skill: str, num_envs: int, *, seed: int, rsi: bool = True,
     """``num_envs`` humanoids imitating ``skill``'s clip as one TorchRL env, ``batch_size=[num_envs]``, with
     :func:`make_env`'s entries per row and the same arguments. ``episode_ids`` is the schedule all rows share: a
     row that resets plays the next id (rows in order), so each episode is the single env's whatever ``num_envs``.
-    With the root assist on, rows step one by one (its hook runs Python every physics step). ``end_with_clip``
+    The root assist runs compiled with the step, scaled by the actions' ``"root_assist_scale"`` where they carry
+    one (:class:`BatchedImitationEnv`). ``end_with_clip``
     truncates episodes of a non-looping clip at its end (:class:`~mjhumanoid.vector.VectorImitation`)."""
     return BatchedImitationEnv(skill, num_envs, seed=seed, rsi=rsi, time_limit=time_limit, root_assist=root_assist,
                                episode_ids=episode_ids, end_with_clip=end_with_clip, device=device)
@@ -203,7 +211,7 @@ def make_env(skill: str, *, seed: int, rsi: bool = True, time_limit: float = DEF
     Entries: ``"state"`` [197] float32, ``"clip_time"`` [1], ``"root_assist"`` [6] (force N, torque N m held over
     the last step; zeros when off), ``"episode_id"`` [1], ``"step_count"`` [1]; action [36] float32 PD targets.
     ``episode_ids``: the ids the successive episodes play (default 0, 1, 2, ...), each seeded by
-    :func:`episode_seed`. ``root_assist``: ``True`` or a dict of :class:`mjhumanoid.tasks.RootAssist` gains.
+    :func:`episode_seed`. ``root_assist``: ``True`` or a dict of :class:`mjhumanoid.root_assist.RootAssist` gains.
     """
     dm_env = mjhumanoid.load(_clip_of(skill, time_limit),
                              task_kwargs={"rsi": rsi, "root_assist": root_assist, "extra_observations": True},

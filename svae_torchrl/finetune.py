@@ -28,6 +28,13 @@ plus a correction network that starts at zero, its hidden layers and the critic 
 to continue from a selected actor in a new run. Episodes of a clip that does not loop (kick) end where the clip
 ends, as in DeepMimic.
 
+``root_assist`` > 0 trains under an assist curriculum: the training episodes' root is pulled toward the clip's
+by the labelled root assist (:mod:`mjhumanoid.root_assist`), its wrench scaled by ``root_assist`` in the first
+iteration and falling linearly to 0 over ``root_assist_iterations`` (then none), so the actor first learns the
+motion held up and then its own balance. The scale rides with the actions (``keys.ROOT_ASSIST_SCALE``, from a
+buffer of the collectors' policy, so every worker gets it with the weights). Evaluations, and so the selection,
+never have the assist.
+
 Every ``eval_interval`` iterations the deterministic (mean) actor runs ``eval_seconds`` from phase 0 and from
 ``eval_random_starts`` seeded clip times; a run's reward is summed and divided by the full horizon, so a fall
 costs the reward it forfeits. The actor with the best mean over the random starts is kept: phase 0, the setting
@@ -78,7 +85,7 @@ from svae_torchrl.envs import make_worker_env
 from svae_torchrl.ray_backend import BACKENDS, UNBOUNDED_FRAMES, ray_init_config
 from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json, sha256_of
 
-__all__ = ["EXPLORATORY", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead",
+__all__ = ["EXPLORATORY", "AssistSchedule", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead",
            "SeededWorkerCollector", "evaluate_policy", "finetune", "initial_networks", "make_actor", "make_critic"]
 
 EXPLORATORY = "exploratory"  # bool [..., 1]: the step's action was sampled, not the mean
@@ -122,6 +129,8 @@ class FinetuneConfig:
     noise: PositiveFloat = EXPLORATION_NOISE  # exploration std in units of a_norm.std
     exploration_rate: float = 0.2  # DeepMimic's ExpParamsEnd Rate: fraction of steps that explore
     advantage_clip: float = 4.0  # DeepMimic's NormAdvClip, in standard deviations
+    root_assist: NonNegativeFloat = 0.0  # scale of the root assist in the first iteration's episodes (0: none)
+    root_assist_iterations: NonNegativeInt = 0  # iterations over which that scale falls linearly to 0
     time_limit: PositiveFloat = 10.0  # s per training episode
     eval_interval: PositiveInt = 2  # iterations between evaluations
     eval_seconds: PositiveFloat = 10.0  # s per evaluation run
@@ -152,6 +161,16 @@ class FinetuneConfig:
                              f"{self.envs_per_worker} envs")
         if not 0 < self.exploration_rate <= 1:
             raise ValueError(f"exploration_rate must be in (0, 1], got {self.exploration_rate}")
+        if self.root_assist > 0 and self.root_assist_iterations == 0:
+            raise ValueError("root_assist needs root_assist_iterations >= 1 to fall to 0 over: a policy trained "
+                             "under a constant assist would need it to stand")
+
+    def root_assist_scale(self, iteration: int) -> float:
+        """The root assist's scale in iteration ``iteration``'s episodes (from 1): ``root_assist`` at 1, 0 from
+        ``root_assist_iterations`` + 1 on."""
+        if self.root_assist == 0:
+            return 0.0
+        return self.root_assist * max(0.0, 1.0 - (iteration - 1) / self.root_assist_iterations)
 
 
 @dataclass
@@ -191,6 +210,20 @@ class ExplorationGate(nn.Module):
     def forward(self, loc: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
         explore = torch.rand(loc.shape[:-1] + (1,), device=loc.device) < self.rate
         return torch.where(explore, action, loc), explore
+
+
+class AssistSchedule(nn.Module):
+    """Writes the root assist's current scale (a buffer, so that the collectors' weight sync carries it to every
+    worker) beside each action, for the env to apply."""
+
+    scale: Tensor
+
+    def __init__(self, scale: float) -> None:
+        super().__init__()
+        self.register_buffer("scale", torch.tensor([float(scale)]))
+
+    def forward(self, loc: Tensor) -> Tensor:
+        return self.scale.expand(loc.shape[:-1] + (1,))
 
 
 def initial_networks(config: FinetuneConfig) -> tuple[DeepMimicPolicy, DeepMimicCritic]:
@@ -258,17 +291,22 @@ class SeededWorkerCollector(Collector):
         return out
 
 
-def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: int
-               ) -> MultiSyncCollector | Collector:
+def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: int,
+               assist: AssistSchedule | None) -> MultiSyncCollector | Collector:
     """Workers playing episodes of their own id shards (processes, or Ray actors); each resume (``generation``)
-    moves to unplayed ids. A batch is [workers, envs_per_worker, steps] whatever the backend."""
+    moves to unplayed ids. A batch is [workers, envs_per_worker, steps] whatever the backend. With ``assist``,
+    the envs have the root assist, scaled as its buffer says."""
     gate = TensorDictModule(ExplorationGate(config.exploration_rate), in_keys=["loc", keys.ACTION],
                             out_keys=[keys.ACTION, EXPLORATORY])
     w, first = config.workers, generation * config.workers * _EPISODES_PER_WORKER
     env_fns = [functools.partial(make_worker_env, config.skill, num_envs=config.envs_per_worker, seed=config.seed,
                                  rsi=True, time_limit=config.time_limit, end_with_clip=True,
+                                 root_assist=assist is not None,
                                  episode_ids=range(first + i, first + w * _EPISODES_PER_WORKER, w)) for i in range(w)]
-    policy = TensorDictSequential(actor, gate)
+    modules = [actor, gate]
+    if assist is not None:
+        modules.append(TensorDictModule(assist, in_keys=["loc"], out_keys=[keys.ROOT_ASSIST_SCALE]))
+    policy = TensorDictSequential(*modules)
     if config.backend == "ray":
         # sync: one batch from every actor per iteration, stacked; between iterations no actor is collecting, so
         # update_policy_weights_() reaches every one before the next batch starts.
@@ -301,7 +339,9 @@ _RESUMABLE_CHANGES = ("iterations", "checkpoint_interval", "resume", "progress",
 _IMPLIED_BEFORE: dict[str, Callable[[dict], object]] = {"critic_epochs": lambda saved: saved["epochs"],
                                                         "precision": lambda saved: "float32",
                                                         "init_actor": lambda saved: "",
-                                                        "init_critic": lambda saved: ""}
+                                                        "init_critic": lambda saved: "",
+                                                        "root_assist": lambda saved: 0.0,
+                                                        "root_assist_iterations": lambda saved: 0}
 
 
 @dataclass
@@ -388,7 +428,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                         [{"iteration": 0, "frames": 0, **first}], {0: first})
     wall_before = run.wall_s
     _write_state(out / "best.pt", run.best_state)  # a run stopped mid-way still has its selected actor
-    collector = _collector(config, actor, run.generation) if run.iteration < config.iterations else None
+    assist = AssistSchedule(config.root_assist_scale(run.iteration + 1)) if config.root_assist > 0 else None
+    collector = _collector(config, actor, run.generation, assist) if run.iteration < config.iterations else None
     bar = tqdm(total=config.iterations, initial=run.iteration, desc=f"PPO {config.skill}", unit="it",
                disable=not config.progress)
     autocast = functools.partial(torch.autocast, "cpu", dtype=torch.bfloat16, enabled=config.precision == "bfloat16")
@@ -424,6 +465,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                     objective.backward()
                     actor_opt.step()
                     objectives.append(objective.item())
+            if assist is not None:
+                assist.scale.fill_(config.root_assist_scale(iteration + 1))
             collector.update_policy_weights_()
             row = {"iteration": iteration, "frames": iteration * config.frames_per_batch,
                    "exploratory": float(flat[EXPLORATORY].float().mean()),
@@ -434,6 +477,9 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                    "critic_steps": len(critic_losses), "actor_steps": len(objectives),
                    "policy_lag": policy_lag, "drift_from_pretrained": drift, "collect_s": collect_s,
                    "update_s": time.perf_counter() - started - collect_s}
+            if assist is not None:  # the scale asked for and the mean force the envs applied
+                row["root_assist_scale"] = config.root_assist_scale(iteration)
+                row["root_assist_force"] = float(batch[keys.NEXT, keys.ROOT_ASSIST][..., :3].norm(dim=-1).mean())
             if iteration % config.eval_interval == 0 or iteration == config.iterations:
                 evaluation = _evaluation(policy, config, starts)
                 run.evaluations[iteration] = evaluation

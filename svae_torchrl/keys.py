@@ -59,6 +59,9 @@ EXPERT_ID = "expert_id"  # int64 [..., T], index into mjhumanoid.experts.acting.
 SEED = "seed"  # int64 [..., T], the collection seed
 CLIP_TIME = "clip_time"  # float [..., T, 1], clip time of s_t in seconds
 ROOT_ASSIST = "root_assist"  # float [..., T, 6], root-assist force (N) and torque (N m) held over step t
+# float [..., 1], beside an action: the factor on the root assist's wrench the env applies from that step on (the
+# assist curriculum of svae_torchrl.finetune; read by the batched env, whose rows it sets alike)
+ROOT_ASSIST_SCALE = "root_assist_scale"
 STEP_COUNT = "step_count"  # int64 [..., T, 1], steps since the episode began
 # The expert's clean action at s_t, float [..., T, action_dim], beside the noisy "action" the env executed, while
 # collecting with --stored-action expert (the dataset stores it as "action").

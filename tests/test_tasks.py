@@ -229,8 +229,8 @@ def test_pickled_and_deep_copied_envs_step_like_the_original(task, task_kwargs):
         expected = env.step(a)
         for twin in twins:
             _assert_same_timesteps(twin.step(a), expected)
-    assert all(twin.task.assist_steps == env.task.assist_steps for twin in twins)
-    assert (env.task.assist_steps > 0) == bool(task_kwargs)
+    assert all(twin.task.mean_assist() == env.task.mean_assist() for twin in twins)
+    assert (env.task.mean_assist()[0] > 0) == bool(task_kwargs)
 
 
 def test_physics_copy_keeps_the_fall_contact_bodies():

@@ -8,7 +8,8 @@ import torch
 
 import mjhumanoid
 from mjhumanoid.experts import TrackingExpert
-from mjhumanoid.tasks import CONTROL_TIMESTEP, RootAssist
+from mjhumanoid.root_assist import RootAssist
+from mjhumanoid.tasks import CONTROL_TIMESTEP
 
 
 def _run(clip: str, seconds: float, root_assist) -> tuple:
