@@ -152,10 +152,8 @@ class FinetuneConfig:
                              f"got {self.init_from!r}")
         if source not in SKILLS:
             raise ValueError(f"init_from {self.init_from!r}: DeepMimic ships actors for {', '.join(SKILLS)} only")
-        for name in ("init_actor", "init_critic"):
-            path = getattr(self, name)
-            if path and not Path(path).is_file():
-                raise ValueError(f"{name} {path!r} is not a file")
+        if not self.resume:  # a resumed run takes its weights from its checkpoint (a new one checks in finetune)
+            _check_init_files(self)
         if self.frames_per_batch % (self.workers * self.envs_per_worker):
             raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must divide among {self.workers} workers x "
                              f"{self.envs_per_worker} envs")
@@ -226,15 +224,33 @@ class AssistSchedule(nn.Module):
         return self.scale.expand(loc.shape[:-1] + (1,))
 
 
-def initial_networks(config: FinetuneConfig) -> tuple[DeepMimicPolicy, DeepMimicCritic]:
-    """The actor and critic ``config.init_from`` names, before any training."""
+def _check_init_files(config: FinetuneConfig) -> None:
+    for name in ("init_actor", "init_critic"):
+        path = getattr(config, name)
+        if path and not Path(path).is_file():
+            raise ValueError(f"{name} {path!r} is not a file")
+
+
+def init_file_digests(config: FinetuneConfig) -> dict[str, str]:
+    """``{"init_actor_sha256": ..., "init_critic_sha256": ...}`` of the state-dict files the config names."""
+    _check_init_files(config)
+    return {f"{name}_sha256": sha256_of(Path(path).read_bytes()) for name in ("init_actor", "init_critic")
+            if (path := getattr(config, name))}
+
+
+def initial_networks(config: FinetuneConfig, *, load_files: bool = True) -> tuple[DeepMimicPolicy, DeepMimicCritic]:
+    """The actor and critic ``config.init_from`` names, before any training; with ``load_files``, the
+    ``init_actor`` / ``init_critic`` state dicts loaded into them (a resumed run, whose checkpoint holds the
+    weights, need not have those files)."""
     kind, _, source = config.init_from.partition(":")
     source = source or config.skill
     actor, critic = DeepMimicPolicy.from_skill(source), DeepMimicCritic.from_skill(source)
     if kind == "residual":
         actor = ResidualPolicy.for_clip(load_catalogue()[config.skill].clip, warm_start=actor)
+    if load_files:
+        _check_init_files(config)
     for network, path in ((actor, config.init_actor), (critic, config.init_critic)):
-        if path:
+        if path and load_files:
             try:
                 network.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
             except RuntimeError as err:  # other keys or shapes: say which network init_from built
@@ -292,7 +308,7 @@ class SeededWorkerCollector(Collector):
 
 
 def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: int,
-               assist: AssistSchedule | None) -> MultiSyncCollector | Collector:
+               assist: AssistSchedule | None = None) -> MultiSyncCollector | Collector:
     """Workers playing episodes of their own id shards (processes, or Ray actors); each resume (``generation``)
     moves to unplayed ids. A batch is [workers, envs_per_worker, steps] whatever the backend. With ``assist``,
     the envs have the root assist, scaled as its buffer says."""
@@ -356,6 +372,7 @@ class _RunState:
     evaluations: dict[int, dict[str, float]]
     best_iteration: int = 0
     wall_s: float = 0.0  # seconds of training so far, over every start of the run (evaluations included)
+    init_digests: dict[str, str] = field(default_factory=dict)  # of the init files, hashed when they were loaded
 
 
 def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy: nn.Module, critic: nn.Module,
@@ -363,6 +380,7 @@ def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy:
     save_checkpoint(path, {"config": asdict(config), "iteration": run.iteration, "generation": run.generation,
                            "best_score": run.best_score, "best_state": run.best_state,
                            "best_iteration": run.best_iteration, "rows": run.rows, "wall_s": run.wall_s,
+                           "init_digests": run.init_digests,
                            "evaluations": {str(k): v for k, v in run.evaluations.items()},
                            "policy": policy.state_dict(), "critic": critic.state_dict(),
                            "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
@@ -388,9 +406,11 @@ def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Mo
     actor_opt.load_state_dict(payload["actor_opt"])
     critic_opt.load_state_dict(payload["critic_opt"])
     set_global_rng_state(payload["rng"])
+    # Checkpoints written before the digests were kept: the files' digests now, if they are still there.
+    digests = payload["init_digests"] if "init_digests" in payload else init_file_digests(config)
     return _RunState(payload["iteration"], payload["generation"] + 1, payload["best_score"], payload["best_state"],
                      payload["rows"], {int(k): v for k, v in payload["evaluations"].items()},
-                     payload["best_iteration"], payload["wall_s"])
+                     payload["best_iteration"], payload["wall_s"], digests)
 
 
 def finetune(config: FinetuneConfig) -> FinetuneResult:
@@ -408,8 +428,10 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     checkpoint = out / CHECKPOINT
     if checkpoint.exists() and not config.resume:
         raise ValueError(f"{checkpoint} exists: pass --resume true to continue that run, or use another --out_dir")
+    resuming = config.resume and checkpoint.exists()
     torch.manual_seed(config.seed)
-    policy, critic = initial_networks(config)
+    policy, critic = initial_networks(config, load_files=not resuming)
+    digests = {} if resuming else init_file_digests(config)
     actor, value = make_actor(policy, config.noise), make_critic(critic)
     advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=value, average_gae=False)
     # critic_coeff=None: the forward pass gives the actor's clipped objective only; the critic loss is taken
@@ -420,12 +442,12 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     critic_opt = torch.optim.Adam(critic.parameters(), lr=config.critic_lr, fused=True)
     pretrained = copy.deepcopy(policy)
     starts = _eval_starts(config)
-    if config.resume and checkpoint.exists():
+    if resuming:
         run = _resume(checkpoint, config, policy, critic, actor_opt, critic_opt)
     else:
         first = _evaluation(policy, config, starts)
         run = _RunState(0, 0, first["score"], copy.deepcopy(policy.state_dict()),
-                        [{"iteration": 0, "frames": 0, **first}], {0: first})
+                        [{"iteration": 0, "frames": 0, **first}], {0: first}, init_digests=digests)
     wall_before = run.wall_s
     _write_state(out / "best.pt", run.best_state)  # a run stopped mid-way still has its selected actor
     assist = AssistSchedule(config.root_assist_scale(run.iteration + 1)) if config.root_assist > 0 else None
@@ -511,8 +533,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             f"--{k} {v}" for k, v in asdict(config).items() if v != getattr(FinetuneConfig, k)
             and k not in ("resume", "progress")),
         "config": asdict(config), "eval_starts": starts, "resumed": run.generation,
-        **{f"{name}_sha256": sha256_of(Path(path).read_bytes()) for name in ("init_actor", "init_critic")
-           if (path := getattr(config, name))},
+        **run.init_digests,
         "pretrained": run.evaluations[0], "best_iteration": run.best_iteration,
         "best": run.evaluations.get(run.best_iteration, run.evaluations[0]),
         "frames": config.iterations * config.frames_per_batch, "wall_s": run.wall_s,

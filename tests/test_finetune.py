@@ -24,6 +24,7 @@ from svae_torchrl.finetune import (
     initial_networks,
     make_actor,
 )
+from svae_torchrl.safe_files import sha256_of
 
 CRITIC = "agent/main/critic"
 NORM = "agent/resource"
@@ -281,3 +282,27 @@ def test_an_assist_curriculum_reaches_every_worker_and_falls_to_no_assist(tmp_pa
     assert card["config"]["root_assist"] == 1.0 and "--root_assist 1.0" in card["command"]
     with pytest.raises(ValueError, match="root_assist_iterations"):
         FinetuneConfig(skill="spin", init_from="residual:spinkick", root_assist=0.5)
+
+
+def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_path):
+    actor, _ = initial_networks(FinetuneConfig(skill="walk"))
+    with torch.no_grad():
+        actor.output.bias.add_(0.01)
+    init = tmp_path / "actor.pt"
+    torch.save(actor.state_dict(), init)
+    loaded = sha256_of(init.read_bytes())
+    run = tmp_path / "run"
+
+    def config(**kw):
+        return FinetuneConfig(**{**dict(skill="walk", init_actor=str(init), iterations=1, frames_per_batch=128,
+                                        workers=1, envs_per_worker=4, epochs=1, minibatch=64, critic_warmup=1,
+                                        eval_interval=1, eval_seconds=0.3, eval_random_starts=1,
+                                        out_dir=str(run), progress=False), **kw})
+
+    finetune(config())
+    init.unlink()  # the file the run started from is gone: the checkpoint holds the weights and the digest
+    finetune(config(iterations=2, resume=True))
+    card = json.loads((run / "card.json").read_text())
+    assert card["init_actor_sha256"] == loaded and "init_critic_sha256" not in card
+    with pytest.raises(ValueError, match="not a file"):
+        finetune(config(out_dir=str(tmp_path / "fresh")))
