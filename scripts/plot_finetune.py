@@ -1,7 +1,8 @@
 """Training curves of PPO runs (svae_torchrl/finetune.py): batch reward, falls per 1000 frames and the selection
-score against frames, one line per run folder.
+score against frames, one line per run folder, and the root assist's scale where a run had an assist curriculum.
 
     python scripts/plot_finetune.py runs/kick runs/spin --out docs/images/expert_training.png
+    python scripts/plot_finetune.py runs/spin runs/spin_assist --max-frames 2 --out curves.png   # the first 2 M
 """
 
 from __future__ import annotations
@@ -26,16 +27,21 @@ def read_log(run: Path) -> list[dict[str, float]]:
         return [{k: float(v) if v else float("nan") for k, v in row.items()} for row in csv.DictReader(f)]
 
 
-def plot_runs(runs: dict[str, list[dict[str, float]]], out: Path) -> Path:
-    panels = (("batch_reward", "batch reward (per step)"),
+def plot_runs(runs: dict[str, list[dict[str, float]]], out: Path, max_frames: float = float("inf")) -> Path:
+    """The curves of ``runs`` (label -> log rows) up to ``max_frames`` million frames, to ``out``."""
+    panels = [("batch_reward", "batch reward (per step)"),
               ("falls_per_kframe", "falls per 1000 frames"),
-              ("score", "selection score (mean action)"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.6))
+              ("score", "selection score (mean action, no assist)")]
+    if any("root_assist_scale" in row for rows in runs.values() for row in rows):
+        panels.append(("root_assist_scale", "root assist scale (training episodes)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(13 if len(panels) == 3 else 17, 3.6))
     for label, rows in runs.items():
-        frames = [r["frames"] / 1e6 for r in rows[1:]]
-        series = {"batch_reward": [r["batch_reward"] for r in rows[1:]],
-                  "falls_per_kframe": [1000 * r["falls"] / (r["frames"] / r["iteration"]) for r in rows[1:]],
-                  "score": [r["score"] for r in rows[1:]]}
+        rows = [r for r in rows[1:] if r["frames"] <= max_frames * 1e6]
+        frames = [r["frames"] / 1e6 for r in rows]
+        series = {"batch_reward": [r["batch_reward"] for r in rows],
+                  "falls_per_kframe": [1000 * r["falls"] / (r["frames"] / r["iteration"]) for r in rows],
+                  "score": [r["score"] for r in rows],
+                  "root_assist_scale": [r.get("root_assist_scale", 0.0) for r in rows]}
         for ax, (key, _) in zip(axes, panels):
             xs, ys = zip(*[(x, y) for x, y in zip(frames, series[key]) if y == y]) if key == "score" else (
                 frames, series[key])
@@ -57,6 +63,8 @@ def main(argv: list[str]) -> None:
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (finetune_policy.py --out_dir)")
     parser.add_argument("--labels", nargs="+", default=None, help="one legend label per run (default: folder names)")
     parser.add_argument("--out", type=Path, required=True, help="image to write (.png)")
+    parser.add_argument("--max-frames", type=float, default=float("inf"),
+                        help="draw each run up to this many million frames (default: all)")
     args = parser.parse_args(argv)
     labels = args.labels or [run.name for run in args.runs]
     if len(labels) != len(args.runs):
@@ -65,7 +73,7 @@ def main(argv: list[str]) -> None:
         runs = {label: read_log(run) for label, run in zip(labels, args.runs)}
     except FileNotFoundError as err:
         sys.exit(f"plot_finetune.py: {err}")
-    print(f"wrote {plot_runs(runs, args.out)}")
+    print(f"wrote {plot_runs(runs, args.out, args.max_frames)}")
 
 
 if __name__ == "__main__":
