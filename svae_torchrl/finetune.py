@@ -30,8 +30,10 @@ ends, as in DeepMimic.
 
 ``root_assist`` > 0 trains under an assist curriculum: the training episodes' root is pulled toward the clip's
 by the labelled root assist (:mod:`mjhumanoid.root_assist`), its wrench scaled by ``root_assist`` in the first
-iteration and falling linearly to 0 over ``root_assist_iterations`` (then none), so the actor first learns the
-motion held up and then its own balance. The scale rides with the actions (``keys.ROOT_ASSIST_SCALE``, from a
+iteration and falling linearly to 0 in ``root_assist_iterations`` steps, one per iteration (then none), so the
+actor first learns the motion held up and then its own balance. With ``root_assist_max_falls`` the curriculum
+adapts: an iteration takes its step only if its episodes fell at most that often per 1000 frames, so the assist
+is held where the actor cannot yet do without it. The scale rides with the actions (``keys.ROOT_ASSIST_SCALE``, from a
 buffer of the collectors' policy, so every worker gets it with the weights). Evaluations, and so the selection,
 never have the assist.
 
@@ -130,7 +132,9 @@ class FinetuneConfig:
     exploration_rate: float = 0.2  # DeepMimic's ExpParamsEnd Rate: fraction of steps that explore
     advantage_clip: float = 4.0  # DeepMimic's NormAdvClip, in standard deviations
     root_assist: NonNegativeFloat = 0.0  # scale of the root assist in the first iteration's episodes (0: none)
-    root_assist_iterations: NonNegativeInt = 0  # iterations over which that scale falls linearly to 0
+    root_assist_iterations: NonNegativeInt = 0  # steps in which that scale falls linearly to 0, one per iteration
+    root_assist_max_falls: NonNegativeFloat = 0.0  # > 0: only iterations with at most these falls per 1000
+    # frames take a step (an adaptive curriculum)
     time_limit: PositiveFloat = 10.0  # s per training episode
     eval_interval: PositiveInt = 2  # iterations between evaluations
     eval_seconds: PositiveFloat = 10.0  # s per evaluation run
@@ -163,12 +167,16 @@ class FinetuneConfig:
             raise ValueError("root_assist needs root_assist_iterations >= 1 to fall to 0 over: a policy trained "
                              "under a constant assist would need it to stand")
 
-    def root_assist_scale(self, iteration: int) -> float:
-        """The root assist's scale in iteration ``iteration``'s episodes (from 1): ``root_assist`` at 1, 0 from
-        ``root_assist_iterations`` + 1 on."""
+    def root_assist_scale(self, steps: int) -> float:
+        """The root assist's scale after ``steps`` steps of the curriculum: ``root_assist`` at 0, 0 from
+        ``root_assist_iterations`` on."""
         if self.root_assist == 0:
             return 0.0
-        return self.root_assist * max(0.0, 1.0 - (iteration - 1) / self.root_assist_iterations)
+        return self.root_assist * max(0.0, 1.0 - steps / self.root_assist_iterations)
+
+    def root_assist_steps(self, falls_per_kframe: float) -> bool:
+        """Whether an iteration whose episodes fell ``falls_per_kframe`` times per 1000 frames takes a step."""
+        return self.root_assist_max_falls == 0 or falls_per_kframe <= self.root_assist_max_falls
 
 
 @dataclass
@@ -357,7 +365,8 @@ _IMPLIED_BEFORE: dict[str, Callable[[dict], object]] = {"critic_epochs": lambda 
                                                         "init_actor": lambda saved: "",
                                                         "init_critic": lambda saved: "",
                                                         "root_assist": lambda saved: 0.0,
-                                                        "root_assist_iterations": lambda saved: 0}
+                                                        "root_assist_iterations": lambda saved: 0,
+                                                        "root_assist_max_falls": lambda saved: 0.0}
 
 
 @dataclass
@@ -373,6 +382,7 @@ class _RunState:
     best_iteration: int = 0
     wall_s: float = 0.0  # seconds of training so far, over every start of the run (evaluations included)
     init_digests: dict[str, str] = field(default_factory=dict)  # of the init files, hashed when they were loaded
+    assist_steps: int = 0  # steps the root-assist curriculum has taken
 
 
 def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy: nn.Module, critic: nn.Module,
@@ -380,7 +390,7 @@ def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy:
     save_checkpoint(path, {"config": asdict(config), "iteration": run.iteration, "generation": run.generation,
                            "best_score": run.best_score, "best_state": run.best_state,
                            "best_iteration": run.best_iteration, "rows": run.rows, "wall_s": run.wall_s,
-                           "init_digests": run.init_digests,
+                           "init_digests": run.init_digests, "assist_steps": run.assist_steps,
                            "evaluations": {str(k): v for k, v in run.evaluations.items()},
                            "policy": policy.state_dict(), "critic": critic.state_dict(),
                            "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
@@ -410,7 +420,7 @@ def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Mo
     digests = payload["init_digests"] if "init_digests" in payload else init_file_digests(config)
     return _RunState(payload["iteration"], payload["generation"] + 1, payload["best_score"], payload["best_state"],
                      payload["rows"], {int(k): v for k, v in payload["evaluations"].items()},
-                     payload["best_iteration"], payload["wall_s"], digests)
+                     payload["best_iteration"], payload["wall_s"], digests, payload.get("assist_steps", 0))
 
 
 def finetune(config: FinetuneConfig) -> FinetuneResult:
@@ -450,7 +460,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                         [{"iteration": 0, "frames": 0, **first}], {0: first}, init_digests=digests)
     wall_before = run.wall_s
     _write_state(out / "best.pt", run.best_state)  # a run stopped mid-way still has its selected actor
-    assist = AssistSchedule(config.root_assist_scale(run.iteration + 1)) if config.root_assist > 0 else None
+    assist = AssistSchedule(config.root_assist_scale(run.assist_steps)) if config.root_assist > 0 else None
     collector = _collector(config, actor, run.generation, assist) if run.iteration < config.iterations else None
     bar = tqdm(total=config.iterations, initial=run.iteration, desc=f"PPO {config.skill}", unit="it",
                disable=not config.progress)
@@ -487,21 +497,24 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                     objective.backward()
                     actor_opt.step()
                     objectives.append(objective.item())
-            if assist is not None:
-                assist.scale.fill_(config.root_assist_scale(iteration + 1))
+            falls = int(batch[keys.NEXT, "terminated"].sum())
+            assist_row = {}
+            if assist is not None:  # the scale this batch had, the mean force the envs applied; the next scale
+                assist_row = {"root_assist_scale": config.root_assist_scale(run.assist_steps),
+                              "root_assist_force": float(batch[keys.NEXT, keys.ROOT_ASSIST][..., :3].norm(dim=-1)
+                                                         .mean())}
+                run.assist_steps += config.root_assist_steps(1000 * falls / config.frames_per_batch)
+                assist.scale.fill_(config.root_assist_scale(run.assist_steps))
             collector.update_policy_weights_()
             row = {"iteration": iteration, "frames": iteration * config.frames_per_batch,
                    "exploratory": float(flat[EXPLORATORY].float().mean()),
                    "batch_reward": float(batch[keys.NEXT, "reward"].mean()),
-                   "falls": int(batch[keys.NEXT, "terminated"].sum()),
+                   "falls": falls,
                    "loss_objective": float(np.mean(objectives)) if objectives else float("nan"),
                    "loss_critic": float(np.mean(critic_losses)), "explained_variance": float(np.mean(explained)),
                    "critic_steps": len(critic_losses), "actor_steps": len(objectives),
                    "policy_lag": policy_lag, "drift_from_pretrained": drift, "collect_s": collect_s,
-                   "update_s": time.perf_counter() - started - collect_s}
-            if assist is not None:  # the scale asked for and the mean force the envs applied
-                row["root_assist_scale"] = config.root_assist_scale(iteration)
-                row["root_assist_force"] = float(batch[keys.NEXT, keys.ROOT_ASSIST][..., :3].norm(dim=-1).mean())
+                   "update_s": time.perf_counter() - started - collect_s, **assist_row}
             if iteration % config.eval_interval == 0 or iteration == config.iterations:
                 evaluation = _evaluation(policy, config, starts)
                 run.evaluations[iteration] = evaluation

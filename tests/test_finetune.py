@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -269,7 +270,7 @@ def test_an_assist_curriculum_reaches_every_worker_and_falls_to_no_assist(tmp_pa
                             epochs=1, critic_epochs=1, minibatch=64, critic_warmup=1, eval_interval=3,
                             eval_seconds=0.3, eval_random_starts=1, root_assist=1.0, root_assist_iterations=2,
                             out_dir=str(tmp_path), progress=False)
-    assert [config.root_assist_scale(i) for i in (1, 2, 3, 4)] == [1.0, 0.5, 0.0, 0.0]
+    assert [config.root_assist_scale(steps) for steps in (0, 1, 2, 3)] == [1.0, 0.5, 0.0, 0.0]
     finetune(config)
     with (tmp_path / "log.csv").open() as f:
         rows = list(csv.DictReader(f))[1:]
@@ -282,6 +283,14 @@ def test_an_assist_curriculum_reaches_every_worker_and_falls_to_no_assist(tmp_pa
     assert card["config"]["root_assist"] == 1.0 and "--root_assist 1.0" in card["command"]
     with pytest.raises(ValueError, match="root_assist_iterations"):
         FinetuneConfig(skill="spin", init_from="residual:spinkick", root_assist=0.5)
+    # Adaptive: a step only after an iteration that fell at most root_assist_max_falls times per 1000 frames.
+    # At a hundredth of the assist the tracker falls as without one (within about a second), so it never steps.
+    held = finetune(dataclasses.replace(config, root_assist=0.01, root_assist_max_falls=1.0, iterations=2,
+                                        eval_interval=2, out_dir=str(tmp_path / "held")))
+    with (tmp_path / "held" / "log.csv").open() as f:
+        rows = list(csv.DictReader(f))[1:]
+    assert [float(r["root_assist_scale"]) for r in rows] == [0.01, 0.01]
+    assert all(1000 * int(r["falls"]) / 128 > 1.0 for r in rows) and held.card is not None
 
 
 def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_path):
