@@ -203,7 +203,8 @@ class Physics(dm_mujoco.Physics):
     """humanoid3d physics with DeepMimic's conventions. Arrays are in DeepMimic joint order.
 
     ``root_wrench``, when set, is called before every physics step and its (6,) result (world force, torque)
-    is applied to the root body: the hook for the optional, labelled root assist of :mod:`mjhumanoid.tasks`.
+    is applied to the root body: how dm_control's own step runs the labelled root assist
+    (:mod:`mjhumanoid.root_assist`), which the compiled control step runs without it.
     """
 
     root_wrench: Callable[[Physics], np.ndarray] | None = None
