@@ -87,7 +87,7 @@ class Imitation(PicklesWithoutRecords, base.Task):
         self.extra_observations = extra_observations
         # The assist's arrays, shared with the compiled control step's AssistRecord (see step_record).
         self._assist_on = np.array([self.root_assist is not None])
-        self._assist_gains = np.array(self.root_assist.gains if self.root_assist else (0.0,) * 4)
+        self._assist_gains = np.array(self.root_assist.gains if self.root_assist else (0.0,) * 4, dtype=float)
         self._assist_scale = np.ones(1)
         self._assist_step_wrench = np.zeros(6)  # the last control step's mean wrench
         self._assist_totals = np.zeros(4)  # indexed by mjhumanoid.root_assist.TOTAL_FORCE, ...
@@ -147,9 +147,10 @@ class Imitation(PicklesWithoutRecords, base.Task):
         return physics.data.xfrc_applied[physics.layout.body_id[0]].copy()
 
     def fuses_physics_hooks(self, physics: Physics) -> bool:
-        """Whether ``control_step`` stands for the physics' hooks too: it has no root-wrench hook but this task's
-        own assist, which the control step runs compiled."""
-        return physics.root_wrench is None or physics.root_wrench == self._assist_wrench
+        """Whether ``control_step`` stands for the physics' hooks too: the physics' root-wrench hook is this
+        task's assist, which the control step runs compiled, or there is neither."""
+        own = self._assist_wrench if self.root_assist is not None else None
+        return physics.root_wrench == own
 
     def before_step(self, action: np.ndarray, physics: Physics) -> None:
         physics.set_pd_targets(action)

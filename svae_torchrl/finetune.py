@@ -166,6 +166,9 @@ class FinetuneConfig:
         if self.root_assist > 0 and self.root_assist_iterations == 0:
             raise ValueError("root_assist needs root_assist_iterations >= 1 to fall to 0 over: a policy trained "
                              "under a constant assist would need it to stand")
+        if self.root_assist == 0 and (self.root_assist_iterations or self.root_assist_max_falls):
+            raise ValueError("root_assist_iterations and root_assist_max_falls shape the assist curriculum: set "
+                             "root_assist (its first scale) too")
 
     def root_assist_scale(self, steps: int) -> float:
         """The root assist's scale after ``steps`` steps of the curriculum: ``root_assist`` at 0, 0 from
@@ -226,7 +229,7 @@ class AssistSchedule(nn.Module):
 
     def __init__(self, scale: float) -> None:
         super().__init__()
-        self.register_buffer("scale", torch.tensor([float(scale)]))
+        self.register_buffer("scale", torch.tensor([float(scale)], dtype=torch.float64))  # the env's precision
 
     def forward(self, loc: Tensor) -> Tensor:
         return self.scale.expand(loc.shape[:-1] + (1,))
@@ -386,7 +389,8 @@ class _RunState:
 
 
 def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy: nn.Module, critic: nn.Module,
-                     actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer) -> None:
+                     actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer,
+                     pretrained: nn.Module) -> None:
     save_checkpoint(path, {"config": asdict(config), "iteration": run.iteration, "generation": run.generation,
                            "best_score": run.best_score, "best_state": run.best_state,
                            "best_iteration": run.best_iteration, "rows": run.rows, "wall_s": run.wall_s,
@@ -394,11 +398,12 @@ def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy:
                            "evaluations": {str(k): v for k, v in run.evaluations.items()},
                            "policy": policy.state_dict(), "critic": critic.state_dict(),
                            "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
-                           "rng": global_rng_state()})
+                           "pretrained": pretrained.state_dict(), "rng": global_rng_state()})
 
 
 def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Module,
-            actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer) -> _RunState:
+            actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer, pretrained: nn.Module) -> _RunState:
+    """Restore the run (and ``pretrained``, the actor it began from) from the checkpoint at ``path``."""
     payload = load_checkpoint(path)
     saved, asked = payload["config"], asdict(config)
     saved = {**{k: implied(saved) for k, implied in _IMPLIED_BEFORE.items() if k not in saved}, **saved}
@@ -416,7 +421,13 @@ def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Mo
     actor_opt.load_state_dict(payload["actor_opt"])
     critic_opt.load_state_dict(payload["critic_opt"])
     set_global_rng_state(payload["rng"])
-    # Checkpoints written before the digests were kept: the files' digests now, if they are still there.
+    if "pretrained" in payload:
+        check_finite(payload["pretrained"], f"{path}: pretrained")
+        pretrained.load_state_dict(payload["pretrained"])
+    elif config.init_actor:  # written before the starting actor was kept: it is still in its file
+        _check_init_files(config)
+        pretrained.load_state_dict(torch.load(config.init_actor, map_location="cpu", weights_only=True))
+    # Written before the digests were kept: the init files' digests now (they must still be there).
     digests = payload["init_digests"] if "init_digests" in payload else init_file_digests(config)
     return _RunState(payload["iteration"], payload["generation"] + 1, payload["best_score"], payload["best_state"],
                      payload["rows"], {int(k): v for k, v in payload["evaluations"].items()},
@@ -453,7 +464,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     pretrained = copy.deepcopy(policy)
     starts = _eval_starts(config)
     if resuming:
-        run = _resume(checkpoint, config, policy, critic, actor_opt, critic_opt)
+        run = _resume(checkpoint, config, policy, critic, actor_opt, critic_opt, pretrained)
     else:
         first = _evaluation(policy, config, starts)
         run = _RunState(0, 0, first["score"], copy.deepcopy(policy.state_dict()),
@@ -500,7 +511,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             falls = int(batch[keys.NEXT, "terminated"].sum())
             assist_row = {}
             if assist is not None:  # the scale this batch had, the mean force the envs applied; the next scale
-                assist_row = {"root_assist_scale": config.root_assist_scale(run.assist_steps),
+                assist_row = {"root_assist_scale": float(batch[keys.ROOT_ASSIST_SCALE].mean()),
                               "root_assist_force": float(batch[keys.NEXT, keys.ROOT_ASSIST][..., :3].norm(dim=-1)
                                                          .mean())}
                 run.assist_steps += config.root_assist_steps(1000 * falls / config.frames_per_batch)
@@ -527,7 +538,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             run.iteration, run.wall_s = iteration, wall_before + time.perf_counter() - launched
             _write_log(out / "log.csv", run.rows)
             if iteration % config.checkpoint_interval == 0 or iteration == config.iterations:
-                _save_checkpoint(checkpoint, config, run, policy, critic, actor_opt, critic_opt)
+                _save_checkpoint(checkpoint, config, run, policy, critic, actor_opt, critic_opt, pretrained)
             bar.set_postfix(reward=f"{row['batch_reward']:.3f}", score=f"{run.best_score:.3f}")
             bar.update(1)
             if iteration >= config.iterations:

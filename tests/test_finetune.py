@@ -283,20 +283,22 @@ def test_an_assist_curriculum_reaches_every_worker_and_falls_to_no_assist(tmp_pa
     assert card["config"]["root_assist"] == 1.0 and "--root_assist 1.0" in card["command"]
     with pytest.raises(ValueError, match="root_assist_iterations"):
         FinetuneConfig(skill="spin", init_from="residual:spinkick", root_assist=0.5)
+    with pytest.raises(ValueError, match="set root_assist"):
+        FinetuneConfig(skill="spin", init_from="residual:spinkick", root_assist_iterations=10)
     # Adaptive: a step only after an iteration that fell at most root_assist_max_falls times per 1000 frames.
     # At a hundredth of the assist the tracker falls as without one (within about a second), so it never steps.
     held = finetune(dataclasses.replace(config, root_assist=0.01, root_assist_max_falls=1.0, iterations=2,
                                         eval_interval=2, out_dir=str(tmp_path / "held")))
     with (tmp_path / "held" / "log.csv").open() as f:
         rows = list(csv.DictReader(f))[1:]
-    assert [float(r["root_assist_scale"]) for r in rows] == [0.01, 0.01]
+    assert [float(r["root_assist_scale"]) for r in rows] == [pytest.approx(0.01, abs=1e-12)] * 2
     assert all(1000 * int(r["falls"]) / 128 > 1.0 for r in rows) and held.card is not None
 
 
 def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_path):
     actor, _ = initial_networks(FinetuneConfig(skill="walk"))
     with torch.no_grad():
-        actor.output.bias.add_(0.01)
+        actor.output.bias.add_(0.1)
     init = tmp_path / "actor.pt"
     torch.save(actor.state_dict(), init)
     loaded = sha256_of(init.read_bytes())
@@ -306,12 +308,26 @@ def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_p
         return FinetuneConfig(**{**dict(skill="walk", init_actor=str(init), iterations=1, frames_per_batch=128,
                                         workers=1, envs_per_worker=4, epochs=1, minibatch=64, critic_warmup=1,
                                         eval_interval=1, eval_seconds=0.3, eval_random_starts=1,
-                                        out_dir=str(run), progress=False), **kw})
+                                        checkpoint_interval=1, out_dir=str(run), progress=False), **kw})
 
     finetune(config())
-    init.unlink()  # the file the run started from is gone: the checkpoint holds the weights and the digest
+    # A checkpoint written before the digest and the starting actor were kept resumes from the file.
+    old = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert old["init_digests"] == {"init_actor_sha256": loaded}
+    del old["init_digests"], old["pretrained"], old["assist_steps"]
+    save_checkpoint(run / "checkpoint.pt", old)
     finetune(config(iterations=2, resume=True))
+    init.unlink()  # the file the run started from is gone: the checkpoint holds the weights and the digest
+    finetune(config(iterations=3, resume=True))
     card = json.loads((run / "card.json").read_text())
     assert card["init_actor_sha256"] == loaded and "init_critic_sha256" not in card
+    with (run / "log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    # Iterations 2 and 3 were collected by the actor that iteration 1 left, which (critic warm-up) is the init
+    # file's: drift is measured from that actor after both resumes, not from the one init_from builds.
+    assert float(rows[2]["drift_from_pretrained"]) < 1e-5  # rounding: the workers' forward is over fewer rows
+    # Iteration 3's actor moved by one small update; from the unloaded actor it would be the bias shift away.
+    shift = float((actor(torch.zeros(1, 197)) - DeepMimicPolicy.from_skill("walk")(torch.zeros(1, 197))).abs().max())
+    assert 0.0 < float(rows[3]["drift_from_pretrained"]) < 0.5 * shift
     with pytest.raises(ValueError, match="not a file"):
         finetune(config(out_dir=str(tmp_path / "fresh")))

@@ -94,3 +94,34 @@ def test_vector_env_scales_every_rows_assist_as_the_dm_control_env_does():
     assert np.linalg.norm(vec.root_assist[:, :3], axis=1).min() > 1.0
     with pytest.raises(ValueError, match="no root assist"):
         VectorImitation("spin", 1, seeds=[0]).set_root_assist_scale(0.5)
+
+
+def test_dm_control_steps_a_scaled_assist_as_the_compiled_step_does_and_a_cleared_hook_turns_it_off():
+    from dm_control.rl import control
+
+    def pair(scale):
+        envs = [mjhumanoid.load("spin", task_kwargs={"random": 6, "root_assist": True}) for _ in range(2)]
+        plain = control.Environment(envs[1].physics, envs[1].task, time_limit=2.0, control_timestep=1 / 30)
+        for env in (envs[0], plain):
+            env.reset()
+            env.task.root_assist_scale = scale
+        return envs[0], plain
+
+    fused, plain = pair(0.25)
+    for _ in range(20):
+        action = fused.task.clip_pose_action(fused.physics)
+        a, b = fused.step(action), plain.step(action)
+        assert a.reward == b.reward
+        np.testing.assert_array_equal(fused.physics.data.qpos, plain.physics.data.qpos)
+    assert fused.task.mean_assist() == plain.task.mean_assist() and fused.task.mean_assist()[0] > 1.0
+    # A caller who clears the hook gets no assist from either path.
+    cleared = mjhumanoid.load("spin", task_kwargs={"random": 6, "root_assist": True})
+    unassisted = mjhumanoid.load("spin", task_kwargs={"random": 6})
+    cleared.reset()
+    unassisted.reset()
+    cleared.physics.root_wrench = None
+    for _ in range(10):
+        action = unassisted.task.clip_pose_action(unassisted.physics)
+        cleared.step(action)
+        unassisted.step(action)
+    np.testing.assert_array_equal(cleared.physics.data.qpos, unassisted.physics.data.qpos)
