@@ -34,7 +34,7 @@ def plot_runs(runs: dict[str, list[dict[str, float]]], out: Path, max_frames: fl
               ("score", "selection score (mean action, no assist)")]
     if any("root_assist_scale" in row for rows in runs.values() for row in rows):
         panels.append(("root_assist_scale", "root assist scale (training episodes)"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(13 if len(panels) == 3 else 17, 3.6))
+    fig, axes = plt.subplots(1, len(panels), figsize=(13 if len(panels) == 3 else 17, 3.6 + 0.25 * len(runs)))
     for label, rows in runs.items():
         rows = [r for r in rows[1:] if r["frames"] <= max_frames * 1e6]
         frames = [r["frames"] / 1e6 for r in rows]
@@ -50,8 +50,10 @@ def plot_runs(runs: dict[str, list[dict[str, float]]], out: Path, max_frames: fl
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("frames (millions)")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    rows = -(-len(labels) // 3)  # the legend below the panels, three runs to a row, clear of every curve
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.06 * rows, 1, 1))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
