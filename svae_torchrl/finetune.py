@@ -31,11 +31,12 @@ ends, as in DeepMimic.
 ``root_assist`` > 0 trains under an assist curriculum: the training episodes' root is pulled toward the clip's
 by the labelled root assist (:mod:`mjhumanoid.root_assist`), its wrench scaled by ``root_assist`` in the first
 iteration and falling linearly to 0 in ``root_assist_iterations`` steps, one per iteration (then none), so the
-actor first learns the motion held up and then its own balance. With ``root_assist_max_falls`` the curriculum
-adapts: an iteration takes its step only if its episodes fell at most that often per 1000 frames, so the assist
-is held where the actor cannot yet do without it. The scale rides with the actions (``keys.ROOT_ASSIST_SCALE``, from a
-buffer of the collectors' policy, so every worker gets it with the weights). Evaluations, and so the selection,
-never have the assist.
+actor first learns the motion held up and then its own balance (``root_assist_position`` false: the assist only
+turns the root toward the clip's orientation, and leaves the actor to move it). With ``root_assist_max_falls``
+the curriculum adapts: an iteration takes its step only if its episodes fell at most that often per 1000 frames,
+so the assist is held where the actor cannot yet do without it. The scale rides with the actions
+(``keys.ROOT_ASSIST_SCALE``, from a buffer of the collectors' policy, so every worker gets it with the weights).
+Evaluations, and so the selection, never have the assist.
 
 Every ``eval_interval`` iterations the deterministic (mean) actor runs ``eval_seconds`` from phase 0 and from
 ``eval_random_starts`` seeded clip times; a run's reward is summed and divided by the full horizon, so a fall
@@ -135,6 +136,7 @@ class FinetuneConfig:
     root_assist_iterations: NonNegativeInt = 0  # steps in which that scale falls linearly to 0, one per iteration
     root_assist_max_falls: NonNegativeFloat = 0.0  # > 0: only iterations with at most these falls per 1000
     # frames take a step (an adaptive curriculum)
+    root_assist_position: bool = True  # the assist pulls the root's position too (false: its orientation only)
     time_limit: PositiveFloat = 10.0  # s per training episode
     eval_interval: PositiveInt = 2  # iterations between evaluations
     eval_seconds: PositiveFloat = 10.0  # s per evaluation run
@@ -166,9 +168,10 @@ class FinetuneConfig:
         if self.root_assist > 0 and self.root_assist_iterations == 0:
             raise ValueError("root_assist needs root_assist_iterations >= 1 to fall to 0 over: a policy trained "
                              "under a constant assist would need it to stand")
-        if self.root_assist == 0 and (self.root_assist_iterations or self.root_assist_max_falls):
-            raise ValueError("root_assist_iterations and root_assist_max_falls shape the assist curriculum: set "
-                             "root_assist (its first scale) too")
+        if self.root_assist == 0 and (self.root_assist_iterations or self.root_assist_max_falls
+                                      or not self.root_assist_position):
+            raise ValueError("root_assist_iterations, root_assist_max_falls and root_assist_position shape the "
+                             "assist curriculum: set root_assist (its first scale) too")
 
     def root_assist_scale(self, steps: int) -> float:
         """The root assist's scale after ``steps`` steps of the curriculum: ``root_assist`` at 0, 0 from
@@ -328,7 +331,8 @@ def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: in
     w, first = config.workers, generation * config.workers * _EPISODES_PER_WORKER
     env_fns = [functools.partial(make_worker_env, config.skill, num_envs=config.envs_per_worker, seed=config.seed,
                                  rsi=True, time_limit=config.time_limit, end_with_clip=True,
-                                 root_assist=assist is not None,
+                                 root_assist=assist is not None and (config.root_assist_position
+                                                                     or {"kp_pos": 0.0, "kd_pos": 0.0}),
                                  episode_ids=range(first + i, first + w * _EPISODES_PER_WORKER, w)) for i in range(w)]
     modules = [actor, gate]
     if assist is not None:
@@ -369,7 +373,8 @@ _IMPLIED_BEFORE: dict[str, Callable[[dict], object]] = {"critic_epochs": lambda 
                                                         "init_critic": lambda saved: "",
                                                         "root_assist": lambda saved: 0.0,
                                                         "root_assist_iterations": lambda saved: 0,
-                                                        "root_assist_max_falls": lambda saved: 0.0}
+                                                        "root_assist_max_falls": lambda saved: 0.0,
+                                                        "root_assist_position": lambda saved: True}
 
 
 @dataclass
@@ -511,9 +516,10 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
             falls = int(batch[keys.NEXT, "terminated"].sum())
             assist_row = {}
             if assist is not None:  # the scale this batch had, the mean force the envs applied; the next scale
+                wrench = batch[keys.NEXT, keys.ROOT_ASSIST]
                 assist_row = {"root_assist_scale": float(batch[keys.ROOT_ASSIST_SCALE].mean()),
-                              "root_assist_force": float(batch[keys.NEXT, keys.ROOT_ASSIST][..., :3].norm(dim=-1)
-                                                         .mean())}
+                              "root_assist_force": float(wrench[..., :3].norm(dim=-1).mean()),
+                              "root_assist_torque": float(wrench[..., 3:].norm(dim=-1).mean())}
                 run.assist_steps += config.root_assist_steps(1000 * falls / config.frames_per_batch)
                 assist.scale.fill_(config.root_assist_scale(run.assist_steps))
             collector.update_policy_weights_()

@@ -293,6 +293,12 @@ def test_an_assist_curriculum_reaches_every_worker_and_falls_to_no_assist(tmp_pa
         rows = list(csv.DictReader(f))[1:]
     assert [float(r["root_assist_scale"]) for r in rows] == [pytest.approx(0.01, abs=1e-12)] * 2
     assert all(1000 * int(r["falls"]) / 128 > 1.0 for r in rows) and held.card is not None
+    # Orientation only: no force on the root, a torque toward the clip's orientation.
+    finetune(dataclasses.replace(config, root_assist_position=False, iterations=1, eval_interval=1,
+                                 out_dir=str(tmp_path / "turn")))
+    with (tmp_path / "turn" / "log.csv").open() as f:
+        turned = list(csv.DictReader(f))[1]
+    assert float(turned["root_assist_force"]) == 0.0 and float(turned["root_assist_torque"]) > 1.0
 
 
 def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_path):
