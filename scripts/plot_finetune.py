@@ -51,9 +51,9 @@ def plot_runs(runs: dict[str, list[dict[str, float]]], out: Path, max_frames: fl
         ax.set_xlabel("frames (millions)")
         ax.grid(alpha=0.3)
     handles, labels = axes[0].get_legend_handles_labels()
-    rows = -(-len(labels) // 3)  # the legend below the panels, three runs to a row, clear of every curve
+    legend_rows = -(-len(labels) // 3)  # the legend below the panels, three runs to a row, clear of every curve
     fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.06 * rows, 1, 1))
+    fig.tight_layout(rect=(0, 0.06 * legend_rows, 1, 1))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)

@@ -129,7 +129,6 @@ class BatchedImitationEnv(EnvBase):
         self._episode = np.full(num_envs, SURPLUS_EPISODE, dtype=np.int64)
         self._vec = VectorImitation(clip, num_envs, seeds=[0] * num_envs, time_limit=time_limit,
                                     task_kwargs={"rsi": rsi, "root_assist": root_assist}, end_with_clip=end_with_clip)
-        self._assist_scale = 1.0
         n, f32 = (num_envs,), torch.float32
         self.observation_spec = Composite(
             {keys.STATE: Unbounded((*n, STATE_SIZE), dtype=f32), keys.CLIP_TIME: Unbounded((*n, 1), dtype=f32),
@@ -172,9 +171,8 @@ class BatchedImitationEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         vec = self._vec
         scale = tensordict.get(keys.ROOT_ASSIST_SCALE, None)
-        if scale is not None and float(scale.reshape(-1)[0]) != self._assist_scale:
-            self._assist_scale = float(scale.reshape(-1)[0])
-            vec.set_root_assist_scale(self._assist_scale)
+        if scale is not None and float(scale.reshape(-1)[0]) != vec.envs[0].task.root_assist_scale:
+            vec.set_root_assist_scale(float(scale.reshape(-1)[0]))
         vec.step(tensordict.get(keys.ACTION).detach().cpu().numpy().astype(np.float64))
         terminated = torch.from_numpy(vec.terminated.copy()).unsqueeze(-1)
         truncated = torch.from_numpy(vec.truncated.copy()).unsqueeze(-1)

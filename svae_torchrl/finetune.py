@@ -180,7 +180,7 @@ class FinetuneConfig:
             return 0.0
         return self.root_assist * max(0.0, 1.0 - steps / self.root_assist_iterations)
 
-    def root_assist_steps(self, falls_per_kframe: float) -> bool:
+    def root_assist_takes_step(self, falls_per_kframe: float) -> bool:
         """Whether an iteration whose episodes fell ``falls_per_kframe`` times per 1000 frames takes a step."""
         return self.root_assist_max_falls == 0 or falls_per_kframe <= self.root_assist_max_falls
 
@@ -430,8 +430,7 @@ def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Mo
         check_finite(payload["pretrained"], f"{path}: pretrained")
         pretrained.load_state_dict(payload["pretrained"])
     elif config.init_actor:  # written before the starting actor was kept: it is still in its file
-        _check_init_files(config)
-        pretrained.load_state_dict(torch.load(config.init_actor, map_location="cpu", weights_only=True))
+        pretrained.load_state_dict(initial_networks(config)[0].state_dict())
     # Written before the digests were kept: the init files' digests now (they must still be there).
     digests = payload["init_digests"] if "init_digests" in payload else init_file_digests(config)
     return _RunState(payload["iteration"], payload["generation"] + 1, payload["best_score"], payload["best_state"],
@@ -520,7 +519,7 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                 assist_row = {"root_assist_scale": float(batch[keys.ROOT_ASSIST_SCALE].mean()),
                               "root_assist_force": float(wrench[..., :3].norm(dim=-1).mean()),
                               "root_assist_torque": float(wrench[..., 3:].norm(dim=-1).mean())}
-                run.assist_steps += config.root_assist_steps(1000 * falls / config.frames_per_batch)
+                run.assist_steps += config.root_assist_takes_step(1000 * falls / config.frames_per_batch)
                 assist.scale.fill_(config.root_assist_scale(run.assist_steps))
             collector.update_policy_weights_()
             row = {"iteration": iteration, "frames": iteration * config.frames_per_batch,
