@@ -23,6 +23,7 @@ from svae_torchrl.config_cli import (
     NonNegativeInt,
     PositiveFloat,
     PositiveInt,
+    Probability,
     check_fields,
 )
 from svae_torchrl.modules import EncoderConfig, PolicyConfig, WaveNetConfig
@@ -76,6 +77,8 @@ class TrainConfig:
     normalize_deltas: bool = True  # the decoder predicts (s_t+1 - s_t - mean) / std with the deltas' own mean and
     # std, fitted once to the training demonstrations like the state normaliser (false: deltas over the state std)
     delta_std_floor: PositiveFloat = 1e-3  # floor of that std (state units), for entries that barely move per step
+    decoder_input_dropout: Probability = 0.0  # in training the state decoder reads each input state as the
+    # data's mean with this probability, so it has to read the trajectory from z (word dropout); 0 = never
     decoder_reads_phase: bool = True  # the state decoder reads the phase entry of its input states (false: it
     # does not, so the clip phase, the experts' plan, reaches it only through z; the phase is still predicted and
     # advanced, and the policy still reads it)
@@ -156,6 +159,7 @@ class TrainConfig:
     def wavenet_config(self) -> WaveNetConfig:
         return WaveNetConfig(residual_channels=self.wavenet_channels, skip_channels=self.wavenet_channels,
                              dilations=self.wavenet_dilations, num_mixtures=self.num_mixtures,
+                             input_dropout=self.decoder_input_dropout,
                              unread_inputs=() if self.decoder_reads_phase else (DEEPMIMIC_PHASE,))
 
     def policy_config(self) -> PolicyConfig:
