@@ -11,6 +11,7 @@ bounds are checked the same way for every source; unknown keys are rejected with
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Annotated, ClassVar
@@ -32,11 +33,13 @@ from svae_torchrl.objectives._composition import TAU_SOURCES
 
 OBJECTIVES = ("cvae", "variational_mi", "nonvariational_mi", "composition_kl")
 LOGGERS = ("csv", "tensorboard")
+LR_SCHEDULES = ("constant", "cosine")
 WINDOW_GROUPS = ("complex", "subskills")
 Objective = Annotated[str, one_of(OBJECTIVES, "objective")]
 TauSource = Annotated[str, one_of(TAU_SOURCES, "tau_source")]
 WindowGroup = Annotated[str, one_of(WINDOW_GROUPS, "window group")]
 LoggerName = Annotated[str, one_of(LOGGERS, "logger")]
+LrSchedule = Annotated[str, one_of(LR_SCHEDULES, "lr_schedule")]
 
 
 @dataclass(frozen=True)
@@ -98,6 +101,8 @@ class TrainConfig:
     # Optimisation.
     seed: NonNegativeInt = 0  # seeds torch, numpy, python's random and the window samplers
     lr: PositiveFloat = 1e-3  # Adam learning rate
+    lr_schedule: LrSchedule = "constant"  # "cosine": lr x (1 + cos(pi (step - 1) / steps)) / 2, from lr at the
+    # first step to nearly 0 at the last (a resume with more steps stretches what is left of it)
     max_grad_norm: NonNegativeFloat = 10.0  # gradient-norm clip; 0 disables
     steps: PositiveInt = 300  # optimiser steps in all (a resumed run continues up to this)
 
@@ -151,6 +156,12 @@ class TrainConfig:
             raise ValueError(f"control_subskills {unknown_controls} are not in the catalogue: {sorted(catalogue)}")
         if not self.wavenet_dilations or not self.policy_hidden:
             raise ValueError("wavenet_dilations and policy_hidden must be non-empty lists of positive integers")
+
+    def learning_rate(self, step: int) -> float:
+        """Adam's learning rate at optimiser step ``step`` (1-based) under ``lr_schedule``."""
+        if self.lr_schedule == "constant":
+            return self.lr
+        return self.lr * 0.5 * (1.0 + math.cos(math.pi * (step - 1) / self.steps))
 
     # ---- the module configs these sizes describe ----------------------------------------------------------
     def encoder_config(self) -> EncoderConfig:
