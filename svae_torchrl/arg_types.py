@@ -55,7 +55,7 @@ def non_negative_float(text: str) -> float:
 
 
 def unit_interval(text: str) -> float:
-    """A number in [0, 1) (clip phases, probabilities)."""
+    """A number in [0, 1) (clip phases)."""
     return _number(text, float, "a number in [0, 1)", lambda v: 0 <= v < 1)
 
 

@@ -11,7 +11,6 @@ bounds are checked the same way for every source; unknown keys are rejected with
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Annotated, ClassVar
@@ -24,7 +23,6 @@ from svae_torchrl.config_cli import (
     NonNegativeInt,
     PositiveFloat,
     PositiveInt,
-    Probability,
     check_fields,
 )
 from svae_torchrl.modules import EncoderConfig, PolicyConfig, WaveNetConfig
@@ -33,13 +31,11 @@ from svae_torchrl.objectives._composition import TAU_SOURCES
 
 OBJECTIVES = ("cvae", "variational_mi", "nonvariational_mi", "composition_kl")
 LOGGERS = ("csv", "tensorboard")
-LR_SCHEDULES = ("constant", "cosine")
 WINDOW_GROUPS = ("complex", "subskills")
 Objective = Annotated[str, one_of(OBJECTIVES, "objective")]
 TauSource = Annotated[str, one_of(TAU_SOURCES, "tau_source")]
 WindowGroup = Annotated[str, one_of(WINDOW_GROUPS, "window group")]
 LoggerName = Annotated[str, one_of(LOGGERS, "logger")]
-LrSchedule = Annotated[str, one_of(LR_SCHEDULES, "lr_schedule")]
 
 
 @dataclass(frozen=True)
@@ -80,8 +76,6 @@ class TrainConfig:
     normalize_deltas: bool = True  # the decoder predicts (s_t+1 - s_t - mean) / std with the deltas' own mean and
     # std, fitted once to the training demonstrations like the state normaliser (false: deltas over the state std)
     delta_std_floor: PositiveFloat = 1e-3  # floor of that std (state units), for entries that barely move per step
-    decoder_input_dropout: Probability = 0.0  # in training the state decoder reads each input state as the
-    # data's mean with this probability, so it has to read the trajectory from z (word dropout); 0 = never
     decoder_reads_phase: bool = True  # the state decoder reads the phase entry of its input states (false: it
     # does not, so the clip phase, the experts' plan, reaches it only through z; the phase is still predicted and
     # advanced, and the policy still reads it)
@@ -101,8 +95,6 @@ class TrainConfig:
     # Optimisation.
     seed: NonNegativeInt = 0  # seeds torch, numpy, python's random and the window samplers
     lr: PositiveFloat = 1e-3  # Adam learning rate
-    lr_schedule: LrSchedule = "constant"  # "cosine": lr x (1 + cos(pi (step - 1) / steps)) / 2, from lr at the
-    # first step to nearly 0 at the last (a resume with more steps stretches what is left of it)
     max_grad_norm: NonNegativeFloat = 10.0  # gradient-norm clip; 0 disables
     steps: PositiveInt = 300  # optimiser steps in all (a resumed run continues up to this)
 
@@ -157,12 +149,6 @@ class TrainConfig:
         if not self.wavenet_dilations or not self.policy_hidden:
             raise ValueError("wavenet_dilations and policy_hidden must be non-empty lists of positive integers")
 
-    def learning_rate(self, step: int) -> float:
-        """Adam's learning rate at optimiser step ``step`` (1-based) under ``lr_schedule``."""
-        if self.lr_schedule == "constant":
-            return self.lr
-        return self.lr * 0.5 * (1.0 + math.cos(math.pi * (step - 1) / self.steps))
-
     # ---- the module configs these sizes describe ----------------------------------------------------------
     def encoder_config(self) -> EncoderConfig:
         return EncoderConfig(hidden_size=self.encoder_hidden, attention_size=self.attention_size)
@@ -170,7 +156,6 @@ class TrainConfig:
     def wavenet_config(self) -> WaveNetConfig:
         return WaveNetConfig(residual_channels=self.wavenet_channels, skip_channels=self.wavenet_channels,
                              dilations=self.wavenet_dilations, num_mixtures=self.num_mixtures,
-                             input_dropout=self.decoder_input_dropout,
                              unread_inputs=() if self.decoder_reads_phase else (DEEPMIMIC_PHASE,))
 
     def policy_config(self) -> PolicyConfig:

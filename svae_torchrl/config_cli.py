@@ -48,18 +48,16 @@ from svae_torchrl.arg_types import (
     positive_float,
     positive_int,
     strict_bool,
-    unit_interval,
 )
 from svae_torchrl.safe_files import atomic_write_text
 
 __all__ = ["ConfigError", "ConfigParser", "NonNegativeFloat", "NonNegativeInt", "PositiveFloat", "PositiveInt",
-           "Probability", "check_fields", "field_docs", "load_config_file", "write_config_file"]
+           "check_fields", "field_docs", "load_config_file", "write_config_file"]
 
 PositiveInt = Annotated[int, positive_int]  # >= 1: counts, sizes
 NonNegativeInt = Annotated[int, non_negative_int]  # >= 0: seeds, intervals where 0 disables
 PositiveFloat = Annotated[float, positive_float]  # > 0: rates, floors
 NonNegativeFloat = Annotated[float, non_negative_float]  # >= 0: weights, noise levels
-Probability = Annotated[float, unit_interval]  # in [0, 1): rates of dropping something
 
 C = TypeVar("C")
 _CONFIG_DEST = "config file"  # the namespace name of --config (not a valid field name, so never a clash)

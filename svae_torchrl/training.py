@@ -323,8 +323,6 @@ def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_afte
         total.backward()
         if config.max_grad_norm:
             torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
-        for group in optimiser.param_groups:
-            group["lr"] = config.learning_rate(step)
         optimiser.step()
         result.losses[step] = total.item()
 

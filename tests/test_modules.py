@@ -356,51 +356,6 @@ def test_a_decoder_that_does_not_read_the_phase_predicts_the_same_from_any_phase
         ConditionalWaveNet(3, LATENT, WaveNetConfig(unread_inputs=(3,)))
 
 
-@pytest.mark.parametrize("mode", ["mean", "sample"])
-def test_input_dropout_hides_the_states_from_the_network_in_training_only(deepmimic_states, mode):
-    """input_dropout: in eval mode the decoder is the one without it (teacher-forced and cached); in training at
-    a rate near 1 it reads no state, so its deltas are the same from any history (teacher-forced) and rollouts
-    from different first states keep their difference (the deltas still add to the real states); at 0.5 some
-    steps are read and some are not."""
-    net = deepmimic_decoder(deepmimic_states)
-
-    def dropping(rate: float, layout: StateLayout | None = net.layout) -> ConditionalWaveNet:
-        out = ConditionalWaveNet(197, LATENT, dataclasses.replace(net.config, input_dropout=rate), net.normalizer,
-                                 delta_normalizer=net.delta_normalizer, layout=layout)
-        out.load_state_dict(net.state_dict())
-        return out
-
-    z = torch.randn(4, LATENT)
-    windows = torch.stack([deepmimic_states, deepmimic_states.roll(1, 0), deepmimic_states.roll(2, 0)], 1)
-    other = windows.roll(1, 0)
-    half = dropping(0.5).eval()
-    torch.testing.assert_close(half(windows, z), net(windows, z))
-    rollouts = []
-    for decoder in (half, net):
-        torch.manual_seed(0)
-        rollouts.append(decoder.rollout(deepmimic_states, z, 5, mode=mode))
-    torch.testing.assert_close(*rollouts)
-
-    blind = dropping(1 - 1e-7).train()
-    torch.manual_seed(0)
-    deltas = [blind(w, z)[0] - w.unsqueeze(-2) for w in (windows, other)]
-    torch.testing.assert_close(*deltas, atol=1e-5, rtol=0)
-    free = dropping(1 - 1e-7, layout=None).train()  # no projection, so a constant difference stays exact
-    a, b = (torch.manual_seed(0) and free.rollout(first, z, 5, mode=mode)
-            for first in (deepmimic_states, deepmimic_states.roll(1, 0)))  # the same draws for both
-    torch.testing.assert_close(a - b, (a - b)[:, :1].expand_as(a), atol=1e-4, rtol=0)
-    reads = [net(w, z)[0] - w.unsqueeze(-2) for w in (windows, other)]
-    assert not torch.allclose(*reads, atol=1e-3)
-
-    half.train()
-    torch.manual_seed(1)
-    partly = half(windows, z)[0]
-    same = (partly - net(windows, z)[0]).abs().amax(dim=(-2, -1)) < 1e-6  # [4, 3]: steps whose history was read
-    assert same.any() and not same.all()
-    with pytest.raises(ValueError, match="input_dropout"):
-        ConditionalWaveNet(3, LATENT, WaveNetConfig(input_dropout=1.0))
-
-
 def test_step_nll_is_the_raw_nll_in_units_of_the_delta_std_per_entry(deepmimic_states):
     """-log P in raw units = D x step_nll + sum_d log std_d (the change of variables to normalised deltas), and
     a phase step across the end of the cycle scores as the small step it is."""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 import json
 import os
 import shutil
@@ -97,28 +96,6 @@ def test_a_resumed_run_repeats_the_uninterrupted_one_exactly(objective, tmp_path
     assert resumed.evaluations[6] == full.evaluations[6]
     assert csv_rows(tmp_path / "killed", "train/loss") == csv_rows(tmp_path / "full", "train/loss")
     assert csv_rows(tmp_path / "killed", "eval/generation_mse") == csv_rows(tmp_path / "full", "eval/generation_mse")
-
-
-def test_the_cosine_schedule_sets_adams_rate_every_step_and_a_resume_repeats_it(tmp_path):
-    """--lr_schedule cosine: the checkpoint's Adam rate is the schedule's at its step, the losses differ from a
-    constant rate's from step 3 on (the first update is at lr either way), and a run killed and resumed repeats the
-    uninterrupted one."""
-    common = ["--steps", "6", "--eval_interval", "0", "--log_interval", "1", "--checkpoint_interval", "3",
-              "--lr", "0.05", *CLIP]
-    runs = {}
-    for name, schedule in (("constant", "constant"), ("cosine", "cosine")):
-        config = tiny(tmp_path / name, *common, "--lr_schedule", schedule)
-        runs[name] = train(config, clip_batches(config))
-    config = tiny(tmp_path / "killed", *common, "--lr_schedule", "cosine")
-    killed = train(config, clip_batches(config), stop_after=4)
-    assert load_checkpoint(killed.checkpoint)["optimiser"]["param_groups"][0]["lr"] == pytest.approx(
-        0.05 * (1 + math.cos(math.pi * 2 / 6)) / 2)
-    resumed = train(dataclasses.replace(config, resume=True), clip_batches(config))
-    assert resumed.losses == {s: runs["cosine"].losses[s] for s in (4, 5, 6)}
-    final = load_checkpoint(runs["cosine"].checkpoint)["optimiser"]["param_groups"][0]["lr"]
-    assert final == pytest.approx(config.learning_rate(6)) and final < 0.01
-    assert runs["cosine"].losses[1] == runs["constant"].losses[1]
-    assert all(runs["cosine"].losses[s] != runs["constant"].losses[s] for s in range(3, 7))
 
 
 @pytest.fixture(scope="module")

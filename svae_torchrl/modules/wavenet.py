@@ -45,10 +45,6 @@ class WaveNetConfig:
     num_mixtures: int = 1  # K Gaussian components per next state (1: a single Gaussian)
     predict_delta: bool = True  # component means are s_t + delta (an easier target than s_t+1 itself)
     unread_inputs: tuple[int, ...] = ()  # state entries the network does not read (still predicted and advanced)
-    # In training, each input state is replaced by the data's mean with this probability (the network still
-    # predicts from, and adds its delta to, the real state): with its history partly hidden the decoder has to
-    # read the trajectory from z (Bowman et al., 2016's word dropout). Never in eval mode.
-    input_dropout: float = 0.0
     min_log_std: float = -7.0  # clamp of the log-std head
     max_log_std: float = 2.0
 
@@ -155,8 +151,6 @@ class ConditionalWaveNet(nn.Module):
             raise ValueError(f"need kernel_size >= 2, positive dilations and num_stacks >= 1, got {config}")
         if config.num_mixtures < 1:
             raise ValueError(f"num_mixtures must be >= 1, got {config.num_mixtures}")
-        if not 0.0 <= config.input_dropout < 1.0:
-            raise ValueError(f"input_dropout must be in [0, 1), got {config.input_dropout}")
         for name, module in (("normaliser", normalizer), ("delta normaliser", delta_normalizer), ("layout", layout)):
             if module is not None and module.dim != state_dim:
                 raise ValueError(f"the {name} is for {module.dim}-D states, not {state_dim}-D")
@@ -184,10 +178,6 @@ class ConditionalWaveNet(nn.Module):
     def receptive_field(self) -> int:
         """How many states (the current one included) a prediction can see."""
         return 1 + sum(layer.history for layer in self.layers)
-
-    def _drops_inputs(self) -> bool:
-        """Whether input states are dropped now: ``input_dropout`` > 0, in training mode."""
-        return self.training and self.config.input_dropout > 0
 
     def _input_weight(self) -> Tensor:
         """The input projection's weight with the columns of ``unread_inputs`` zeroed: those entries reach the
@@ -276,10 +266,8 @@ class ConditionalWaveNet(nn.Module):
         """:meth:`forward` on checked inputs, z [..., 1 or T, L]."""
         batch, steps = state.shape[:-2], state.shape[-2]
         state = state.reshape(-1, steps, self.state_dim)
-        read = state if self.normalizer is None else self.normalizer(state)
-        if self._drops_inputs():
-            read = read * (torch.rand_like(read[..., :1]) >= self.config.input_dropout)
-        x = F.linear(read, self._input_weight(), self.input.bias)
+        x = F.linear(state if self.normalizer is None else self.normalizer(state), self._input_weight(),
+                     self.input.bias)
         z = z.reshape(x.shape[0], -1, self.latent_dim)
         skip_sum = 0.0
         for layer in self.layers:
@@ -401,17 +389,14 @@ class ConditionalWaveNet(nn.Module):
         fast = mode == "mean" and cache.weights.mean_head is not None  # only the mean is needed: no scale, logits
         if fast:
             hidden_weight, hidden_bias, loc_weight = cache.weights.mean_head
-        mean, std = self._state_affine()
-        noise_scale, drops = noise_std * std, self._drops_inputs()
+        noise_scale = noise_std * self._state_affine()[1]
         for _ in range(steps):
-            read = fed  # what the network reads (the data's mean where dropped); deltas add to fed either way
-            if drops:
-                read = torch.where(torch.rand_like(fed[:, :1]) < self.config.input_dropout, mean, fed)
             if fast:
-                hidden = F.relu(torch.addmm(hidden_bias, F.relu(self._advance(read, cache)), hidden_weight))
+                hidden = F.relu(torch.addmm(hidden_bias, F.relu(self._advance(fed, cache)), hidden_weight))
                 state = torch.addmm(fed, hidden, loc_weight) if self.config.predict_delta else hidden @ loc_weight
             else:
-                state = self._draw(self._mixture_params(self._advance(read, cache), fed), mode)
+                params, cache = self.step(fed, cache)
+                state = self._draw(params, mode)
             state = self.valid(state)
             states.append(state)
             fed = self.valid(state + noise_scale * torch.randn_like(state)) if noise_std else state
