@@ -23,7 +23,8 @@ from svae_torchrl.config import OBJECTIVES
 from svae_torchrl.data import STORED_ACTIONS
 from svae_torchrl.envs import NOISE_SCALES
 
-__all__ = ["EXPERT_SPECS", "NOISY_DEMOS", "DemoSpec", "Preset", "PRESETS", "default_expert", "parse_expert"]
+__all__ = ["EXPERT_SPECS", "NOISY_DEMOS", "PAPER_DEMOS_NOISE", "DemoSpec", "Preset", "PRESETS", "default_expert",
+           "parse_expert"]
 
 #: Expert specs a skill may name: the collect_demos expert, with the root-assist wrench on or off.
 EXPERT_SPECS = {"deepmimic_finetuned": ("deepmimic_finetuned", False), "deepmimic": ("deepmimic", False),
@@ -175,14 +176,18 @@ class Preset:
         return dataclasses.replace(self, **changes)
 
 
-#: The demonstrations' action noise in the quick, sweep and paper presets: 0.015 x DeepMimic's action-normaliser
-#: std per entry (0.3 x its exploration noise), the level measured to leave the experts' falls as without noise
-#: (0.025 already makes spinkick fall in 4 of 16 episodes of 4 s, backflip in 9); with it a window's future is
-#: more than a function of its first state, so there is something for z to encode (docs/reproduce.md).
-NOISY_DEMOS = {"noise_std": 0.015, "noise_scale": "a_norm"}
-#: The model of those presets: windows of 32 transitions, lr 5e-3, and a state decoder that does not read the
-#: clip phase (it reaches the decoder only through z; measured in docs/reproduce.md).
-_QUICK_MODEL = ("--complex_window", "32", "--subskill_window", "32", "--lr", "5e-3", "--decoder_reads_phase", "false")
+#: The demonstrations' action noise in the quick and sweep presets: 0.02 x DeepMimic's action-normaliser std per
+#: entry (0.4 x its exploration noise). With it a window's future is more than a function of its first state, so
+#: there is something for z to encode; it is about the most the experts take (falls in 16 episodes of 4 s:
+#: spinkick 1, backflip 4, jump 1, against 0 / 3 / 0 at 0.015 and 4 / 9 / 0 at 0.025; docs/reproduce.md).
+NOISY_DEMOS = {"noise_std": 0.02, "noise_scale": "a_norm"}
+#: The paper preset's: 0.015, the level its measured verdict (README) was run at.
+PAPER_DEMOS_NOISE = {"noise_std": 0.015, "noise_scale": "a_norm"}
+#: The model of the quick and sweep presets: windows of 32 transitions, lr 5e-3, a state decoder that does not
+#: read the clip phase (it reaches the decoder only through z), batches of 32 rows and the free-running term at
+#: weight 30 (both measured to make the decoder read z more, docs/reproduce.md).
+_QUICK_MODEL = ("--complex_window", "32", "--subskill_window", "32", "--lr", "5e-3", "--decoder_reads_phase", "false",
+                "--batch_size", "32", "--rollout_weight", "30")
 
 _TINY_MODEL = ("--latent_dim", "4", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
                "--wavenet_dilations", "1,2", "--policy_hidden", "16", "--batch_size", "4", "--complex_window", "8",
@@ -212,7 +217,7 @@ PRESETS: dict[str, Preset] = {
     "paper": Preset("paper", seeds=(0, 1, 2, 3, 4), steps=1500, eval_interval=100, protocol_steps=500,
                     train_args=("--subskill_window", "32", "--decoder_reads_phase", "false"),
                     windows=(("spinkick", cycle_steps("spinkick")), ("backflip", cycle_steps("backflip"))),
-                    demos=DemoSpec(episodes=32, workers=2, **NOISY_DEMOS), video_objectives=OBJECTIVES,
+                    demos=DemoSpec(episodes=32, workers=2, **PAPER_DEMOS_NOISE), video_objectives=OBJECTIVES,
                     video_steps=90, video_size=(640, 480), interpolation_points=5),
     # Lambda sweep of the shaping objectives (cvae as the reference), main protocol only.
     "sweep": Preset("sweep", seeds=(0, 1), steps=200, eval_interval=25, protocols=("main",),

@@ -214,14 +214,15 @@ def test_presets_fit_the_question():
 
 
 def test_the_full_presets_collect_noisy_demos_and_their_decoders_do_not_read_the_phase():
-    """quick, sweep and paper: demos with 0.015 x DeepMimic's per-entry action std of noise in the executed action
-    (the measured level, docs/reproduce.md), and every run's state decoder blind to the phase entry."""
+    """quick, sweep and paper: demos with noise in the executed action, 0.02 x DeepMimic's per-entry action std
+    (0.015 in the paper preset, as its verdict was measured; docs/reproduce.md), and every run's state decoder
+    blind to the phase entry."""
     from svae_torchrl.reproduce.runs import plan_runs
 
-    for name in ("quick", "sweep", "paper"):
+    for name, noise in (("quick", 0.02), ("sweep", 0.02), ("paper", 0.015)):
         preset = PRESETS[name]
         assert (preset.demos.noise_std, preset.demos.noise_scale, preset.demos.stored_action) == (
-            0.015, "a_norm", "executed")
+            noise, "a_norm", "executed")
         assert preset.demos.collect_config("spinkick")["noise_scale"] == "a_norm"
         specs = plan_runs(preset, Path("o"), Path("d"))
         assert specs and all(not s.config.decoder_reads_phase for s in specs)
