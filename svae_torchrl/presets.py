@@ -205,10 +205,13 @@ PRESETS: dict[str, Preset] = {
     # spinkick's cycle is 39 steps, backflip's 53): the measured cost choice. 16 episodes of 4 s per skill: the
     # test split holds 4 episodes per skill (the z test needs windows of 2 or more; 8 x 10 s left spinkick one
     # after its falls).
-    # nonvariational_mi at lambda 0.05: at 0.1 its term took 71% of the encoder's gradient on spinkick and the
-    # decoder ignored z (measured in docs/reproduce.md).
+    # Each shaping objective's lambda puts its term's share of the encoder's gradient inside 10-60% beside the
+    # free-running term at weight 30 (variational_mi and composition_kl 0.3, nonvariational_mi 0.15: shares
+    # measured in docs/reproduce.md; at 0.1 / 0.05 they fell to 5-13%).
     "quick": Preset("quick", seeds=(0, 1), steps=600, eval_interval=25, protocol_steps=100, threshold=0.8,
-                    train_args=_QUICK_MODEL, objective_args=(("nonvariational_mi", ("--lmbda", "0.05")),),
+                    train_args=_QUICK_MODEL,
+                    objective_args=(("variational_mi", ("--lmbda", "0.3")), ("composition_kl", ("--lmbda", "0.3")),
+                                    ("nonvariational_mi", ("--lmbda", "0.15"))),
                     demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS), video_size=(640, 480)),
     # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of
     # one clip cycle, videos of every objective. Zero-shot and bootstrap runs train 500 steps: main runs from

@@ -207,8 +207,9 @@ def test_presets_fit_the_question():
     assert specs["spinkick/cvae/seed0"].config.complex_window == 32  # the preset's train_args
     assert not any("zeroshot/composition_kl" in i for i in specs)
     lmbda = {(s.protocol, s.objective): s.config.lmbda for s in specs.values()}  # per-objective lambda
-    assert lmbda["main", "nonvariational_mi"] == lmbda["bootstrap", "nonvariational_mi"] == 0.05
-    assert lmbda["main", "variational_mi"] == lmbda["zeroshot", "variational_mi"] == TrainConfig().lmbda == 0.1
+    assert lmbda["main", "nonvariational_mi"] == lmbda["bootstrap", "nonvariational_mi"] == 0.15
+    assert lmbda["main", "variational_mi"] == lmbda["zeroshot", "variational_mi"] == lmbda["main", "composition_kl"]
+    assert lmbda["main", "variational_mi"] == 0.3 != TrainConfig().lmbda
     sweep = {s.id for s in plan_runs(PRESETS["sweep"], Path("o"), Path("d"))}
     assert {f"backflip/composition_kl@lmbda{v:g}/seed0" for v in PRESETS["sweep"].lambdas} <= sweep
 
