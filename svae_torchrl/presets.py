@@ -178,14 +178,15 @@ class Preset:
 
 #: The demonstrations' action noise in the quick and sweep presets: 0.02 x DeepMimic's action-normaliser std per
 #: entry (0.4 x its exploration noise). With it a window's future is more than a function of its first state, so
-#: there is something for z to encode; it is about the most the experts take (falls in 16 episodes of 4 s:
-#: spinkick 1, backflip 4, jump 1, against 0 / 3 / 0 at 0.015 and 4 / 9 / 0 at 0.025; docs/reproduce.md).
+#: there is something for z to encode; it is a little past the level where the experts start to fall more
+#: (falls in 16 episodes of 4 s: spinkick 1, backflip 4, jump 1, against 0 / 3 / 0 at 0.015 and 4 / 9 / 0 at
+#: 0.025; docs/reproduce.md).
 NOISY_DEMOS = {"noise_std": 0.02, "noise_scale": "a_norm"}
 #: The paper preset's: 0.015, the level its measured verdict (README) was run at.
 PAPER_DEMOS_NOISE = {"noise_std": 0.015, "noise_scale": "a_norm"}
 #: The model of the quick and sweep presets: windows of 32 transitions, lr 5e-3, a state decoder that does not
 #: read the clip phase (it reaches the decoder only through z), batches of 32 rows and the free-running term at
-#: weight 30 (both measured to make the decoder read z more, docs/reproduce.md).
+#: weight 30 (with the noise, they made spinkick's cvae decoder read z: docs/reproduce.md).
 _QUICK_MODEL = ("--complex_window", "32", "--subskill_window", "32", "--lr", "5e-3", "--decoder_reads_phase", "false",
                 "--batch_size", "32", "--rollout_weight", "30")
 
@@ -205,9 +206,9 @@ PRESETS: dict[str, Preset] = {
     # spinkick's cycle is 39 steps, backflip's 53): the measured cost choice. 16 episodes of 4 s per skill: the
     # test split holds 4 episodes per skill (the z test needs windows of 2 or more; 8 x 10 s left spinkick one
     # after its falls).
-    # Each shaping objective's lambda puts its term's share of the encoder's gradient inside 10-60% beside the
-    # free-running term at weight 30 (variational_mi and composition_kl 0.3, nonvariational_mi 0.15: shares
-    # measured in docs/reproduce.md; at 0.1 / 0.05 they fell to 5-13%).
+    # Each shaping objective's lambda gives its term a mean share of the encoder's gradient inside 10-60% beside
+    # the free-running term at weight 30 (variational_mi and composition_kl 0.3, nonvariational_mi 0.15: 16-41%
+    # over the first 100 steps, docs/reproduce.md; at 0.1 / 0.05 they fell to 3-13%).
     "quick": Preset("quick", seeds=(0, 1), steps=600, eval_interval=25, protocol_steps=100, threshold=0.8,
                     train_args=_QUICK_MODEL,
                     objective_args=(("variational_mi", ("--lmbda", "0.3")), ("composition_kl", ("--lmbda", "0.3")),
