@@ -208,7 +208,7 @@ PRESETS: dict[str, Preset] = {
     # after its falls).
     # Each shaping objective's lambda gives its term a mean share of the encoder's gradient inside 10-60% beside
     # the free-running term at weight 30 (variational_mi and composition_kl 0.3, nonvariational_mi 0.15: 16-41%
-    # over the first 100 steps, docs/reproduce.md; at 0.1 / 0.05 they fell to 3-13%).
+    # over the first 100 steps, docs/reproduce.md; at 0.1 / 0.05 they fell to 3-15%).
     "quick": Preset("quick", seeds=(0, 1), steps=600, eval_interval=25, protocol_steps=100, threshold=0.8,
                     train_args=_QUICK_MODEL,
                     objective_args=(("variational_mi", ("--lmbda", "0.3")), ("composition_kl", ("--lmbda", "0.3")),
