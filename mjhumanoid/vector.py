@@ -15,7 +15,10 @@ Per env, ``step`` leaves ``state`` (N, 197), ``reward``, ``discount``, ``termina
 ``root_assist`` holds each env's mean wrench over the last step, :meth:`set_root_assist_scale` scales it).
 ``end_with_clip`` also truncates an episode of a clip that does not loop (kick) once the clip time reaches the
 clip's end: past it the reference holds the last frame while the state's phase restarts at 0, so a
-phase-reading policy would be asked for two motions at one phase.
+phase-reading policy would be asked for two motions at one phase. ``min_reward`` > 0 also ends an episode, as
+a fall does (``terminated``, ``discount`` 0), at a step whose imitation reward is below it: early termination
+on tracking failure, for training a clip without fall contacts (roll), whose failed attempts would otherwise
+fill the rest of the episode; 0 (the default) is DeepMimic's env.
 
 >>> from mjhumanoid.vector import VectorImitation
 >>> envs = VectorImitation("walk", 4, seeds=[0, 1, 2, 3])
@@ -55,9 +58,11 @@ class VectorImitation:
     stepped together and reset one by one; ``seeds`` (one per env) starts their first episodes."""
 
     def __init__(self, clip: str, num_envs: int, *, seeds: Sequence[int], time_limit: float = DEFAULT_TIME_LIMIT,
-                 task_kwargs: dict | None = None, end_with_clip: bool = False) -> None:
+                 task_kwargs: dict | None = None, end_with_clip: bool = False, min_reward: float = 0.0) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        if not 0.0 <= min_reward < 1.0:
+            raise ValueError(f"min_reward must be in [0, 1) (the imitation reward's range), got {min_reward}")
         if len(seeds) != num_envs:
             raise ValueError(f"need one seed per env: {num_envs} envs, {len(seeds)} seeds")
         if "random" in (task_kwargs or {}):
@@ -69,7 +74,7 @@ class VectorImitation:
         self.num_envs = num_envs
         self._nstep = first._n_sub_steps
         self._step_limit = first._step_limit  # dm_control's: time_limit / control_timestep (float, inf if none)
-        self._time_limit, self._end_with_clip = float(time_limit), end_with_clip
+        self._time_limit, self._end_with_clip, self._min_reward = float(time_limit), end_with_clip, float(min_reward)
         self._limits = np.full(num_envs, self._step_limit)  # per episode: shorter where it ends with the clip
         self.state = np.zeros((num_envs, STATE_SIZE))
         self.final_state = np.zeros((num_envs, STATE_SIZE))
@@ -145,7 +150,10 @@ class VectorImitation:
             raise ValueError(f"env {bad}'s action holds non-finite values: {actions[bad]}")
         self.step_count += 1
         self.truncated[:] = self.step_count >= self._limits
-        self.terminated[:] = (self.diverged | self.fallen) & ~self.truncated
+        ended = self.diverged | self.fallen
+        if self._min_reward > 0.0:
+            ended |= self.reward < self._min_reward
+        self.terminated[:] = ended & ~self.truncated
         self.discount[:] = np.where(self.terminated, 0.0, 1.0)
         done = self.done
         if auto_reset and done.any():

@@ -120,7 +120,7 @@ class BatchedImitationEnv(EnvBase):
 
     def __init__(self, skill: str, num_envs: int, *, seed: int, rsi: bool = True,
                  time_limit: float = DEFAULT_TIME_LIMIT, root_assist: bool | dict = False,
-                 episode_ids: Sequence[int] | None = None, end_with_clip: bool = False,
+                 episode_ids: Sequence[int] | None = None, end_with_clip: bool = False, min_reward: float = 0.0,
                  device: str | torch.device = "cpu") -> None:
         clip = _clip_of(skill, time_limit)
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
@@ -128,7 +128,8 @@ class BatchedImitationEnv(EnvBase):
         self._schedule = _EpisodeSchedule(episode_ids)
         self._episode = np.full(num_envs, SURPLUS_EPISODE, dtype=np.int64)
         self._vec = VectorImitation(clip, num_envs, seeds=[0] * num_envs, time_limit=time_limit,
-                                    task_kwargs={"rsi": rsi, "root_assist": root_assist}, end_with_clip=end_with_clip)
+                                    task_kwargs={"rsi": rsi, "root_assist": root_assist}, end_with_clip=end_with_clip,
+                                    min_reward=min_reward)
         n, f32 = (num_envs,), torch.float32
         self.observation_spec = Composite(
             {keys.STATE: Unbounded((*n, STATE_SIZE), dtype=f32), keys.CLIP_TIME: Unbounded((*n, 1), dtype=f32),
@@ -190,15 +191,17 @@ class BatchedImitationEnv(EnvBase):
 def make_batched_env(skill: str, num_envs: int, *, seed: int, rsi: bool = True,
                      time_limit: float = DEFAULT_TIME_LIMIT, root_assist: bool | dict = False,
                      episode_ids: Sequence[int] | None = None, end_with_clip: bool = False,
-                     device: str | torch.device = "cpu") -> BatchedImitationEnv:
+                     min_reward: float = 0.0, device: str | torch.device = "cpu") -> BatchedImitationEnv:
     """``num_envs`` humanoids imitating ``skill``'s clip as one TorchRL env, ``batch_size=[num_envs]``, with
     :func:`make_env`'s entries per row and the same arguments. ``episode_ids`` is the schedule all rows share: a
     row that resets plays the next id (rows in order), so each episode is the single env's whatever ``num_envs``.
     The root assist runs compiled with the step, scaled by the actions' ``"root_assist_scale"`` where they carry
     one (:class:`BatchedImitationEnv`). ``end_with_clip``
-    truncates episodes of a non-looping clip at its end (:class:`~mjhumanoid.vector.VectorImitation`)."""
+    truncates episodes of a non-looping clip at its end, ``min_reward`` > 0 ends them at a step rewarded less
+    (:class:`~mjhumanoid.vector.VectorImitation`)."""
     return BatchedImitationEnv(skill, num_envs, seed=seed, rsi=rsi, time_limit=time_limit, root_assist=root_assist,
-                               episode_ids=episode_ids, end_with_clip=end_with_clip, device=device)
+                               episode_ids=episode_ids, end_with_clip=end_with_clip, min_reward=min_reward,
+                               device=device)
 
 
 def make_env(skill: str, *, seed: int, rsi: bool = True, time_limit: float = DEFAULT_TIME_LIMIT,

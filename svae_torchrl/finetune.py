@@ -38,6 +38,11 @@ so the assist is held where the actor cannot yet do without it. The scale rides 
 (``keys.ROOT_ASSIST_SCALE``, from a buffer of the collectors' policy, so every worker gets it with the weights).
 Evaluations, and so the selection, never have the assist.
 
+``min_reward`` > 0 adds an early termination on tracking failure to the training episodes: one ends, as a fall
+does, at a step whose imitation reward is below it (:class:`~mjhumanoid.vector.VectorImitation`), and the log's
+falls count those ends too. It is for clips whose fall contacts are off (roll), where a failed attempt otherwise
+plays out the rest of the episode; the evaluations run to the horizon as before.
+
 Every ``eval_interval`` iterations the deterministic (mean) actor runs ``eval_seconds`` from phase 0 and from
 ``eval_random_starts`` seeded clip times; a run's reward is summed and divided by the full horizon, so a fall
 costs the reward it forfeits. The actor with the best mean over the random starts is kept: phase 0, the setting
@@ -138,6 +143,7 @@ class FinetuneConfig:
     # frames take a step (an adaptive curriculum)
     root_assist_position: bool = True  # the assist pulls the root's position too (false: its orientation only)
     time_limit: PositiveFloat = 10.0  # s per training episode
+    min_reward: NonNegativeFloat = 0.0  # > 0: a training episode also ends, as a fall, at a step rewarded less
     eval_interval: PositiveInt = 2  # iterations between evaluations
     eval_seconds: PositiveFloat = 10.0  # s per evaluation run
     eval_random_starts: PositiveInt = 6  # seeded clip times evaluated besides phase 0: the selection score
@@ -163,6 +169,8 @@ class FinetuneConfig:
         if self.frames_per_batch % (self.workers * self.envs_per_worker):
             raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must divide among {self.workers} workers x "
                              f"{self.envs_per_worker} envs")
+        if not self.min_reward < 1:
+            raise ValueError(f"min_reward must be below 1 (the imitation reward's most), got {self.min_reward}")
         if not 0 < self.exploration_rate <= 1:
             raise ValueError(f"exploration_rate must be in (0, 1], got {self.exploration_rate}")
         if self.root_assist > 0 and self.root_assist_iterations == 0:
@@ -331,6 +339,7 @@ def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: in
     w, first = config.workers, generation * config.workers * _EPISODES_PER_WORKER
     env_fns = [functools.partial(make_worker_env, config.skill, num_envs=config.envs_per_worker, seed=config.seed,
                                  rsi=True, time_limit=config.time_limit, end_with_clip=True,
+                                 min_reward=config.min_reward,
                                  root_assist=assist is not None and (config.root_assist_position
                                                                      or {"kp_pos": 0.0, "kd_pos": 0.0}),
                                  episode_ids=range(first + i, first + w * _EPISODES_PER_WORKER, w)) for i in range(w)]
@@ -374,7 +383,8 @@ _IMPLIED_BEFORE: dict[str, Callable[[dict], object]] = {"critic_epochs": lambda 
                                                         "root_assist": lambda saved: 0.0,
                                                         "root_assist_iterations": lambda saved: 0,
                                                         "root_assist_max_falls": lambda saved: 0.0,
-                                                        "root_assist_position": lambda saved: True}
+                                                        "root_assist_position": lambda saved: True,
+                                                        "min_reward": lambda saved: 0.0}
 
 
 @dataclass

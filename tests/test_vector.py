@@ -86,3 +86,29 @@ def test_reset_at_start_times_is_the_fixed_start_env_and_then_rsi_again():
     np.testing.assert_array_equal(vec.state, VectorImitation("walk", 2, seeds=[5, 6]).state)
     with pytest.raises(ValueError, match="start times"):
         vec.reset(start_times=[0.0, -1.0])
+
+
+def test_min_reward_ends_an_episode_at_its_first_step_rewarded_less_and_changes_nothing_before():
+    """Roll has no fall contacts, so its tracker is never terminated however badly it tracks; with min_reward
+    each row ends, as a fall (discount 0), at the first step whose reward is below it, on the same trajectory."""
+    from mjhumanoid.experts.tracking import TrackingExpert
+
+    tracker, seeds = TrackingExpert("roll"), [0, 1, 2]
+    plain, early = VectorImitation("roll", 3, seeds=seeds), VectorImitation("roll", 3, seeds=seeds, min_reward=0.1)
+    rewards, ended_at = [], np.full(3, -1)
+    for k in range(90):
+        actions = np.stack([tracker.action(t) for t in plain.clip_time])
+        plain.step(actions)
+        early.step(actions)
+        assert not plain.terminated.any()
+        rewards.append(plain.reward.copy())
+        np.testing.assert_array_equal(early.reward, plain.reward)  # the same trajectory, no reset without auto_reset
+        newly = early.terminated & (ended_at < 0)
+        ended_at[newly] = k
+        assert (early.discount[early.terminated] == 0.0).all()
+    rewards = np.array(rewards)
+    expected = [int(np.argmax(rewards[:, i] < 0.1)) for i in range(3)]
+    assert (rewards < 0.1).any(axis=0).all(), "the open-loop tracker should lose the roll within 3 s"
+    assert ended_at.tolist() == expected
+    with pytest.raises(ValueError, match="min_reward"):
+        VectorImitation("roll", 1, seeds=[0], min_reward=1.0)
