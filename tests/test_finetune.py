@@ -337,3 +337,20 @@ def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_p
     assert 0.0 < float(rows[3]["drift_from_pretrained"]) < 0.5 * shift
     with pytest.raises(ValueError, match="not a file"):
         finetune(config(out_dir=str(tmp_path / "fresh")))
+
+
+def test_min_reward_ends_training_episodes_of_a_clip_without_fall_contacts(tmp_path):
+    """Roll's fall contacts are off, so its training episodes end only at the time limit; with min_reward the
+    residual tracker's lost rolls end them, counted as falls, and the card records the setting."""
+    config = FinetuneConfig(skill="roll", init_from="residual:spinkick", iterations=1, frames_per_batch=256,
+                            workers=1, envs_per_worker=4, epochs=1, critic_epochs=1, minibatch=64,
+                            critic_warmup=1, eval_interval=1, eval_seconds=0.3, eval_random_starts=1,
+                            exploration_rate=1.0, min_reward=0.1, out_dir=str(tmp_path), progress=False)
+    finetune(config)
+    with (tmp_path / "log.csv").open() as f:
+        row = list(csv.DictReader(f))[1]
+    assert int(row["falls"]) > 0  # 64 steps (2.1 s) per row: the open-loop tracker loses the roll sooner
+    card = json.loads((tmp_path / "card.json").read_text())
+    assert card["config"]["min_reward"] == 0.1 and "--min_reward 0.1" in card["command"]
+    with pytest.raises(ValueError, match="min_reward"):
+        dataclasses.replace(config, min_reward=1.0)
