@@ -6,6 +6,7 @@ Every FinetuneConfig field is an option (or a key of ``--config FILE``, JSON or 
     python scripts/finetune_policy.py --skill kick --init_from residual:spinkick --exploration_rate 1 \
         --actor_lr 5e-5 --iterations 1500 --out_dir runs/kick      # a clip DeepMimic ships no policy for
     python scripts/finetune_policy.py ... --root_assist 1 --root_assist_iterations 400   # an assist curriculum
+    python scripts/finetune_policy.py --skill roll ... --min_reward 0.1   # episodes end where tracking is lost
     python scripts/finetune_policy.py ... --resume true            # continue from out_dir/checkpoint.pt
     python scripts/finetune_policy.py ... --backend ray [--ray_address HEAD:6379]   # the workers as Ray actors
     python scripts/finetune_policy.py --skill walk --out_dir runs/finetune_walk --install   # ship the best actor

@@ -30,7 +30,7 @@ def read_log(run: Path) -> list[dict[str, float]]:
 def plot_runs(runs: dict[str, list[dict[str, float]]], out: Path, max_frames: float = float("inf")) -> Path:
     """The curves of ``runs`` (label -> log rows) up to ``max_frames`` million frames, to ``out``."""
     panels = [("batch_reward", "batch reward (per step)"),
-              ("falls_per_kframe", "falls per 1000 frames"),
+              ("falls_per_kframe", "falls (and min_reward ends) per 1000 frames"),
               ("score", "selection score (mean action, no assist)")]
     if any("root_assist_scale" in row for rows in runs.values() for row in rows):
         panels.append(("root_assist_scale", "root assist scale (training episodes)"))
