@@ -70,6 +70,10 @@ def test_cli_with_two_workers_matches_one_worker_and_writes_the_card(tmp_path):
     card = json.loads((tmp_path / "one" / "card.json").read_text())["skills"]["jump"]
     assert card["root_assist"] and card["mean_root_assist_force_N"] > 10 and card["episodes"] == 3
     assert card["expert"] == "tracking" and card["falls"] == 0 and 0 < card["mean_reward"] <= 1
+    from svae_torchrl.reproduce.demos import dataset_notes
+
+    assert "jump: expert tracking with the labelled root-assist wrench (mean" in dataset_notes(tmp_path / "one",
+                                                                                            ("jump",))[0]
 
 
 def _old_path_dataset(skill: str, config: dict) -> TensorDict:

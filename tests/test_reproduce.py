@@ -82,7 +82,8 @@ def test_every_stage_writes_a_valid_output(first):
     jump = DeepMimicPolicy.from_skill("jump").weights_sha256()[:12]
     assert f"jump: expert deepmimic, weights sha256 {jump} without root assist" in report
     assert "action noise 0.015 x DeepMimic&#x27;s action-normaliser std per entry (stored: the noisy" in report
-    assert "roll: expert tracking with the labelled root-assist wrench" in report
+    roll = DeepMimicPolicy.from_finetuned("roll").weights_sha256()[:12]  # shipped: no assist holds it up
+    assert f"roll: expert deepmimic_finetuned, weights sha256 {roll} without root assist" in report
     assert "Stage wall times of this invocation: demos" in report and "frames/s" in report
     assert f"core-hours over the {len(trained)} of {len(trained)} finished runs whose every start was timed" in report
     assert "Seed means against cvae" in report and "<td>composition_kl</td>" in report
