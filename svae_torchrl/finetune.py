@@ -24,8 +24,8 @@ terms decay. This module continues DeepMimic's own PPO in mjhumanoid, from the p
 critic), ``"deepmimic:SKILL"`` (another skill's, for a clip DeepMimic ships no policy for), or
 ``"residual:SKILL"`` (a :class:`~mjhumanoid.experts.residual_policy.ResidualPolicy`: the clip tracker's action
 plus a correction network that starts at zero, its hidden layers and the critic from SKILL's). ``init_actor`` /
-``init_critic`` then load state-dict files into those networks (a run's ``best.pt``, a shipped expert's ``.pt``),
-to continue from a selected actor in a new run. Episodes of a clip that does not loop (kick) end where the clip
+``init_critic`` then load state-dict files into those networks (a run's ``best.pt``, a shipped expert's ``.pt``;
+a run's ``checkpoint.pt`` gives its last actor or critic), to continue from a selected actor in a new run. Episodes of a clip that does not loop (kick) end where the clip
 ends, as in DeepMimic.
 
 ``root_assist`` > 0 trains under an assist curriculum: the training episodes' root is pulled toward the clip's
@@ -116,7 +116,7 @@ class FinetuneConfig:
     skill: str = "walk"
     init_from: str = "deepmimic"  # "deepmimic", "deepmimic:SKILL" or "residual:SKILL" (see the module doc)
     init_actor: str = ""  # a state-dict file loaded into init_from's actor (a run's best.pt); empty: none
-    init_critic: str = ""  # the same for its critic
+    init_critic: str = ""  # the same for its critic (a run's checkpoint.pt: its last critic)
     iterations: PositiveInt = 40
     frames_per_batch: PositiveInt = 4096  # DeepMimic's BatchSize
     workers: PositiveInt = 2  # collector workers (processes, or Ray actors)
@@ -271,10 +271,13 @@ def initial_networks(config: FinetuneConfig, *, load_files: bool = True) -> tupl
         actor = ResidualPolicy.for_clip(load_catalogue()[config.skill].clip, warm_start=actor)
     if load_files:
         _check_init_files(config)
-    for network, path in ((actor, config.init_actor), (critic, config.init_critic)):
+    for network, path, entry in ((actor, config.init_actor, "policy"), (critic, config.init_critic, "critic")):
         if path and load_files:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+            if "iteration" in state and entry in state:  # a run's checkpoint.pt: its last actor or critic
+                state = state[entry]
             try:
-                network.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+                network.load_state_dict(state)
             except RuntimeError as err:  # other keys or shapes: say which network init_from built
                 raise ValueError(f"{path} does not fit the {type(network).__name__} of init_from "
                                  f"{config.init_from!r}: {err}") from None

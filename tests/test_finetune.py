@@ -301,6 +301,23 @@ def test_an_assist_curriculum_reaches_every_worker_and_falls_to_no_assist(tmp_pa
     assert float(turned["root_assist_force"]) == 0.0 and float(turned["root_assist_torque"]) > 1.0
 
 
+def test_ray_actors_receive_the_assist_scale_with_the_weights(tmp_path, local_ray):
+    """The curriculum above with Ray actors as the workers (a local Ray on 127.0.0.1): the scale buffer travels
+    with the weights through the Ray weight sync, so each iteration's episodes have the scale the schedule says,
+    and the envs apply it."""
+    pytest.importorskip("ray")
+    config = FinetuneConfig(skill="spin", init_from="residual:spinkick", iterations=3, frames_per_batch=128,
+                            workers=2, envs_per_worker=4, backend="ray", epochs=1, critic_epochs=1, minibatch=64,
+                            critic_warmup=1, eval_interval=3, eval_seconds=0.3, eval_random_starts=1,
+                            root_assist=1.0, root_assist_iterations=2, out_dir=str(tmp_path), progress=False)
+    finetune(config)
+    with (tmp_path / "log.csv").open() as f:
+        rows = list(csv.DictReader(f))[1:]
+    assert [float(r["root_assist_scale"]) for r in rows] == [1.0, 0.5, 0.0]
+    forces = [float(r["root_assist_force"]) for r in rows]
+    assert forces[0] > 20.0 and forces[1] > 20.0 and forces[2] == 0.0
+
+
 def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_path):
     actor, _ = initial_networks(FinetuneConfig(skill="walk"))
     with torch.no_grad():
@@ -317,8 +334,14 @@ def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_p
                                         checkpoint_interval=1, out_dir=str(run), progress=False), **kw})
 
     finetune(config())
-    # A checkpoint written before the digest and the starting actor were kept resumes from the file.
+    # A run's checkpoint as init_actor / init_critic gives its last actor and critic, to continue in a new run.
     old = torch.load(run / "checkpoint.pt", weights_only=True)
+    continued = initial_networks(FinetuneConfig(skill="walk", init_actor=str(run / "checkpoint.pt"),
+                                                init_critic=str(run / "checkpoint.pt")))
+    for network, entry in zip(continued, ("policy", "critic"), strict=True):
+        assert all(torch.equal(value, old[entry][key]) for key, value in network.state_dict().items())
+    assert not torch.equal(continued[1].output.bias, initial_networks(FinetuneConfig(skill="walk"))[1].output.bias)
+    # A checkpoint written before the digest and the starting actor were kept resumes from the file.
     assert old["init_digests"] == {"init_actor_sha256": loaded}
     del old["init_digests"], old["pretrained"], old["assist_steps"]
     save_checkpoint(run / "checkpoint.pt", old)
