@@ -100,13 +100,13 @@ class VectorImitation:
               start_times: Sequence[float] | None = None) -> None:
         """Restart the envs selected by ``mask`` (N bools; default all), each env ``i`` from ``seeds[i]`` if given
         (one entry per env, read for the selected ones), else continuing its random stream; ``start_times[i]``
-        (clip time in s, one entry per env) starts env ``i``'s episode there instead of where RSI would, as the
-        task's ``start_time`` does (for this episode only)."""
+        (clip time in s, one entry per env; NaN: where RSI would) starts env ``i``'s episode there instead of where
+        RSI would, as the task's ``start_time`` does (for this episode only)."""
         for i in range(self.num_envs) if mask is None else np.flatnonzero(mask):
             env = self.envs[i]
             if seeds is not None:
                 env.task._random = np.random.RandomState(int(seeds[i]))
-            if start_times is None:
+            if start_times is None or np.isnan(start_times[i]):
                 observation = env.reset().observation
             else:
                 observation = self._reset_at(env, float(start_times[i]))

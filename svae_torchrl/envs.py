@@ -39,8 +39,8 @@ from mjhumanoid.vector import VectorImitation
 from svae_torchrl import keys
 
 __all__ = ["EXPERTS", "NOISE_SCALES", "ActionNoise", "BatchedImitationEnv", "EpisodeSeededDMControl", "RowByRow",
-           "action_noise_scale", "episode_seed", "expert_policy", "make_batched_env", "make_env", "make_worker_env",
-           "skill_names"]
+           "action_noise_scale", "check_start_band", "episode_seed", "expert_policy", "make_batched_env", "make_env",
+           "make_worker_env", "skill_names"]
 
 DEFAULT_TIME_LIMIT = 10.0  # seconds per demonstration episode (DeepMimic's evaluation horizon)
 SURPLUS_EPISODE = -1  # id of episodes played past the schedule (collected by a worker, then discarded)
@@ -69,6 +69,24 @@ class _EpisodeSchedule:
         if self._ids is None:
             return k
         return self._ids[k] if k < len(self._ids) else SURPLUS_EPISODE
+
+
+#: Seed stream of a start band's draws, apart from the task's own RSI draw from the same episode seed.
+_START_BAND_STREAM = 11
+
+
+def check_start_band(band: Sequence[float] | None) -> tuple[float, float, float] | None:
+    """``band`` as (LO, HI, SHARE) with 0 <= LO < HI <= 1 (clip phases) and 0 < SHARE <= 1, None for none (an
+    empty sequence too); anything else is a ValueError."""
+    if band is None or len(band) == 0:
+        return None
+    if len(band) != 3:
+        raise ValueError(f"start_band is (LO, HI, SHARE), got {tuple(band)}")
+    low, high, share = (float(x) for x in band)
+    if not (0 <= low < high <= 1 and 0 < share <= 1):
+        raise ValueError(f"start_band needs 0 <= LO < HI <= 1 (clip phases) and 0 < SHARE <= 1, got "
+                         f"{tuple(band)}")
+    return low, high, share
 
 
 def _clip_of(skill: str, time_limit: float) -> str:
@@ -116,13 +134,16 @@ class BatchedImitationEnv(EnvBase):
     :func:`make_batched_env`). Rows reset where ``"_reset"`` says (all on a plain ``reset()``), each row's next
     episode taken from the schedule; the step runs every row, one compiled call. A step's
     ``"root_assist_scale"`` (``keys.ROOT_ASSIST_SCALE``, where given: its first row's) scales every row's root
-    assist from that step on."""
+    assist from that step on. ``start_band`` (LO, HI, SHARE): that share of the episodes starts at a clip phase
+    drawn uniformly from [LO, HI], the rest where RSI puts them, each episode's draw seeded by its own seed:
+    training on hard starts more often than RSI would."""
 
     def __init__(self, skill: str, num_envs: int, *, seed: int, rsi: bool = True,
                  time_limit: float = DEFAULT_TIME_LIMIT, root_assist: bool | dict = False,
                  episode_ids: Sequence[int] | None = None, end_with_clip: bool = False, min_reward: float = 0.0,
-                 device: str | torch.device = "cpu") -> None:
+                 start_band: tuple[float, float, float] | None = None, device: str | torch.device = "cpu") -> None:
         clip = _clip_of(skill, time_limit)
+        self._start_band = check_start_band(start_band)
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
         self._skill, self._seed = skill, int(seed)
         self._schedule = _EpisodeSchedule(episode_ids)
@@ -164,7 +185,7 @@ class BatchedImitationEnv(EnvBase):
             seeds[i] = episode_seed(self._seed, self._skill, int(self._episode[i]))
         selected = np.zeros(self.batch_size[0], dtype=bool)
         selected[rows] = True
-        self._vec.reset(selected, seeds)
+        self._vec.reset(selected, seeds, None if self._start_band is None else self._band_starts(rows, seeds))
         false = torch.zeros((*self.batch_size, 1), dtype=torch.bool)
         return TensorDict({**self._observation(), "done": false, "terminated": false.clone(),
                            "truncated": false.clone()}, batch_size=self.batch_size, device=self.device)
@@ -182,6 +203,18 @@ class BatchedImitationEnv(EnvBase):
                            "terminated": terminated, "truncated": truncated},
                           batch_size=self.batch_size, device=self.device)
 
+    def _band_starts(self, rows: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        """Each resetting row's start: a clip time in the start band for the band's share of them (by a stream
+        of the episode's seed apart from the task's), NaN (RSI) for the rest."""
+        low, high, share = self._start_band
+        cycle = self._vec.envs[0].task.clip.cycle_time
+        starts = np.full(self.batch_size[0], np.nan)
+        for i in rows:
+            rng = np.random.default_rng([int(seeds[i]), _START_BAND_STREAM])
+            if rng.random() < share:
+                starts[i] = rng.uniform(low, high) * cycle
+        return starts
+
     def _set_seed(self, seed: int | None) -> None:
         """Episodes are seeded by (seed, skill, episode id); a new seed applies from the next reset on."""
         if seed is not None:
@@ -191,17 +224,19 @@ class BatchedImitationEnv(EnvBase):
 def make_batched_env(skill: str, num_envs: int, *, seed: int, rsi: bool = True,
                      time_limit: float = DEFAULT_TIME_LIMIT, root_assist: bool | dict = False,
                      episode_ids: Sequence[int] | None = None, end_with_clip: bool = False,
-                     min_reward: float = 0.0, device: str | torch.device = "cpu") -> BatchedImitationEnv:
+                     min_reward: float = 0.0, start_band: tuple[float, float, float] | None = None,
+                     device: str | torch.device = "cpu") -> BatchedImitationEnv:
     """``num_envs`` humanoids imitating ``skill``'s clip as one TorchRL env, ``batch_size=[num_envs]``, with
     :func:`make_env`'s entries per row and the same arguments. ``episode_ids`` is the schedule all rows share: a
     row that resets plays the next id (rows in order), so each episode is the single env's whatever ``num_envs``.
     The root assist runs compiled with the step, scaled by the actions' ``"root_assist_scale"`` where they carry
     one (:class:`BatchedImitationEnv`). ``end_with_clip``
     truncates episodes of a non-looping clip at its end, ``min_reward`` > 0 ends them at a step rewarded less
-    (:class:`~mjhumanoid.vector.VectorImitation`)."""
+    (:class:`~mjhumanoid.vector.VectorImitation`), ``start_band`` starts a share of them in a phase band
+    (:class:`BatchedImitationEnv`)."""
     return BatchedImitationEnv(skill, num_envs, seed=seed, rsi=rsi, time_limit=time_limit, root_assist=root_assist,
                                episode_ids=episode_ids, end_with_clip=end_with_clip, min_reward=min_reward,
-                               device=device)
+                               start_band=start_band, device=device)
 
 
 def make_env(skill: str, *, seed: int, rsi: bool = True, time_limit: float = DEFAULT_TIME_LIMIT,

@@ -25,8 +25,8 @@ critic), ``"deepmimic:SKILL"`` (another skill's, for a clip DeepMimic ships no p
 ``"residual:SKILL"`` (a :class:`~mjhumanoid.experts.residual_policy.ResidualPolicy`: the clip tracker's action
 plus a correction network that starts at zero, its hidden layers and the critic from SKILL's). ``init_actor`` /
 ``init_critic`` then load state-dict files into those networks (a run's ``best.pt``, a shipped expert's ``.pt``;
-a run's ``checkpoint.pt`` gives its last actor or critic), to continue from a selected actor in a new run. Episodes of a clip that does not loop (kick) end where the clip
-ends, as in DeepMimic.
+a run's ``checkpoint.pt`` gives its last actor or critic), to continue from a selected actor in a new run.
+Episodes of a clip that does not loop (kick) end where the clip ends, as in DeepMimic.
 
 ``root_assist`` > 0 trains under an assist curriculum: the training episodes' root is pulled toward the clip's
 by the labelled root assist (:mod:`mjhumanoid.root_assist`), its wrench scaled by ``root_assist`` in the first
@@ -42,6 +42,10 @@ Evaluations, and so the selection, never have the assist.
 does, at a step whose imitation reward is below it (:class:`~mjhumanoid.vector.VectorImitation`), and the log's
 falls count those ends too. It is for clips whose fall contacts are off (roll), where a failed attempt otherwise
 plays out the rest of the episode; the evaluations run to the horizon as before.
+
+``start_band`` (LO, HI, SHARE) starts that share of the training episodes at a clip phase drawn uniformly from
+[LO, HI] (:class:`~svae_torchrl.envs.BatchedImitationEnv`), the rest where RSI puts them: training on a hard
+part of the clip (backflip's take-off) more often than RSI would. Evaluations keep their starts.
 
 Every ``eval_interval`` iterations the deterministic (mean) actor runs ``eval_seconds`` from phase 0 and from
 ``eval_random_starts`` seeded clip times; a run's reward is summed and divided by the full horizon, so a fall
@@ -89,7 +93,7 @@ from svae_torchrl.checkpoint import (
     set_global_rng_state,
 )
 from svae_torchrl.config_cli import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, check_fields
-from svae_torchrl.envs import make_worker_env
+from svae_torchrl.envs import check_start_band, make_worker_env
 from svae_torchrl.ray_backend import BACKENDS, UNBOUNDED_FRAMES, ray_init_config
 from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json, sha256_of
 
@@ -144,6 +148,7 @@ class FinetuneConfig:
     root_assist_position: bool = True  # the assist pulls the root's position too (false: its orientation only)
     time_limit: PositiveFloat = 10.0  # s per training episode
     min_reward: NonNegativeFloat = 0.0  # > 0: a training episode also ends, as a fall, at a step rewarded less
+    start_band: tuple[float, ...] = ()  # LO,HI,SHARE: that share of training episodes starts at a phase in [LO, HI]
     eval_interval: PositiveInt = 2  # iterations between evaluations
     eval_seconds: PositiveFloat = 10.0  # s per evaluation run
     eval_random_starts: PositiveInt = 6  # seeded clip times evaluated besides phase 0: the selection score
@@ -171,6 +176,7 @@ class FinetuneConfig:
                              f"{self.envs_per_worker} envs")
         if not self.min_reward < 1:
             raise ValueError(f"min_reward must be below 1 (the imitation reward's most), got {self.min_reward}")
+        check_start_band(self.start_band)
         if not 0 < self.exploration_rate <= 1:
             raise ValueError(f"exploration_rate must be in (0, 1], got {self.exploration_rate}")
         if self.root_assist > 0 and self.root_assist_iterations == 0:
@@ -342,7 +348,7 @@ def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: in
     w, first = config.workers, generation * config.workers * _EPISODES_PER_WORKER
     env_fns = [functools.partial(make_worker_env, config.skill, num_envs=config.envs_per_worker, seed=config.seed,
                                  rsi=True, time_limit=config.time_limit, end_with_clip=True,
-                                 min_reward=config.min_reward,
+                                 min_reward=config.min_reward, start_band=config.start_band or None,
                                  root_assist=assist is not None and (config.root_assist_position
                                                                      or {"kp_pos": 0.0, "kd_pos": 0.0}),
                                  episode_ids=range(first + i, first + w * _EPISODES_PER_WORKER, w)) for i in range(w)]
@@ -387,7 +393,8 @@ _IMPLIED_BEFORE: dict[str, Callable[[dict], object]] = {"critic_epochs": lambda 
                                                         "root_assist_iterations": lambda saved: 0,
                                                         "root_assist_max_falls": lambda saved: 0.0,
                                                         "root_assist_position": lambda saved: True,
-                                                        "min_reward": lambda saved: 0.0}
+                                                        "min_reward": lambda saved: 0.0,
+                                                        "start_band": lambda saved: ()}
 
 
 @dataclass
@@ -572,7 +579,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     atomic_write_json(result.card, {
         "skill": config.skill, "policy": type(policy).__name__,
         "command": "python scripts/finetune_policy.py " + " ".join(
-            f"--{k} {v}" for k, v in asdict(config).items() if v != getattr(FinetuneConfig, k)
+            f"--{k} {','.join(map(str, v)) if isinstance(v, tuple) else v}" for k, v in asdict(config).items()
+            if v != getattr(FinetuneConfig, k)
             and k not in ("resume", "progress")),
         "config": asdict(config), "eval_starts": starts, "resumed": run.generation,
         **run.init_digests,

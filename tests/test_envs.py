@@ -129,6 +129,36 @@ def test_batched_rows_play_the_single_env_episodes_and_honour_the_reset_mask():
     assert torch.equal(after[keys.STATE][1], restarted[keys.STATE])
 
 
+
+def test_a_start_band_starts_its_share_of_episodes_in_the_band_and_leaves_the_rest_to_rsi():
+    """Backflip's take-off band at share 0.5: about half of 200 episodes start at phases in [0.33, 0.39], on the
+    clip's state there; the others start where the env without the band starts the same episode ids. The draws
+    are the episodes' own: the same ids, the same starts."""
+    def starts(band):
+        env = make_batched_env("backflip", 8, seed=3, time_limit=0.2, start_band=band)
+        out = []
+        for _ in range(25):
+            out.append(env.reset()[keys.CLIP_TIME].reshape(-1).double())
+        return torch.cat(out), env.vector_env.envs[0].task.clip.cycle_time
+
+    banded, cycle = starts((0.33, 0.39, 0.5))
+    plain, _ = starts(None)
+    in_band = (banded >= 0.33 * cycle - 1e-6) & (banded <= 0.39 * cycle + 1e-6)
+    moved = (banded - plain).abs() > 1e-6
+    assert 70 <= int(in_band.sum()) <= 130  # share 0.5 of 200 (binomial sd 7), RSI alone puts 6% there
+    assert bool(in_band[moved].all()) and torch.equal(banded[~moved], plain[~moved])
+    assert torch.equal(banded, starts((0.33, 0.39, 0.5))[0])
+    env = make_batched_env("backflip", 1, seed=3, time_limit=0.2, start_band=(0.33, 0.39, 1.0))
+    state = env.reset()[keys.STATE].reshape(-1).numpy()
+    vec = env.vector_env
+    start = float(vec.start_time[0])
+    assert 0.33 * cycle <= start <= 0.39 * cycle
+    phase_entry = float(state[0])  # the state's first entry is the phase, DeepMimic's
+    assert phase_entry == pytest.approx(start / cycle, abs=1e-6)
+    for bad in ((0.4, 0.3, 0.5), (0.3, 0.4, 0.0), (0.3, 0.4)):
+        with pytest.raises(ValueError, match="start_band"):
+            make_batched_env("backflip", 1, seed=3, start_band=bad)
+
 def test_row_by_row_gives_each_row_the_unbatched_result():
     policy = DeepMimicPolicy.from_skill("jump")
     states = torch.randn(5, 197)

@@ -377,3 +377,20 @@ def test_min_reward_ends_training_episodes_of_a_clip_without_fall_contacts(tmp_p
     assert card["config"]["min_reward"] == 0.1 and "--min_reward 0.1" in card["command"]
     with pytest.raises(ValueError, match="min_reward"):
         dataclasses.replace(config, min_reward=1.0)
+
+
+def test_a_start_band_trains_on_its_starts_and_the_card_records_it(tmp_path):
+    """Every training episode started in backflip's take-off band (share 1), from which DeepMimic's actor falls
+    0.5-0.6 s later: each of the 4 rows falls at least twice in its 64 steps (2.1 s). The card records the band."""
+    config = FinetuneConfig(skill="backflip", iterations=1, frames_per_batch=256, workers=1, envs_per_worker=4,
+                            epochs=1, critic_epochs=1, minibatch=64, critic_warmup=1, eval_interval=1,
+                            eval_seconds=0.3, eval_random_starts=1, start_band=(0.33, 0.39, 1.0),
+                            out_dir=str(tmp_path), progress=False)
+    finetune(config)
+    with (tmp_path / "log.csv").open() as f:
+        row = list(csv.DictReader(f))[1]
+    assert int(row["falls"]) >= 8
+    card = json.loads((tmp_path / "card.json").read_text())
+    assert card["config"]["start_band"] == [0.33, 0.39, 1.0] and "--start_band 0.33,0.39,1.0" in card["command"]
+    with pytest.raises(ValueError, match="start_band"):
+        dataclasses.replace(config, start_band=(0.39, 0.33, 1.0))
