@@ -5,12 +5,15 @@ from N random start times) for ``--seconds``; pybullet's DeepMimic env runs the 
 in the same process. The target (issue 3): no fall in 10 s and a mean reward of at least 90% of pybullet's.
 ``--finetuned`` runs, in mjhumanoid only, the actors fine-tuned there (``scripts/finetune_policy.py``,
 shipped in mjhumanoid/experts/finetuned/) where one exists; pybullet keeps the original, the reference.
+``--weights FILE`` (with ``--finetuned`` and one skill) runs a candidate state dict instead (a run's ``best.pt``).
 
-``--phases`` runs from those clip phases (fractions of the cycle) instead, e.g. to map where a policy falls.
+``--phases`` runs from those clip phases (fractions of the cycle) instead, e.g. to map where a policy falls; the
+last lines list the phases each skill fell from.
 
     python scripts/transfer_policies.py --seconds 10 --rsi 4
     python scripts/transfer_policies.py --skills walk --rsi 3 --finetuned
     python scripts/transfer_policies.py --skills backflip --phases 0.30 0.33 0.36 0.39 0.42 --seconds 3
+    python scripts/transfer_policies.py --skills backflip --phases 0.30 0.36 --finetuned --weights RUN/best.pt
 """
 
 from __future__ import annotations
@@ -69,16 +72,21 @@ def main() -> None:
                         help="in mjhumanoid, run the actor fine-tuned there where one is shipped")
     parser.add_argument("--pybullet-updates", type=positive_int, default=None,
                         help="physics updates per action in pybullet (default: its own 8-or-9 cadence)")
+    parser.add_argument("--weights", type=Path, default=None,
+                        help="with --finetuned and one skill: a candidate state dict in place of the shipped one")
     args = parser.parse_args()
+    if args.weights is not None and not (args.finetuned and len(args.skills) == 1):
+        parser.error("--weights goes with --finetuned and one skill")
 
     rng = np.random.default_rng(args.seed)
     print(f"{'skill':10s} {'start':>6s} {'mj up':>6s} {'mj reward':>9s} {'pb up':>6s} {'pb reward':>9s} "
           f"{'ratio':>6s}  target met")
-    summary = []
+    summary, fell_from = [], {}
     for skill in args.skills:
         policy = DeepMimicPolicy.from_skill(skill)
-        tuned = args.finetuned and skill in finetuned_skills()
-        mj_policy = DeepMimicPolicy.from_finetuned(skill) if tuned else policy
+        tuned = args.finetuned and (skill in finetuned_skills() or args.weights is not None)
+        mj_policy = DeepMimicPolicy.from_finetuned(skill, args.weights) if tuned else policy
+        fell_from[skill] = []
         cycle = mjhumanoid.load(skill).task.clip.cycle_time
         if args.phases is not None:
             starts = [phase * cycle for phase in args.phases]
@@ -89,6 +97,8 @@ def main() -> None:
             up, reward = run_mujoco(mj_policy, skill, start, args.seconds)
             mj_wall = time.perf_counter() - t0
             fell = up < args.seconds - 1e-6
+            if fell and args.phases is not None:
+                fell_from[skill].append(start / cycle)
             if args.no_pybullet:
                 pb_text, ratio_text, met = f"{'-':>6s} {'-':>9s}", f"{'-':>6s}", not fell
             else:
@@ -102,6 +112,10 @@ def main() -> None:
                   f"{'yes' if met else 'NO'}  ({mj_wall:.1f} s wall)", flush=True)
     print(f"target met in {sum(summary)} of {len(summary)} runs" + ("  (*: fine-tuned in mjhumanoid)"
                                                                     if args.finetuned else ""))
+    if args.phases is not None:
+        for skill, phases in fell_from.items():
+            print(f"falls in mjhumanoid, {skill}: {len(phases)} of {len(args.phases)} phases"
+                  + (f": {' '.join(f'{phase:.2f}' for phase in phases)}" if phases else ""))
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -75,6 +76,20 @@ def test_finetune_policy_refuses_to_ship_a_run_that_did_not_improve(tmp_path):
 def test_transfer_policies_runs_the_finetuned_walk():
     out = _run("scripts/transfer_policies.py", "--skills", "walk", "--seconds", "1", "--no-pybullet", "--finetuned")
     assert out.splitlines()[1].startswith("walk*") and "target met in 1 of 1 runs" in out
+
+
+def test_transfer_policies_maps_the_falls_of_candidate_weights(tmp_path):
+    """A candidate state dict (here a copy of the shipped backflip actor) runs in place of the shipped one, and
+    the summary lists the phases it fell from: the take-off (0.36), not the flight (0.42)."""
+    weights = tmp_path / "best.pt"
+    shutil.copyfile(ROOT / "mjhumanoid" / "experts" / "finetuned" / "backflip.pt", weights)
+    out = _run("scripts/transfer_policies.py", "--skills", "backflip", "--phases", "0.36", "0.42", "--seconds", "3",
+               "--no-pybullet", "--finetuned", "--weights", str(weights))
+    assert [line.split()[0] for line in out.splitlines()[1:3]] == ["backflip*"] * 2, out
+    assert "falls in mjhumanoid, backflip: 1 of 2 phases: 0.36" in out, out
+    bad = subprocess.run([sys.executable, "scripts/transfer_policies.py", "--weights", str(weights)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "--weights goes with --finetuned and one skill" in bad.stderr
 
 
 def test_backflip_starts_at_takeoff_fall_in_pybullet_as_in_mjhumanoid():
