@@ -262,23 +262,33 @@ def test_init_actor_and_critic_load_state_dict_files_into_the_networks_init_from
         initial_networks(FinetuneConfig(skill="backflip", init_actor=str(tmp_path / "critic.pt")))
 
 
-def test_an_assist_curriculum_reaches_every_worker_and_falls_to_no_assist(tmp_path):
-    """Iteration 1's episodes have the root assist at the full scale, iteration 2's at half, iteration 3's none:
-    the scale reaches the workers with the weights, and the env applies it (the force the batch records)."""
-    config = FinetuneConfig(skill="spin", init_from="residual:spinkick", iterations=3, frames_per_batch=128,
-                            workers=2, envs_per_worker=4,
-                            epochs=1, critic_epochs=1, minibatch=64, critic_warmup=1, eval_interval=3,
-                            eval_seconds=0.3, eval_random_starts=1, root_assist=1.0, root_assist_iterations=2,
-                            out_dir=str(tmp_path), progress=False)
-    assert [config.root_assist_scale(steps) for steps in (0, 1, 2, 3)] == [1.0, 0.5, 0.0, 0.0]
-    finetune(config)
-    with (tmp_path / "log.csv").open() as f:
+def _assist_curriculum(tmp_path, **kw) -> FinetuneConfig:
+    """Spin's residual tracker under the root assist, 1 -> 0.5 -> 0 over three short iterations, two workers."""
+    return FinetuneConfig(**{**dict(skill="spin", init_from="residual:spinkick", iterations=3, frames_per_batch=128,
+                                    workers=2, envs_per_worker=4, epochs=1, critic_epochs=1, minibatch=64,
+                                    critic_warmup=1, eval_interval=3, eval_seconds=0.3, eval_random_starts=1,
+                                    root_assist=1.0, root_assist_iterations=2, out_dir=str(tmp_path),
+                                    progress=False), **kw})
+
+
+def _assert_the_envs_applied_the_curriculum(run) -> None:
+    """The run's log: iterations 1-3 had the scales 1, 0.5, 0, and the envs applied them (the batch's force)."""
+    with (run / "log.csv").open() as f:
         rows = list(csv.DictReader(f))[1:]
     assert [float(r["root_assist_scale"]) for r in rows] == [1.0, 0.5, 0.0]
     forces = [float(r["root_assist_force"]) for r in rows]
     # At half the gains the root strays further, so the force does not halve (tests/test_root_assist.py checks
     # the scale itself); at 0 there is none.
     assert forces[0] > 20.0 and forces[1] > 20.0 and forces[2] == 0.0
+
+
+def test_an_assist_curriculum_reaches_every_worker_and_falls_to_no_assist(tmp_path):
+    """Iteration 1's episodes have the root assist at the full scale, iteration 2's at half, iteration 3's none:
+    the scale reaches the workers with the weights, and the env applies it (the force the batch records)."""
+    config = _assist_curriculum(tmp_path)
+    assert [config.root_assist_scale(steps) for steps in (0, 1, 2, 3)] == [1.0, 0.5, 0.0, 0.0]
+    finetune(config)
+    _assert_the_envs_applied_the_curriculum(tmp_path)
     card = json.loads((tmp_path / "card.json").read_text())
     assert card["config"]["root_assist"] == 1.0 and "--root_assist 1.0" in card["command"]
     with pytest.raises(ValueError, match="root_assist_iterations"):
@@ -306,16 +316,8 @@ def test_ray_actors_receive_the_assist_scale_with_the_weights(tmp_path, local_ra
     with the weights through the Ray weight sync, so each iteration's episodes have the scale the schedule says,
     and the envs apply it."""
     pytest.importorskip("ray")
-    config = FinetuneConfig(skill="spin", init_from="residual:spinkick", iterations=3, frames_per_batch=128,
-                            workers=2, envs_per_worker=4, backend="ray", epochs=1, critic_epochs=1, minibatch=64,
-                            critic_warmup=1, eval_interval=3, eval_seconds=0.3, eval_random_starts=1,
-                            root_assist=1.0, root_assist_iterations=2, out_dir=str(tmp_path), progress=False)
-    finetune(config)
-    with (tmp_path / "log.csv").open() as f:
-        rows = list(csv.DictReader(f))[1:]
-    assert [float(r["root_assist_scale"]) for r in rows] == [1.0, 0.5, 0.0]
-    forces = [float(r["root_assist_force"]) for r in rows]
-    assert forces[0] > 20.0 and forces[1] > 20.0 and forces[2] == 0.0
+    finetune(_assist_curriculum(tmp_path, backend="ray"))
+    _assert_the_envs_applied_the_curriculum(tmp_path)
 
 
 def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_path):
