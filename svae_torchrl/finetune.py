@@ -50,7 +50,10 @@ part of the clip (backflip's take-off) more often than RSI would. Evaluations ke
 Every ``eval_interval`` iterations the deterministic (mean) actor runs ``eval_seconds`` from phase 0 and from
 ``eval_random_starts`` seeded clip times; a run's reward is summed and divided by the full horizon, so a fall
 costs the reward it forfeits. The actor with the best mean over the random starts is kept: phase 0, the setting
-of the transfer target, is logged but held out of the selection.
+of the transfer target, is logged but held out of the selection. ``select_from`` > 0 makes only the evaluations
+from that iteration on candidates (the first of them is kept whatever its score): a continuation whose curriculum
+trades a little of the score for what the score's starts seldom test (``start_band``) then ships one of its own
+actors, under a rule fixed before the run.
 
     result = finetune(FinetuneConfig(skill="walk", iterations=40, out_dir="runs/finetune_walk"))
 """
@@ -152,6 +155,7 @@ class FinetuneConfig:
     eval_interval: PositiveInt = 2  # iterations between evaluations
     eval_seconds: PositiveFloat = 10.0  # s per evaluation run
     eval_random_starts: PositiveInt = 6  # seeded clip times evaluated besides phase 0: the selection score
+    select_from: NonNegativeInt = 0  # first iteration whose actor may be selected (0: the starting actor too)
     seed: NonNegativeInt = 0
     out_dir: str = "runs/finetune"
     checkpoint_interval: PositiveInt = 10  # iterations between checkpoints (and at the last one)
@@ -177,6 +181,9 @@ class FinetuneConfig:
         if not self.min_reward < 1:
             raise ValueError(f"min_reward must be below 1 (the imitation reward's most), got {self.min_reward}")
         check_start_band(self.start_band)
+        if self.select_from > self.iterations:
+            raise ValueError(f"select_from ({self.select_from}) is past iterations ({self.iterations}): no actor "
+                             "could be selected")
         if not 0 < self.exploration_rate <= 1:
             raise ValueError(f"exploration_rate must be in (0, 1], got {self.exploration_rate}")
         if self.root_assist > 0 and self.root_assist_iterations == 0:
@@ -394,7 +401,8 @@ _IMPLIED_BEFORE: dict[str, Callable[[dict], object]] = {"critic_epochs": lambda 
                                                         "root_assist_max_falls": lambda saved: 0.0,
                                                         "root_assist_position": lambda saved: True,
                                                         "min_reward": lambda saved: 0.0,
-                                                        "start_band": lambda saved: ()}
+                                                        "start_band": lambda saved: (),
+                                                        "select_from": lambda saved: 0}
 
 
 @dataclass
@@ -555,7 +563,8 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
                 evaluation = _evaluation(policy, config, starts)
                 run.evaluations[iteration] = evaluation
                 row.update(evaluation)
-                if evaluation["score"] > run.best_score:
+                candidate = iteration >= config.select_from
+                if candidate and (evaluation["score"] > run.best_score or run.best_iteration < config.select_from):
                     run.best_score, run.best_state = evaluation["score"], copy.deepcopy(policy.state_dict())
                     run.best_iteration = iteration
                     _write_state(out / "best.pt", run.best_state)

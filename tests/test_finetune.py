@@ -396,3 +396,22 @@ def test_a_start_band_trains_on_its_starts_and_the_card_records_it(tmp_path):
     assert card["config"]["start_band"] == [0.33, 0.39, 1.0] and "--start_band 0.33,0.39,1.0" in card["command"]
     with pytest.raises(ValueError, match="start_band"):
         dataclasses.replace(config, start_band=(0.39, 0.33, 1.0))
+
+
+def test_select_from_keeps_a_later_actor_that_scores_below_the_starting_one(tmp_path):
+    """An actor lr of 1e-2 wrecks walk's actor in one step, so its evaluation scores below the pre-trained
+    actor's; with select_from 2 that iteration is still the one selected (the rule without it keeps iteration 0)."""
+    config = FinetuneConfig(skill="walk", iterations=2, frames_per_batch=128, workers=1, envs_per_worker=4, epochs=1,
+                            critic_epochs=1, minibatch=64, critic_warmup=1, actor_lr=1e-2, eval_interval=1,
+                            eval_seconds=0.5, eval_random_starts=1, select_from=2, out_dir=str(tmp_path),
+                            progress=False)
+    result = finetune(config)
+    assert result.evaluations[2]["score"] < result.evaluations[0]["score"]
+    assert result.best_iteration == 2
+    best = torch.load(result.best_weights, weights_only=True)
+    last = torch.load(result.last_weights, weights_only=True)
+    assert all(torch.equal(best[k], last[k]) for k in last)
+    card = json.loads((tmp_path / "card.json").read_text())
+    assert card["best_iteration"] == 2 and "--select_from 2" in card["command"]
+    with pytest.raises(ValueError, match="select_from"):
+        dataclasses.replace(config, select_from=3)
