@@ -7,6 +7,8 @@ Every FinetuneConfig field is an option (or a key of ``--config FILE``, JSON or 
         --actor_lr 5e-5 --iterations 1500 --out_dir runs/kick      # a clip DeepMimic ships no policy for
     python scripts/finetune_policy.py ... --root_assist 1 --root_assist_iterations 400   # an assist curriculum
     python scripts/finetune_policy.py --skill roll ... --min_reward 0.1   # episodes end where tracking is lost
+    python scripts/finetune_policy.py --skill backflip ... --start_band 0.33,0.39,0.9 --select_from 150
+                                               # train on a hard band; select only from iteration 150 on
     python scripts/finetune_policy.py ... --resume true            # continue from out_dir/checkpoint.pt
     python scripts/finetune_policy.py ... --backend ray [--ray_address HEAD:6379]   # the workers as Ray actors
     python scripts/finetune_policy.py --skill walk --out_dir runs/finetune_walk --install   # ship the best actor
@@ -14,8 +16,8 @@ Every FinetuneConfig field is an option (or a key of ``--config FILE``, JSON or 
 
 Writes out_dir/best.pt (the best actor's state dict), log.csv (per iteration: batch reward, falls, losses,
 evaluations) and card.json. ``--install`` copies best.pt and card.json to mjhumanoid/experts/finetuned/<skill>.*,
-where ``DeepMimicPolicy.from_finetuned(skill)`` loads them; it refuses when the run did not beat the pre-trained
-actor. ``--install-from DIR`` does the same for a run already finished in DIR, without training.
+where ``DeepMimicPolicy.from_finetuned(skill)`` loads them; it refuses when the run kept the actor it started
+from (nothing beat it; with ``--select_from`` the run's own best from that iteration on is kept instead). ``--install-from DIR`` does the same for a run already finished in DIR, without training.
 """
 
 from __future__ import annotations
