@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import torch
 from shared_data import requires_deepmimic
+
+from mjhumanoid.experts import DeepMimicPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -79,10 +81,10 @@ def test_transfer_policies_runs_the_finetuned_walk():
 
 
 def test_transfer_policies_maps_the_falls_of_candidate_weights(tmp_path):
-    """A candidate state dict (here a copy of the shipped backflip actor) runs in place of the shipped one, and
-    the summary lists the phases it fell from: the take-off (0.36), not the flight (0.42)."""
+    """A candidate state dict (here DeepMimic's backflip actor, saved as a run's best.pt) runs in place of the
+    shipped one, and the summary lists the phases it fell from: the take-off (0.36), not the flight (0.42)."""
     weights = tmp_path / "best.pt"
-    shutil.copyfile(ROOT / "mjhumanoid" / "experts" / "finetuned" / "backflip.pt", weights)
+    torch.save(DeepMimicPolicy.from_skill("backflip").state_dict(), weights)
     out = _run("scripts/transfer_policies.py", "--skills", "backflip", "--phases", "0.36", "0.42", "--seconds", "3",
                "--no-pybullet", "--finetuned", "--weights", str(weights))
     assert [line.split()[0] for line in out.splitlines()[1:3]] == ["backflip*"] * 2, out
