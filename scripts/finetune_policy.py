@@ -17,7 +17,8 @@ Every FinetuneConfig field is an option (or a key of ``--config FILE``, JSON or 
 Writes out_dir/best.pt (the best actor's state dict), log.csv (per iteration: batch reward, falls, losses,
 evaluations) and card.json. ``--install`` copies best.pt and card.json to mjhumanoid/experts/finetuned/<skill>.*,
 where ``DeepMimicPolicy.from_finetuned(skill)`` loads them; it refuses when the run kept the actor it started
-from (nothing beat it; with ``--select_from`` the run's own best from that iteration on is kept instead). ``--install-from DIR`` does the same for a run already finished in DIR, without training.
+from (nothing beat it; with ``--select_from`` the run's own best from that iteration on is kept instead).
+``--install-from DIR`` does the same for a run already finished in DIR, without training.
 """
 
 from __future__ import annotations
