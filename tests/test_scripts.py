@@ -123,3 +123,12 @@ def test_bench_scaleout_prints_both_ratios():
     assert "2 processes / 1: " in rates and "Ray 2 / Ray 1: " in rates
     for ceiling in ("bare physics x1: ", "bare physics x2: ", "bare physics 2 / 1: "):  # the machine's own scaling
         assert float(rates.split(ceiling)[1].split()[0].rstrip("x")) > 0
+
+
+def test_probe_start_states_marks_backflips_landing_as_the_only_impact():
+    out = _run("scripts/probe_start_states.py", "--skills", "backflip", "walk", "--samples", "4")
+    impacts = [line.split() for line in out.splitlines() if line.endswith("impact")]
+    # Interval 19 (phases 0.679-0.714): the pose has both feet in the floor, the velocity is the fall's, -3.13 m/s.
+    assert [row[:2] for row in impacts] == [["19", "0.679-0.714"]]
+    assert float(impacts[0][2]) == pytest.approx(-3.13, abs=0.01) and float(impacts[0][3]) > 1.0
+    assert "walk: 0 impact intervals" in out and "backflip: 1 impact intervals, 3.6% of the cycle's starts" in out
