@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from mjhumanoid.tasks import deepmimic_fall_contact_bodies
 from mjhumanoid.motion import Clip
 from mjhumanoid.physics import Physics
+from mjhumanoid.tasks import deepmimic_fall_contact_bodies
 from svae_torchrl.arg_types import positive_float, positive_int
 
 

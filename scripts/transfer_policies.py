@@ -5,7 +5,8 @@ from N random start times) for ``--seconds``; pybullet's DeepMimic env runs the 
 in the same process. The target (issue 3): no fall in 10 s and a mean reward of at least 90% of pybullet's.
 ``--finetuned`` runs, in mjhumanoid only, the actors fine-tuned there (``scripts/finetune_policy.py``,
 shipped in mjhumanoid/experts/finetuned/) where one exists; pybullet keeps the original, the reference.
-``--weights FILE`` (with ``--finetuned`` and one skill) runs a candidate state dict instead (a run's ``best.pt``).
+``--weights FILE`` (with ``--finetuned`` and one skill) runs a candidate state dict instead (a run's ``best.pt``,
+or its ``checkpoint.pt`` for the last actor).
 
 ``--phases`` runs from those clip phases (fractions of the cycle) instead, e.g. to map where a policy falls; the
 last lines list the phases each skill fell from.

@@ -154,8 +154,8 @@ class DeepMimicPolicy(nn.Module):
     def from_finetuned(cls, skill: str, path: str | os.PathLike[str] | None = None) -> DeepMimicPolicy:
         """A skill's policy trained by PPO in mjhumanoid (fine-tuned from DeepMimic's actor, or a
         :class:`~mjhumanoid.experts.residual_policy.ResidualPolicy` where the state dict holds a feedforward table):
-        the state dict at ``path`` (default: the shipped ``FINETUNED_DIR/<skill>.pt``), loaded with
-        ``weights_only``."""
+        the state dict at ``path`` (default: the shipped ``FINETUNED_DIR/<skill>.pt``; a run's ``checkpoint.pt``
+        gives its last actor, to evaluate a run still training), loaded with ``weights_only``."""
         from mjhumanoid.experts.residual_policy import ResidualPolicy  # a subclass: imported late
 
         path = Path(path) if path is not None else FINETUNED_DIR / f"{skill}.pt"
@@ -164,6 +164,8 @@ class DeepMimicPolicy(nn.Module):
             raise FileNotFoundError(f"no fine-tuned weights at {path}; fine-tuned skills: {shipped} "
                                     "(scripts/finetune_policy.py makes them)")
         state = torch.load(path, map_location="cpu", weights_only=True)
+        if isinstance(state, Mapping) and "iteration" in state and "policy" in state:  # a run's checkpoint.pt
+            state = state["policy"]
         if not isinstance(state, Mapping) or not all(isinstance(v, Tensor) for v in state.values()):
             raise ValueError(f"{path} is not a state dict of tensors")
         missing = [k for k in ("hidden0.weight", "hidden1.weight", "output.weight") if k not in state]

@@ -166,7 +166,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seeds the held-out stream [seed, 14]")
     parser.add_argument("--json", type=Path, default=None, help="write every run's record here")
     parser.add_argument("--weights", type=Path, default=None, help="with --skill and --expert deepmimic_finetuned: "
-                        "a candidate state dict (a run's best.pt) in place of the shipped one")
+                        "a candidate state dict (a run's best.pt; its checkpoint.pt: the last actor) in place of the "
+                        "shipped one")
     args = parser.parse_args(argv)
     if args.weights is not None and (args.all or args.expert != "deepmimic_finetuned"):
         parser.error("--weights goes with --skill and --expert deepmimic_finetuned")
