@@ -6,7 +6,7 @@ poses already have the feet in the floor: a start there is the impact itself, wi
 Per interval this prints its phase range, the root's vertical velocity, and over ``--samples`` starts in it the
 deepest floor penetration (cm), the most floor contacts, and whether a fall-contact link touches at the start.
 Intervals that start the character inside the floor while it moves down faster than ``--impact_speed`` are
-marked "impact".
+marked "impact"; a skill's last line counts them and names its deepest interval.
 
     python scripts/probe_start_states.py [--skills backflip walk] [--samples 8] [--impact_speed 2.0]
 """
@@ -90,7 +90,10 @@ def main() -> None:
                   f"  {r.contacts:14d}  {'yes' if r.fall_contact else 'no':>12}{mark}")
         impacts = [r for r in rows if r.impact(args.impact_speed)]
         share = sum(r.phase_hi - r.phase_lo for r in impacts)
-        print(f"{skill}: {len(impacts)} impact intervals, {100 * share:.1f}% of the cycle's starts\n")
+        deepest = max(rows, key=lambda r: r.penetration_cm)
+        print(f"{skill}: {len(impacts)} impact intervals, {100 * share:.1f}% of the cycle's starts; deepest floor "
+              f"contact {deepest.penetration_cm:.1f} cm (interval {deepest.interval}, phases "
+              f"{deepest.phase_lo:.3f}-{deepest.phase_hi:.3f})\n")
 
 
 if __name__ == "__main__":
