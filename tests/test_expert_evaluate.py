@@ -73,6 +73,12 @@ def test_the_command_prints_a_table_and_writes_every_run(tmp_path, capsys):
     for run in kick["runs"]:  # kick does not loop: each run's horizon is the clip's remainder
         assert run["horizon_steps"] == math.ceil((cycle - run["start_time"]) / env.control_timestep())
         assert run["time_up"] <= run["horizon_steps"] * env.control_timestep() + 1e-6
+    # Below the table: the phases the falling runs started from, as the JSON has them.
+    falls = sorted(run["start_time"] for run in kick["runs"] if run["fell"])
+    assert falls, "the tracker without the assist falls on kick: the line has something to list"
+    (line,) = [line for line in table.splitlines() if line.startswith("kick tracking: falls from")]
+    assert [float(p.split()[0]) for p in line.split("phases ")[1].split(", ")] == \
+        [round(t / cycle, 3) for t in falls]
     with pytest.raises(SystemExit):
         ev.main(["--skill", "kick"])
     with pytest.raises(SystemExit):

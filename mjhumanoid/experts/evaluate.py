@@ -7,7 +7,8 @@ the run from phase 0. Each run is the dm_control env's from that start (:func:`m
 row), deterministic mean actions, ``--seconds`` (10) or, for a clip that does not loop (kick), until the clip's end
 if that comes first. Reported: runs that stayed up to their end (and falls) of the random starts, time up (mean,
 min), mean reward (summed over a run and divided by its full horizon, so a fall forfeits the rest; and per step
-while up), and the phase-0 run's reward and time up; with issue 14's targets, met or not.
+while up), and the phase-0 run's reward and time up; with issue 14's targets, met or not. Below the table, the
+clip phases the falling runs started from.
 
     python -m mjhumanoid.experts.evaluate --skill kick --expert tracking
     python -m mjhumanoid.experts.evaluate --all --json experts.json
@@ -138,6 +139,19 @@ def markdown_table(evaluations: list[ExpertEvaluation]) -> str:
     return "\n".join(lines)
 
 
+def fall_lines(evaluations: list[ExpertEvaluation]) -> list[str]:
+    """Per evaluation with falls, the clip phases its falling runs started from, and how long each stayed up:
+    where to look (``scripts/transfer_policies.py --phases``, ``scripts/probe_start_states.py``)."""
+    lines = []
+    for e in evaluations:
+        falls = sorted((r.start_time, r.time_up) for r in e.runs if r.fell)
+        if falls:
+            cycle = Clip.load(load_catalogue()[e.skill].clip, Physics.from_scene().layout).cycle_time
+            starts = ", ".join(f"{t / cycle % 1.0:.3f} (up {up:.2f} s)" for t, up in falls)
+            lines.append(f"{e.skill} {e.expert}: falls from the starts at phases {starts}")
+    return lines
+
+
 def _at_least(kind: type, low: float, what: str):
     """An argparse type: ``kind`` >= ``low`` and finite, else a usage error (mjhumanoid does not import
     svae_torchrl's shared argument types)."""
@@ -186,6 +200,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"Held-out evaluation, {args.starts} random starts (stream [{args.seed}, {HELD_OUT_STREAM}]) + phase 0, "
           f"{args.seconds:g} s (kick: to the clip's end), no root assist, {datetime.date.today().isoformat()}")
     print(markdown_table(evaluations))
+    for line in fall_lines(evaluations):
+        print(line)
     if args.json is not None:
         args.json.write_text(json.dumps({
             "command": "python -m mjhumanoid.experts.evaluate " + " ".join(sys.argv[1:] if argv is None else argv),
