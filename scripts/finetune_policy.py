@@ -29,7 +29,7 @@ import sys
 from pathlib import Path
 
 from mjhumanoid.experts import FINETUNED_DIR
-from mjhumanoid.experts.evaluate import evaluate_expert, markdown_table
+from mjhumanoid.experts.evaluate import evaluate_expert, fall_lines, markdown_table
 from svae_torchrl.config_cli import ConfigParser
 from svae_torchrl.finetune import FinetuneConfig, finetune
 
@@ -54,6 +54,8 @@ def install_run(run_dir: Path) -> None:
     card["held_out"] = {"command": f"python -m mjhumanoid.experts.evaluate --skill {skill} --expert "
                                    "deepmimic_finetuned", **held_out.summary()}
     print(markdown_table([held_out]))
+    for line in fall_lines([held_out]):
+        print(line)
     FINETUNED_DIR.mkdir(exist_ok=True)
     shutil.copyfile(run_dir / "best.pt", FINETUNED_DIR / f"{skill}.pt")
     (FINETUNED_DIR / f"{skill}.json").write_text(json.dumps(card, indent=1) + "\n")
