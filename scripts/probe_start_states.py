@@ -2,13 +2,14 @@
 
 Reference state initialisation sets the clip's pose and its finite-difference velocity, which is constant over
 each frame interval. Where the clip lands, the interval's velocity is the one before the impact, while its later
-poses already have the feet in the floor: a start there is the impact itself, with nothing left to absorb it in.
+poses already have the feet in the floor: a start there is the impact itself, with little travel left to absorb
+it in.
 Per interval this prints its phase range, the root's vertical velocity, and over ``--samples`` starts in it the
 deepest floor penetration (cm), the most floor contacts, and whether a fall-contact link touches at the start.
 Intervals that start the character inside the floor while it moves down faster than ``--impact_speed`` are
-marked "impact"; a skill's last line counts them and names its deepest interval.
+marked "impact"; a clip's last line counts them and names its deepest interval.
 
-    python scripts/probe_start_states.py [--skills backflip walk] [--samples 8] [--impact_speed 2.0]
+    python scripts/probe_start_states.py [--clips backflip walk] [--samples 8] [--impact_speed 2.0]
 """
 
 from __future__ import annotations
@@ -16,10 +17,9 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 
-from mjhumanoid.motion import Clip
+from mjhumanoid.motion import Clip, MotionFormatError, available_clips
 from mjhumanoid.physics import Physics
 from mjhumanoid.tasks import deepmimic_fall_contact_bodies
 from svae_torchrl.arg_types import positive_float, positive_int
@@ -43,28 +43,29 @@ class IntervalStarts:
 
 
 def floor_contacts(physics: Physics) -> tuple[float, int]:
-    """Deepest penetration (m, >= 0) and count of the contacts between the floor (world body) and the character."""
-    model, data = physics.model.ptr, physics.data.ptr
+    """Deepest penetration (m, >= 0) and count of the contacts of the floor geom (the one the fall contacts
+    test) with the character."""
+    floor = physics.model.name2id("floor", "geom")
     depth, count = 0.0, 0
-    for contact in data.contact[:data.ncon]:
-        if 0 in (model.geom_bodyid[contact.geom1], model.geom_bodyid[contact.geom2]):
+    for contact in physics.data.contact[:physics.data.ncon]:
+        if floor in (contact.geom1, contact.geom2):
             depth, count = max(depth, -float(contact.dist)), count + 1
     return depth, count
 
 
-def probe(skill: str, samples: int) -> list[IntervalStarts]:
-    """RSI's states at ``samples`` evenly spaced times inside each frame interval of ``skill``'s clip."""
+def probe(clip_name: str, samples: int) -> list[IntervalStarts]:
+    """RSI's states at ``samples`` evenly spaced times inside each frame interval of the clip, with DeepMimic's
+    fall-contact links for it."""
     physics = Physics.from_scene()
-    physics.set_fall_contact_bodies(deepmimic_fall_contact_bodies(skill))
-    clip = Clip.load(skill, physics.layout)
+    clip = Clip.load(clip_name, physics.layout)
+    physics.set_fall_contact_bodies(deepmimic_fall_contact_bodies(clip.name))
     starts = np.concatenate([[0.0], np.cumsum(clip.durations[:-1])])
     rows = []
     for k in range(clip.num_frames - 1):
         times = starts[k] + clip.durations[k] * (np.arange(samples) + 0.5) / samples
         depth, count, fall = 0.0, 0, False
         for t in times:
-            physics.set_clip_state(*clip.reference(float(t)))
-            mujoco.mj_forward(physics.model.ptr, physics.data.ptr)
+            physics.set_clip_state(*clip.reference(float(t)))  # forwards: contacts computed
             d, c = floor_contacts(physics)
             depth, count, fall = max(depth, d), max(count, c), fall or physics.fall_contact()
         root_vz = float(clip.reference(float(times[0]))[1][2])
@@ -75,14 +76,18 @@ def probe(skill: str, samples: int) -> list[IntervalStarts]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--skills", nargs="+", default=["backflip"])
+    parser.add_argument("--clips", nargs="+", default=["backflip"],
+                        help="pybullet_data clip names (" + ", ".join(available_clips()) + ") or motion files")
     parser.add_argument("--samples", type=positive_int, default=8, help="starts probed per frame interval")
     parser.add_argument("--impact_speed", type=positive_float, default=2.0,
                         help="downward root speed (m/s) above which a start inside the floor is marked")
     args = parser.parse_args()
-    for skill in args.skills:
-        rows = probe(skill, args.samples)
-        print(f"{skill}: {len(rows)} frame intervals, {args.samples} starts each")
+    for name in args.clips:
+        try:
+            rows = probe(name, args.samples)
+        except (KeyError, FileNotFoundError, MotionFormatError) as err:
+            parser.error(str(err.args[0]) if err.args else str(err))
+        print(f"{name}: {len(rows)} frame intervals, {args.samples} starts each")
         print("interval  phases          root vz (m/s)  penetration (cm)  floor contacts  fall contact")
         for r in rows:
             mark = "  impact" if r.impact(args.impact_speed) else ""
@@ -91,7 +96,7 @@ def main() -> None:
         impacts = [r for r in rows if r.impact(args.impact_speed)]
         share = sum(r.phase_hi - r.phase_lo for r in impacts)
         deepest = max(rows, key=lambda r: r.penetration_cm)
-        print(f"{skill}: {len(impacts)} impact intervals, {100 * share:.1f}% of the cycle's starts; deepest floor "
+        print(f"{name}: {len(impacts)} impact intervals, {100 * share:.1f}% of the cycle's starts; deepest floor "
               f"contact {deepest.penetration_cm:.1f} cm (interval {deepest.interval}, phases "
               f"{deepest.phase_lo:.3f}-{deepest.phase_hi:.3f})\n")
 

@@ -77,8 +77,10 @@ def test_the_command_prints_a_table_and_writes_every_run(tmp_path, capsys):
     falls = sorted(run["start_time"] for run in kick["runs"] if run["fell"])
     assert falls, "the tracker without the assist falls on kick: the line has something to list"
     (line,) = [line for line in table.splitlines() if line.startswith("kick tracking: falls from")]
-    assert [float(p.split()[0]) for p in line.split("phases ")[1].split(", ")] == \
-        [round(t / cycle, 3) for t in falls]
+    listed = [p.split() for p in line.split("phases ")[1].split(", ")]
+    fell = sorted((run["start_time"], run["time_up"]) for run in kick["runs"] if run["fell"])
+    assert [(float(p[0]), p[2]) for p in listed] == [(round(t / cycle, 3), f"{up:.2f}") for t, up in fell]
+    assert ev.fall_lines([ev.evaluate_expert("walk", "deepmimic_finetuned", starts=2, seconds=1.0)]) == []
     with pytest.raises(SystemExit):
         ev.main(["--skill", "kick"])
     with pytest.raises(SystemExit):

@@ -344,7 +344,9 @@ def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_p
         assert all(torch.equal(value, old[entry][key]) for key, value in network.state_dict().items())
     assert not torch.equal(continued[1].output.bias, initial_networks(FinetuneConfig(skill="walk"))[1].output.bias)
     # ... and, as the weights of a fine-tuned expert, its last actor (to evaluate a run while it trains).
-    last = DeepMimicPolicy.from_finetuned("walk", run / "checkpoint.pt")
+    other = {key: value + 1.0 if value.is_floating_point() else value for key, value in old["policy"].items()}
+    torch.save({**old, "best_state": other}, tmp_path / "last_differs.pt")  # the best is not the last
+    last = DeepMimicPolicy.from_finetuned("walk", tmp_path / "last_differs.pt")
     assert all(torch.equal(value, old["policy"][key]) for key, value in last.state_dict().items())
     # A checkpoint written before the digest and the starting actor were kept resumes from the file.
     assert old["init_digests"] == {"init_actor_sha256": loaded}

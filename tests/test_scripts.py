@@ -125,10 +125,13 @@ def test_bench_scaleout_prints_both_ratios():
         assert float(rates.split(ceiling)[1].split()[0].rstrip("x")) > 0
 
 
-def test_probe_start_states_marks_backflips_landing_as_the_only_impact():
-    out = _run("scripts/probe_start_states.py", "--skills", "backflip", "walk", "--samples", "4")
+def test_probe_start_states_marks_one_impact_on_backflip_at_its_landing_and_none_on_walk():
+    out = _run("scripts/probe_start_states.py", "--clips", "backflip", "walk", "--samples", "4")
     impacts = [line.split() for line in out.splitlines() if line.endswith("impact")]
     # Interval 19 (phases 0.679-0.714): the pose has both feet in the floor, the velocity is the fall's, -3.13 m/s.
     assert [row[:2] for row in impacts] == [["19", "0.679-0.714"]]
     assert float(impacts[0][2]) == pytest.approx(-3.13, abs=0.01) and float(impacts[0][3]) > 1.0
     assert "walk: 0 impact intervals" in out and "backflip: 1 impact intervals, 3.6% of the cycle's starts" in out
+    bad = subprocess.run([sys.executable, "scripts/probe_start_states.py", "--clips", "backflop"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "no clip named 'backflop'" in bad.stderr and "Traceback" not in bad.stderr

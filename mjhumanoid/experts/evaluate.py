@@ -8,7 +8,7 @@ row), deterministic mean actions, ``--seconds`` (10) or, for a clip that does no
 if that comes first. Reported: runs that stayed up to their end (and falls) of the random starts, time up (mean,
 min), mean reward (summed over a run and divided by its full horizon, so a fall forfeits the rest; and per step
 while up), and the phase-0 run's reward and time up; with issue 14's targets, met or not. Below the table, the
-clip phases the falling runs started from.
+clip phases the falling random starts started from.
 
     python -m mjhumanoid.experts.evaluate --skill kick --expert tracking
     python -m mjhumanoid.experts.evaluate --all --json experts.json
@@ -140,8 +140,8 @@ def markdown_table(evaluations: list[ExpertEvaluation]) -> str:
 
 
 def fall_lines(evaluations: list[ExpertEvaluation]) -> list[str]:
-    """Per evaluation with falls, the clip phases its falling runs started from, and how long each stayed up:
-    where to look (``scripts/transfer_policies.py --phases``, ``scripts/probe_start_states.py``)."""
+    """Per evaluation whose random starts fell, the clip phases those started from and how long each stayed
+    up (the phase-0 run is in the table): where to look next (``scripts/probe_start_states.py``)."""
     lines = []
     for e in evaluations:
         falls = sorted((r.start_time, r.time_up) for r in e.runs if r.fell)
