@@ -74,11 +74,10 @@ def test_the_command_prints_a_table_and_writes_every_run(tmp_path, capsys):
         assert run["horizon_steps"] == math.ceil((cycle - run["start_time"]) / env.control_timestep())
         assert run["time_up"] <= run["horizon_steps"] * env.control_timestep() + 1e-6
     # Below the table: the phases the falling runs started from, as the JSON has them.
-    falls = sorted(run["start_time"] for run in kick["runs"] if run["fell"])
-    assert falls, "the tracker without the assist falls on kick: the line has something to list"
+    fell = sorted((run["start_time"], run["time_up"]) for run in kick["runs"] if run["fell"])
+    assert fell, "the tracker without the assist falls on kick: the line has something to list"
     (line,) = [line for line in table.splitlines() if line.startswith("kick tracking: falls from")]
     listed = [p.split() for p in line.split("phases ")[1].split(", ")]
-    fell = sorted((run["start_time"], run["time_up"]) for run in kick["runs"] if run["fell"])
     assert [(float(p[0]), p[2]) for p in listed] == [(round(t / cycle, 3), f"{up:.2f}") for t, up in fell]
     assert ev.fall_lines([ev.evaluate_expert("walk", "deepmimic_finetuned", starts=2, seconds=1.0)]) == []
     with pytest.raises(SystemExit):

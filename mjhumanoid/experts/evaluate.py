@@ -96,9 +96,13 @@ def target_met(summary: dict) -> bool | None:
             and (phase0 is None or (summary["phase0_reward"] >= phase0 and not summary["phase0_fell"])))
 
 
+def _cycle_time(clip: str) -> float:
+    return Clip.load(clip, Physics.from_scene().layout).cycle_time
+
+
 def held_out_starts(clip: str, count: int, seed: int = 0) -> list[float]:
     """``count`` clip times uniform over ``clip``'s cycle from the held-out stream ``[seed, HELD_OUT_STREAM]``."""
-    cycle = Clip.load(clip, Physics.from_scene().layout).cycle_time
+    cycle = _cycle_time(clip)
     rng = np.random.default_rng([seed, HELD_OUT_STREAM])
     return [float(t) for t in rng.uniform(0.0, cycle, size=count)]
 
@@ -146,7 +150,7 @@ def fall_lines(evaluations: list[ExpertEvaluation]) -> list[str]:
     for e in evaluations:
         falls = sorted((r.start_time, r.time_up) for r in e.runs if r.fell)
         if falls:
-            cycle = Clip.load(load_catalogue()[e.skill].clip, Physics.from_scene().layout).cycle_time
+            cycle = _cycle_time(load_catalogue()[e.skill].clip)
             starts = ", ".join(f"{t / cycle % 1.0:.3f} (up {up:.2f} s)" for t, up in falls)
             lines.append(f"{e.skill} {e.expert}: falls from the starts at phases {starts}")
     return lines
