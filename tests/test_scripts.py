@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -135,3 +136,19 @@ def test_probe_start_states_marks_one_impact_on_backflip_at_its_landing_and_none
     bad = subprocess.run([sys.executable, "scripts/probe_start_states.py", "--clips", "backflop"], cwd=ROOT,
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "no clip named 'backflop'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_probe_flight_finds_spin_s_flight_slower_than_gravity_and_the_simulated_flights_at_g():
+    out = _run("scripts/probe_flight.py", "--skills", "spin", "jump")
+    accel = r"vertical acceleration ([-+][\d.]+) m/s\^2"
+    clip = {line.split(":")[0]: line for line in out.split("\n\n") if line}
+    spin, jump = (re.findall(r"  clip .*", clip[s]) for s in ("spin", "jump"))
+    assert len(spin) == len(jump) == 1  # one flight each, 0.51 s and 0.42 s
+    # Spin's centre of mass comes down at 6.1 m/s^2 (its 0.51 s in the air rise 15 cm, not 31); jump's at g.
+    assert float(re.search(accel, spin[0])[1]) == pytest.approx(-6.1, abs=0.2)
+    assert float(re.search(accel, jump[0])[1]) == pytest.approx(-9.81, abs=0.3)
+    # The simulation's own flights (the tracker's fall on spin) do come down at g: the fit measures what it says.
+    expert = re.findall(r"  expert .*", clip["spin"])[0]
+    assert [float(a) for a in re.findall(accel, expert)] == [pytest.approx(-9.81, abs=0.3)]
+    assert float(re.search(r"falls at phase ([\d.]+)", expert)[1]) < 0.481  # down before the clip lands
+    assert "up to phase" in re.findall(r"  expert .*", clip["jump"])[0]  # DeepMimic's jump stays up
