@@ -25,7 +25,7 @@ from mjhumanoid.compiled_record import PicklesWithoutRecords, compiled_record
 from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco, vec_to_deepmimic, vec_to_mujoco
 from mjhumanoid.layout import Layout
 
-__all__ = ["Clip", "MotionFormatError", "clip_path", "available_clips", "reference_at"]
+__all__ = ["Clip", "MotionFormatError", "clip_path", "is_motion_path", "available_clips", "reference_at"]
 
 LOOP_MODES = ("wrap", "none")
 
@@ -50,10 +50,17 @@ def available_clips() -> tuple[str, ...]:
     return tuple(sorted(p.stem.removeprefix("humanoid3d_") for p in _motions_dir().glob("humanoid3d_*.txt")))
 
 
+def is_motion_path(name_or_path: str | os.PathLike) -> bool:
+    """Whether this names a motion file rather than a pybullet_data clip: it has a suffix or a path separator,
+    or a file of that name exists."""
+    p = Path(name_or_path)
+    return bool(p.suffix) or os.sep in str(name_or_path) or p.exists()
+
+
 def clip_path(name_or_path: str | os.PathLike) -> Path:
     """A clip name from pybullet_data (``"walk"``) or a path to any DeepMimic-format file."""
     p = Path(name_or_path)
-    if p.suffix or p.exists() or os.sep in str(name_or_path):
+    if is_motion_path(name_or_path):
         if not p.is_file():
             raise FileNotFoundError(f"motion file {p} does not exist")
         return p

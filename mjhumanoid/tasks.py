@@ -23,7 +23,7 @@ from dm_env import specs
 from mjhumanoid.compiled_record import PicklesWithoutRecords
 from mjhumanoid.control_step import StepRecord, assist_kernel, control_step_kernel, new_step_record
 from mjhumanoid.environment import ImitationEnvironment
-from mjhumanoid.motion import Clip, available_clips
+from mjhumanoid.motion import Clip, available_clips, clip_path, is_motion_path
 from mjhumanoid.physics import ACTION_SIZE, DEFAULT_FALL_CONTACT_BODIES, STATE_SIZE, Physics
 from mjhumanoid.reward import ImitationReward
 from mjhumanoid.root_assist import (
@@ -276,7 +276,9 @@ ALL_TASKS: tuple[str, ...] = tuple(SUITE.keys())
 
 def load(task_name: str, task_kwargs: dict | None = None, environment_kwargs: dict | None = None
          ) -> control.Environment:
-    """A dm_control Environment imitating one clip.
+    """A dm_control Environment imitating one clip: a suite task (``ALL_TASKS``, pybullet_data's clips) or a path
+    to a DeepMimic-format motion file (a clip of your own, or one retimed; its fall contacts are DeepMimic's for a
+    clip of the file's stem, else the default).
 
     ``task_kwargs``: ``random`` (seed or RandomState), ``rsi`` (reference state initialisation, default on),
     ``physics_timestep`` (seconds, default 1/240), ``fall_contact_bodies`` (DeepMimic link ids; default: the
@@ -286,6 +288,8 @@ def load(task_name: str, task_kwargs: dict | None = None, environment_kwargs: di
     to start every episode at, overriding RSI; default none). ``environment_kwargs``: ``time_limit``
     (seconds, default 20) and anything else ``control.Environment`` takes.
     """
-    if task_name not in SUITE:
-        raise ValueError(f"unknown task {task_name!r}; available: {', '.join(ALL_TASKS)}")
-    return SUITE[task_name](**(task_kwargs or {}), environment_kwargs=environment_kwargs)
+    if task_name in SUITE:
+        return SUITE[task_name](**(task_kwargs or {}), environment_kwargs=environment_kwargs)
+    if not is_motion_path(task_name):
+        raise ValueError(f"unknown task {task_name!r}; available: {', '.join(ALL_TASKS)}, or a motion file's path")
+    return _make(str(clip_path(task_name)), **(task_kwargs or {}), environment_kwargs=environment_kwargs)

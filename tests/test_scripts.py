@@ -7,11 +7,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from shared_data import requires_deepmimic
 
+import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy
+from mjhumanoid.motion import Clip
+from mjhumanoid.physics import Physics
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -152,3 +156,22 @@ def test_probe_flight_finds_spin_s_flight_slower_than_gravity_and_the_simulated_
     assert [float(a) for a in re.findall(accel, expert)] == [pytest.approx(-9.81, abs=0.3)]
     assert float(re.search(r"falls at phase ([\d.]+)", expert)[1]) < 0.481  # down before the clip lands
     assert "up to phase" in re.findall(r"  expert .*", clip["jump"])[0]  # DeepMimic's jump stays up
+
+
+def test_retime_clip_writes_spin_at_30_fps_whose_flight_then_falls_at_g(tmp_path):
+    from scripts.probe_flight import clip_flights
+
+    out = tmp_path / "spin_30fps.txt"
+    assert "cycle 4.417 s -> 3.533 s" in _run("scripts/retime_clip.py", "--clip", "spin", "--fps", "30", "--out", str(out))
+    layout = Physics.from_scene().layout
+    spin, fast = Clip.load("spin", layout), Clip.load(out, layout)
+    frame_times = [np.concatenate([[0.0], np.cumsum(c.durations[:-2])]) for c in (fast, spin)]  # 106 intervals
+    np.testing.assert_allclose(frame_times[0], np.arange(106) / 30.0)
+    np.testing.assert_allclose(fast.qpos(frame_times[0]), spin.qpos(frame_times[1]), atol=1e-12)
+    # The 24 fps file's one flight comes down at 6.1 m/s^2; played at 30 fps it falls at 9.5 (x 1.5625).
+    [flight] = clip_flights(str(out), 0.05, 0.1)
+    assert flight.accel == pytest.approx(-9.5, abs=0.2) and flight.airtime == pytest.approx(0.405, abs=0.01)
+    assert mjhumanoid.load(str(out)).task.clip.cycle_time == pytest.approx(106 / 30)
+    bad = subprocess.run([sys.executable, "scripts/retime_clip.py", "--clip", "spin", "--fps", "0", "--out",
+                          str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import mjhumanoid
+from mjhumanoid.motion import clip_path
 from mjhumanoid.physics import ACTION_SIZE, STATE_SIZE
 from mjhumanoid.tasks import CONTROL_TIMESTEP
 
@@ -115,6 +116,23 @@ def test_bad_actions_fail_clearly(bad):
 def test_unknown_task_lists_the_tasks():
     with pytest.raises(ValueError, match="backflip"):
         mjhumanoid.load("moonwalk")
+    with pytest.raises(FileNotFoundError, match="moonwalk.txt"):
+        mjhumanoid.load("runs/moonwalk.txt")
+
+
+def test_a_motion_file_s_path_loads_the_task_of_that_clip_bit_for_bit(tmp_path):
+    # pybullet_data's walk file under another name: the same episode as the suite's walk (walk's fall contacts are
+    # the default, which a file of a stem DeepMimic has no arguments for gets).
+    path = tmp_path / "my_walk.txt"
+    path.write_text(clip_path("walk").read_text())
+    envs = [mjhumanoid.load(name, task_kwargs={"random": 3}) for name in ("walk", str(path))]
+    steps = [env.reset() for env in envs]
+    for k in range(40):
+        action = np.full(ACTION_SIZE, 0.3 * np.sin(k))
+        steps = [env.step(action) for env in envs]
+        assert steps[0].reward == steps[1].reward
+        np.testing.assert_array_equal(steps[0].observation["state"], steps[1].observation["state"])
+    assert envs[1].task.clip.name == "my_walk"
 
 
 def _plain_dm_control_twin(env, **kwargs):
