@@ -95,7 +95,6 @@ def clip_flights(clip_name: str, gap: float, min_air: float, rate: float = 600.0
 class ExpertFlight:
     """An expert's run through one of the clip's flights."""
 
-    start: float  # clip time (s) it started from
     flights: list[Flight]  # its own spans in the air, clip times
     highest: float  # m, its greatest clearance over the run
     fell_at: float | None  # clip time of its fall, None if it stayed up to the horizon
@@ -118,12 +117,12 @@ def expert_flight(clip_name: str, expert: str, flight: Flight, gap: float, min_a
         clear.append(clearance(physics))
         heights.append(com_height(physics))
     fell = env.task.fallen or env.task.diverged
-    return ExpertFlight(start, spans_in_air(np.array(times), np.array(clear), np.array(heights), gap, min_air),
+    return ExpertFlight(spans_in_air(np.array(times), np.array(clear), np.array(heights), gap, min_air),
                         max(clear), times[-1] if fell else None, flight.landing + after)
 
 
 def default_expert(skill: str) -> str:
-    """The expert ``mjhumanoid.experts.evaluate --all`` evaluates for the skill."""
+    """The skill's shipped expert: the one trained here where there is one, else DeepMimic's, else the tracker."""
     return dict(shipped_experts())[skill]
 
 
