@@ -6,6 +6,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from mjhumanoid.motion import is_motion_path
+
 __all__ = ["Skill", "load_catalogue", "CATALOGUE"]
 
 CATALOGUE = Path(__file__).resolve().parent / "motions" / "catalogue.json"  # mjhumanoid/motions -> ../motions
@@ -14,7 +16,7 @@ CATALOGUE = Path(__file__).resolve().parent / "motions" / "catalogue.json"  # mj
 @dataclass(frozen=True)
 class Skill:
     name: str
-    clip: str  # a pybullet_data clip name or a path to a DeepMimic-format file
+    clip: str  # a pybullet_data clip name or a path to a DeepMimic-format file (relative: to the catalogue's folder)
     subskills: tuple[str, ...] = ()  # for composite skills: embedding(name) ~ sum of embeddings(subskills)
     why: str = ""
 
@@ -30,7 +32,10 @@ def load_catalogue(path: str | Path = CATALOGUE) -> dict[str, Skill]:
     for name, entry in raw.items():
         if not isinstance(entry, dict) or not isinstance(entry.get("clip"), str):
             raise ValueError(f"{path}: skill {name!r} needs a 'clip' string")
-        skills[name] = Skill(name, entry["clip"], tuple(entry.get("subskills", ())), entry.get("why", ""))
+        clip = entry["clip"]
+        if is_motion_path(clip):
+            clip = str(path.parent / clip)  # an absolute path stays as it is
+        skills[name] = Skill(name, clip, tuple(entry.get("subskills", ())), entry.get("why", ""))
     for skill in skills.values():
         for sub in skill.subskills:
             if sub not in skills:

@@ -52,9 +52,9 @@ def available_clips() -> tuple[str, ...]:
 
 def is_motion_path(name_or_path: str | os.PathLike) -> bool:
     """Whether this names a motion file rather than a pybullet_data clip: it has a suffix or a path separator,
-    or a file of that name exists."""
+    or it is a file."""
     p = Path(name_or_path)
-    return bool(p.suffix) or os.sep in str(name_or_path) or p.exists()
+    return bool(p.suffix) or os.sep in str(name_or_path) or p.is_file()
 
 
 def clip_path(name_or_path: str | os.PathLike) -> Path:

@@ -22,13 +22,11 @@ import numpy as np
 
 import mjhumanoid
 from mjhumanoid.catalogue import load_catalogue
-from mjhumanoid.experts.acting import dm_control_policy
+from mjhumanoid.experts.acting import EXPERTS, dm_control_policy, expert_weights_sha256
 from mjhumanoid.experts.evaluate import shipped_experts
 from mjhumanoid.motion import Clip
 from mjhumanoid.physics import Physics
-from svae_torchrl.arg_types import positive_float
-
-GRAVITY = 9.81  # m/s^2, the scene's
+from svae_torchrl.arg_types import non_negative_float, positive_float
 
 
 @dataclass(frozen=True)
@@ -44,10 +42,14 @@ class Flight:
     def airtime(self) -> float:
         return self.landing - self.take_off
 
-    @property
-    def ballistic_rise(self) -> float:
+    def ballistic_rise(self, gravity: float) -> float:
         """The rise a ballistic flight of this airtime needs (take-off and landing at one height)."""
-        return GRAVITY * self.airtime ** 2 / 8.0
+        return gravity * self.airtime ** 2 / 8.0
+
+
+def gravity(physics: Physics) -> float:
+    """The scene's downward acceleration (m/s^2)."""
+    return -float(physics.model.opt.gravity[2])
 
 
 def clearance(physics: Physics) -> float:
@@ -65,30 +67,32 @@ def com_height(physics: Physics) -> float:
 
 def spans_in_air(times: np.ndarray, clear: np.ndarray, heights: np.ndarray, gap: float,
                  min_air: float) -> list[Flight]:
-    """The maximal runs of ``clear > gap`` lasting at least ``min_air``, as flights."""
-    flights, start = [], None
-    for k, up in enumerate([*(clear > gap), False]):
-        if up and start is None:
-            start = k
-        elif not up and start is not None:
-            end, start, span = k - 1, None, slice(start, k)
-            if times[end] - times[span.start] >= min_air:
-                t, z = times[span], heights[span]
-                flights.append(Flight(float(t[0]), float(t[-1]), float(z.max() - z[0]),
-                                      float(2.0 * np.polyfit(t - t[0], z, 2)[0])))
+    """The runs of ``clear > gap`` that start and end within the samples and last at least ``min_air`` (and 3
+    samples, for the fit), as flights."""
+    up = clear > gap
+    edges = np.flatnonzero(np.diff(up.astype(np.int8)))  # the last sample before each change
+    flights = []
+    for first, last in zip(edges[:-1] + 1, edges[1:]):
+        if not up[first]:
+            continue  # a span on the floor
+        t, z = times[first:last + 1], heights[first:last + 1]
+        if t[-1] - t[0] >= min_air and len(t) >= 3:
+            flights.append(Flight(float(t[0]), float(t[-1]), float(z.max() - z[0]),
+                                  float(2.0 * np.polyfit(t - t[0], z, 2)[0])))
     return flights
 
 
 def clip_flights(clip_name: str, gap: float, min_air: float, rate: float = 600.0) -> list[Flight]:
-    """The flights of one cycle of the clip, its poses sampled at ``rate`` Hz."""
+    """The flights that take off within one cycle of the clip, its poses sampled at ``rate`` Hz (over two cycles
+    of a looping clip, so that a flight across the loop's seam is whole)."""
     physics = Physics.from_scene()
     clip = Clip.load(clip_name, physics.layout)
-    times = np.arange(0.0, clip.cycle_time, 1.0 / rate)
+    times = np.arange(0.0, clip.cycle_time * (2 if clip.loop == "wrap" else 1), 1.0 / rate)
     clear, heights = np.empty(len(times)), np.empty(len(times))
     for k, t in enumerate(times):
         physics.set_clip_state(*clip.reference(float(t)))
         clear[k], heights[k] = clearance(physics), com_height(physics)
-    return spans_in_air(times, clear, heights, gap, min_air)
+    return [f for f in spans_in_air(times, clear, heights, gap, min_air) if f.take_off < clip.cycle_time]
 
 
 @dataclass(frozen=True)
@@ -122,7 +126,8 @@ def expert_flight(clip_name: str, expert: str, flight: Flight, gap: float, min_a
 
 
 def default_expert(skill: str) -> str:
-    """The skill's shipped expert: the one trained here where there is one, else DeepMimic's, else the tracker."""
+    """The skill's shipped expert: the one trained here where there is one, else DeepMimic's, else the tracker
+    (``shipped_experts`` lists the fine-tuned pairs after DeepMimic's, so they win)."""
     return dict(shipped_experts())[skill]
 
 
@@ -131,23 +136,28 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--skills", nargs="+", default=["spin", "jump"], choices=sorted(skills), metavar="SKILL",
                         help="catalogue skills (" + ", ".join(sorted(skills)) + ")")
-    parser.add_argument("--expert", choices=["tracking", "deepmimic", "deepmimic_finetuned"],
-                        help="default: the skill's shipped expert (as evaluate --all)")
+    parser.add_argument("--expert", choices=EXPERTS, help="default: the skill's shipped expert")
     parser.add_argument("--clearance", type=positive_float, default=0.05,
                         help="m between the floor and every geom that counts as in the air (clips hover a few cm)")
     parser.add_argument("--min_air", type=positive_float, default=0.1, help="s: shorter spans are not flights")
-    parser.add_argument("--lead", type=positive_float, default=0.2, help="s before take-off the expert starts")
+    parser.add_argument("--lead", type=non_negative_float, default=0.2, help="s before take-off the expert starts")
     parser.add_argument("--after", type=positive_float, default=1.0, help="s past the clip's landing it runs")
     args = parser.parse_args()
+    physics = Physics.from_scene()
     for skill in args.skills:
         clip_name, expert = skills[skill].clip, args.expert or default_expert(skill)
-        cycle = Clip.load(clip_name, Physics.from_scene().layout).cycle_time
+        try:
+            expert_weights_sha256(expert, skill)  # a network expert exists for the skill
+        except ValueError as err:
+            parser.error(str(err))
+        cycle = Clip.load(clip_name, physics.layout).cycle_time
         flights = clip_flights(clip_name, args.clearance, args.min_air)
         print(f"{skill}: {len(flights)} flights in the clip (every geom > {100 * args.clearance:g} cm up for "
               f">= {args.min_air:g} s); {expert} from {args.lead:g} s before each take-off")
         for f in flights:
+            ballistic = 100 * f.ballistic_rise(gravity(physics))
             print(f"  clip     phases {f.take_off / cycle:.3f}-{f.landing / cycle:.3f}: airtime {f.airtime:.2f} s, "
-                  f"rise {100 * f.rise:.0f} cm (ballistic for that airtime: {100 * f.ballistic_rise:.0f} cm), "
+                  f"rise {100 * f.rise:.0f} cm (ballistic for that airtime: {ballistic:.0f} cm), "
                   f"vertical acceleration {f.accel:+.1f} m/s^2")
             run = expert_flight(clip_name, expert, f, args.clearance, args.min_air, args.lead, args.after)
             own = "; ".join(f"phases {g.take_off / cycle:.3f}-{g.landing / cycle:.3f}: airtime {g.airtime:.2f} s, "

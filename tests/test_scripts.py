@@ -14,6 +14,8 @@ from shared_data import requires_deepmimic
 
 import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy
+from mjhumanoid.experts.acting import dm_control_policy
+from mjhumanoid.experts.tracking import TrackingExpert
 from mjhumanoid.motion import Clip
 from mjhumanoid.physics import Physics
 
@@ -162,7 +164,8 @@ def test_retime_clip_writes_spin_at_30_fps_whose_flight_then_falls_at_g(tmp_path
     from scripts.probe_flight import clip_flights
 
     out = tmp_path / "spin_30fps.txt"
-    assert "cycle 4.417 s -> 3.533 s" in _run("scripts/retime_clip.py", "--clip", "spin", "--fps", "30", "--out", str(out))
+    printed = _run("scripts/retime_clip.py", "--clip", "spin", "--fps", "30", "--out", str(out))
+    assert "cycle 4.417 s -> 3.533 s" in printed
     layout = Physics.from_scene().layout
     spin, fast = Clip.load("spin", layout), Clip.load(out, layout)
     frame_times = [np.concatenate([[0.0], np.cumsum(c.durations[:-2])]) for c in (fast, spin)]  # 106 intervals
@@ -171,7 +174,11 @@ def test_retime_clip_writes_spin_at_30_fps_whose_flight_then_falls_at_g(tmp_path
     # The 24 fps file's one flight comes down at 6.1 m/s^2; played at 30 fps it falls at 9.5 (x 1.5625).
     [flight] = clip_flights(str(out), 0.05, 0.1)
     assert flight.accel == pytest.approx(-9.5, abs=0.2) and flight.airtime == pytest.approx(0.405, abs=0.01)
-    assert mjhumanoid.load(str(out)).task.clip.cycle_time == pytest.approx(106 / 30)
+    env = mjhumanoid.load(str(out), task_kwargs={"random": 1})
+    assert env.task.clip.cycle_time == pytest.approx(106 / 30)
+    time_step, t = env.reset(), env.task.clip_time(env.physics)  # the tracker follows the file, not spin's clip
+    np.testing.assert_array_equal(dm_control_policy("tracking", env)(time_step), TrackingExpert(str(out)).action(t))
+    assert not np.allclose(TrackingExpert(str(out)).action(t), TrackingExpert("spin").action(t))
     bad = subprocess.run([sys.executable, "scripts/retime_clip.py", "--clip", "spin", "--fps", "0", "--out",
                           str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts.deepmimic_policy import SKILLS, DeepMimicPolicy, finetuned_skills
 from mjhumanoid.experts.tracking import TrackingExpert
 from mjhumanoid.rollout import RowByRow
@@ -53,12 +54,12 @@ def expert_weights_sha256(expert: str, skill: str, weights: str | os.PathLike[st
 
 
 def dm_control_policy(expert: str, env) -> Callable[[dm_env.TimeStep], np.ndarray]:
-    """``expert``'s policy for an mjhumanoid environment ``env`` (its task's clip names the skill)."""
-    skill = env.task.clip.name
+    """``expert``'s policy for an mjhumanoid environment ``env``: the tracker follows the env's own clip file, a
+    network expert is the one of the skill the clip is named after."""
     if expert == "tracking":
-        tracker = TrackingExpert(skill)
+        tracker = TrackingExpert(str(env.task.clip.path))
         return lambda time_step: tracker.action(env.task.clip_time(env.physics))
-    actor = expert_actor(expert, skill)
+    actor = expert_actor(expert, env.task.clip.name)
 
     @torch.no_grad()
     def act(time_step: dm_env.TimeStep) -> np.ndarray:
@@ -77,11 +78,12 @@ class BatchedExpert:
 
 
 def batched_expert(expert: str, skill: str, weights: str | os.PathLike[str] | None = None) -> BatchedExpert:
-    """``expert``'s batched policy for ``skill``'s clip; each row acts as :func:`dm_control_policy` would on its
-    own, bit for bit (networks run row by row, :class:`~mjhumanoid.rollout.RowByRow`; the tracker reads the
-    float64 clip time and returns float64 targets)."""
+    """``expert``'s batched policy for ``skill``'s clip (a catalogue skill's, else the clip of that name); each row
+    acts as :func:`dm_control_policy` would on its own, bit for bit (networks run row by row,
+    :class:`~mjhumanoid.rollout.RowByRow`; the tracker reads the float64 clip time and returns float64 targets)."""
     if expert == "tracking":
-        tracker = TrackingExpert(skill)
+        catalogue = load_catalogue()
+        tracker = TrackingExpert(catalogue[skill].clip if skill in catalogue else skill)
 
         def track(clip_time: Tensor) -> Tensor:
             return torch.from_numpy(np.stack([tracker.action(t) for t in clip_time.reshape(-1).tolist()]))
