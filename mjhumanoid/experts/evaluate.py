@@ -4,7 +4,7 @@ Per (skill, expert): ``--starts`` (20) clip times drawn uniformly over the clip'
 ``np.random.default_rng([seed, HELD_OUT_STREAM])`` (fine-tuning selects its actors on ``[seed, 7]``, and
 ``scripts/transfer_policies.py`` draws from ``default_rng(seed)``, so these starts were used by neither), plus
 the run from phase 0. Each run is the dm_control env's from that start (:func:`mjhumanoid.rollout.rollout`, row by
-row), deterministic mean actions, ``--seconds`` (10) or, for a clip that does not loop (kick), until the clip's end
+row), deterministic mean actions, ``--seconds`` (10) or, for a clip that does not loop (kick, punch, the get-ups), until the clip's end
 if that comes first. Reported: runs that stayed up to their end (and falls) of the random starts, time up (mean,
 min), mean reward (summed over a run and divided by its full horizon, so a fall forfeits the rest; and per step
 while up), and the phase-0 run's reward and time up; with issue 14's targets, met or not. Below the table, the
