@@ -2,13 +2,13 @@
 
 Per (skill, expert): ``--starts`` (20) clip times drawn uniformly over the clip's cycle from the seed stream
 ``np.random.default_rng([seed, HELD_OUT_STREAM])`` (fine-tuning selects its actors on ``[seed, 7]``, and
-``scripts/transfer_policies.py`` draws from ``default_rng(seed)``, so these starts were used by neither), plus
-the run from phase 0. Each run is the dm_control env's from that start (:func:`mjhumanoid.rollout.rollout`, row by
-row), deterministic mean actions, ``--seconds`` (10) or, for a clip that does not loop (kick, punch, the get-ups), until the clip's end
-if that comes first. Reported: runs that stayed up to their end (and falls) of the random starts, time up (mean,
-min), mean reward (summed over a run and divided by its full horizon, so a fall forfeits the rest; and per step
-while up), and the phase-0 run's reward and time up; with issue 14's targets, met or not. Below the table, the
-clip phases the falling random starts started from.
+``scripts/transfer_policies.py`` draws from ``default_rng(seed)``, so these starts were used by neither), plus the
+run from phase 0. Each run is the dm_control env's from that start (:func:`mjhumanoid.rollout.rollout`, row by
+row), deterministic mean actions, ``--seconds`` (10) or, for a clip that does not loop (kick, punch, the get-ups),
+until the clip's end if that comes first. Reported: runs that stayed up to their end (and falls) of the random
+starts, time up (mean, min), mean reward (summed over a run and divided by its full horizon, so a fall forfeits the
+rest; and per step while up), and the phase-0 run's reward and time up; with issue 14's targets, met or not. Below
+the table, the clip phases the falling random starts started from.
 
     python -m mjhumanoid.experts.evaluate --skill kick --expert tracking
     python -m mjhumanoid.experts.evaluate --all --json experts.json
@@ -146,11 +146,11 @@ def markdown_table(evaluations: list[ExpertEvaluation]) -> str:
 def fall_lines(evaluations: list[ExpertEvaluation]) -> list[str]:
     """Per evaluation whose random starts fell, the clip phases those started from and how long each stayed
     up (the phase-0 run is in the table): where to look next (``scripts/probe_start_states.py``)."""
-    lines = []
+    lines, catalogue = [], load_catalogue()
     for e in evaluations:
         falls = sorted((r.start_time, r.time_up) for r in e.runs if r.fell)
         if falls:
-            cycle = _cycle_time(load_catalogue()[e.skill].clip)
+            cycle = _cycle_time(catalogue[e.skill].clip)
             starts = ", ".join(f"{t / cycle % 1.0:.3f} (up {up:.2f} s)" for t, up in falls)
             lines.append(f"{e.skill} {e.expert}: falls from the starts at phases {starts}")
     return lines
@@ -202,7 +202,8 @@ def main(argv: list[str] | None = None) -> None:
         except (ValueError, FileNotFoundError) as err:
             sys.exit(f"evaluate: {err}")
     print(f"Held-out evaluation, {args.starts} random starts (stream [{args.seed}, {HELD_OUT_STREAM}]) + phase 0, "
-          f"{args.seconds:g} s (kick: to the clip's end), no root assist, {datetime.date.today().isoformat()}")
+          f"{args.seconds:g} s (a clip that does not loop: to its end), no root assist, "
+          f"{datetime.date.today().isoformat()}")
     print(markdown_table(evaluations))
     for line in fall_lines(evaluations):
         print(line)
