@@ -3,9 +3,10 @@
 numba keys a cached function on its own source file only. The kernels here call each other across modules
 (``control_step.control_step_kernel`` runs physics, stable-PD, motion and reward kernels), so after an edit to one
 module, a cached caller elsewhere would keep running the old code. On import, :func:`refresh` hashes every module
-of the package that uses numba (:func:`kernel_modules`: found by reading the sources, so a new kernel module is
-covered without a list to keep) and, when the hash differs from the one stored next to the cache, deletes the
-cache files: everything then compiles once, from the current sources.
+of the package that uses numba, in subpackages too (:func:`kernel_modules`: found by reading the sources, so a new
+or moved kernel module is covered without a list to keep) and, when the hash differs from the one stored next to
+the cache, deletes the cache files of every ``__pycache__`` in the package: everything then compiles once, from the
+current sources.
 """
 
 from __future__ import annotations
@@ -20,10 +21,11 @@ _STAMP = "numba-kernels.sha256"
 
 
 def kernel_modules(package: Path) -> tuple[str, ...]:
-    """The package's top-level modules that import numba (all that can define or type compiled code), sorted."""
-    return tuple(sorted(path.stem for path in package.glob("*.py")
-                        if path.stem != "kernel_cache" and re.search(rb"^\s*(import|from) numba", path.read_bytes(),
-                                                                     re.MULTILINE)))
+    """The package's modules, in any subpackage, that import numba (all that can define or type compiled code), as
+    paths relative to the package without ``.py`` (``"physics"``, ``"experts/kernels"``), sorted."""
+    return tuple(sorted(path.relative_to(package).with_suffix("").as_posix() for path in package.rglob("*.py")
+                        if path.stem != "kernel_cache" and "__pycache__" not in path.parts
+                        and re.search(rb"^\s*(import|from) numba", path.read_bytes(), re.MULTILINE)))
 
 
 def sources_digest(package: Path) -> str:
@@ -35,8 +37,9 @@ def sources_digest(package: Path) -> str:
 
 
 def refresh(package: Path) -> bool:
-    """Clear ``package/__pycache__``'s numba files if the kernel sources changed since they were written; True
-    if it cleared them. Does nothing where that directory cannot be written (numba then caches elsewhere)."""
+    """Clear the numba files of every ``__pycache__`` in ``package`` if the kernel sources changed since they were
+    written (the stamp lives in ``package/__pycache__``); True if it cleared them. Does nothing where that directory
+    cannot be written (numba then caches elsewhere)."""
     cache = package / "__pycache__"
     stamp = cache / _STAMP
     digest = sources_digest(package)
@@ -47,7 +50,7 @@ def refresh(package: Path) -> bool:
         pass
     try:
         cache.mkdir(exist_ok=True)
-        for path in cache.glob("*.nb[ic]"):
+        for path in package.rglob("__pycache__/*.nb[ic]"):
             path.unlink(missing_ok=True)
         stamp.write_text(digest)
     except OSError:

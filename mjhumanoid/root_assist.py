@@ -7,7 +7,7 @@ step (:mod:`mjhumanoid.control_step`) calls it before every physics step, for on
 own step calls it through the physics' ``root_wrench`` hook (``Imitation``), so both run the same code.
 
 The record's ``scale`` multiplies the wrench: 1 is the gains as given, 0 no wrench. Fine-tuning lowers it over
-training (an assist curriculum, ``svae_torchrl.finetune``), so a policy first learns the motion held up and
+training (an assist curriculum, ``svae_torchrl.rl.ppo``), so a policy first learns the motion held up and
 then its own balance.
 """
 
@@ -36,7 +36,7 @@ class RootAssist:
 
     Recomputed before every physics step; held over a whole 1/30 s control step instead, it drives the light
     root (6 kg, 0.02 kg m^2) unstable. The defaults keep every clip up for 10 s under
-    :class:`~mjhumanoid.experts.tracking.TrackingExpert` (``scripts/track_clips.py``).
+    :class:`~mjhumanoid.experts.tracking.TrackingExpert` (``tools/track_clips.py``).
     """
 
     kp_pos: float = 3000.0  # N/m, root position error

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from mjhumanoid import tasks
 from mjhumanoid.environment import ImitationEnvironment
-from mjhumanoid.experts import SKILLS, finetuned_skills
+from mjhumanoid.experts.zoo import SKILLS, finetuned_skills
 
 __all__ = ["DOMAIN", "ALL_TASKS", "BENCHMARKING", "EXTRA", "TASKS_BY_DOMAIN", "load"]
 

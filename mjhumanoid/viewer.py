@@ -32,7 +32,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--expert", choices=EXPERTS, default="deepmimic", help="who acts (default: deepmimic)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     parser.add_argument("--rsi", action="store_true", help="start episodes at a random phase of the clip")
-    parser.add_argument("--visualize-reward", action="store_true", help="colour the character by its reward")
+    parser.add_argument("--visualize_reward", action="store_true", help="colour the character by its reward")
     args = parser.parse_args(argv)
     env = mjhumanoid.suite.load("humanoid3d", args.task, task_kwargs={"random": args.seed, "rsi": args.rsi},
                                 visualize_reward=args.visualize_reward)

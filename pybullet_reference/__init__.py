@@ -1,7 +1,7 @@
 """pybullet's DeepMimic humanoid3d env, the reference implementation, driven headless and directly.
 
-Not part of the installed packages: the tests and the comparison scripts of the checkout use it (the checkout's
-root is on ``sys.path`` for both: ``scripts/setup_env.sh`` and pytest's ``pythonpath`` setting).
+Installed with the project (pyproject's package list) for the parity tests, ``tools/`` and ``benchmarks/``; the
+simulator never imports it.
 
 The dynamics, state, reward and termination are pybullet's own code (``PyBulletDeepMimicEnv.update``,
 ``set_action``, ``calc_reward``, ``need_new_action`` and ``HumanoidStablePD``); this module only builds the

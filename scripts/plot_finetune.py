@@ -1,8 +1,8 @@
-"""Training curves of PPO runs (svae_torchrl/finetune.py): batch reward, falls per 1000 frames and the selection
+"""Training curves of PPO runs (svae_torchrl/rl/ppo.py): batch reward, falls per 1000 frames and the selection
 score against frames, one line per run folder, and the root assist's scale where a run had an assist curriculum.
 
     python scripts/plot_finetune.py runs/kick runs/spin --out docs/images/expert_training.png
-    python scripts/plot_finetune.py runs/spin runs/spin_assist --max-frames 2 --out curves.png   # the first 2 M
+    python scripts/plot_finetune.py runs/spin runs/spin_assist --max_frames 2 --out curves.png   # the first 2 M
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def main(argv: list[str]) -> None:
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (finetune_policy.py --out_dir)")
     parser.add_argument("--labels", nargs="+", default=None, help="one legend label per run (default: folder names)")
     parser.add_argument("--out", type=Path, required=True, help="image to write (.png)")
-    parser.add_argument("--max-frames", type=float, default=float("inf"),
+    parser.add_argument("--max_frames", type=float, default=float("inf"),
                         help="draw each run up to this many million frames (default: all)")
     args = parser.parse_args(argv)
     labels = args.labels or [run.name for run in args.runs]

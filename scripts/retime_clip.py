@@ -2,7 +2,7 @@
 scaled so that the clip's typical frame (the median) lasts 1 / ``--fps``; poses untouched.
 
 A motion file's frame durations are its only clock, and one wrong by a factor makes a clip no body can follow
-(``scripts/probe_flight.py``: a flight that falls slower than gravity). The written file loads wherever a clip
+(``tools/clip_flight.py``: a flight that falls slower than gravity). The written file loads wherever a clip
 does: ``mjhumanoid.load(PATH)``, ``Clip.load(PATH, layout)``, a catalogue entry's ``clip``. Its fall contacts
 come from its file name, as for any motion file: DeepMimic's for a clip of that stem, else the default (every
 link but the ankles), so keep the stem (``runs/30fps/roll.txt``) for a clip whose contacts DeepMimic changes

@@ -52,7 +52,7 @@ from svae_torchrl.arg_types import (
 from svae_torchrl.safe_files import atomic_write_text
 
 __all__ = ["ConfigError", "ConfigParser", "NonNegativeFloat", "NonNegativeInt", "PositiveFloat", "PositiveInt",
-           "check_fields", "field_docs", "load_config_file", "write_config_file"]
+           "check_fields", "field_docs", "load_config_file", "override", "parse_assignments", "write_config_file"]
 
 PositiveInt = Annotated[int, positive_int]  # >= 1: counts, sizes
 NonNegativeInt = Annotated[int, non_negative_int]  # >= 0: seeds, intervals where 0 disables
@@ -192,6 +192,42 @@ def check_fields(config: object) -> None:
             object.__setattr__(config, f.name, checked)  # works on frozen dataclasses too
 
 
+def override(config: C, changes: Mapping[str, Any]) -> C:
+    """``config`` with ``changes`` ({field: value}) on top, each value checked by its field's validator, as a
+    file's would be (an unknown field is a :class:`ConfigError` naming the close ones). Presets use it: overrides
+    are typed mappings, never flag strings.
+
+    >>> from svae_torchrl.cvae.config import TrainConfig
+    >>> override(TrainConfig(), {"lr": 5e-3, "batch_size": 32}).batch_size
+    32
+    """
+    cls = type(config)
+    known = [f.name for f in _fields(cls)]
+    for key in changes:
+        if key not in known:
+            raise ConfigError(_unknown(key, known))
+    return _layered(cls, [dict(changes)], config)
+
+
+def parse_assignments(cls: type, assignments: Sequence[str]) -> dict[str, Any]:
+    """``["lr=5e-3", "subskills=kick,spin"]`` as {field: value}, each text read by its field's parser, as its
+    ``--flag`` would be (the command-line form of :func:`override`'s mapping)."""
+    fields = {f.name: f for f in _fields(cls)}
+    values: dict[str, Any] = {}
+    for text in assignments:
+        key, sep, value = text.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f"expected KEY=VALUE, got {text!r}")
+        if key not in fields:
+            raise ConfigError(_unknown(key, list(fields)))
+        try:
+            values[key] = fields[key].value(value)
+        except argparse.ArgumentTypeError as err:
+            raise ConfigError(f"{key}: {err}") from None
+    return values
+
+
 def _unknown(key: str, known: Sequence[str], prefix: str = "") -> str:
     close = difflib.get_close_matches(key, known, n=3)
     hint = f"; did you mean {', '.join(prefix + c for c in close)}?" if close else ""
@@ -253,8 +289,8 @@ def _layered(cls: type[C], layers: Sequence[Mapping[str, Any]], base: C | None) 
 
 
 class ConfigParser(argparse.ArgumentParser, Generic[C]):
-    """An ``ArgumentParser`` with a flag per field of the dataclass ``config_class`` (``--name`` and, for names
-    with underscores, ``--name-with-dashes``) and ``--config FILE``. Add other options as usual; :meth:`parse`
+    """An ``ArgumentParser`` with a flag per field of the dataclass ``config_class`` (``--name``, snake_case as
+    the field) and ``--config FILE``. Add other options as usual; :meth:`parse`
     returns the config and a namespace of those."""
 
     def __init__(self, config_class: type[C], **kwargs: Any) -> None:
@@ -273,9 +309,6 @@ class ConfigParser(argparse.ArgumentParser, Generic[C]):
                 kind = {"type": f.value, "metavar": f.kind.__name__.upper() + (",..." if f.is_tuple else "")}
             help_text = f"{f.doc} (default: {shown})".lstrip().replace("%", "%%")
             group.add_argument(f"--{f.name}", dest=f.name, default=argparse.SUPPRESS, help=help_text, **kind)
-            if "_" in f.name:  # --name-with-dashes too, not listed twice
-                group.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, default=argparse.SUPPRESS,
-                                   help=argparse.SUPPRESS, **kind)
 
     def error(self, message: str) -> typing.NoReturn:
         """Raise instead of exiting, so that in-process callers get a :class:`ConfigError`."""
@@ -289,7 +322,7 @@ class ConfigParser(argparse.ArgumentParser, Generic[C]):
             token = next((t for t in unknown if t.startswith("-")), None)
             if token is None:
                 raise ConfigError(f"expected --key value, got {unknown[0]!r}")
-            raise ConfigError(_unknown(token.lstrip("-").split("=", 1)[0].replace("-", "_"),
+            raise ConfigError(_unknown(token.lstrip("-").split("=", 1)[0],
                                        [f.name for f in _fields(self.config_class)], "--"))
         given = vars(namespace)
         flags = {f.name: given.pop(f.name) for f in _fields(self.config_class) if f.name in given}

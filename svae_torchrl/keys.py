@@ -8,7 +8,7 @@ Layout of a batch of trajectory windows (TorchRL's convention: time is the last 
         "skill_id":         int64 [B, T]              which skill the window was recorded from
         ("next", "state"):  float [B, T, state_dim]   s_t+1
 
-Layout of a composition batch, read by every loss in :mod:`svae_torchrl.objectives`::
+Layout of a composition batch, read by every loss in :mod:`svae_torchrl.cvae.objectives`::
 
     TensorDict(batch_size=[B])
         "complex":    window batch, batch_size [B, T_c]      one window of the complex skill per row
@@ -19,7 +19,7 @@ Row ``b`` pairs one complex window with one window of each of its M subskills; `
 A loss that only reconstructs (``CVAELoss(reconstruct=("complex",))``) needs only the ``"complex"`` entry, so a
 plain window batch ``w`` is used as ``TensorDict({"complex": w}, batch_size=w.batch_size[:1])``.
 
-Entries written by the modules (:mod:`svae_torchrl.modules`) into a window batch [..., T]. The encoder's
+Entries written by the modules (:mod:`svae_torchrl.cvae.modules`) into a window batch [..., T]. The encoder's
 posterior is one per window; it is repeated (expanded, not copied) over T so it can live next to per-step
 entries:
 
@@ -60,9 +60,9 @@ SEED = "seed"  # int64 [..., T], the collection seed
 CLIP_TIME = "clip_time"  # float [..., T, 1], clip time of s_t in seconds
 ROOT_ASSIST = "root_assist"  # float [..., T, 6], root-assist force (N) and torque (N m) held over step t
 # float [..., 1], beside an action: the factor on the root assist's wrench the env applies from that step on (the
-# assist curriculum of svae_torchrl.finetune; read by the batched env, whose rows it sets alike)
+# assist curriculum of svae_torchrl.rl.ppo; read by the batched env, whose rows it sets alike)
 ROOT_ASSIST_SCALE = "root_assist_scale"
 STEP_COUNT = "step_count"  # int64 [..., T, 1], steps since the episode began
 # The expert's clean action at s_t, float [..., T, action_dim], beside the noisy "action" the env executed, while
-# collecting with --stored-action expert (the dataset stores it as "action").
+# collecting with --stored_action expert (the dataset stores it as "action").
 EXPERT_ACTION = "expert_action"

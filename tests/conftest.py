@@ -26,7 +26,7 @@ def local_ray(monkeypatch):
     """A short temporary folder a local Ray started in the test writes its session files under (``RAY_TMPDIR``;
     Ray's socket paths must stay < 108 characters). Afterwards: no process of that Ray may be left (waiting a
     bounded time for them to exit), and the folder is removed. (Its token is in the environment,
-    :func:`~svae_torchrl.ray_backend.ray_init_config`: nothing is written to ``~/.ray``, which other users of
+    :func:`~svae_torchrl.rl.ray_backend.ray_init_config`: nothing is written to ``~/.ray``, which other users of
     the machine's Rays share.)"""
     import shutil
     import tempfile

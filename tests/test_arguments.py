@@ -11,44 +11,51 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 CASES = [
-    (["scripts/collect_demos.py", "--out", "{tmp}/demos", "--skills", "kick", "--time-limit", "-1"],
-     "--time-limit: expected a number > 0"),
-    (["scripts/collect_demos.py", "--out", "{tmp}/demos", "--skills", "bogus"], "unknown skill 'bogus'; choose from"),
-    (["scripts/collect_demos.py", "--out", "{tmp}/demos", "--episodes", "0"], "--episodes: expected an integer >= 1"),
-    (["scripts/transfer_policies.py", "--seconds", "-1"], "--seconds: expected a number > 0"),
-    (["scripts/transfer_policies.py", "--rsi", "-1"], "--rsi: expected an integer >= 0"),
-    (["scripts/transfer_policies.py", "--phases", "1"], "--phases: expected a number in [0, 1)"),
-    (["scripts/play_clips.py", "--seconds", "-1"], "--seconds: expected a number > 0"),
-    (["scripts/play_clips.py", "--seconds", "nan"], "not finite"),
-    (["scripts/bench_collector.py", "--frames", "-5"], "--frames: expected an integer >= 1"),
-    (["scripts/bench_batched.py", "--num-envs", "-5"], "--num-envs: expected an integer >= 1"),
-    (["scripts/bench_ppo.py", "--baseline", ".", "--iterations", "0"], "--iterations: expected an integer >= 1"),
-    (["scripts/bench_ppo.py", "--baseline", ".", "--contender", "c1", "--critic_epochs 0"],
+    (["-m", "svae_torchrl.rl.collect", "--out", "{tmp}/demos", "--skills", "kick", "--time_limit", "-1"],
+     "--time_limit: expected a number > 0"),
+    (["-m", "svae_torchrl.rl.collect", "--out", "{tmp}/demos", "--skills", "bogus"],
+     "unknown skill 'bogus'; choose from"),
+    (["-m", "svae_torchrl.rl.collect", "--out", "{tmp}/demos", "--episodes", "0"],
+     "--episodes: expected an integer >= 1"),
+    (["tools/transfer_policies.py", "--seconds", "-1"], "--seconds: expected a number > 0"),
+    (["tools/transfer_policies.py", "--rsi", "-1"], "--rsi: expected an integer >= 0"),
+    (["tools/transfer_policies.py", "--phases", "1"], "--phases: expected a number in [0, 1)"),
+    (["tools/play_clips.py", "--seconds", "-1"], "--seconds: expected a number > 0"),
+    (["tools/play_clips.py", "--seconds", "nan"], "not finite"),
+    (["benchmarks/collector.py", "--frames", "-5"], "--frames: expected an integer >= 1"),
+    (["benchmarks/batched_env.py", "--num_envs", "-5"], "--num_envs: expected an integer >= 1"),
+    (["benchmarks/ppo.py", "--baseline", ".", "--iterations", "0"], "--iterations: expected an integer >= 1"),
+    (["benchmarks/ppo.py", "--baseline", ".", "--contender", "c1", "--critic_epochs 0"],
      "--contender c1: argument --critic_epochs: expected an integer >= 1"),
-    (["scripts/probe_decoder.py", "--data", "x", "--window", "0"], "--window: expected an integer >= 1"),
-    (["scripts/finetune_policy.py", "--progress", "maybe"], "--progress: expected true or false, got 'maybe'"),
-    (["scripts/sweep_physics_rate.py", "--rates", "0"], "--rates: expected a number > 0"),
-    (["scripts/bench_env.py", "--steps", "-10"], "--steps: expected an integer >= 1"),
-    (["scripts/bench_train.py", "--steps", "-1"], "--steps: expected an integer >= 1"),
-    (["scripts/reproduce.py", "--out", "{tmp}/r", "--seeds", "0"], "--seeds: expected an integer >= 1"),
-    (["scripts/reproduce.py", "--out", "{tmp}/r", "--noise-std", "-0.1"], "--noise-std: expected a number >= 0"),
-    (["scripts/reproduce.py", "--out", "{tmp}/r", "--noise-scale", "radians"], "--noise-scale: invalid choice"),
-    (["scripts/probe_action_noise.py", "--episodes", "0"], "--episodes: expected an integer >= 1"),
-    (["scripts/reproduce.py", "--out", "{tmp}/r", "--backend", "process", "--ray-address", "auto"],
-     "--ray-address needs --backend ray"),
-    (["scripts/finetune_policy.py", "--backend", "slurm"], "--backend: unknown backend 'slurm'; choose from"),
-    (["scripts/bench_scaleout.py", "--episodes", "0"], "--episodes: expected an integer >= 1"),
-    (["scripts/train.py", "--steps", "-10", "--out_dir", "{tmp}/run"], "--steps: expected an integer >= 1"),
-    (["-m", "svae_torchrl.training", "--config", "{tmp}/none.json"], "none.json: no such config file"),
-    (["scripts/collect_demos.py", "--out", "{tmp}/demos", "--stored-action", "noisy"],
-     "--stored-action: unknown stored action 'noisy'; choose from executed, expert"),
+    (["tools/decoder_z_probe.py", "--data", "x", "--window", "0"], "--window: expected an integer >= 1"),
+    (["-m", "svae_torchrl.rl.ppo", "--progress", "maybe"], "--progress: expected true or false, got 'maybe'"),
+    (["tools/physics_rate_sweep.py", "--rates", "0"], "--rates: expected a number > 0"),
+    (["benchmarks/env_step.py", "--steps", "-10"], "--steps: expected an integer >= 1"),
+    (["benchmarks/train_step.py", "--steps", "-1"], "--steps: expected an integer >= 1"),
+    (["-m", "svae_torchrl.reproduce", "--out", "{tmp}/r", "--seeds", "0"], "--seeds: expected an integer >= 1"),
+    (["-m", "svae_torchrl.reproduce", "--out", "{tmp}/r", "--noise_std", "-0.1"],
+     "--noise_std: expected a number >= 0"),
+    (["-m", "svae_torchrl.reproduce", "--out", "{tmp}/r", "--noise_scale", "radians"],
+     "--noise_scale: invalid choice"),
+    (["tools/action_noise_determinism.py", "--episodes", "0"],
+     "--episodes: expected an integer >= 1"),
+    (["-m", "svae_torchrl.reproduce", "--out", "{tmp}/r", "--backend", "process", "--ray_address", "auto"],
+     "--ray_address needs --backend ray"),
+    (["-m", "svae_torchrl.rl.ppo", "--backend", "slurm"], "--backend: unknown backend 'slurm'; choose from"),
+    (["benchmarks/scaleout.py", "--episodes", "0"],
+     "--episodes: expected an integer >= 1"),
+    (["-m", "svae_torchrl.cvae.training", "--steps", "-10", "--out_dir", "{tmp}/run"],
+     "--steps: expected an integer >= 1"),
+    (["-m", "svae_torchrl.cvae.training", "--config", "{tmp}/none.json"], "none.json: no such config file"),
+    (["-m", "svae_torchrl.rl.collect", "--out", "{tmp}/demos", "--stored_action", "noisy"],
+     "--stored_action: unknown stored action 'noisy'; choose from executed, expert"),
     (["-m", "mjhumanoid.experts.evaluate", "--all", "--starts", "0"], "--starts: expected an integer >= 1"),
     (["-m", "mjhumanoid.experts.evaluate", "--all", "--seconds", "nan"], "--seconds: expected a number > 0"),
     (["-m", "mjhumanoid.experts.evaluate", "--skill", "kick"], "--skill needs --expert"),
 ]
 
 
-@pytest.mark.parametrize("argv, message", CASES, ids=[" ".join(c[0][:1] + c[0][-2:]) for c in CASES])
+@pytest.mark.parametrize("argv, message", CASES, ids=[" ".join(c[0][:2] + c[0][-2:]) for c in CASES])
 def test_a_bad_argument_is_a_usage_error(tmp_path, argv, message):
     argv = [a.format(tmp=tmp_path) for a in argv]
     out = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -59,7 +66,7 @@ def test_a_bad_argument_is_a_usage_error(tmp_path, argv, message):
 
 def test_a_failed_collection_leaves_nothing_that_blocks_the_corrected_rerun(tmp_path):
     """A .partial/ whose settings were recorded by a call that saved no episode does not block another call."""
-    from svae_torchrl.collect import PARTIAL, _claim_partial
+    from svae_torchrl.rl.collect import PARTIAL, _claim_partial
 
     partial = tmp_path / PARTIAL / "kick"
     _claim_partial(partial, {"time_limit": -1.0})

@@ -1,4 +1,4 @@
-"""scripts/collect_demos.py: resumable, reproducible collection through TorchRL collectors."""
+"""svae-collect: resumable, reproducible collection through TorchRL collectors."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from svae_torchrl.collect import collect_skill
-from svae_torchrl.data import load_skill
+from svae_torchrl.rl.collect import collect_skill
+from svae_torchrl.rl.data import load_skill
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -61,8 +61,8 @@ def test_interrupted_run_resumes_to_the_same_dataset(tmp_path):
 def test_cli_with_two_workers_matches_one_worker_and_writes_the_card(tmp_path):
     config = {**CONFIG, "root_assist": True, "noise_std": 0.0, "time_limit": 0.3, "seed": 1, "episodes": 3}
     collect_skill(tmp_path / "one", "jump", config)
-    args = ["--skills", "jump", "--episodes", "3", "--time-limit", "0.3", "--root-assist", "--seed", "1"]
-    out = subprocess.run([sys.executable, "scripts/collect_demos.py", "--out", str(tmp_path / "two"), *args,
+    args = ["--skills", "jump", "--episodes", "3", "--time_limit", "0.3", "--root_assist", "--seed", "1"]
+    out = subprocess.run([sys.executable, "-m", "svae_torchrl.rl.collect", "--out", str(tmp_path / "two"), *args,
                           "--workers", "2"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-3000:]
     assert "jump" in out.stdout and "collected 1 skill(s)" in out.stdout
@@ -81,8 +81,8 @@ def _old_path_dataset(skill: str, config: dict) -> TensorDict:
     StepCounter) playing the episode ids in order under a Collector, the expert called unbatched."""
     from torchrl.collectors import Collector
 
-    from svae_torchrl.collect import FRAMES_PER_WORKER, _traj_lengths, episode_record
-    from svae_torchrl.envs import EXPERTS, expert_policy, make_env, skill_names
+    from svae_torchrl.rl.collect import FRAMES_PER_WORKER, _traj_lengths, episode_record
+    from svae_torchrl.rl.envs import EXPERTS, expert_policy, make_env, skill_names
 
     env = make_env(skill, seed=config["seed"], rsi=config["rsi"], time_limit=config["time_limit"],
                    root_assist=config["root_assist"], episode_ids=list(range(config["episodes"])))
@@ -119,7 +119,7 @@ def test_ray_workers_store_the_dataset_one_process_stores(tmp_path, local_ray):
     """Two Ray actors (a local Ray on 127.0.0.1, dashboard and usage statistics off), each with its shard of the
     episode ids, store the dataset this process stores; Ray's processes and files are gone afterwards."""
     pytest.importorskip("ray")
-    from svae_torchrl.ray_backend import ray_init_config
+    from svae_torchrl.rl.ray_backend import ray_init_config
 
     config = {**CONFIG, "noise_std": 0.3, "time_limit": 0.6, "episodes": 5}
     collect_skill(tmp_path / "ray", "kick", config, workers=2, num_envs=2, backend="ray",
@@ -129,7 +129,7 @@ def test_ray_workers_store_the_dataset_one_process_stores(tmp_path, local_ray):
 
 
 def test_executed_noise_with_the_clean_expert_action_stored(tmp_path):
-    """--stored-action expert: the env executes the noisy action (the states are those of the default, noisy-action
+    """--stored_action expert: the env executes the noisy action (the states are those of the default, noisy-action
     dataset, and not the noise-free one's) while the dataset stores the expert's clean action at each stored state,
     exactly (the expert runs row by row)."""
     from mjhumanoid.experts import DeepMimicPolicy
@@ -157,10 +157,10 @@ def test_executed_noise_with_the_clean_expert_action_stored(tmp_path):
 
 def test_cli_stores_the_tracker_clean_action_and_reads_cards_from_before_the_setting(tmp_path, capsys):
     from mjhumanoid.experts import TrackingExpert
-    from svae_torchrl.collect import main
+    from svae_torchrl.rl.collect import main
 
-    main(["--out", str(tmp_path), "--skills", "kick", "--episodes", "1", "--time-limit", "0.2", "--noise_std", "0.1",
-          "--stored-action", "expert", "--seed", "2"])
+    main(["--out", str(tmp_path), "--skills", "kick", "--episodes", "1", "--time_limit", "0.2", "--noise_std", "0.1",
+          "--stored_action", "expert", "--seed", "2"])
     data = _storage(tmp_path, "kick")
     assert torch.equal(data["action"], TrackingExpert("kick")(data["clip_time"]))
     card_path = tmp_path / "card.json"
@@ -188,11 +188,11 @@ def test_end_with_clip_ends_kick_episodes_where_the_clip_ends(tmp_path):
 def test_the_card_names_the_expert_weights_and_other_weights_are_refused(tmp_path, monkeypatch):
     """A dataset is the record of the weights that acted: the card holds their digest, a card naming other weights
     than those that would act now is refused (a re-shipped expert), a card from before the digest is reused with
-    the report saying its weights were not recorded, and --verify-weights names them by replaying every episode."""
+    the report saying its weights were not recorded, and --verify_weights names them by replaying every episode."""
     from mjhumanoid.experts import DeepMimicPolicy
-    from svae_torchrl.collect import main, verify_expert_weights
-    from svae_torchrl.data import WEIGHTS_DIGEST
     from svae_torchrl.reproduce.demos import dataset_notes
+    from svae_torchrl.rl.collect import main, verify_expert_weights
+    from svae_torchrl.rl.data import WEIGHTS_DIGEST
 
     config = {**CONFIG, "expert": "deepmimic", "noise_std": 0.0, "time_limit": 0.2, "episodes": 2}
     entry = collect_skill(tmp_path, "jump", config)
@@ -210,17 +210,17 @@ def test_the_card_names_the_expert_weights_and_other_weights_are_refused(tmp_pat
     assert collect_skill(tmp_path, "jump", config)["num_steps"] == entry["num_steps"]
     assert "weights not recorded" in dataset_notes(tmp_path, ("jump",))[0]
 
-    # --verify-weights: every episode replays bit for bit with the weights acting now, so their digest is recorded
-    main(["--out", str(tmp_path), "--skills", "jump", "--verify-weights"])
+    # --verify_weights: every episode replays bit for bit with the weights acting now, so their digest is recorded
+    main(["--out", str(tmp_path), "--skills", "jump", "--verify_weights"])
     assert json.loads(card_path.read_text())["skills"]["jump"][WEIGHTS_DIGEST] == digest
     with pytest.raises(SystemExit, match="give only --out and --skills"):
-        main(["--out", str(tmp_path), "--verify-weights", "--seed", "4"])  # the card's settings are replayed
+        main(["--out", str(tmp_path), "--verify_weights", "--seed", "4"])  # the card's settings are replayed
     tracked = tmp_path / "tracked"
     collect_skill(tracked, "kick", {**config, "expert": "tracking"})
     untimed = json.loads((tracked / "card.json").read_text())
     del untimed["skills"]["kick"][WEIGHTS_DIGEST]
     (tracked / "card.json").write_text(json.dumps(untimed))
-    main(["--out", str(tracked), "--verify-weights"])
+    main(["--out", str(tracked), "--verify_weights"])
     assert json.loads((tracked / "card.json").read_text())["skills"]["kick"][WEIGHTS_DIGEST] is None  # no weights
 
     card_path.write_text(json.dumps(card))  # the card from before the digest, again
@@ -242,7 +242,7 @@ def test_the_card_names_the_expert_weights_and_other_weights_are_refused(tmp_pat
 def test_a_partial_collection_by_other_weights_is_refused_and_the_trackers_resumes(tmp_path):
     """Episodes saved before the card recorded weights: the tracker's (no weights) resume; a network expert's
     partial naming other weights is refused with what to do."""
-    from svae_torchrl.data import WEIGHTS_DIGEST
+    from svae_torchrl.rl.data import WEIGHTS_DIGEST
 
     def interrupt(episode: int) -> None:
         raise KeyboardInterrupt

@@ -9,7 +9,6 @@ from typing import Annotated
 import pytest
 
 from svae_torchrl.arg_types import one_of
-from svae_torchrl.config import TrainConfig
 from svae_torchrl.config_cli import (
     ConfigError,
     ConfigParser,
@@ -19,6 +18,7 @@ from svae_torchrl.config_cli import (
     load_config_file,
     write_config_file,
 )
+from svae_torchrl.cvae.config import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class Toy:
 def test_a_dataclass_becomes_typed_flags_with_its_comments_as_help(capsys):
     parser = ConfigParser(Toy, prog="toy")
     parser.add_argument("--install", action="store_true")
-    config, extra = parser.parse(["--steps", "7", "--sizes", "8,16", "--progress", "--mode=slow", "--out-dir", "x",
+    config, extra = parser.parse(["--steps", "7", "--sizes", "8,16", "--progress", "--mode=slow", "--out_dir", "x",
                                   "--install"])
     assert config == Toy(steps=7, sizes=(8, 16), progress=True, mode="slow", out_dir="x") and extra.install
     assert parser.parse(["--progress", "false"])[0].progress is False
@@ -54,7 +54,9 @@ def test_a_dataclass_becomes_typed_flags_with_its_comments_as_help(capsys):
     assert "--sizes INT,... hidden layers (default: 4,4)" in text
     assert "100% = one std" in text and "where it goes: continued on the next line (default: \"runs/toy\")" in text
     assert "belongs to no field" not in text
-    assert "--out-dir" not in text  # the dashed spelling works but is not listed
+    assert "--out-dir" not in text  # one spelling: the field's own
+    with pytest.raises(ConfigError, match="did you mean --out_dir"):
+        parser.parse(["--out-dir", "x"])
 
 
 @pytest.mark.parametrize(("argv", "message"), [

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from svae_torchrl import keys
-from svae_torchrl.collect import collect_skill
-from svae_torchrl.data import DemoWindows
-from svae_torchrl.envs import skill_names
+from svae_torchrl.rl.collect import collect_skill
+from svae_torchrl.rl.data import DemoWindows
+from svae_torchrl.rl.envs import skill_names
 
 ROOT = Path(__file__).resolve().parents[1]
 

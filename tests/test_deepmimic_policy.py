@@ -20,6 +20,7 @@ from mjhumanoid.experts import (
     read_checkpoint,
     skill_checkpoint,
 )
+from mjhumanoid.experts.zoo import load_finetuned
 
 ACTOR = "agent/main/actor"
 NORM = "agent/resource"
@@ -171,7 +172,7 @@ def test_weights_digest_names_the_weights_whatever_file_they_came_from(walk: Dee
     from mjhumanoid.experts import FINETUNED_DIR, finetuned_skills
 
     torch.save(walk.state_dict(), tmp_path / "walk.pt")
-    assert DeepMimicPolicy.from_finetuned("walk", tmp_path / "walk.pt").weights_sha256() == walk.weights_sha256()
+    assert load_finetuned("walk", tmp_path / "walk.pt").weights_sha256() == walk.weights_sha256()
     nudged = DeepMimicPolicy.from_skill("walk")
     with torch.no_grad():
         nudged.output.bias[0] = torch.nextafter(nudged.output.bias[0], torch.tensor(np.inf))
@@ -179,4 +180,4 @@ def test_weights_digest_names_the_weights_whatever_file_they_came_from(walk: Dee
     assert finetuned_skills()
     for skill in finetuned_skills():
         card = json.loads((FINETUNED_DIR / f"{skill}.json").read_text())
-        assert card["weights_sha256"] == DeepMimicPolicy.from_finetuned(skill).weights_sha256(), skill
+        assert card["weights_sha256"] == load_finetuned(skill).weights_sha256(), skill

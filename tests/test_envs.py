@@ -8,8 +8,9 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from mjhumanoid.experts import SKILLS, DeepMimicPolicy, finetuned_skills
+from mjhumanoid.experts.zoo import load_finetuned
 from svae_torchrl import keys
-from svae_torchrl.envs import (
+from svae_torchrl.rl.envs import (
     ActionNoise,
     RowByRow,
     action_noise_scale,
@@ -61,7 +62,7 @@ def test_a_norm_noise_is_deepmimics_exploration_noise_per_entry():
     normaliser, the one every shipped policy (pre-trained or fine-tuned) carries, so noise_std 0.05 is DeepMimic's
     exploration noise (DeepMimicPolicy.exploration_std)."""
     a_norm = action_noise_scale("a_norm")
-    shipped = [*map(DeepMimicPolicy.from_skill, SKILLS), *map(DeepMimicPolicy.from_finetuned, finetuned_skills())]
+    shipped = [*map(DeepMimicPolicy.from_skill, SKILLS), *map(load_finetuned, finetuned_skills())]
     for policy in shipped:
         assert torch.equal(policy.action_std, a_norm)
     torch.testing.assert_close(0.05 * a_norm, DeepMimicPolicy.from_skill("walk").exploration_std)
@@ -94,7 +95,7 @@ def test_finetuned_walk_expert_acts_with_the_shipped_weights():
     tuned, original = expert_policy("deepmimic_finetuned", "walk"), expert_policy("deepmimic", "walk")
     a, b = tuned(td.clone())[keys.ACTION], original(td.clone())[keys.ACTION]
     with torch.no_grad():
-        want = DeepMimicPolicy.from_finetuned("walk")(td[keys.STATE])
+        want = load_finetuned("walk")(td[keys.STATE])
     torch.testing.assert_close(a, want)
     assert not torch.allclose(a, b)  # the fine-tune moved the actor
 

@@ -9,7 +9,7 @@ import torch
 
 import mjhumanoid
 from svae_torchrl import keys
-from svae_torchrl.batches import (
+from svae_torchrl.cvae.batches import (
     CompositionBatches,
     EpisodeWindows,
     SkillSplit,
@@ -18,8 +18,8 @@ from svae_torchrl.batches import (
     split_episodes,
     tracking_episodes,
 )
-from svae_torchrl.config import TrainConfig
-from svae_torchrl.evaluate import (
+from svae_torchrl.cvae.config import TrainConfig
+from svae_torchrl.cvae.evaluate import (
     POSE_DIM,
     EvalSet,
     _other_episode,
@@ -34,8 +34,8 @@ from svae_torchrl.evaluate import (
     rollout_mse,
     skill_embedding,
 )
-from svae_torchrl.normalizer import DEFAULT_MIN_STD
-from svae_torchrl.training import build_loss, fit_normalizer
+from svae_torchrl.cvae.normalizer import DEFAULT_MIN_STD
+from svae_torchrl.cvae.training import build_loss, fit_normalizer
 
 SKILLS = ("spinkick", "kick", "spin", "jump")
 CONFIG = TrainConfig(latent_dim=4, encoder_hidden=16, attention_size=16, wavenet_channels=32,

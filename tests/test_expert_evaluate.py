@@ -14,7 +14,7 @@ from mjhumanoid.experts.acting import dm_control_policy
 
 
 def test_held_out_starts_are_seeded_and_not_fine_tunings_selection_starts():
-    from svae_torchrl.finetune import FinetuneConfig, _eval_starts
+    from svae_torchrl.rl.ppo import FinetuneConfig, _eval_starts
 
     starts = ev.held_out_starts("walk", 20, seed=0)
     assert starts == ev.held_out_starts("walk", 20, seed=0) != ev.held_out_starts("walk", 20, seed=1)
@@ -92,9 +92,9 @@ def test_a_residual_policy_shipped_later_is_evaluated_and_becomes_the_default(tm
     import torch
 
     from mjhumanoid.experts import DeepMimicPolicy
-    from mjhumanoid.experts import deepmimic_policy as weights
+    from mjhumanoid.experts import zoo as weights
     from mjhumanoid.experts.residual_policy import ResidualPolicy
-    from svae_torchrl.presets import DemoSpec, default_expert
+    from svae_torchrl.reproduce.presets import DemoSpec, default_expert
 
     folder = tmp_path / "finetuned"
     folder.mkdir()

@@ -12,8 +12,9 @@ import torch
 from tensordict import TensorDict
 
 from mjhumanoid.experts import DeepMimicCritic, DeepMimicPolicy, read_checkpoint, skill_checkpoint
+from mjhumanoid.experts.zoo import load_finetuned
 from svae_torchrl.checkpoint import save_checkpoint
-from svae_torchrl.finetune import (
+from svae_torchrl.rl.ppo import (
     EXPLORATORY,
     PRECISIONS,
     ExplorationGate,
@@ -72,7 +73,7 @@ def test_advantage_is_normalised_over_exploratory_steps_and_clipped():
 
 def test_missing_finetuned_weights_say_how_to_make_them(tmp_path):
     with pytest.raises(FileNotFoundError, match="finetune_policy.py"):
-        DeepMimicPolicy.from_finetuned("jump", path=tmp_path / "jump.pt")
+        load_finetuned("jump", path=tmp_path / "jump.pt")
 
 
 def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path):
@@ -105,9 +106,9 @@ def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path
     card = json.loads((tmp_path / "card.json").read_text())
     assert card["frames"] == 768 and card["pretrained"] == result.evaluations[0]
     pretrained = DeepMimicPolicy.from_skill("walk")
-    tuned = DeepMimicPolicy.from_finetuned("walk", path=result.last_weights)  # loads with weights_only=True
+    tuned = load_finetuned("walk", path=result.last_weights)  # loads with weights_only=True
     assert not torch.equal(tuned.hidden0.weight, pretrained.hidden0.weight)
-    best = DeepMimicPolicy.from_finetuned("walk", path=result.best_weights)
+    best = load_finetuned("walk", path=result.best_weights)
     if result.best_iteration == 0:  # nothing beat the pre-trained actor: it is what best.pt holds
         assert torch.equal(best.hidden0.weight, pretrained.hidden0.weight)
     if result.best_iteration == 3:
@@ -346,7 +347,7 @@ def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_p
     # ... and, as the weights of a fine-tuned expert, its last actor (to evaluate a run while it trains).
     other = {key: value + 1.0 if value.is_floating_point() else value for key, value in old["policy"].items()}
     torch.save({**old, "best_state": other}, tmp_path / "last_differs.pt")  # the best is not the last
-    last = DeepMimicPolicy.from_finetuned("walk", tmp_path / "last_differs.pt")
+    last = load_finetuned("walk", tmp_path / "last_differs.pt")
     assert all(torch.equal(value, old["policy"][key]) for key, value in last.state_dict().items())
     # A checkpoint written before the digest and the starting actor were kept resumes from the file.
     assert old["init_digests"] == {"init_actor_sha256": loaded}

@@ -16,13 +16,13 @@ import pytest
 import torch
 from clip_windows import COMPLEX, SUBSKILLS, TINY_TRAIN_ARGS, clip_episode
 
-from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.checkpoint import load_checkpoint, save_checkpoint
-from svae_torchrl.collect import collect_skill
-from svae_torchrl.config import TrainConfig
-from svae_torchrl.data import load_skill
+from svae_torchrl.cvae.batches import CompositionBatches, EpisodeWindows
+from svae_torchrl.cvae.config import TrainConfig
+from svae_torchrl.cvae.training import train
+from svae_torchrl.rl.collect import collect_skill
+from svae_torchrl.rl.data import load_skill
 from svae_torchrl.safe_files import DiskFullError, atomic_write_json
-from svae_torchrl.training import train
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = {"expert": "tracking", "root_assist": False, "noise_std": 0.0, "rsi": True, "time_limit": 0.5,
@@ -56,9 +56,9 @@ def _fill(disk: Path, leave: int) -> None:
 
 
 def test_collection_on_a_full_disk_fails_cleanly_and_resumes_after_space_is_freed(small_disk, tmp_path):
-    args = ["--skills", "kick", "--episodes", "3", "--time-limit", "0.5", "--seed", "0"]
+    args = ["--skills", "kick", "--episodes", "3", "--time_limit", "0.5", "--seed", "0"]
     env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}
-    cmd = [sys.executable, "-m", "svae_torchrl.collect", "--out", str(small_disk / "demos"), *args]
+    cmd = [sys.executable, "-m", "svae_torchrl.rl.collect", "--out", str(small_disk / "demos"), *args]
     full = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env, timeout=120)
     assert full.returncode == 1, (full.returncode, full.stderr[-2000:])  # not -7 / 135 (SIGBUS)
     assert "no space left on the device writing" in full.stderr and "Traceback" not in full.stderr

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import mjhumanoid, svae_torchrl
 from mjhumanoid.catalogue import load_catalogue
-from svae_torchrl.presets import PRESETS
+from svae_torchrl.reproduce.presets import PRESETS
 from svae_torchrl.reproduce.demos import collect
 from svae_torchrl.reproduce.pipeline import child_env
 site = Path(sys.argv[1])

@@ -75,8 +75,8 @@ def _package_copy(tmp_path: Path) -> Path:
 
 def test_every_module_that_compiles_is_covered_by_the_kernel_cache():
     package = Path(mjhumanoid.__file__).resolve().parent
-    compiled = {path.stem for path in package.glob("*.py") if "numba.njit" in path.read_text()
-                or "numba.experimental" in path.read_text()}
+    compiled = {path.relative_to(package).with_suffix("").as_posix() for path in package.rglob("*.py")
+                if "numba.njit" in path.read_text() or "numba.experimental" in path.read_text()}
     assert compiled <= set(kernel_cache.kernel_modules(package))
     assert {"control_step", "physics", "stable_pd", "motion", "reward", "mujoco_c", "compiled_record"} <= compiled
 
@@ -101,3 +101,24 @@ def test_a_new_kernel_module_is_covered_without_being_listed(tmp_path):
     (package / "new_kernels.py").write_text("import numba\n\n\n@numba.njit(cache=True)\ndef f(x):\n    return x\n")
     assert "new_kernels" in kernel_cache.kernel_modules(package)
     assert kernel_cache.refresh(package)
+
+
+def test_a_kernel_module_in_a_subpackage_is_covered_and_its_cache_cleared(tmp_path):
+    """A kernel moved into a subpackage caches in that subpackage's ``__pycache__``: an edit to it, or to a module
+    it calls, must clear that cache too."""
+    package = _package_copy(tmp_path)
+    sub = package / "kernels"
+    (sub / "__pycache__").mkdir(parents=True)
+    (sub / "__init__.py").write_text("")
+    (sub / "moved.py").write_text("import numba\n\n\n@numba.njit(cache=True)\ndef f(x):\n    return x\n")
+    assert "kernels/moved" in kernel_cache.kernel_modules(package)
+    cached = sub / "__pycache__" / "moved.f-4.py311.nbi"
+    cached.write_bytes(b"index")
+    assert kernel_cache.refresh(package) and not cached.exists()  # no stamp yet: cleared
+    cached.write_bytes(b"index")
+    assert not kernel_cache.refresh(package) and cached.exists()  # unchanged: kept
+    (package / "physics.py").write_text((package / "physics.py").read_text() + "\n# an edit\n")
+    assert kernel_cache.refresh(package) and not cached.exists()  # a top-level callee changed: cleared
+    cached.write_bytes(b"index")
+    (sub / "moved.py").write_text((sub / "moved.py").read_text() + "\n# an edit\n")
+    assert kernel_cache.refresh(package) and not cached.exists()  # the subpackage's module changed: cleared

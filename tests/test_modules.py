@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from svae_torchrl import keys
-from svae_torchrl.modules import (
+from svae_torchrl.cvae.modules import (
     ConditionalWaveNet,
     DiagGaussianMixture,
     EncoderConfig,
@@ -26,14 +26,14 @@ from svae_torchrl.modules import (
     make_state_decoder_network,
     make_variational_network,
 )
-from svae_torchrl.modules.distributions import (
+from svae_torchrl.cvae.modules.distributions import (
     diag_gaussian_entropy,
     diag_gaussian_log_prob,
     kl_diag_gaussians,
     kl_to_standard_normal,
     sum_of_independent_gaussians,
 )
-from svae_torchrl.normalizer import StateNormalizer
+from svae_torchrl.cvae.normalizer import StateNormalizer
 
 LATENT = 4
 SMALL_WAVENET = WaveNetConfig(residual_channels=16, skip_channels=16, dilations=(1, 2, 4))

@@ -7,8 +7,8 @@ import torch
 from clip_windows import ACTION_DIM, STATE_DIM, composite_batch
 
 from svae_torchrl import keys
-from svae_torchrl.modules import ConditionalWaveNet, GaussianPolicy, PolicyConfig, WaveNetConfig
-from svae_torchrl.normalizer import StateNormalizer
+from svae_torchrl.cvae.modules import ConditionalWaveNet, GaussianPolicy, PolicyConfig, WaveNetConfig
+from svae_torchrl.cvae.normalizer import StateNormalizer
 
 
 @pytest.fixture(scope="module")

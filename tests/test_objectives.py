@@ -10,7 +10,7 @@ from clip_windows import ACTION_DIM, STATE_DIM, SUBSKILLS, composite_batch
 from tensordict import TensorDict
 
 from svae_torchrl import keys
-from svae_torchrl.modules import (
+from svae_torchrl.cvae.modules import (
     EncoderConfig,
     PolicyConfig,
     WaveNetConfig,
@@ -19,8 +19,8 @@ from svae_torchrl.modules import (
     make_state_decoder_network,
     make_variational_network,
 )
-from svae_torchrl.modules.distributions import diag_gaussian_log_prob, kl_to_standard_normal
-from svae_torchrl.objectives import (
+from svae_torchrl.cvae.modules.distributions import diag_gaussian_log_prob, kl_to_standard_normal
+from svae_torchrl.cvae.objectives import (
     CompositionKLLoss,
     CVAELoss,
     NonVariationalMILoss,

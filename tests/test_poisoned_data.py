@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 import torch
 
-from svae_torchrl.collect import collect_skill
-from svae_torchrl.data import CorruptFileError, DemosExperienceReplay, DemoWindows, load_skill, read_card
+from svae_torchrl.rl.collect import collect_skill
+from svae_torchrl.rl.data import CorruptFileError, DemosExperienceReplay, DemoWindows, load_skill, read_card
 from svae_torchrl.safe_files import sha256_of
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -96,8 +96,9 @@ def test_a_legacy_pickled_dataset_is_refused_without_unpickling(tmp_path):
     (legacy / "card.json").write_text(json.dumps({"skills": {"kick": {"lengths": [15], "num_steps": 15}}}))
     with pytest.raises(CorruptFileError, match="read through pickle.*Recollect"):
         DemoWindows(legacy, "kick", 4)
-    out = subprocess.run([sys.executable, "-m", "svae_torchrl.training", "--data", str(legacy), "--complex_skill",
-                          "kick", "--subskills", "kick", "--steps", "1", "--out_dir", str(tmp_path / "run")],
+    out = subprocess.run([sys.executable, "-m", "svae_torchrl.cvae.training", "--data", str(legacy),
+                          "--complex_skill", "kick", "--subskills", "kick", "--steps", "1",
+                          "--out_dir", str(tmp_path / "run")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 1 and "read through pickle" in out.stderr and "Traceback" not in out.stderr
     assert not marker.exists()

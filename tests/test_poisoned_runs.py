@@ -16,12 +16,13 @@ import torch
 from clip_windows import COMPLEX, SUBSKILLS, TINY_TRAIN_ARGS, clip_episode
 
 from mjhumanoid.experts.deepmimic_policy import DeepMimicPolicy
+from mjhumanoid.experts.zoo import load_finetuned
 from mjhumanoid.motion import Clip, MotionFormatError, clip_path
-from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.checkpoint import load_checkpoint, save_checkpoint
-from svae_torchrl.config import TrainConfig
+from svae_torchrl.cvae.batches import CompositionBatches, EpisodeWindows
+from svae_torchrl.cvae.config import TrainConfig
+from svae_torchrl.cvae.training import load_trained, train
 from svae_torchrl.safe_files import CorruptFileError
-from svae_torchrl.training import load_trained, train
 
 TINY = [*TINY_TRAIN_ARGS, "--steps", "3"]
 
@@ -107,7 +108,7 @@ def test_finetuned_weights_with_nan_are_refused(tmp_path):
     path = tmp_path / "walk.pt"
     torch.save(state, path)
     with pytest.raises(ValueError, match=r"\['hidden0.weight'\] hold NaN or inf"):
-        DeepMimicPolicy.from_finetuned("walk", path=path)
+        load_finetuned("walk", path=path)
 
 
 @pytest.mark.parametrize("column, value, message", [(1, 1e308, "root positions"), (0, 1e308, "plausible frame"),

@@ -13,10 +13,10 @@ import torch
 from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import SKILLS as DEEPMIMIC_SKILLS
 from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
-from mjhumanoid.experts import deepmimic_policy as weights
-from svae_torchrl.collect import collect_skill
-from svae_torchrl.data import WEIGHTS_DIGEST, load_skill, read_card, write_card
-from svae_torchrl.presets import EXPERT_SPECS, PRESETS, DemoSpec, default_expert, parse_expert
+from mjhumanoid.experts import zoo as weights
+from svae_torchrl.reproduce.presets import EXPERT_SPECS, PRESETS, DemoSpec, default_expert, parse_expert
+from svae_torchrl.rl.collect import collect_skill
+from svae_torchrl.rl.data import WEIGHTS_DIGEST, load_skill, read_card, write_card
 
 
 def test_defaults_are_the_shipped_fine_tuned_policy_then_deepmimic_then_tracking_with_assist():

@@ -18,7 +18,7 @@ from torchrl.record.loggers import CSVLogger
 
 from mjhumanoid.motion import Clip
 from mjhumanoid.render import render_comparison
-from svae_torchrl.figures import (
+from svae_torchrl.reproduce.figures import (
     HELDOUT_PANELS,
     EvalRecord,
     Stat,
@@ -28,7 +28,7 @@ from svae_torchrl.figures import (
     records_from_scalar_logs,
     summarize,
 )
-from svae_torchrl.report import write_report
+from svae_torchrl.reproduce.report import write_report
 from svae_torchrl.reproduce.results_json import curve_mean, first_reaching, paired
 
 #: (objective, seed) -> MSE at iterations 0, 100, 200 on one task.
@@ -265,7 +265,7 @@ def test_a_zero_shot_difference_without_headroom_or_composition_is_no_evidence()
     """Subskill-only models that cannot generate the complex skill even from its own z (own-z control above the
     dataset-mean baseline) leave the subskill sum nothing to win; sums that decode no better than the dataset
     mean or a wrong subskill set carry nothing of it. Either way a consistent 0.02 there is not 'better'."""
-    from svae_torchrl.presets import PRESETS
+    from svae_torchrl.reproduce.presets import PRESETS
     from svae_torchrl.reproduce.results_json import _verdict_table
 
     preset = PRESETS["quick"].replace(seeds=(0, 1, 2, 3, 4))
@@ -296,7 +296,7 @@ def test_a_zero_shot_difference_without_headroom_or_composition_is_no_evidence()
 def test_verdict_words_follow_every_task_and_measure():
     """'contradicted' only when every testable measure reads worse, 'mixed' when readings disagree, and a lost
     seed is counted, not dropped: it leaves too few seeds."""
-    from svae_torchrl.presets import PRESETS
+    from svae_torchrl.reproduce.presets import PRESETS
 
     preset = PRESETS["quick"].replace(seeds=(0, 1, 2, 3, 4))
     baselines = {"hold_still": 2.1, "dataset_mean": 1.0}
@@ -320,7 +320,7 @@ def test_verdict_words_follow_every_task_and_measure():
 
 
 def test_an_objective_without_statistics_is_not_judged_and_says_why():
-    from svae_torchrl.presets import PRESETS
+    from svae_torchrl.reproduce.presets import PRESETS
     from svae_torchrl.reproduce.results_json import _verdict
 
     preset = PRESETS["quick"]

@@ -1,4 +1,4 @@
-"""scripts/reproduce.py end to end on the smoke preset: real demonstrations, training, figure, videos, report.
+"""svae-reproduce end to end on the smoke preset: real demonstrations, training, figure, videos, report.
 
 One run with a deliberately broken third objective (an override naming an unknown objective), then a rerun into
 the same folder, which must skip what finished.
@@ -19,23 +19,24 @@ import pytest
 from matplotlib.image import imread
 
 from mjhumanoid.experts import DeepMimicPolicy
+from mjhumanoid.experts.zoo import load_finetuned
 from svae_torchrl.checkpoint import load_checkpoint
-from svae_torchrl.config import TrainConfig
-from svae_torchrl.presets import PRESETS
+from svae_torchrl.cvae.config import TrainConfig
 from svae_torchrl.reproduce.demos import check_windows
+from svae_torchrl.reproduce.presets import PRESETS
 from svae_torchrl.reproduce.results_json import verdict_text
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = PRESETS["smoke"]
 BROKEN = "backflip/nonvariational_mi/seed0"
 ARGS = ["--preset", "smoke", "--objectives", "cvae", "composition_kl", "nonvariational_mi",
-        "--override", "*/nonvariational_mi/*", "--objective bogus", "--noise-std", "0.015", "--noise-scale", "a_norm"]
+        "--override", "*/nonvariational_mi/*", "--objective bogus", "--noise_std", "0.015", "--noise_scale", "a_norm"]
 STAGES = {"demos", "train", "figure", "render", "report"}
 
 
 def _reproduce(out: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "MUJOCO_GL": "osmesa"}
-    return subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), *ARGS, "--out", str(out)],
+    return subprocess.run([sys.executable, "-m", "svae_torchrl.reproduce", *ARGS, "--out", str(out)],
                           capture_output=True, text=True, env=env, timeout=600)
 
 
@@ -82,7 +83,7 @@ def test_every_stage_writes_a_valid_output(first):
     jump = DeepMimicPolicy.from_skill("jump").weights_sha256()[:12]
     assert f"jump: expert deepmimic, weights sha256 {jump} without root assist" in report
     assert "action noise 0.015 x DeepMimic&#x27;s action-normaliser std per entry (stored: the noisy" in report
-    roll = DeepMimicPolicy.from_finetuned("roll").weights_sha256()[:12]  # shipped: no assist holds it up
+    roll = load_finetuned("roll").weights_sha256()[:12]  # shipped: no assist holds it up
     assert f"roll: expert deepmimic_finetuned, weights sha256 {roll} without root assist" in report
     assert "Stage wall times of this invocation: demos" in report and "frames/s" in report
     assert f"core-hours over the {len(trained)} of {len(trained)} finished runs whose every start was timed" in report
@@ -102,7 +103,8 @@ def test_every_stage_writes_a_valid_output(first):
     recorded = TrainConfig.from_args(["--config", str(run / "config.json")])
     trained = TrainConfig.from_dict(load_checkpoint(run / "checkpoint.pt")["config"])
     assert dataclasses.replace(trained, overwrite=False) == recorded and recorded.steps == SMOKE.steps
-    assert f"-m svae_torchrl.training --config {run / 'config.json'} --overwrite" in (run / "train.log").read_text()
+    command = f"-m svae_torchrl.cvae.training --config {run / 'config.json'} --overwrite"
+    assert command in (run / "train.log").read_text()
 
 
 def test_results_json_holds_the_held_out_protocol(first):
@@ -191,7 +193,7 @@ def test_a_rerun_skips_what_finished(first):
 def test_presets_fit_the_question():
     """Kick (a non-looping clip) ends with its clip; the paper preset has >= 32 episodes and one-cycle windows;
     the sweep has >= 4 lambdas; zero-shot runs see no complex demo and bootstrap runs start from them."""
-    from svae_torchrl.presets import clip_timing, cycle_steps
+    from svae_torchrl.reproduce.presets import clip_timing, cycle_steps
     from svae_torchrl.reproduce.runs import plan_runs
 
     assert clip_timing("kick")[0] == "none" and PRESETS["quick"].demos.time_limit_of("kick") == pytest.approx(
@@ -205,7 +207,7 @@ def test_presets_fit_the_question():
     assert not zeroshot.config.train_on_complex and zeroshot.config.steps == PRESETS["quick"].protocol_steps
     assert boot.config.init_from == str(Path("o/runs/spinkick/zeroshot/cvae/seed1/selected.pt").absolute())
     assert specs["spinkick/cvae/seed0"].config.control_subskills == ("roll",)  # the wrong-subskill control set
-    assert specs["spinkick/cvae/seed0"].config.complex_window == 32  # the preset's train_args
+    assert specs["spinkick/cvae/seed0"].config.complex_window == 32  # the preset's train fields
     assert not any("zeroshot/composition_kl" in i for i in specs)
     lmbda = {(s.protocol, s.objective): s.config.lmbda for s in specs.values()}  # per-objective lambda
     assert lmbda["main", "nonvariational_mi"] == lmbda["bootstrap", "nonvariational_mi"] == 0.15
@@ -236,7 +238,7 @@ def test_a_rerun_spelled_relative_from_the_parent_keeps_every_finished_run(first
     """``--out /abs/dir`` then ``--out dir`` from its parent: the same runs, skipped, none deleted or crashed."""
     out, _ = first
     env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), *ARGS, "--out", out.name],
+    proc = subprocess.run([sys.executable, "-m", "svae_torchrl.reproduce", *ARGS, "--out", out.name],
                           cwd=out.parent, capture_output=True, text=True, env=env, timeout=600)
     log = proc.stdout + proc.stderr
     assert "[train] skip backflip/cvae/seed0" in log and "[train] skip backflip/composition_kl/seed0" in log, log
@@ -247,7 +249,7 @@ def test_a_rerun_spelled_relative_from_the_parent_keeps_every_finished_run(first
 
 
 def test_a_second_writer_on_the_same_out_is_refused(first):
-    from svae_torchrl.run_folder import lock_folder
+    from svae_torchrl.folder_lock import lock_folder
 
     out, _ = first
     with lock_folder(out):

@@ -15,8 +15,9 @@ import torch
 import mjhumanoid
 from mjhumanoid.experts import DeepMimicPolicy, TrackingExpert
 from mjhumanoid.experts.residual_policy import ResidualPolicy
+from mjhumanoid.experts.zoo import load_finetuned
 from mjhumanoid.vector import VectorImitation
-from svae_torchrl.finetune import FinetuneConfig, finetune
+from svae_torchrl.rl.ppo import FinetuneConfig, finetune
 
 
 def test_at_initialisation_it_is_the_tracker_on_real_states():
@@ -40,7 +41,7 @@ def test_shipped_form_loads_back_as_a_residual_policy_with_weights_only(tmp_path
     with torch.no_grad():
         policy.output.weight.normal_(0, 0.01)
     torch.save(policy.state_dict(), tmp_path / "spin.pt")
-    loaded = DeepMimicPolicy.from_finetuned("spin", path=tmp_path / "spin.pt")
+    loaded = load_finetuned("spin", path=tmp_path / "spin.pt")
     assert isinstance(loaded, ResidualPolicy)
     states = torch.randn(8, 197)
     with torch.no_grad():
@@ -79,7 +80,7 @@ def test_ppo_from_the_residual_tracker_trains_a_kick(tmp_path):
     result = finetune(config)
     card = json.loads((tmp_path / "card.json").read_text())
     assert card["policy"] == "ResidualPolicy" and "--init_from residual:spinkick" in card["command"]
-    tuned = DeepMimicPolicy.from_finetuned("kick", path=result.last_weights)
+    tuned = load_finetuned("kick", path=result.last_weights)
     assert isinstance(tuned, ResidualPolicy)
     assert float(tuned.output.weight.detach().abs().max()) > 0  # the correction moved off zero in the actor's step
     plot = subprocess.run([sys.executable, "scripts/plot_finetune.py", str(tmp_path), "--out",

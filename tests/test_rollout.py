@@ -92,7 +92,7 @@ def test_a_non_looping_clip_ends_with_the_clip_and_the_tracker_reads_clip_time()
 
 
 def test_finetune_evaluation_is_the_single_env_loop(spinkick):
-    from svae_torchrl.finetune import evaluate_policy
+    from svae_torchrl.rl.ppo import evaluate_policy
 
     runs = evaluate_policy(spinkick, "spinkick", STARTS, 4.0)
     singles = [_single_env_run("spinkick", t, 4.0, _deepmimic_act(spinkick)) for t in STARTS]

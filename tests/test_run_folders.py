@@ -16,12 +16,14 @@ import pytest
 import torch
 from clip_windows import COMPLEX, SUBSKILLS, TINY_TRAIN_ARGS, clip_episode
 
-from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.checkpoint import load_checkpoint
-from svae_torchrl.collect import collect_skill
-from svae_torchrl.config import TrainConfig
 from svae_torchrl.config_cli import write_config_file
-from svae_torchrl.presets import PRESETS
+from svae_torchrl.cvae.batches import CompositionBatches, EpisodeWindows
+from svae_torchrl.cvae.config import TrainConfig
+from svae_torchrl.cvae.run_folder import CHECKPOINT
+from svae_torchrl.cvae.training import train
+from svae_torchrl.folder_lock import FolderLockedError, lock_folder
+from svae_torchrl.reproduce.presets import PRESETS
 from svae_torchrl.reproduce.runs import (
     CONFIG,
     DONE,
@@ -32,8 +34,7 @@ from svae_torchrl.reproduce.runs import (
     plan_runs,
     run_all,
 )
-from svae_torchrl.run_folder import CHECKPOINT, FolderLockedError, lock_folder
-from svae_torchrl.training import train
+from svae_torchrl.rl.collect import collect_skill
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [*TINY_TRAIN_ARGS, "--log_interval", "1", "--checkpoint_interval", "2"]
@@ -49,7 +50,7 @@ def _clip_batches(config: TrainConfig) -> CompositionBatches:
 
 def _holder(folder: Path) -> subprocess.Popen:
     """Another process holding ``folder``'s lock until killed."""
-    code = ("import sys, time; from svae_torchrl.run_folder import lock_folder\n"
+    code = ("import sys, time; from svae_torchrl.folder_lock import lock_folder\n"
             f"with lock_folder({str(folder)!r}):\n    print('held', flush=True); time.sleep(120)")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -174,7 +175,7 @@ def test_a_run_as_a_ray_task_trains_what_it_trains_inline(two_datasets, tmp_path
     """The reproduction's training stage given a Ray (here a local one on 127.0.0.1) runs each run as a Ray task:
     the same seeded run ends with the same checkpoint and the same logged metrics as one started inline."""
     pytest.importorskip("ray")
-    from svae_torchrl.ray_backend import ray_init_config
+    from svae_torchrl.rl.ray_backend import ray_init_config
 
     def spec(where: str) -> RunSpec:
         run = tmp_path / where / "runs" / "kick" / "cvae" / "seed0"

@@ -1,4 +1,4 @@
-"""The config, the training loop, checkpoints and exact resumption, and scripts/train.py end to end."""
+"""The config, the training loop, checkpoints and exact resumption, and the svae-train console script end to end."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ import pytest
 import torch
 from clip_windows import COMPLEX, SUBSKILLS, clip_episode
 
-from svae_torchrl.batches import CompositionBatches, EpisodeWindows
 from svae_torchrl.checkpoint import load_checkpoint, save_checkpoint
-from svae_torchrl.collect import collect_skill
-from svae_torchrl.config import OBJECTIVES, TrainConfig
 from svae_torchrl.config_cli import write_config_file
-from svae_torchrl.training import make_batches, train
+from svae_torchrl.cvae.batches import CompositionBatches, EpisodeWindows
+from svae_torchrl.cvae.config import OBJECTIVES, TrainConfig
+from svae_torchrl.cvae.training import make_batches, train
+from svae_torchrl.rl.collect import collect_skill
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
@@ -52,7 +52,7 @@ def csv_rows(out_dir: Path, name: str) -> dict[int, float]:
 
 def test_overrides_are_typed_and_unknown_keys_are_rejected():
     config = TrainConfig.from_args(["--objective", "variational_mi", "--lmbda=0.5", "--subskills", "kick,spin",
-                                    "--wavenet-dilations", "1,2,4", "--resume"])
+                                    "--wavenet_dilations", "1,2,4", "--resume"])
     assert (config.objective, config.lmbda, config.subskills, config.wavenet_dilations, config.resume) == (
         "variational_mi", 0.5, ("kick", "spin"), (1, 2, 4), True)
     assert TrainConfig().subskills == ("kick", "spin", "jump")  # from motions/catalogue.json
@@ -197,16 +197,17 @@ def test_checkpoints_are_plain_and_resuming_with_another_config_fails(tmp_path):
 
 
 def test_train_script_runs_on_physics_rollouts_and_resumes(tmp_path):
-    """scripts/train.py on its default data (clip-tracking rollouts in mjhumanoid, 197-D), with the physics
-    evaluation: 2 steps; then ``python -m svae_torchrl.training --config`` of that run with ``--steps 3 --resume``
-    on top; the result equals an uninterrupted in-process run."""
+    """svae-train (the installed console script) on its default data (clip-tracking rollouts in mjhumanoid,
+    197-D), with the physics evaluation: 2 steps; then ``python -m svae_torchrl.cvae.training --config`` of that run
+    with ``--steps 3 --resume`` on top; the result equals an uninterrupted in-process run."""
     args = [*TINY, "--out_dir", str(tmp_path / "script"), "--objective", "composition_kl", "--tracking_episodes",
             "1", "--tracking_steps", "20", "--eval_interval", "1", "--log_interval", "1"]
     env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}
     config = write_config_file(TrainConfig.from_args([*args, "--steps", "2"]), tmp_path / "config.json")
-    for command in ([str(ROOT / "scripts" / "train.py"), *args, "--steps", "2"],
-                    ["-m", "svae_torchrl.training", "--config", str(config), "--steps", "3", "--resume"]):
-        run = subprocess.run([sys.executable, *command], env=env, capture_output=True, text=True, timeout=120)
+    for command in ([str(Path(sys.executable).parent / "svae-train"), *args, "--steps", "2"],
+                    ["-m", "svae_torchrl.cvae.training", "--config", str(config), "--steps", "3", "--resume"]):
+        argv = [sys.executable, *command] if command[0] == "-m" else command
+        run = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=120)
         assert run.returncode == 0, run.stderr[-2000:]
     reference = train(TrainConfig.from_args([*args, "--out_dir", str(tmp_path / "reference"), "--steps", "3"]))
     assert csv_rows(tmp_path / "script", "train/loss") == reference.losses
@@ -238,10 +239,10 @@ def test_missing_data_module_or_folder_fails_clearly(tmp_path):
 
 
 def test_probe_decoder_script_scores_a_checkpoint_on_demos(demos, tmp_path):
-    """scripts/probe_decoder.py end to end: teacher-forced and free-running MSE, z variants, baselines."""
+    """tools/decoder_z_probe.py end to end: teacher-forced and free-running MSE, z variants, baselines."""
     train(tiny(tmp_path, "--data", str(demos), "--steps", "1", "--eval_interval", "0"))
     env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}
-    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "probe_decoder.py"), "--data", str(demos),
+    run = subprocess.run([sys.executable, str(ROOT / "tools" / "decoder_z_probe.py"), "--data", str(demos),
                           "--window", "4", str(tmp_path / "checkpoint.pt")], env=env, capture_output=True, text=True,
                          timeout=120)
     assert run.returncode == 0, run.stderr[-2000:]

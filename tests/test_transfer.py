@@ -1,7 +1,7 @@
 """DeepMimic's pre-trained policies keep the MuJoCo character up, as they do in pybullet.
 
 Deterministic (mean action), from phase 0, 10 s: the setting of DESIGN.md, where pybullet's env gives mean
-per-step rewards of walk 0.62, jump 0.55, spinkick 0.21, backflip 0.44. ``scripts/transfer_policies.py`` prints
+per-step rewards of walk 0.62, jump 0.55, spinkick 0.21, backflip 0.44. ``tools/transfer_policies.py`` prints
 the full table against a live pybullet run; here the bar is no fall and at least 80% of those rewards, and for
 the walking policy fine-tuned in mjhumanoid, issue 3's own bar of 90%.
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 import pytest
 
 from mjhumanoid.experts import DeepMimicPolicy, finetuned_skills
+from mjhumanoid.experts.zoo import load_finetuned
 from mjhumanoid.rollout import RolloutRecord, RowByRow, rollout
 
 PYBULLET_REWARD = {"walk": 0.62, "jump": 0.55, "spinkick": 0.21, "backflip": 0.44}
@@ -29,8 +30,8 @@ def test_policy_stays_up_for_10_s(skill):
 
 
 def test_walk_finetuned_in_mujoco_meets_the_transfer_target():
-    # The shipped PPO fine-tune (scripts/finetune_policy.py) closes walk's gap: issue 3's bar is 90% of pybullet.
+    # The shipped PPO fine-tune (svae-finetune) closes walk's gap: issue 3's bar is 90% of pybullet.
     assert "walk" in finetuned_skills()
-    run = _phase0_run(DeepMimicPolicy.from_finetuned("walk"), "walk")
+    run = _phase0_run(load_finetuned("walk"), "walk")
     assert not run.fell and run.time_up == pytest.approx(10.0, abs=1e-6)
     assert run.reward_while_up >= 0.9 * PYBULLET_REWARD["walk"]

@@ -1,37 +1,42 @@
-"""Expert policies: DeepMimic's pre-trained humanoid3d actors (TF checkpoints read without TF) and a clip tracker."""
+"""Expert policies: DeepMimic's pre-trained humanoid3d actors (TF checkpoints read without TF), a clip tracker,
+residual policies and the fine-tuned weights shipped in :mod:`~mjhumanoid.experts.zoo`.
 
-from mjhumanoid.experts.deepmimic_critic import DeepMimicCritic
-from mjhumanoid.experts.deepmimic_policy import (
-    EXPLORATION_NOISE,
-    FINETUNED_DIR,
-    SKILLS,
-    DeepMimicPolicy,
-    finetuned_skills,
-    skill_checkpoint,
-)
-from mjhumanoid.experts.tf_checkpoint import (
-    CheckpointFormatError,
-    CheckpointReader,
-    TensorInfo,
-    crc32c,
-    masked_crc32c,
-    read_checkpoint,
-)
-from mjhumanoid.experts.tracking import TrackingExpert
+Names load on first use (PEP 562), so that ``mjhumanoid.experts.zoo``'s torch-free listing does not import torch.
+"""
 
-__all__ = [
-    "EXPLORATION_NOISE",
-    "SKILLS",
-    "CheckpointFormatError",
-    "CheckpointReader",
-    "DeepMimicCritic",
-    "DeepMimicPolicy",
-    "FINETUNED_DIR",
-    "TensorInfo",
-    "TrackingExpert",
-    "crc32c",
-    "finetuned_skills",
-    "masked_crc32c",
-    "read_checkpoint",
-    "skill_checkpoint",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+#: Each public name and the submodule that defines it.
+_SOURCES = {
+    "EXPLORATION_NOISE": "deepmimic_policy",
+    "DeepMimicPolicy": "deepmimic_policy",
+    "DeepMimicCritic": "deepmimic_critic",
+    "ResidualPolicy": "residual_policy",
+    "TrackingExpert": "tracking",
+    "SKILLS": "deepmimic_files",
+    "skill_checkpoint": "deepmimic_files",
+    "FINETUNED_DIR": "zoo",
+    "finetuned_skills": "zoo",
+    "load_finetuned": "zoo",
+    "CheckpointFormatError": "tf_checkpoint",
+    "CheckpointReader": "tf_checkpoint",
+    "TensorInfo": "tf_checkpoint",
+    "crc32c": "tf_checkpoint",
+    "masked_crc32c": "tf_checkpoint",
+    "read_checkpoint": "tf_checkpoint",
+}
+
+__all__ = sorted(_SOURCES)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _SOURCES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_SOURCES[name]}"), name)
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_SOURCES})

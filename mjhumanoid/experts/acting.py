@@ -18,8 +18,9 @@ import torch
 from torch import Tensor
 
 from mjhumanoid.catalogue import load_catalogue
-from mjhumanoid.experts.deepmimic_policy import SKILLS, DeepMimicPolicy, finetuned_skills
+from mjhumanoid.experts.deepmimic_policy import DeepMimicPolicy
 from mjhumanoid.experts.tracking import TrackingExpert
+from mjhumanoid.experts.zoo import SKILLS, finetuned_skills, load_finetuned
 from mjhumanoid.rollout import RowByRow
 
 __all__ = ["EXPERTS", "BatchedExpert", "batched_expert", "dm_control_policy", "expert_actor", "expert_weights_sha256"]
@@ -34,7 +35,7 @@ def expert_actor(expert: str, skill: str, weights: str | os.PathLike[str] | None
     if weights is not None:
         if expert != "deepmimic_finetuned":
             raise ValueError(f"weights go with the deepmimic_finetuned expert, not {expert!r}")
-        return DeepMimicPolicy.from_finetuned(skill, path=weights)
+        return load_finetuned(skill, path=weights)
     if expert == "deepmimic":
         if skill not in SKILLS:
             raise ValueError(f"no DeepMimic policy for {skill!r}; there are: {', '.join(SKILLS)} "
@@ -43,7 +44,7 @@ def expert_actor(expert: str, skill: str, weights: str | os.PathLike[str] | None
     if expert == "deepmimic_finetuned":
         if skill not in finetuned_skills():
             raise ValueError(f"no fine-tuned policy for {skill!r}; there are: {', '.join(finetuned_skills())}")
-        return DeepMimicPolicy.from_finetuned(skill)
+        return load_finetuned(skill)
     raise ValueError(f"unknown expert {expert!r}; choose one of {', '.join(EXPERTS)}")
 
 

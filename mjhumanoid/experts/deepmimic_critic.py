@@ -6,7 +6,7 @@ de-normalised by ``val_norm`` (tf_normalizer.py)::
     V(s) = val_norm.std * (W2 relu(W1 relu(W0 normalize_s(s) + b0) + b1) + b2) + val_norm.mean
 
 It estimates the discounted return (DeepMimic's discount 0.95) of the imitation reward under pybullet's
-dynamics; :mod:`svae_torchrl.finetune` starts PPO from it.
+dynamics; :mod:`svae_torchrl.rl.ppo` starts PPO from it.
 """
 
 from __future__ import annotations
@@ -18,13 +18,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from mjhumanoid.experts.deepmimic_files import skill_checkpoint
 from mjhumanoid.experts.deepmimic_policy import (
     build_from_checkpoint,
     checkpoint_vector,
     copy_mlp,
     mlp_kernels,
     require_tensors,
-    skill_checkpoint,
 )
 
 __all__ = ["DeepMimicCritic"]

@@ -17,21 +17,18 @@ from __future__ import annotations
 import hashlib
 import os
 from collections.abc import Callable, Mapping
-from pathlib import Path
 from typing import TypeVar
 
 import numpy as np
-import pybullet_data
 import torch
 from tensordict import NestedKey
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
+from mjhumanoid.experts.deepmimic_files import skill_checkpoint
 from mjhumanoid.experts.tf_checkpoint import CheckpointReader
 
-__all__ = ["EXPLORATION_NOISE", "FINETUNED_DIR", "SKILLS", "DeepMimicPolicy", "finetuned_skills", "skill_checkpoint"]
-
-SKILLS = ("walk", "jump", "spinkick", "backflip", "walk_COMenabled")
+__all__ = ["EXPLORATION_NOISE", "DeepMimicPolicy"]
 
 # ExpParams "Noise" in pybullet_data/data/agents/ct_agent_humanoid_ppo.txt (the same at start and end
 # of training): PPOAgent samples a = mean + noise * N(0, 1) * a_norm.std (ppo_agent.py, _build_nets).
@@ -47,24 +44,6 @@ _USED = (
 
 
 T = TypeVar("T")
-
-#: Actor state dicts fine-tuned in mjhumanoid by ``scripts/finetune_policy.py`` (``<skill>.pt``, with a
-#: ``<skill>.json`` card saying how they were made and what they scored).
-FINETUNED_DIR = Path(__file__).resolve().parent / "finetuned"
-
-
-def finetuned_skills() -> tuple[str, ...]:
-    """Skills with a policy trained in mjhumanoid shipped in :data:`FINETUNED_DIR` (weights ``.pt`` and card
-    ``.json``)."""
-    return tuple(sorted(p.stem for p in FINETUNED_DIR.glob("*.pt") if p.with_suffix(".json").is_file()))
-
-
-def skill_checkpoint(skill: str) -> str:
-    """Checkpoint prefix of a skill's policy inside the installed ``pybullet_data``."""
-    if skill not in SKILLS:
-        raise ValueError(f"unknown DeepMimic skill {skill!r}; valid skills: {', '.join(SKILLS)}")
-    return os.fspath(Path(pybullet_data.getDataPath(), "data", "policies", "humanoid3d", f"humanoid3d_{skill}.ckpt"))
-
 
 def build_from_checkpoint(prefix: str | os.PathLike[str], names: tuple[str, ...],
                           build: Callable[[Mapping[str, np.ndarray]], T]) -> T:
@@ -149,38 +128,6 @@ class DeepMimicPolicy(nn.Module):
     def from_skill(cls, skill: str) -> DeepMimicPolicy:
         """Load a pre-trained skill shipped with pybullet: one of :data:`SKILLS`."""
         return cls.from_checkpoint(skill_checkpoint(skill))
-
-    @classmethod
-    def from_finetuned(cls, skill: str, path: str | os.PathLike[str] | None = None) -> DeepMimicPolicy:
-        """A skill's policy trained by PPO in mjhumanoid (fine-tuned from DeepMimic's actor, or a
-        :class:`~mjhumanoid.experts.residual_policy.ResidualPolicy` where the state dict holds a feedforward table):
-        the state dict at ``path`` (default: the shipped ``FINETUNED_DIR/<skill>.pt``; a run's ``checkpoint.pt``
-        gives its last actor, to evaluate a run still training), loaded with ``weights_only``."""
-        from mjhumanoid.experts.residual_policy import ResidualPolicy  # a subclass: imported late
-
-        path = Path(path) if path is not None else FINETUNED_DIR / f"{skill}.pt"
-        if not path.is_file():
-            shipped = ", ".join(finetuned_skills()) or "none"
-            raise FileNotFoundError(f"no fine-tuned weights at {path}; fine-tuned skills: {shipped} "
-                                    "(scripts/finetune_policy.py makes them)")
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        if isinstance(state, Mapping) and "iteration" in state and "policy" in state:  # a run's checkpoint.pt
-            state = state["policy"]
-        if not isinstance(state, Mapping) or not all(isinstance(v, Tensor) for v in state.values()):
-            raise ValueError(f"{path} is not a state dict of tensors")
-        missing = [k for k in ("hidden0.weight", "hidden1.weight", "output.weight") if k not in state]
-        if missing:
-            raise ValueError(f"{path} is not a DeepMimic actor's state dict: no {', '.join(missing)}")
-        bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
-        if bad:
-            raise ValueError(f"{path}: fine-tuned weights {bad} hold NaN or inf; rerun scripts/finetune_policy.py")
-        (h0, size_in), (h1, _), (size_out, _) = (state[f"{k}.weight"].shape for k in ("hidden0", "hidden1", "output"))
-        if "feedforward" in state:
-            policy = ResidualPolicy(size_in, size_out, (h0, h1), samples=state["feedforward"].shape[0] - 1)
-        else:
-            policy = cls(size_in, size_out, (h0, h1))
-        policy.load_state_dict(state)
-        return policy
 
     @classmethod
     def from_checkpoint(cls, prefix: str | os.PathLike[str]) -> DeepMimicPolicy:

@@ -2,7 +2,7 @@
 
 Per (skill, expert): ``--starts`` (20) clip times drawn uniformly over the clip's cycle from the seed stream
 ``np.random.default_rng([seed, HELD_OUT_STREAM])`` (fine-tuning selects its actors on ``[seed, 7]``, and
-``scripts/transfer_policies.py`` draws from ``default_rng(seed)``, so these starts were used by neither), plus the
+``tools/transfer_policies.py`` draws from ``default_rng(seed)``, so these starts were used by neither), plus the
 run from phase 0. Each run is the dm_control env's from that start (:func:`mjhumanoid.rollout.rollout`, row by
 row), deterministic mean actions, ``--seconds`` (10) or, for a clip that does not loop (kick, punch, the get-ups),
 until the clip's end if that comes first. Reported: runs that stayed up to their end (and falls) of the random
@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts.acting import EXPERTS, batched_expert, expert_weights_sha256
-from mjhumanoid.experts.deepmimic_policy import SKILLS, finetuned_skills
+from mjhumanoid.experts.zoo import SKILLS, finetuned_skills
 from mjhumanoid.motion import Clip
 from mjhumanoid.physics import Physics
 from mjhumanoid.rollout import RolloutRecord, rollout
@@ -145,7 +145,7 @@ def markdown_table(evaluations: list[ExpertEvaluation]) -> str:
 
 def fall_lines(evaluations: list[ExpertEvaluation]) -> list[str]:
     """Per evaluation whose random starts fell, the clip phases those started from and how long each stayed
-    up (the phase-0 run is in the table): where to look next (``scripts/probe_start_states.py``)."""
+    up (the phase-0 run is in the table): where to look next (``tools/start_state_impacts.py``)."""
     lines, catalogue = [], load_catalogue()
     for e in evaluations:
         falls = sorted((r.start_time, r.time_up) for r in e.runs if r.fell)

@@ -1,4 +1,4 @@
-"""Demonstrations stage: ``python -m svae_torchrl.collect --config FILE`` (a :class:`CollectConfig`) once per
+"""Demonstrations stage: ``python -m svae_torchrl.rl.collect --config FILE`` (a :class:`CollectConfig`) once per
 (expert, root assist, time limit) group of missing skills.
 
 A skill already in the dataset card with the preset's config is reused as it is; one collected with another
@@ -17,14 +17,14 @@ from pathlib import Path
 from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts.acting import expert_weights_sha256
 from mjhumanoid.tasks import CONTROL_TIMESTEP
-from svae_torchrl.collect import CollectConfig
 from svae_torchrl.config_cli import write_config_file
-from svae_torchrl.data import CARD, WEIGHTS_DIGEST, collected_with, read_card, reuse_problem
-from svae_torchrl.presets import Preset, parse_expert
+from svae_torchrl.reproduce.presets import Preset, parse_expert
+from svae_torchrl.rl.collect import CollectConfig
+from svae_torchrl.rl.data import CARD, WEIGHTS_DIGEST, collected_with, read_card, reuse_problem
 
 __all__ = ["collect", "check_windows", "dataset_notes"]
 
-COLLECT_MODULE = "svae_torchrl.collect"  # run as python -m, so an installed package needs no checkout
+COLLECT_MODULE = "svae_torchrl.rl.collect"  # run as python -m, so an installed package needs no checkout
 
 
 def _missing(root: Path, preset: Preset) -> list[str]:
@@ -73,7 +73,7 @@ def check_windows(root: Path, task: str, complex_window: int, subskill_window: i
         if longest < window:
             raise ValueError(f"{skill}: the longest {card[skill]['expert']} demonstration is {longest} steps, "
                              f"shorter than the {window}-step training window; collect longer episodes or pass "
-                             f"smaller --complex_window / --subskill_window with --train-arg")
+                             f"smaller complex_window / subskill_window with --train KEY=VALUE")
 
 
 def _caveat(card: dict) -> str:

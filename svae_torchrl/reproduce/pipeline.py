@@ -13,18 +13,19 @@ import json
 import os
 import platform
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
-from svae_torchrl.presets import Preset
-from svae_torchrl.report import write_report
+from svae_torchrl.cvae.run_folder import CHECKPOINT
+from svae_torchrl.folder_lock import lock_folder
 from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
+from svae_torchrl.reproduce.presets import Preset
+from svae_torchrl.reproduce.report import write_report
 from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_heldout_figure
 from svae_torchrl.reproduce.results_json import build_results, results_html, verdict_text
 from svae_torchrl.reproduce.runs import RunResult, base_config, plan_runs, run_all
 from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
-from svae_torchrl.run_folder import CHECKPOINT, lock_folder
 
 __all__ = ["reproduce", "child_env"]
 
@@ -125,12 +126,17 @@ def _run_notes(results: Sequence[RunResult]) -> list[str]:
     return notes
 
 
+def _fields_text(changes: Mapping[str, object]) -> str:
+    return " ".join(f"{k}={v}" for k, v in changes.items()) or "none"
+
+
 def _preset_note(preset: Preset, demos: Path) -> str:
     return (f"Preset {preset.name!r}: tasks {', '.join(preset.tasks)}; objectives {', '.join(preset.objectives)} "
             f"(cvae = eq. 1, variational_mi = eq. 6, nonvariational_mi = eq. 7, composition_kl = ours); seeds "
             f"{', '.join(map(str, preset.seeds))}; {preset.steps} optimiser steps per run, evaluated every "
-            f"{preset.eval_interval}; extra training arguments: {' '.join(preset.train_args) or 'none'}"
-            f"{''.join(f', {o}: ' + ' '.join(a) for o, a in preset.objective_args)}; {preset.workers} runs in "
+            f"{preset.eval_interval}; training config set: {_fields_text(preset.train)}"
+            f"{''.join(f', {o}: ' + _fields_text(c) for o, c in preset.objective_train.items())}; "
+            f"{preset.workers} runs in "
             f"parallel on {os.cpu_count()} CPU cores ({platform.processor() or 'cpu'}). "
             f"Demonstrations: {demos}.")
 
@@ -144,19 +150,19 @@ def _video_note(preset: Preset) -> str:
             "from that first state.")
 
 
-def reproduce(preset: Preset, out: Path, *, demos: Path | None = None, overrides: Sequence[tuple[str, str]] = (),
-              ray_init: dict | None = None) -> int:
+def reproduce(preset: Preset, out: Path, *, demos: Path | None = None,
+              overrides: Sequence[tuple[str, Mapping[str, object]]] = (), ray_init: dict | None = None) -> int:
     """Run every stage of ``preset`` under ``out`` (holding its lock); returns the number of crashed training runs.
     With ``ray_init`` (``ray.init`` arguments) the training runs are Ray tasks (:func:`runs.run_all`)."""
     with lock_folder(out):
         return _reproduce(preset, Path(out), demos=demos, overrides=overrides, ray_init=ray_init)
 
 
-def _reproduce(preset: Preset, out: Path, *, demos: Path | None, overrides: Sequence[tuple[str, str]],
-               ray_init: dict | None) -> int:
+def _reproduce(preset: Preset, out: Path, *, demos: Path | None,
+               overrides: Sequence[tuple[str, Mapping[str, object]]], ray_init: dict | None) -> int:
     start = time.perf_counter()
     demos = Path(demos) if demos is not None else out / "demos"
-    configs = {task: base_config(preset, task, demos) for task in preset.tasks}  # checks train_args up front
+    configs = {task: base_config(preset, task, demos) for task in preset.tasks}  # checks the training fields first
     out.mkdir(parents=True, exist_ok=True)
     env, timings, stats = child_env(), Timings(), RenderStats()
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from svae_torchrl.figures import (
+from svae_torchrl.reproduce.figures import (
     HELDOUT_PANELS,
     EvalRecord,
     plot_heldout_figure,

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from svae_torchrl.presets import Preset
+from svae_torchrl.cvae.run_folder import FINAL_EVAL
+from svae_torchrl.reproduce.presets import Preset
 from svae_torchrl.reproduce.runs import RunResult
-from svae_torchrl.run_folder import FINAL_EVAL
 
 __all__ = ["build_results", "curve", "curve_mean", "paired", "first_reaching", "verdict_text"]
 

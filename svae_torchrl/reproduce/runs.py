@@ -1,10 +1,10 @@
-"""Training stage: every (task, objective, seed) run as its own ``python -m svae_torchrl.training`` process,
+"""Training stage: every (task, objective, seed) run as its own ``python -m svae_torchrl.cvae.training`` process,
 ``workers`` at a time, or each started by a Ray task (``ray_init``: a local Ray, or a cluster's nodes sharing this
 checkout and ``out``), each from a typed config file.
 
-Each run's :class:`~svae_torchrl.config.TrainConfig` is planned in process (the preset's and the command line's
+Each run's :class:`~svae_torchrl.cvae.config.TrainConfig` is planned in process (the preset's and the command line's
 overrides checked there, a run with an invalid one recorded as failed with the reason) and written to
-``config.json`` in its folder: the record of the run, which ``python -m svae_torchrl.training --config
+``config.json`` in its folder: the record of the run, which ``python -m svae_torchrl.cvae.training --config
 <run>/config.json`` reads back (paths in it are absolute). The run writes ``train.log`` (its whole output) and,
 when it exits cleanly, ``done.json`` (the config that finished, its paths relative to the run folder, and its wall
 time; for a bootstrap run, the SHA-256 of the weights it started from). A run whose ``done.json`` holds the
@@ -31,16 +31,16 @@ from pathlib import Path
 from tqdm import tqdm
 
 from svae_torchrl.checkpoint import load_checkpoint
-from svae_torchrl.config import TrainConfig
-from svae_torchrl.config_cli import write_config_file
-from svae_torchrl.presets import Preset
-from svae_torchrl.ray_backend import ray_tasks
-from svae_torchrl.run_folder import CHECKPOINT, PATH_FIELDS, SELECTED, portable_config
+from svae_torchrl.config_cli import override, write_config_file
+from svae_torchrl.cvae.config import TrainConfig
+from svae_torchrl.cvae.run_folder import CHECKPOINT, PATH_FIELDS, SELECTED, portable_config
+from svae_torchrl.reproduce.presets import Preset
+from svae_torchrl.rl.ray_backend import ray_tasks
 from svae_torchrl.safe_files import atomic_write_json, sha256_of
 
 __all__ = ["RunSpec", "RunResult", "plan_runs", "base_config", "run_all", "DONE", "CONFIG"]
 
-TRAIN_MODULE = "svae_torchrl.training"  # run as python -m, so an installed package needs no checkout
+TRAIN_MODULE = "svae_torchrl.cvae.training"  # run as python -m, so an installed package needs no checkout
 DONE, LOG, CONFIG = "done.json", "train.log", "config.json"
 #: Rough time per step relative to cvae at the default model (measured here): longest runs start first.
 _RELATIVE_STEP_COST = {"cvae": 1.0, "composition_kl": 2.0, "variational_mi": 2.5, "nonvariational_mi": 3.0}
@@ -57,7 +57,7 @@ class RunSpec:
     seed: int
     out_dir: Path
     config: TrainConfig | None
-    protocol: str = "main"  # "main", "zeroshot" or "bootstrap" (svae_torchrl.presets.Preset.protocols)
+    protocol: str = "main"  # "main", "zeroshot" or "bootstrap" (svae_torchrl.reproduce.presets.Preset.protocols)
     variant: str = ""  # e.g. "@lmbda0.3" in a lambda sweep
     error: str = ""
 
@@ -105,11 +105,11 @@ class RunResult:
 
 
 def base_config(preset: Preset, task: str, demos: Path) -> TrainConfig:
-    """The config every run of ``task`` shares: the preset's budget, its ``train_args`` overrides, the task's
+    """The config every run of ``task`` shares: the preset's budget, its ``train`` overrides, the task's
     window and zero-shot control set (raises for an invalid override before any run starts)."""
     config = TrainConfig(data=str(demos), complex_skill=task, steps=preset.steps, eval_interval=preset.eval_interval,
                          progress=False)
-    config = TrainConfig.from_args(preset.train_args, base=config)
+    config = override(config, preset.train)
     window = dict(preset.windows).get(task)
     return dataclasses.replace(config, complex_window=window or config.complex_window,
                                control_subskills=preset.control_subskills(task) or config.control_subskills)
@@ -137,8 +137,10 @@ def _absolute_paths(config: TrainConfig) -> TrainConfig:
                                           for k in PATH_FIELDS if getattr(config, k)})
 
 
-def plan_runs(preset: Preset, out: Path, demos: Path, overrides: Sequence[tuple[str, str]] = ()) -> list[RunSpec]:
-    """Every run of the preset; ``overrides`` are (fnmatch pattern on the run id, training flags on top)."""
+def plan_runs(preset: Preset, out: Path, demos: Path,
+              overrides: Sequence[tuple[str, Mapping[str, object]]] = ()) -> list[RunSpec]:
+    """Every run of the preset; ``overrides`` are (fnmatch pattern on the run id, {TrainConfig field: value} on
+    top)."""
     specs = []
     bases = {task: base_config(preset, task, demos) for task in preset.tasks}
     for protocol in preset.protocols:
@@ -152,15 +154,14 @@ def plan_runs(preset: Preset, out: Path, demos: Path, overrides: Sequence[tuple[
                         run_dir = out / "runs" / Path(spec.id)
                         zeroshot_dir = out / "runs" / Path(RunSpec(task, objective, seed, Path(), None, "zeroshot",
                                                                    variant).id)
-                        extra = [a for pattern, args in overrides if fnmatch.fnmatchcase(spec.id, pattern)
-                                 for a in shlex.split(args)]
+                        extra = {k: v for pattern, changes in overrides if fnmatch.fnmatchcase(spec.id, pattern)
+                                 for k, v in changes.items()}
                         try:
-                            base = TrainConfig.from_args(dict(preset.objective_args).get(objective, ()),
-                                                         base=bases[task])
+                            base = override(bases[task], preset.objective_train.get(objective, {}))
                             config = dataclasses.replace(
                                 base, objective=objective, seed=seed, **variant_changes,
                                 **_protocol_changes(preset, protocol, zeroshot_dir), out_dir=str(run_dir))
-                            config = _absolute_paths(TrainConfig.from_args(extra, base=config))
+                            config = _absolute_paths(override(config, extra))
                         except ValueError as err:
                             specs.append(dataclasses.replace(spec, out_dir=run_dir,
                                                              error=f"invalid training config: {err}"))
@@ -254,7 +255,7 @@ def _threads(workers: int) -> Iterator[Callable[..., Future]]:
 def run_all(specs: Sequence[RunSpec], workers: int, env: Mapping[str, str], *, ray_init: dict | None = None
             ) -> list[RunResult]:
     """Every run, ``workers`` processes at a time (the costliest first), or as Ray tasks of one CPU each with
-    ``ray_init`` (``ray.init`` arguments, :func:`~svae_torchrl.ray_backend.ray_init_config`: as many at a time as
+    ``ray_init`` (``ray.init`` arguments, :func:`~svae_torchrl.rl.ray_backend.ray_init_config`: as many at a time as
     the cluster has CPUs); bootstrap runs in a second wave, after the zero-shot runs they start from (one whose
     zero-shot run failed is reported failed, not started). Results in the order of ``specs``."""
     results: dict[str, RunResult] = {}

@@ -22,9 +22,9 @@ from mjhumanoid.render import FPS, HumanoidRenderer, grid, side_by_side, write_v
 from mjhumanoid.state_pose import StatePose
 from svae_torchrl import keys
 from svae_torchrl.checkpoint import load_checkpoint
-from svae_torchrl.config import TrainConfig
-from svae_torchrl.evaluate import EvalSet, encode, generate, skill_embedding
-from svae_torchrl.training import load_trained, skill_split
+from svae_torchrl.cvae.config import TrainConfig
+from svae_torchrl.cvae.evaluate import EvalSet, encode, generate, skill_embedding
+from svae_torchrl.cvae.training import load_trained, skill_split
 
 __all__ = ["Decoded", "decode", "RenderStats", "render_decoded"]
 
