@@ -23,7 +23,7 @@ from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
 from svae_torchrl.reproduce.presets import Preset
 from svae_torchrl.reproduce.report import write_report
 from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_heldout_figure
-from svae_torchrl.reproduce.results_json import build_results, results_html, verdict_text
+from svae_torchrl.reproduce.results_json import build_results, headline_html, results_html, verdict_text
 from svae_torchrl.reproduce.runs import RunResult, base_config, plan_runs, run_all
 from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
 
@@ -192,7 +192,8 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None,
                  f"Stage wall times of this invocation: {stage_times} (the report stage itself excluded). "
                  f"Rendering: {stats.frames} frames at {stats.render_fps:.1f} frames/s (encoding "
                  f"{stats.encode_s:.1f} s)."]
-        report = write_report(out, figure, table, videos, notes, title=f"Reproduction report ({preset.name})")
+        report = write_report(out, figure, table, videos, notes, headline=headline_html(summary),
+                              title=f"Reproduction report ({preset.name})")
 
     failed = [r for r in results if r.status == "failed"]
     timing = {"preset": preset.name, "stages": timings.stages, "total_s": time.perf_counter() - start,

@@ -1,4 +1,5 @@
-"""The one-page report: figure, table, videos and notes in a single HTML file that opens from disk.
+"""The one-page report in a single HTML file that opens from disk, in reading order: the headline (verdict and
+key numbers against their baselines), the figure, the videos, the tables, then the notes (datasets, run times).
 
 Assets are embedded as base64 data URIs while their total size is under ``embed_limit_mb``, so the page is one
 self-contained file; above it they are copied to ``out_dir/assets/`` and referenced relatively (the page then
@@ -61,14 +62,15 @@ def write_report(
     videos: Mapping[str, str | os.PathLike],
     notes: str | Sequence[str],
     *,
+    headline: str = "",
     title: str = "Compositional skill embeddings: reproduction report",
     embed_limit_mb: float = 64.0,
 ) -> Path:
     """Write ``out_dir/report.html``; returns its path.
 
     ``table`` is an object with ``to_html()`` (a :class:`~svae_torchrl.reproduce.figures.Summary`) or ready HTML;
-    ``videos`` maps a caption to a video file (mp4 or webm); ``notes`` is plain text, one string per paragraph
-    (blank lines split a single string into paragraphs).
+    ``videos`` maps a caption to a video file (mp4 or webm); ``headline`` is ready HTML that opens the page;
+    ``notes`` is plain text, one string per paragraph (blank lines split a single string into paragraphs), last.
     """
     out_dir = Path(out_dir)
     assets = [Path(figure_png)] + [Path(v) for v in videos.values()]
@@ -97,14 +99,15 @@ def write_report(
 </head>
 <body>
 <h1>{escape(title)}</h1>
-<h2>Notes</h2>
-{notes_html}
+{headline}
 <h2>MSE over training (Figure 3 analogue)</h2>
 <figure><img id="figure" alt="MSE over training iterations" src="{figure_src}"></figure>
-<h2>Summary</h2>
-{table_html}
 <h2>Videos</h2>
 {video_html}
+<h2>Tables</h2>
+{table_html}
+<h2>Notes</h2>
+{notes_html}
 </body>
 </html>
 """

@@ -23,7 +23,8 @@ from svae_torchrl.cvae.run_folder import FINAL_EVAL
 from svae_torchrl.reproduce.presets import Preset
 from svae_torchrl.reproduce.runs import RunResult
 
-__all__ = ["build_results", "curve", "curve_mean", "paired", "first_reaching", "verdict_text"]
+__all__ = ["build_results", "curve", "curve_mean", "first_reaching", "headline_html", "paired", "results_html",
+           "verdict_text"]
 
 REFERENCE = "cvae"
 BOOTSTRAP_RESAMPLES = 10_000
@@ -402,6 +403,38 @@ def verdict_text(summary: dict) -> str:
     return f"Verdict (paired over seeds, objective - cvae, zero-shot and bootstrap): {verdicts or 'none'}"
 
 
+def _shares_text(shares: dict[str, float] | None) -> str | None:
+    """``{"rollout": 0.41, "mi": 0.23}`` as ``rollout 41%, mi 23%`` (largest first)."""
+    if not shares:
+        return None
+    return ", ".join(f"{name} {value:.0%}" for name, value in sorted(shares.items(), key=lambda kv: -kv[1]))
+
+
+def _per_seed_text(values: dict[str, object] | None) -> str | None:
+    """``{"0": 100, "1": None}`` as ``seed 0: 100, seed 1: not reached``."""
+    if not values:
+        return None
+    return ", ".join(f"seed {seed}: {'not reached' if v is None else _fmt(v)}" for seed, v in values.items())
+
+
+def headline_html(summary: dict) -> str:
+    """The report's first lines: the verdict, then per task each objective's held-out generation MSE beside the
+    trivial baselines it must beat (hold the first state; predict the dataset mean)."""
+    from html import escape
+
+    parts = ["<h2>Headline</h2>", f'<p class="reading">{escape(verdict_text(summary))}</p>']
+    for task, entry in summary["tasks"].items():
+        if "objectives" not in entry:
+            continue
+        b = entry["baselines"]
+        scores = ", ".join(f"{label} {_fmt(o['generation_mse']['mean'])}"
+                           for label, o in entry["objectives"].items())
+        parts.append(f"<p><b>{escape(task)}</b>: held-out generation MSE (normalised, mean over seeds) "
+                     f"{escape(scores)}; baselines: hold-still {_fmt(b['hold_still'])}, dataset mean "
+                     f"{_fmt(b['dataset_mean'])}.</p>")
+    return "\n".join(parts)
+
+
 def results_html(summary: dict) -> str:
     """The report's view of results.json: baselines, per-objective held-out measures, verdict and targets."""
     from html import escape
@@ -409,7 +442,7 @@ def results_html(summary: dict) -> str:
     parts = ["<h3>Held-out evaluation (results.json)</h3>"]
     head = ("objective", "generation (norm.)", "pose (norm.)", "raw", "own z", "shuffled z", "zero z",
             "zero-shot", "wrong subskills", "own z (zero-shot run)", "iterations to threshold (bootstrap)",
-            "bootstrap curve mean", "grad share")
+            "bootstrap curve mean", "encoder gradient share")
     for task, entry in summary["tasks"].items():
         if "objectives" not in entry:
             parts.append(f"<p>{escape(task)}: {escape(entry.get('note', ''))}</p>")
@@ -426,9 +459,9 @@ def results_html(summary: dict) -> str:
                      o["generation_mse_raw"]["mean"], o["z_sensitivity"]["own"]["mean"],
                      o["z_sensitivity"]["shuffled"]["mean"], o["z_sensitivity"]["zero"]["mean"],
                      zs["mean"] if zs else None, zc["wrong_subskills"]["mean"] if zc else None,
-                     zc["own_z"]["mean"] if zc else None, json.dumps(boot) if boot else None,
+                     zc["own_z"]["mean"] if zc else None, _per_seed_text(boot),
                      (o["bootstrap_curve_mse"] or {}).get("mean"),
-                     json.dumps(o["grad_share"]) if o["grad_share"] else None]
+                     _shares_text(o["grad_share"])]
             rows.append("<tr>" + "".join(f"<td>{escape(_fmt(c))}</td>" for c in cells) + "</tr>")
         parts.append('<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
                      + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
