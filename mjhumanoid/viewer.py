@@ -15,18 +15,14 @@ from collections.abc import Sequence
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        sys.exit("mjhumanoid.viewer needs a display (DISPLAY is unset); for a video without one use: "
-                 "python -m mjhumanoid.render TASK --expert NAME --out clip.mp4")
-    if os.environ.setdefault("MUJOCO_GL", "glfw") != "glfw":
+    display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if display and os.environ.setdefault("MUJOCO_GL", "glfw") != "glfw":  # before dm_control picks its backend
         sys.exit(f"dm_control's viewer draws with GLFW, but MUJOCO_GL={os.environ['MUJOCO_GL']}: "
                  "unset it or set MUJOCO_GL=glfw")
-    from dm_control import viewer
-
     import mjhumanoid
     from mjhumanoid.experts.acting import EXPERTS, dm_control_policy
 
-    parser = argparse.ArgumentParser(prog="python -m mjhumanoid.viewer", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="mjhumanoid-viewer", description=__doc__.splitlines()[0])
     parser.add_argument("task", choices=mjhumanoid.ALL_TASKS, metavar="TASK",
                         help=f"one of: {', '.join(mjhumanoid.ALL_TASKS)}")
     parser.add_argument("--expert", choices=EXPERTS, default="deepmimic", help="who acts (default: deepmimic)")
@@ -34,6 +30,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--rsi", action="store_true", help="start episodes at a random phase of the clip")
     parser.add_argument("--visualize_reward", action="store_true", help="colour the character by its reward")
     args = parser.parse_args(argv)
+    if not display:
+        sys.exit("mjhumanoid-viewer needs a display (DISPLAY is unset); for a video without one use: "
+                 "mjhumanoid-render TASK --expert NAME --out clip.mp4")
+    from dm_control import viewer
+
     env = mjhumanoid.suite.load("humanoid3d", args.task, task_kwargs={"random": args.seed, "rsi": args.rsi},
                                 visualize_reward=args.visualize_reward)
     try:

@@ -68,3 +68,18 @@ def test_installed_package_loads_a_task_and_collects_the_smoke_demos_outside_the
     assert report["steps"] == 6  # 0.2 s at 30 Hz
     card = json.loads((tmp_path / "demos" / "card.json").read_text())
     assert set(report["collected"]) == set(card["skills"]) and "backflip" in card["skills"]
+
+
+CONSOLE_SCRIPTS = ("mjhumanoid-render", "mjhumanoid-viewer", "mjhumanoid-evaluate", "svae-collect", "svae-finetune",
+                   "svae-train", "svae-reproduce")
+
+
+@pytest.mark.parametrize("name", CONSOLE_SCRIPTS)
+def test_installed_console_scripts_answer_help_outside_the_checkout(site, tmp_path, name):
+    script = site / "bin" / name
+    assert script.is_file(), f"{name} was not installed"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.update(PYTHONPATH=str(site), MUJOCO_GL="osmesa")
+    run = subprocess.run([sys.executable, str(script), "--help"], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0 and "usage:" in run.stdout, run.stderr[-2000:]

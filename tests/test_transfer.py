@@ -1,6 +1,6 @@
 """DeepMimic's pre-trained policies keep the MuJoCo character up, as they do in pybullet.
 
-Deterministic (mean action), from phase 0, 10 s: the setting of DESIGN.md, where pybullet's env gives mean
+Deterministic (mean action), from phase 0, 10 s: the setting in which pybullet's own env gives mean
 per-step rewards of walk 0.62, jump 0.55, spinkick 0.21, backflip 0.44. ``tools/transfer_policies.py`` prints
 the full table against a live pybullet run; here the bar is no fall and at least 80% of those rewards, and for
 the walking policy fine-tuned in mjhumanoid, issue 3's own bar of 90%.
