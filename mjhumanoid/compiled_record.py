@@ -1,11 +1,10 @@
 """Numba records: named bundles of arrays and scalars that compiled kernels take as one argument.
 
-Each argument of a compiled call is unboxed from Python on every call: measured with ``timeit`` (warm caches,
-this project's 2-core machine), a kernel taking 22 arrays costs 1.5 us per call, one taking a single record
-0.55 us, one taking five records 2.65 us. A record (numba's ``StructRef``) holding the arrays a call site needs,
-records nested in it included, is therefore passed as its only bulky argument. Compiled code reads its fields by
-name. The arrays are shared, not copied: writing into one in place is seen by the kernels, rebinding the Python
-name is not.
+Each argument of a compiled call is unboxed from Python on every call, so a call taking one record is cheaper than one
+taking many arrays, or several records (measured: docs/code-notes.md#compiled_record). A record (numba's
+``StructRef``) holding the arrays a call site needs, records nested in it included, is therefore passed as its only
+bulky argument. Compiled code reads its fields by name. The arrays are shared, not copied: writing into one in place
+is seen by the kernels, rebinding the Python name is not.
 
 Define one with a ``StructRefProxy`` subclass and :func:`compiled_record`, and build instances from compiled
 code (a ``numba.njit(cache=True)`` function returning ``Proxy(*fields)``), so that nothing is recompiled per

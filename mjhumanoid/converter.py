@@ -16,11 +16,11 @@ Choices (each measured or taken from the reference implementation, see mjhumanoi
   are kept in ``<custom>``.
 * Gravity 9.8 m/s^2, DeepMimic's and pybullet's value.
 * ``noslip_iterations = 5``: Bullet solves friction as a hard constraint, MuJoCo's soft friction lets a stance
-  foot creep. The creep turned the walking policy's heading by about 6 deg/s against pybullet's 1.5; with the
-  noslip pass, 11 of 16 policy runs (4 skills, 4 start times) meet the transfer target instead of 8
-  (``tools/transfer_policies.py --rsi 3``).
+  foot creep, which turns the walking policy's heading faster than pybullet does; with the noslip pass more of
+  DeepMimic's policy runs meet the transfer target (``tools/transfer_policies.py --rsi 3``; measured:
+  docs/code-notes.md#converter).
 * Constraint islands off (``<flag island="disable"/>``): one character is one island, so finding islands is pure
-  overhead. Off, ``mj_step`` ran 4% faster on the walk benchmark's states, with bit-identical trajectories.
+  overhead. Off, ``mj_step`` is faster, with bit-identical trajectories (measured: docs/code-notes.md#converter).
 * Collisions as pybullet's URDF loader sets them: self-collision on, except between a link and its ancestors.
 """
 

@@ -3,8 +3,8 @@
 dm_control's ``step`` calls the task's ``before_step``, the physics' ``step``, then the task's ``after_step``,
 ``get_reward``, ``get_observation`` and ``get_termination`` one by one. For the imitation task these are the PD
 targets, the stable-PD physics, the fall and divergence checks, the clip's reference, the reward and DeepMimic's
-state: compiled kernels with Python in between, and a call from Python costs 0.2-3 us (more when the caches are
-cold after the physics). :class:`ImitationEnvironment` hands the whole step to ``Imitation.control_step``, the
+state: compiled kernels with Python in between, and every call from Python has its own overhead (measured:
+docs/code-notes.md#environment). :class:`ImitationEnvironment` hands the whole step to ``Imitation.control_step``, the
 compiled control step of :mod:`mjhumanoid.control_step` that the vector env runs too, and is otherwise
 dm_control's environment: same reset, specs, time limit and TimeSteps, bit for bit (``tests/test_tasks.py``).
 The task's root assist runs inside that call too. With a root-wrench hook of the caller's own on the physics

@@ -1,8 +1,9 @@
 """MuJoCo's C functions as numba external functions, so a compiled loop can step the physics by itself.
 
-Calling MuJoCo through its Python bindings costs about a microsecond per call, and one stable-PD physics step
-needed nine calls; at 240 Hz that overhead was a third of the step. Declared here, the same C functions are called
-straight from ``numba.njit`` code (see :func:`mjhumanoid.stable_pd.StablePD.advance`), with no Python in between.
+Calling MuJoCo through its Python bindings has a per-call overhead, and one stable-PD physics step needed nine calls,
+240 steps per simulated second: a large share of the step (measured: docs/code-notes.md#mujoco_c). Declared here, the
+same C functions are called straight from ``numba.njit`` code (see :func:`mjhumanoid.stable_pd.StablePD.advance`),
+with no Python in between.
 
 The functions are resolved by name in the ``libmujoco`` the ``mujoco`` package ships (the very library its
 bindings use, so ``model_address``/``data_address`` pointers are valid for it). Pointers travel as ``uintp``.

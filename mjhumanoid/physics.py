@@ -297,7 +297,7 @@ class Physics(dm_mujoco.Physics):
     def act_record(self) -> _ActRecord:
         """What :func:`act_kernel` takes: the action's index tables and the controller's current record, rebuilt
         for a new mjData or timestep. (Checked on every control step, so it keeps the model's option struct to
-        read the timestep from: 0.25 us instead of 1.4 through the properties.)"""
+        read the timestep from, cheaper than through the properties: docs/code-notes.md#physics.)"""
         act, data = self._act, self.data.ptr
         if act is None or act[0] is not data or act[1].timestep != act[2]:
             pd = self.stable_pd.record_for(self.kernel_record.views)
@@ -414,9 +414,9 @@ class Physics(dm_mujoco.Physics):
     def reset_context(self) -> Iterator[Physics]:
         """dm_control's ``reset_context`` less its forward pass on entry: ``mj_resetData`` (qpos0, zero
         velocity), the block sets the episode's state, and ``after_reset`` forwards it on exit. The state after
-        the block is the same as with dm_control's, bit for bit (``tests/test_tasks.py``), and a reset costs a
-        third less. Inside the block, derived quantities (``xpos``, contacts) are zeros rather than those of
-        qpos0, and ``reset()`` is not called."""
+        the block is the same as with dm_control's, bit for bit (``tests/test_tasks.py``), and a reset is cheaper
+        (measured: docs/code-notes.md#physics). Inside the block, derived quantities (``xpos``, contacts) are zeros
+        rather than those of qpos0, and ``reset()`` is not called."""
         mujoco.mj_resetData(self.model.ptr, self.data.ptr)
         yield self
         self.after_reset()

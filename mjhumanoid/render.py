@@ -46,9 +46,9 @@ DEFAULT_WIDTH, DEFAULT_HEIGHT = 480, 360  # pixels per panel
 LONG_RENDER = 300  # frames; progress bars by default from here on
 #: Browser-playable (fourcc, suffix) pairs, best first.
 _BROWSER_FORMATS = (("vp09", ".mp4"), ("VP80", ".webm"))
-_SHADOW_SIZE = 2048  # shadow map texels: 4096 (the scene's) costs half the frame rate for little visible gain
-#: Encoder settings per fourcc: VP9 at constant quality 32 (of 0-63; about 40 dB PSNR on these scenes) encodes
-#: about twice as fast and three times smaller than OpenCV's default bitrate.
+_SHADOW_SIZE = 2048  # shadow map texels: the scene's 4096 costs frame rate, little gain: docs/code-notes.md#render
+#: Encoder settings per fourcc: VP9 at constant quality 32 (of 0-63) encodes faster and smaller than OpenCV's
+#: default bitrate, at a quality that suits these scenes (measured: docs/code-notes.md#render).
 _WRITER_PARAMS = {"vp09": [cv2.VIDEOWRITER_PROP_CRF, 32], "VP80": []}
 
 
@@ -84,7 +84,7 @@ class HumanoidRenderer:
         self.width, self.height = width, height
         self.camera = camera or TrackingCamera()
         self._renderer = mujoco.Renderer(self.model, height, width)
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0  # a second pass: 20% of the time
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0  # a second pass: docs/code-notes.md#render
         self._close = weakref.finalize(self, self._renderer.close)
         self._root = self.model.body("root").id
         self._cam = mujoco.MjvCamera()

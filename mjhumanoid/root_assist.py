@@ -35,8 +35,9 @@ class RootAssist:
     """The assist's gains: off unless asked for.
 
     Recomputed before every physics step; held over a whole 1/30 s control step instead, it drives the light
-    root (6 kg, 0.02 kg m^2) unstable. The defaults keep every clip up for 10 s under
-    :class:`~mjhumanoid.experts.tracking.TrackingExpert` (``tools/track_clips.py``).
+    root (6 kg, 0.02 kg m^2) unstable. The defaults are the gains that keep the clips up under
+    :class:`~mjhumanoid.experts.tracking.TrackingExpert` (``tools/track_clips.py``; measured:
+    docs/code-notes.md#root_assist).
     """
 
     kp_pos: float = 3000.0  # N/m, root position error

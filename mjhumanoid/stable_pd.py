@@ -17,14 +17,14 @@ One detail matters for parity: pybullet's controller builds M and C from DeepMim
 whose capsule inertia (a cylinder plus two half spheres) differs from the inertia Bullet simulates with (the
 capsule's bounding box). The controller therefore runs on a copy of the MuJoCo model whose capsule bodies
 carry DeepMimic's capsule inertia. With it, one physics update away from the floor matches pybullet to 2e-4
-(``tests/test_stable_pd.py``); without it the torques differ by up to 4.3 N m (walk, phase 0, in the air).
+(``tests/test_stable_pd.py``); without it the torques differ by far more (measured: docs/code-notes.md#stable_pd).
 
 The rigid-body quantities come from MuJoCo's own (sparse) routines: ``M + h Kd`` is the controller model's
 mass matrix with ``h Kd`` as joint armature. What does not depend on inertia (the kinematics and the com-based
 velocities) is copied from the simulation, which has just computed it for the same state. :meth:`StablePD.advance`
 runs whole control steps (every physics step's PD, ``mj_step2`` and ``mj_step1``) in one numba kernel that calls
-MuJoCo's C functions directly (:mod:`mjhumanoid.mujoco_c`): through the Python bindings the same work cost twice
-as much.
+MuJoCo's C functions directly (:mod:`mjhumanoid.mujoco_c`): through the Python bindings the same work cost more
+(measured: docs/code-notes.md#stable_pd).
 """
 
 from __future__ import annotations
@@ -131,7 +131,7 @@ def advance_kernel(nstep, pd):  # pragma: no cover - compiled
     """``nstep`` x (stable-PD torques into ctrl, mj_step2, mj_step1) on the simulation ``pd.sim``; see
     StablePD.advance. ``pd.shared``: rows (controller address, simulation address, count) of the fields copied
     every step. The record's fields are read once, before the loop: each read of an array field costs a
-    reference count, which made up a fifth of the PD error term's time."""
+    reference count, a sizeable share of the PD error term's time (measured: docs/code-notes.md#stable_pd)."""
     sim, shared, controller, cdata, h = pd.sim, pd.shared, pd.controller, pd.cdata, pd.h
     model, data, qpos, qvel, ctrl = sim.model, sim.data, sim.qpos, sim.qvel, sim.ctrl
     ball_qadr, ball_dadr, hinge_qadr, hinge_dadr = pd.ball_qadr, pd.ball_dadr, pd.hinge_qadr, pd.hinge_dadr

@@ -121,7 +121,7 @@ class StatePose:
         The heading update takes the yaw part of ``root_t * exp(w dt) * root_t+1^-1`` (``w`` in the root's
         frame) rather than integrating a yaw rate, which stays defined when the root points straight up or the
         heading flips by pi (a backflip). Open-loop integration
-        drifts: over a few seconds of a real clip, centimetres.
+        drifts (measured: docs/code-notes.md#state_pose).
         """
         states = self._check(states)
         if states.ndim != 2:

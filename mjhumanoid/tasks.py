@@ -226,7 +226,7 @@ class Imitation(PicklesWithoutRecords, base.Task):
         return self._observation(state, t)
 
     def _observation(self, state: np.ndarray, t: float) -> collections.OrderedDict:
-        obs = collections.OrderedDict((("state", state),))  # a third faster than state=state
+        obs = collections.OrderedDict((("state", state),))  # faster than state=state (docs/code-notes.md#tasks)
         if self.extra_observations:
             obs["clip_time"] = np.array([t])
             obs["root_assist"] = self._assist_step_wrench.copy()

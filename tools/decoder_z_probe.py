@@ -77,7 +77,7 @@ def probe(checkpoint: str, windows: dict[str, torch.Tensor], layout: StateLayout
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoints", nargs="+")
-    parser.add_argument("--data", required=True, help="held-out demonstrations (scripts/collect_demos.py)")
+    parser.add_argument("--data", required=True, help="held-out demonstrations (svae-collect)")
     parser.add_argument("--skill", default="spinkick")
     parser.add_argument("--window", type=positive_int, default=16,
                         help="generated steps per window (the encoded window)")

@@ -3,7 +3,7 @@
 Each policy acts deterministically (its mean action) from the clip's pose at phase 0 (and, with ``--rsi N``,
 from N random start times) for ``--seconds``; pybullet's DeepMimic env runs the same policy from the same start
 in the same process. The target (issue 3): no fall in 10 s and a mean reward of at least 90% of pybullet's.
-``--finetuned`` runs, in mjhumanoid only, the actors fine-tuned there (``scripts/finetune_policy.py``,
+``--finetuned`` runs, in mjhumanoid only, the actors fine-tuned there (``svae-finetune``,
 shipped in mjhumanoid/experts/finetuned/) where one exists; pybullet keeps the original, the reference.
 ``--weights FILE`` (with ``--finetuned`` and one skill) runs a candidate state dict instead (a run's ``best.pt``,
 or its ``checkpoint.pt`` for the last actor).

@@ -3,7 +3,7 @@ and as batched policies for :func:`mjhumanoid.rollout.rollout` (evaluation).
 
 ``"deepmimic"``: DeepMimic's pre-trained actor of the task's skill (mean action); ``"deepmimic_finetuned"``: that
 actor fine-tuned in mjhumanoid, where one is shipped; ``"tracking"``: the clip's pose one control step ahead
-(:class:`TrackingExpert`; falls within about two seconds without the root assist).
+(:class:`TrackingExpert`; open loop, it soon falls without the root assist: docs/code-notes.md#acting).
 """
 
 from __future__ import annotations

@@ -41,7 +41,8 @@ __all__ = ["HELD_OUT_STREAM", "TARGETS", "ExpertEvaluation", "evaluate_expert", 
 
 HELD_OUT_STREAM = 14  # seed stream of the held-out start times (fine-tuning's selection starts use stream 7)
 #: Issue 14's targets: (runs up to the end of 20, minimum mean reward or None, minimum phase-0 reward or None).
-#: spinkick and backflip: pybullet's phase-0 rewards of DeepMimic's policies (DESIGN.md).
+#: spinkick and backflip: the phase-0 rewards of DeepMimic's policies in pybullet's own env (mean action, 10 s;
+#: ``tools/transfer_policies.py``, docs/validation.md).
 TARGETS = {"kick": (19, 0.5, None), "spin": (19, 0.5, None), "roll": (19, 0.5, None), "jump": (19, 0.5, None),
            "spinkick": (19, None, 0.211), "backflip": (19, None, 0.441)}
 _TARGET_STARTS, _TARGET_SECONDS = 20, 10.0  # the targets are for 20 starts of 10 s (kick: to the clip's end)

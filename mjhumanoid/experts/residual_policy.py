@@ -1,12 +1,12 @@
 """A feedback policy on top of the clip: action = the clip's pose one control step ahead + a learned residual.
 
 For clips DeepMimic ships no policy for (kick, spin, roll), PPO has to learn an imitation policy in mjhumanoid.
-Learning the whole action from scratch costs DeepMimic tens of millions of samples; the clip already says where
-every joint should go, and what open-loop tracking lacks is balance (:class:`TrackingExpert` falls within about
-a second). :class:`ResidualPolicy` therefore outputs the tracker's action, read from a table over the clip's
-phase (``state[..., 0]``, so the policy is still a function of DeepMimic's 197-D state alone), plus DeepMimic's
-actor network, whose output layer starts at zero: at initialisation it is the tracker, and PPO learns only the
-correction. The network's hidden layers and normalisers may be warm-started from any of DeepMimic's actors.
+Learning the whole action from scratch costs DeepMimic tens of millions of samples; the clip already says where every
+joint should go, and what open-loop tracking lacks is balance (:class:`TrackingExpert` soon falls:
+docs/code-notes.md#residual_policy). :class:`ResidualPolicy` therefore outputs the tracker's action, read from a table
+over the clip's phase (``state[..., 0]``, so the policy is still a function of DeepMimic's 197-D state alone), plus
+DeepMimic's actor network, whose output layer starts at zero: at initialisation it is the tracker, and PPO learns only
+the correction. The network's hidden layers and normalisers may be warm-started from any of DeepMimic's actors.
 """
 
 from __future__ import annotations

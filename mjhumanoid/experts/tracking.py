@@ -4,7 +4,8 @@ The environment holds each action for one control step, so the action taken at c
 clip's pose at ``t + CONTROL_TIMESTEP``. The phase in the state (``state[..., 0]``) gives the clip time only
 within a cycle, so the expert reads the clip time itself, which ``mjhumanoid.load(..., task_kwargs=
 {"extra_observations": True})`` exposes as the observation ``"clip_time"``. Without root assistance the
-character follows the clip for about a second and then falls (open-loop tracking has no balance feedback).
+character follows the clip briefly and then falls (open-loop tracking has no balance feedback; measured:
+docs/code-notes.md#tracking).
 """
 
 from __future__ import annotations

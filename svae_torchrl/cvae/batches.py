@@ -139,7 +139,8 @@ class CompositionBatches:
 def tracking_episodes(clip: str, *, skill_id: int, num_episodes: int, max_steps: int, seed: int) -> list[TensorDict]:
     """Real 197-D demonstrations without an expert: mjhumanoid rollouts of ``clip`` from reference-state
     initialisation (seeds seed, seed + 1, ...), each action the PD targets of the clip's pose one control step
-    ahead, until a fall or ``max_steps``. Open-loop tracking falls after about 1 s, so episodes are short."""
+    ahead, until a fall or ``max_steps``. Open-loop tracking soon falls, so episodes are short (measured:
+    docs/code-notes.md#batches)."""
     import mjhumanoid  # physics only when asked for
     from mjhumanoid.tasks import CONTROL_TIMESTEP
 

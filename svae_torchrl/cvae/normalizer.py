@@ -1,11 +1,11 @@
 """Per-dimension state normalisation: (s - mean) / std, with the statistics held as buffers.
 
-DeepMimic's 197-D state mixes entries of very different spread (phase and positions well under 1, joint
-velocities up to ~10), so the networks read normalised states. One :class:`StateNormalizer` is shared by the
-encoder, the state decoder, the policy and Q_alpha (:func:`svae_torchrl.cvae.training.build_loss`); each network
-normalises its own inputs and the state decoder returns its distribution in raw units, so every network keeps
-raw states in and raw states out. The statistics are fitted once, from the training demonstrations, and saved
-with the model's state dict (a fresh normaliser is the identity: mean 0, std 1).
+DeepMimic's 197-D state mixes entries of very different spread (phase and positions small, joint velocities much
+larger: docs/code-notes.md#normalizer), so the networks read normalised states. One :class:`StateNormalizer` is shared
+by the encoder, the state decoder, the policy and Q_alpha (:func:`svae_torchrl.cvae.training.build_loss`); each
+network normalises its own inputs and the state decoder returns its distribution in raw units, so every network keeps
+raw states in and raw states out. The statistics are fitted once, from the training demonstrations, and saved with the
+model's state dict (a fresh normaliser is the identity: mean 0, std 1).
 """
 
 from __future__ import annotations

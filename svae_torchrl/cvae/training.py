@@ -139,7 +139,7 @@ def _zero_mean_copy(normalizer: StateNormalizer) -> StateNormalizer:
 def encoder_grad_shares(out: TensorDictBase, loss: CVAELoss) -> dict[str, float]:
     """Each ``loss_*`` term's share of the encoder's gradient: ||d term / d encoder|| over the sum of those
     norms (terms that do not reach the encoder get 0), keyed by the term's name without ``loss_``. Tells
-    whether a weight means anything: a shaping term with a share of 0.3% does not act."""
+    whether a weight means anything: a shaping term with a tiny share does not act (docs/code-notes.md#training)."""
     params = [p for p in loss.encoder_network.parameters() if p.requires_grad]
     norms = {}
     for key, value in out.items():

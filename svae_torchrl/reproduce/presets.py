@@ -1,4 +1,4 @@
-"""Budgets of ``scripts/reproduce.py``: which tasks, objectives, seeds, demonstrations, steps and videos a run does.
+"""Budgets of ``svae-reproduce``: which tasks, objectives, seeds, demonstrations, steps and videos a run does.
 
 ``smoke`` exercises every stage in seconds (tests); ``quick`` is the README default (both tasks, 2 seeds, every
 objective, 600 steps; its wall time is in docs/reproduce.md); ``paper`` is the paper's comparison (both tasks,
@@ -28,7 +28,7 @@ from svae_torchrl.rl.envs import NOISE_SCALES
 __all__ = ["EXPERT_SPECS", "NOISY_DEMOS", "PAPER_DEMOS_NOISE", "DemoSpec", "Preset", "PRESETS", "default_expert",
            "parse_expert"]
 
-#: Expert specs a skill may name: the collect_demos expert, with the root-assist wrench on or off.
+#: Expert specs a skill may name: the svae-collect expert, with the root-assist wrench on or off.
 EXPERT_SPECS = {"deepmimic_finetuned": ("deepmimic_finetuned", False), "deepmimic": ("deepmimic", False),
                 "tracking": ("tracking", False), "tracking+assist": ("tracking", True)}
 
@@ -43,7 +43,7 @@ def default_expert(skill: str) -> str:
 
 
 def parse_expert(spec: str) -> tuple[str, bool]:
-    """(collect_demos expert, root assist) of an expert spec such as ``"tracking+assist"``."""
+    """(svae-collect expert, root assist) of an expert spec such as ``"tracking+assist"``."""
     if spec not in EXPERT_SPECS:
         raise ValueError(f"unknown expert spec {spec!r}; choose one of {', '.join(EXPERT_SPECS)}")
     return EXPERT_SPECS[spec]
@@ -51,7 +51,7 @@ def parse_expert(spec: str) -> tuple[str, bool]:
 
 @dataclass(frozen=True)
 class DemoSpec:
-    """How every skill's demonstrations are collected (``scripts/collect_demos.py`` options)."""
+    """How every skill's demonstrations are collected (``svae-collect`` options)."""
 
     episodes: int = 8  # episodes per skill
     time_limit: float = 10.0  # seconds per episode (30 control steps per second)
@@ -61,7 +61,7 @@ class DemoSpec:
     rsi: bool = True  # reference state initialisation: start each episode at a random clip phase
     end_with_clip: bool = True  # a non-looping clip's episodes end where it ends (kick), as its expert was trained
     seed: int = 0
-    workers: int = 1  # collector processes per collect_demos call
+    workers: int = 1  # collector processes per svae-collect call
     experts: tuple[tuple[str, str], ...] = ()  # (skill, expert spec) overrides of default_expert
 
     def __post_init__(self) -> None:
@@ -83,7 +83,7 @@ class DemoSpec:
         return self.time_limit if loop == "wrap" else min(self.time_limit, duration)
 
     def collect_config(self, skill: str) -> dict[str, object]:
-        """The dataset config collect_demos records in its card for ``skill``."""
+        """The dataset config svae-collect records in its card for ``skill``."""
         expert, assist = parse_expert(self.expert_of(skill))
         return {"expert": expert, "root_assist": assist, "noise_std": self.noise_std,
                 "noise_scale": self.noise_scale, "stored_action": self.stored_action,

@@ -84,7 +84,7 @@ def read_card(root: str | Path) -> dict:
     """The dataset card of a collected dataset (per skill: expert, root assist, episodes, lengths, storage)."""
     path = Path(root) / CARD
     if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: {root} is not a dataset written by scripts/collect_demos.py "
+        raise FileNotFoundError(f"{path} not found: {root} is not a dataset written by svae-collect "
                                 "(svae_torchrl.rl.collect)")
     try:
         card = json.loads(path.read_text())

@@ -1,11 +1,12 @@
 """What makes a generated state a valid state: DeepMimic's 197-D layout, its unit quaternions and its phase.
 
 A decoder rolled out free-running drifts off the set of states the character can be in: link quaternions
-lose their unit norm (the first reproduction measured norms of 1.44 after 31 steps) and the phase leaves
+lose their unit norm (measured in the first reproduction: docs/code-notes.md#state_layout) and the phase leaves
 [0, 1). :class:`StateLayout` says where those entries are and maps a state back onto that set:
 
 - every link quaternion (w, x, y, z) is divided by its norm and its sign flipped so that w >= 0, DeepMimic's
-  convention (the state's quaternions are in the root's heading frame, DESIGN.md);
+  convention (the state's quaternions are in the root's heading frame, as pybullet's ``getState()`` and
+  :meth:`mjhumanoid.physics.Physics.deepmimic_state` build them);
 - the phase is wrapped to [0, 1). The decoder *predicts* the phase (it is not told which clip it is
   generating, so it cannot advance the phase by the clip's rate); the wrap keeps the prediction a phase.
   Differences of phases (:meth:`StateLayout.difference`) are wrapped to [-0.5, 0.5), so a step across the
@@ -57,7 +58,8 @@ class StateLayout(nn.Module):
 
     @classmethod
     def deepmimic(cls) -> StateLayout:
-        """DeepMimic's 197-D humanoid state (DESIGN.md: phase, root height, link poses, link velocities)."""
+        """DeepMimic's 197-D humanoid state (phase, root height, link poses, link velocities: as
+        :meth:`mjhumanoid.physics.Physics.deepmimic_state` builds it)."""
         starts = tuple(_FIRST_LINK + _LINK_POSE * k + 3 for k in range(DEEPMIMIC_NUM_LINKS))
         return cls(STATE_SIZE, phase_index=DEEPMIMIC_PHASE, quaternion_starts=starts)
 

@@ -29,21 +29,21 @@ class CVAELoss(LossModule):
     per window, averaged over windows. The expectation uses one reparameterised sample of z per window; the
     KL is analytic. ``beta = 1`` is the paper's objective (beta != 1 is the beta-CVAE of its section 5).
 
-    Scale (so that weights mean something): summed over T x 197 entries eq. 1 is thousands of nats a window,
-    which drowns any term added to it. Here each reconstruction term is a per-step, per-dimension mean (the
-    state term in the decoder's units, deltas over their own std: :meth:`ConditionalWaveNet.step_nll`), and
-    the KL is divided by T x D, the number of state entries its window's state term averages over, so
-    ``beta = 1`` keeps eq. 1's balance between the KL and the state term (the action term, a per-dimension
-    mean too, weighs as much as the state term instead of A/D as much).
+    Scale (so that weights mean something): summed over T x 197 entries eq. 1 is large enough a window to drown any
+    term added to it (measured: docs/code-notes.md#objectivescvae). Here each reconstruction term is a per-step,
+    per-dimension mean (the state term in the decoder's units, deltas over their own std:
+    :meth:`ConditionalWaveNet.step_nll`), and the KL is divided by T x D, the number of state entries its window's
+    state term averages over, so ``beta = 1`` keeps eq. 1's balance between the KL and the state term (the action
+    term, a per-dimension mean too, weighs as much as the state term instead of A/D as much).
 
-    Free running (``rollout_weight`` > 0, beyond the paper): the decoder is evaluated free-running but eq. 1
-    trains it teacher-forced, and the two differ (the first reproduction: one-step MSE 2.4, 32-step rollouts
-    5.8 -> 31.9). ``loss_rollout`` = rollout_weight x the mean squared error, over the window's steps and
-    the state entries in units of the state std (phase wrapped), between the decoder's own rollout from the
-    window's first state under the same z (:meth:`ConditionalWaveNet.rollout`, valid states, fed back with
-    ``rollout_noise`` state stds of Gaussian noise) and the window's states s_2:T+1. It is the free-running
-    Gaussian NLL of the demonstration at unit variance in those units, less its constant, times 2; the
-    gradient reaches the decoder and, through z, the encoder.
+    Free running (``rollout_weight`` > 0, beyond the paper): the decoder is evaluated free-running but eq. 1 trains it
+    teacher-forced, and the two differ: free-running errors grow well past the one-step error (measured in the first
+    reproduction: docs/code-notes.md#objectivescvae). ``loss_rollout`` = rollout_weight x the mean squared error, over
+    the window's steps and the state entries in units of the state std (phase wrapped), between the decoder's own
+    rollout from the window's first state under the same z (:meth:`ConditionalWaveNet.rollout`, valid states, fed back
+    with ``rollout_noise`` state stds of Gaussian noise) and the window's states s_2:T+1. It is the free-running
+    Gaussian NLL of the demonstration at unit variance in those units, less its constant, times 2; the gradient
+    reaches the decoder and, through z, the encoder.
 
     Input: a composition batch (layout in :mod:`svae_torchrl.keys`): the windows of every group named in
     ``reconstruct`` are reconstructed, all windows weighted equally. A plain window batch ``w`` [B, T] is
