@@ -37,6 +37,11 @@ CASES = [
      "--noise_std: expected a number >= 0"),
     (["-m", "svae_torchrl.reproduce", "--out", "{tmp}/r", "--noise_scale", "radians"],
      "--noise_scale: invalid choice"),
+    (["-m", "svae_torchrl.reproduce", "--out", "{tmp}/r", "--train", "objective=bogus"],
+     "objective: unknown objective 'bogus'; choose from"),
+    (["-m", "svae_torchrl.reproduce", "--out", "{tmp}/r", "--override", "*", "lr"], "expected KEY=VALUE, got 'lr'"),
+    (["-m", "svae_torchrl.reproduce", "--out", "{tmp}/r", "--train", "lerning_rate=1"],
+     "unknown config key lerning_rate"),
     (["tools/action_noise_determinism.py", "--episodes", "0"],
      "--episodes: expected an integer >= 1"),
     (["-m", "svae_torchrl.reproduce", "--out", "{tmp}/r", "--backend", "process", "--ray_address", "auto"],
@@ -56,6 +61,7 @@ CASES = [
 
 
 @pytest.mark.parametrize("argv, message", CASES, ids=[" ".join(c[0][:2] + c[0][-2:]) for c in CASES])
+@pytest.mark.slow
 def test_a_bad_argument_is_a_usage_error(tmp_path, argv, message):
     argv = [a.format(tmp=tmp_path) for a in argv]
     out = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)

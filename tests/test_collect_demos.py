@@ -58,6 +58,7 @@ def test_interrupted_run_resumes_to_the_same_dataset(tmp_path):
         collect_skill(tmp_path / "whole", "kick", {**CONFIG, "seed": 4})
 
 
+@pytest.mark.slow
 def test_cli_with_two_workers_matches_one_worker_and_writes_the_card(tmp_path):
     config = {**CONFIG, "root_assist": True, "noise_std": 0.0, "time_limit": 0.3, "seed": 1, "episodes": 3}
     collect_skill(tmp_path / "one", "jump", config)
@@ -115,6 +116,7 @@ def test_the_batched_env_stores_the_single_env_dataset_bit_for_bit(tmp_path, ski
     assert bool(stored["next", "terminated"].any()), "the settings should make falls"
 
 
+@pytest.mark.slow
 def test_ray_workers_store_the_dataset_one_process_stores(tmp_path, local_ray):
     """Two Ray actors (a local Ray on 127.0.0.1, dashboard and usage statistics off), each with its shard of the
     episode ids, store the dataset this process stores; Ray's processes and files are gone afterwards."""

@@ -55,6 +55,7 @@ def _fill(disk: Path, leave: int) -> None:
         f.write(b"\0" * max(free - leave, 0))
 
 
+@pytest.mark.slow
 def test_collection_on_a_full_disk_fails_cleanly_and_resumes_after_space_is_freed(small_disk, tmp_path):
     args = ["--skills", "kick", "--episodes", "3", "--time_limit", "0.5", "--seed", "0"]
     env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}

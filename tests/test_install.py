@@ -56,6 +56,7 @@ def test_installed_package_carries_its_data_files(site):
         assert path.is_file() and not path.is_symlink(), data
 
 
+@pytest.mark.slow
 def test_installed_package_loads_a_task_and_collects_the_smoke_demos_outside_the_checkout(site, tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env.update(PYTHONPATH=str(site), MUJOCO_GL="osmesa")
@@ -75,6 +76,7 @@ CONSOLE_SCRIPTS = ("mjhumanoid-render", "mjhumanoid-viewer", "mjhumanoid-evaluat
 
 
 @pytest.mark.parametrize("name", CONSOLE_SCRIPTS)
+@pytest.mark.slow
 def test_installed_console_scripts_answer_help_outside_the_checkout(site, tmp_path, name):
     script = site / "bin" / name
     assert script.is_file(), f"{name} was not installed"

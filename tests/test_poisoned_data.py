@@ -88,6 +88,7 @@ def test_a_pickle_payload_in_the_dataset_is_never_executed(demos, tmp_path):
     assert not marker.exists()
 
 
+@pytest.mark.slow
 def test_a_legacy_pickled_dataset_is_refused_without_unpickling(tmp_path):
     marker = tmp_path / "pwned"
     legacy = tmp_path / "legacy"

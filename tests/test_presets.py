@@ -59,6 +59,7 @@ def test_a_newly_shipped_fine_tune_becomes_the_default_and_collects_the_demos(tm
     assert entry["expert"] == "deepmimic_finetuned" and int(data["expert_id"][0]) == 2
 
 
+@pytest.mark.slow
 def test_the_reproduction_passes_noise_and_the_stored_action_to_the_card(tmp_path):
     from svae_torchrl.reproduce.demos import collect, dataset_notes
 

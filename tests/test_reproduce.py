@@ -1,6 +1,7 @@
 """svae-reproduce end to end on the smoke preset: real demonstrations, training, figure, videos, report.
 
-One run with a deliberately broken third objective (an override naming an unknown objective), then a rerun into
+One run with a deliberately broken third objective (an override naming an unknown subskill: it parses, and the
+run's config refuses it), then a rerun into
 the same folder, which must skip what finished.
 """
 
@@ -26,11 +27,13 @@ from svae_torchrl.reproduce.demos import check_windows
 from svae_torchrl.reproduce.presets import PRESETS
 from svae_torchrl.reproduce.results_json import verdict_text
 
+pytestmark = pytest.mark.slow  # every test reads the smoke reproduction of the module fixture (minutes)
+
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = PRESETS["smoke"]
 BROKEN = "backflip/nonvariational_mi/seed0"
 ARGS = ["--preset", "smoke", "--objectives", "cvae", "composition_kl", "nonvariational_mi",
-        "--override", "*/nonvariational_mi/*", "--objective bogus", "--noise_std", "0.015", "--noise_scale", "a_norm"]
+        "--override", "*/nonvariational_mi/*", "subskills=bogus", "--noise_std", "0.015", "--noise_scale", "a_norm"]
 STAGES = {"demos", "train", "figure", "render", "report"}
 
 
@@ -142,7 +145,7 @@ def test_a_crashed_run_is_reported_and_the_others_finish(first):
     # A bootstrap run whose zero-shot run failed never starts, from whatever weights that run may have left.
     assert ("not started: its zero-shot run backflip/zeroshot/nonvariational_mi/seed0 did not finish"
             in proc.stdout + proc.stderr)
-    assert "unknown objective &#x27;bogus&#x27;" in (out / "report.html").read_text()
+    assert "subskills [&#x27;bogus&#x27;] are not in the catalogue" in (out / "report.html").read_text()
     assert not (out / "runs" / BROKEN).exists()  # refused while planning: never started, nothing written
     assert f"CRASHED RUN {BROKEN}" in (out / "report.html").read_text()
     for objective in ("cvae", "composition_kl"):

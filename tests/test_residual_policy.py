@@ -72,6 +72,7 @@ def test_unknown_init_from_is_refused():
             FinetuneConfig(skill="kick", init_from=bad)
 
 
+@pytest.mark.slow
 def test_ppo_from_the_residual_tracker_trains_a_kick(tmp_path):
     config = FinetuneConfig(skill="kick", init_from="residual:spinkick", iterations=2, frames_per_batch=256,
                             workers=1, envs_per_worker=8, epochs=1, minibatch=64, critic_warmup=1, actor_lr=1e-4,

@@ -75,6 +75,7 @@ def test_a_second_writer_is_refused_naming_the_holder_and_a_dead_holder_releases
         assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
 
 
+@pytest.mark.slow
 def test_a_used_out_dir_needs_resume_or_overwrite(tmp_path):
     config = TrainConfig.from_args([*TINY, "--steps", "2", "--out_dir", str(tmp_path)])
     first = train(config, _clip_batches(config))
@@ -140,9 +141,10 @@ def test_done_records_compare_paths_relative_to_the_run(tmp_path, monkeypatch):
 def test_a_rerun_with_an_invalid_override_is_refused_before_it_starts_and_deletes_nothing(tmp_path):
     """A finished run whose new config is invalid is recorded as failed with the reason; its done.json,
     config.json, checkpoint and logs stay as they were."""
-    specs = {s.id: s for s in plan_runs(PRESETS["smoke"], tmp_path, tmp_path / "demos", [("*/cvae/*", "--steps -3")])}
+    overrides = [("*/cvae/*", {"steps": -3})]
+    specs = {s.id: s for s in plan_runs(PRESETS["smoke"], tmp_path, tmp_path / "demos", overrides)}
     spec, valid = specs["backflip/cvae/seed0"], specs["backflip/composition_kl/seed0"]
-    assert spec.config is None and "--steps: expected an integer >= 1, got '-3'" in spec.error
+    assert spec.config is None and "steps: expected an integer >= 1, got '-3'" in spec.error
     assert valid.config.steps == PRESETS["smoke"].steps and valid.config.out_dir == str(valid.out_dir.absolute())
     config = TrainConfig.from_args([*TINY, "--steps", "2", "--out_dir", str(spec.out_dir)])
     train(config, _clip_batches(config))
@@ -171,6 +173,7 @@ def _assert_same(got, want, where: str) -> None:
         assert got == want, where
 
 
+@pytest.mark.slow
 def test_a_run_as_a_ray_task_trains_what_it_trains_inline(two_datasets, tmp_path, local_ray):
     """The reproduction's training stage given a Ray (here a local one on 127.0.0.1) runs each run as a Ray task:
     the same seeded run ends with the same checkpoint and the same logged metrics as one started inline."""

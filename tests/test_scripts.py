@@ -46,6 +46,7 @@ def test_bench_env_prints_ratios():
     assert ratios["mjhumanoid / pybullet"] > 1.0  # 6x in a full run: a margin no noisy machine erases
 
 
+@pytest.mark.slow
 def test_bench_batched_prints_ratios():
     out = _run("benchmarks/batched_env.py", "--num_envs", "2", "--steps", "20", "--repeats", "1", "--chunk", "10",
                "--policy")
@@ -74,6 +75,7 @@ def test_compare_dynamics_prints_every_link():
     assert sum(line.startswith(("root", "left_wrist")) for line in out.splitlines()) == 2
 
 
+@pytest.mark.slow
 def test_finetune_policy_refuses_to_ship_a_run_that_did_not_improve(tmp_path):
     (tmp_path / "card.json").write_text('{"skill": "walk", "best_iteration": 0}')
     out = subprocess.run([sys.executable, "-m", "svae_torchrl.rl.ppo", "--install_from", str(tmp_path)], cwd=ROOT,
@@ -82,11 +84,13 @@ def test_finetune_policy_refuses_to_ship_a_run_that_did_not_improve(tmp_path):
     assert "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_transfer_policies_runs_the_finetuned_walk():
     out = _run("tools/transfer_policies.py", "--skills", "walk", "--seconds", "1", "--no_pybullet", "--finetuned")
     assert out.splitlines()[1].startswith("walk*") and "target met in 1 of 1 runs" in out
 
 
+@pytest.mark.slow
 def test_transfer_policies_maps_the_falls_of_candidate_weights(tmp_path):
     """A candidate state dict (here DeepMimic's backflip actor, saved as a run's best.pt) runs in place of the
     shipped one, and the summary lists the phases it fell from: the take-off (0.36), not the flight (0.42)."""
@@ -101,6 +105,7 @@ def test_transfer_policies_maps_the_falls_of_candidate_weights(tmp_path):
     assert bad.returncode == 2 and "--weights goes with --finetuned and one skill" in bad.stderr
 
 
+@pytest.mark.slow
 def test_backflip_starts_at_takeoff_fall_in_pybullet_as_in_mjhumanoid():
     """DeepMimic's backflip policy started at phase 0.36 (take-off, one foot on the floor) falls within a second
     in pybullet's DeepMimic env as in mjhumanoid; from phase 0.42 (in the air) it stays up in both."""
@@ -112,6 +117,7 @@ def test_backflip_starts_at_takeoff_fall_in_pybullet_as_in_mjhumanoid():
     assert float(mj_up2) >= 3.0 and float(pb_up2) >= 3.0, out  # up to the end (pybullet may run a step past)
 
 
+@pytest.mark.slow
 def test_probe_action_noise_finds_deterministic_experts_without_noise_and_divergence_with_it():
     out = _run("tools/action_noise_determinism.py", "--skills", "jump", "--noise", "0", "0.05", "--episodes", "2",
                "--steps", "4")
@@ -119,6 +125,7 @@ def test_probe_action_noise_finds_deterministic_experts_without_noise_and_diverg
     assert len(lines) == 2 and float(lines[0]) == 0.0 and float(lines[1]) > 0, out
 
 
+@pytest.mark.slow
 def test_bench_scaleout_prints_both_ratios():
     """Four contenders (1 and 2 processes, 1 and 2 Ray actors on a local Ray on 127.0.0.1) and the bare-physics
     ceiling, one short round."""
@@ -144,6 +151,7 @@ def test_probe_start_states_marks_one_impact_on_backflip_at_its_landing_and_none
     assert bad.returncode == 2 and "no clip named 'backflop'" in bad.stderr and "Traceback" not in bad.stderr
 
 
+@pytest.mark.slow
 def test_probe_flight_finds_spin_s_flight_slower_than_gravity_and_the_simulated_flights_at_g():
     out = _run("tools/clip_flight.py", "--skills", "spin", "jump")
     accel = r"vertical acceleration ([-+][\d.]+) m/s\^2"

@@ -73,6 +73,7 @@ def test_overrides_are_typed_and_unknown_keys_are_rejected():
 
 
 @pytest.mark.parametrize("objective", OBJECTIVES)
+@pytest.mark.slow
 def test_a_resumed_run_repeats_the_uninterrupted_one_exactly(objective, tmp_path):
     """Train 6 steps; separately train, 'die' after step 4 (checkpoint at 3, step 4 already logged), resume to 6.
     The resumed losses, evaluations and CSV rows equal the uninterrupted run's bit for bit."""
@@ -109,6 +110,7 @@ def demos(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_a_resumed_run_on_collected_demos_repeats_the_uninterrupted_one_exactly(demos, tmp_path):
     """--data: the DemoWindows samplers' generators are checkpointed, so resuming draws the same windows; the
     normaliser fitted to the demos is saved with the model."""
@@ -135,6 +137,7 @@ def test_a_resumed_run_on_collected_demos_repeats_the_uninterrupted_one_exactly(
     assert scale.shape == (197,) and not torch.equal(scale, torch.ones(197))
 
 
+@pytest.mark.slow
 def test_zero_shot_trains_without_complex_demos_and_bootstrap_starts_from_its_selection(demos, tmp_path):
     """train_on_complex false: the complex slot samples pooled subskill windows; the selected weights (lowest
     validation generation MSE) and final_eval.json are written; init_from starts a run from them."""
@@ -196,6 +199,7 @@ def test_checkpoints_are_plain_and_resuming_with_another_config_fails(tmp_path):
         train(changed, clip_batches(changed))
 
 
+@pytest.mark.slow
 def test_train_script_runs_on_physics_rollouts_and_resumes(tmp_path):
     """svae-train (the installed console script) on its default data (clip-tracking rollouts in mjhumanoid,
     197-D), with the physics evaluation: 2 steps; then ``python -m svae_torchrl.cvae.training --config`` of that run
@@ -238,6 +242,7 @@ def test_missing_data_module_or_folder_fails_clearly(tmp_path):
         train(config)
 
 
+@pytest.mark.slow
 def test_probe_decoder_script_scores_a_checkpoint_on_demos(demos, tmp_path):
     """tools/decoder_z_probe.py end to end: teacher-forced and free-running MSE, z variants, baselines."""
     train(tiny(tmp_path, "--data", str(demos), "--steps", "1", "--eval_interval", "0"))

@@ -36,6 +36,7 @@ def _wait_for_window(viewer: subprocess.Popen, timeout: float) -> None:
     pytest.fail("no viewer window appeared")
 
 
+@pytest.mark.slow
 def test_viewer_shows_the_humanoid_and_plays_the_expert_when_unpaused(tmp_path):
     xvfb = subprocess.Popen(["Xvfb", DISPLAY, "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -71,4 +72,4 @@ def test_viewer_without_a_display_points_to_the_video_command(tmp_path):
     run = subprocess.run([sys.executable, "-m", "mjhumanoid.viewer", "backflip"], env=env, cwd=tmp_path,
                          capture_output=True, text=True, timeout=60)
     assert run.returncode != 0
-    assert "python -m mjhumanoid.render" in run.stderr
+    assert "mjhumanoid-render" in run.stderr
