@@ -1,10 +1,10 @@
 """PPO fine-tuning frames/s of this checkout against another (e.g. the commit before the batched env), alternating.
 
-Each round runs ``scripts/finetune_policy.py`` in both checkouts, one after the other, with the same settings and
-no evaluations but the compulsory first and last, and reads the frames/s of collection plus updates from their
-``log.csv``, from iteration 3 on: iteration 1 includes the workers' start-up, and iterations 1-2 update only the
-critic (``critic_warmup``), so they would flatter both builds. ``--contender NAME ARGS`` adds this checkout run
-with other settings (e.g. another recipe) to each round.
+Each round runs PPO fine-tuning (``svae-finetune``, or an older checkout's ``scripts/finetune_policy.py``) in both
+checkouts, one after the other, with the same settings and no evaluations but the compulsory first and last, and
+reads the frames/s of collection plus updates from their ``log.csv``, from iteration 3 on: iteration 1 includes the
+workers' start-up, and iterations 1-2 update only the critic (``critic_warmup``), so they would flatter both builds.
+``--contender NAME ARGS`` adds this checkout run with other settings (e.g. another recipe) to each round.
 
     git archive <commit> | tar -x -C /tmp/before
     python benchmarks/ppo.py --baseline /tmp/before --iterations 6 --repeats 3 \
@@ -36,7 +36,9 @@ def ppo_rate(checkout: Path, iterations: int, extra: list[str]) -> tuple[float, 
     """Frames per second of iterations 3.. of one short fine-tuning run: of collection and updates, and of the
     collection alone."""
     with tempfile.TemporaryDirectory() as out:
-        command = [sys.executable, "scripts/finetune_policy.py", "--skill", "walk", "--iterations", str(iterations),
+        entry = ["scripts/finetune_policy.py"] if (checkout / "scripts" / "finetune_policy.py").is_file() \
+            else ["-m", "svae_torchrl.rl.ppo"]
+        command = [sys.executable, *entry, "--skill", "walk", "--iterations", str(iterations),
                    "--eval_interval", "1000", "--eval_seconds", "0.5", "--eval_random_starts", "1",
                    "--progress", "false", "--out_dir", out, *extra]
         env = {**os.environ, "PYTHONPATH": str(checkout)}
@@ -56,7 +58,7 @@ def main() -> None:
     parser.add_argument("--envs_per_worker", type=positive_int, default=16,
                         help="this checkout's batched envs per worker")
     parser.add_argument("--contender", nargs=2, action="append", default=[], metavar=("NAME", "ARGS"),
-                        help="also run this checkout with these finetune_policy.py arguments (repeatable)")
+                        help="also run this checkout with these svae-finetune arguments (repeatable)")
     args = parser.parse_args()
     if args.iterations < FIRST_TIMED:
         parser.error(f"--iterations must be >= {FIRST_TIMED}: the timed iterations start at {FIRST_TIMED}")

@@ -6,9 +6,8 @@ frame, at the root's centre of mass) and keeps its statistics, all in an :class:
 step (:mod:`mjhumanoid.control_step`) calls it before every physics step, for one humanoid or N; dm_control's
 own step calls it through the physics' ``root_wrench`` hook (``Imitation``), so both run the same code.
 
-The record's ``scale`` multiplies the wrench: 1 is the gains as given, 0 no wrench. Fine-tuning lowers it over
-training (an assist curriculum, ``svae_torchrl.rl.ppo``), so a policy first learns the motion held up and
-then its own balance.
+The record's ``scale`` multiplies the wrench: 1 is the gains as given, 0 no wrench (settable per env, e.g. for
+an assist curriculum; the one PPO had was retired, docs/experiments/2026-12-17-assist-curriculum.md).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Training curves of PPO runs (svae_torchrl/rl/ppo.py): batch reward, falls per 1000 frames and the selection
-score against frames, one line per run folder, and the root assist's scale where a run had an assist curriculum.
+score against frames, one line per run folder (a log's other columns, such as those of older runs, are ignored).
 
     python scripts/plot_finetune.py runs/kick runs/spin --out docs/images/expert_training.png
-    python scripts/plot_finetune.py runs/spin runs/spin_assist --max_frames 2 --out curves.png   # the first 2 M
+    python scripts/plot_finetune.py runs/kick runs/spin --max_frames 2 --out curves.png   # the first 2 M frames
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def read_log(run: Path) -> list[dict[str, float]]:
     """The rows of ``run/log.csv`` as floats (empty cells, the iterations without an evaluation, as NaN)."""
     path = run / "log.csv"
     if not path.is_file():
-        raise FileNotFoundError(f"no log.csv in {run}: give the out_dir of a finetune_policy.py run")
+        raise FileNotFoundError(f"no log.csv in {run}: give the out_dir of an svae-finetune run")
     with path.open() as f:
         return [{k: float(v) if v else float("nan") for k, v in row.items()} for row in csv.DictReader(f)]
 
@@ -31,17 +31,14 @@ def plot_runs(runs: dict[str, list[dict[str, float]]], out: Path, max_frames: fl
     """The curves of ``runs`` (label -> log rows) up to ``max_frames`` million frames, to ``out``."""
     panels = [("batch_reward", "batch reward (per step)"),
               ("falls_per_kframe", "falls (and min_reward ends) per 1000 frames"),
-              ("score", "selection score (mean action, no assist)")]
-    if any("root_assist_scale" in row for rows in runs.values() for row in rows):
-        panels.append(("root_assist_scale", "root assist scale (training episodes)"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(13 if len(panels) == 3 else 17, 3.6 + 0.25 * len(runs)))
+              ("score", "selection score (mean action)")]
+    fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.6 + 0.25 * len(runs)))
     for label, rows in runs.items():
         rows = [r for r in rows[1:] if r["frames"] <= max_frames * 1e6]
         frames = [r["frames"] / 1e6 for r in rows]
         series = {"batch_reward": [r["batch_reward"] for r in rows],
                   "falls_per_kframe": [1000 * r["falls"] / (r["frames"] / r["iteration"]) for r in rows],
-                  "score": [r["score"] for r in rows],
-                  "root_assist_scale": [r.get("root_assist_scale", 0.0) for r in rows]}
+                  "score": [r["score"] for r in rows]}
         for ax, (key, _) in zip(axes, panels):
             xs, ys = zip(*[(x, y) for x, y in zip(frames, series[key]) if y == y]) if key == "score" else (
                 frames, series[key])
@@ -62,7 +59,7 @@ def plot_runs(runs: dict[str, list[dict[str, float]]], out: Path, max_frames: fl
 
 def main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="run folders (finetune_policy.py --out_dir)")
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (svae-finetune --out_dir)")
     parser.add_argument("--labels", nargs="+", default=None, help="one legend label per run (default: folder names)")
     parser.add_argument("--out", type=Path, required=True, help="image to write (.png)")
     parser.add_argument("--max_frames", type=float, default=float("inf"),

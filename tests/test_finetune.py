@@ -16,7 +16,6 @@ from mjhumanoid.experts.zoo import load_finetuned
 from svae_torchrl.checkpoint import save_checkpoint
 from svae_torchrl.rl.ppo import (
     EXPLORATORY,
-    PRECISIONS,
     ExplorationGate,
     FinetuneConfig,
     _collector,
@@ -72,10 +71,11 @@ def test_advantage_is_normalised_over_exploratory_steps_and_clipped():
 
 
 def test_missing_finetuned_weights_say_how_to_make_them(tmp_path):
-    with pytest.raises(FileNotFoundError, match="finetune_policy.py"):
+    with pytest.raises(FileNotFoundError, match="svae-finetune"):
         load_finetuned("jump", path=tmp_path / "jump.pt")
 
 
+@pytest.mark.slow
 def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path):
     config = FinetuneConfig(skill="walk", iterations=3, frames_per_batch=256, workers=2, envs_per_worker=4, epochs=1,
                             critic_epochs=2, minibatch=64,
@@ -115,6 +115,7 @@ def test_ppo_iterations_on_real_episodes_move_the_actor_and_its_workers(tmp_path
         assert torch.equal(best.hidden0.weight, tuned.hidden0.weight)
 
 
+@pytest.mark.slow
 def test_a_stopped_run_resumes_from_its_checkpoint_and_refuses_other_settings(tmp_path):
     def config(**kw):
         return FinetuneConfig(**{**dict(skill="walk", iterations=2, frames_per_batch=128, workers=1,
@@ -154,12 +155,22 @@ def test_a_stopped_run_resumes_from_its_checkpoint_and_refuses_other_settings(tm
     # must say so, not take today's default.
     resumed["config"].pop("critic_epochs")
     resumed["config"]["epochs"] = 2
+    # Written, too, while the config had the options since retired, each off: they are dropped.
+    resumed["config"].update(precision="float32", root_assist=0.0, root_assist_iterations=0,
+                             root_assist_max_falls=0.0, root_assist_position=True)
+    resumed["assist_steps"] = 0
     save_checkpoint(tmp_path / "checkpoint.pt", resumed)
     assert FinetuneConfig.critic_epochs != 2
     with pytest.raises(ValueError, match="critic_epochs=2"):
         finetune(config(iterations=4, epochs=2, resume=True))
     finetune(config(iterations=4, epochs=2, critic_epochs=2, resume=True))
-    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["iteration"] == 4
+    resumed = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert resumed["iteration"] == 4 and "precision" not in resumed["config"]
+    # A run that had a retired option on cannot go on without it: its resume is refused, naming the option.
+    for name, value in (("precision", "bfloat16"), ("root_assist", 0.5), ("root_assist_position", False)):
+        save_checkpoint(tmp_path / "checkpoint.pt", {**resumed, "config": {**resumed["config"], name: value}})
+        with pytest.raises(ValueError, match=f"{name}={value!r}, an option that has been retired"):
+            finetune(config(iterations=4, epochs=2, critic_epochs=2, resume=True))
 
 
 def _small_config(tmp_path, **kw) -> FinetuneConfig:
@@ -169,6 +180,7 @@ def _small_config(tmp_path, **kw) -> FinetuneConfig:
                                     out_dir=str(tmp_path), progress=False), **kw})
 
 
+@pytest.mark.slow
 def test_ray_actors_collect_the_process_workers_batches_and_receive_every_update(tmp_path, local_ray):
     """The ray backend (two Ray actors of a local Ray on 127.0.0.1) plays the process backend's episodes with its
     seeds: the first batch is the same bit for bit; after the learner's weights change and
@@ -208,6 +220,7 @@ def test_ray_actors_collect_the_process_workers_batches_and_receive_every_update
                                torch.unique(want[traj][worker], return_inverse=True)[1])
 
 
+@pytest.mark.slow
 def test_a_ray_backend_run_logs_no_policy_lag_and_resumes_on_processes(tmp_path, local_ray):
     """Two PPO iterations with Ray actors as the workers: every batch acted with the learner's weights of its
     time (the actor moved in iteration 1 and iteration 2's batch shows it); the run resumes on the process
@@ -224,24 +237,6 @@ def test_a_ray_backend_run_logs_no_policy_lag_and_resumes_on_processes(tmp_path,
         rows = list(csv.DictReader(f))
     assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3] and float(rows[3]["policy_lag"]) == 0.0
     assert json.loads((tmp_path / "card.json").read_text())["resumed"] == 1
-
-
-def test_bfloat16_updates_compute_the_float32_losses_to_rounding(tmp_path):
-    """The same seeded batches under --precision bfloat16: the critic's loss of the critic-only iteration 1 is the
-    float32 run's to within bf16 rounding (but not bit-equal: autocast did run); the actor moves in 2, which
-    iteration 3's workers act on."""
-    logs = {}
-    for precision in PRECISIONS:
-        out = tmp_path / precision
-        finetune(_small_config(out, workers=1, iterations=3, critic_warmup=1, precision=precision,
-                               eval_interval=1000))
-        with (out / "log.csv").open() as f:
-            logs[precision] = list(csv.DictReader(f))
-    first = {p: float(rows[1]["loss_critic"]) for p, rows in logs.items()}
-    assert first["bfloat16"] != first["float32"]
-    assert first["bfloat16"] == pytest.approx(first["float32"], rel=0.02)
-    assert np.isfinite(float(logs["bfloat16"][2]["loss_objective"]))
-    assert float(logs["bfloat16"][3]["drift_from_pretrained"]) > 1e-4
 
 
 def test_init_actor_and_critic_load_state_dict_files_into_the_networks_init_from_builds(tmp_path):
@@ -263,64 +258,7 @@ def test_init_actor_and_critic_load_state_dict_files_into_the_networks_init_from
         initial_networks(FinetuneConfig(skill="backflip", init_actor=str(tmp_path / "critic.pt")))
 
 
-def _assist_curriculum(tmp_path, **kw) -> FinetuneConfig:
-    """Spin's residual tracker under the root assist, 1 -> 0.5 -> 0 over three short iterations, two workers."""
-    return FinetuneConfig(**{**dict(skill="spin", init_from="residual:spinkick", iterations=3, frames_per_batch=128,
-                                    workers=2, envs_per_worker=4, epochs=1, critic_epochs=1, minibatch=64,
-                                    critic_warmup=1, eval_interval=3, eval_seconds=0.3, eval_random_starts=1,
-                                    root_assist=1.0, root_assist_iterations=2, out_dir=str(tmp_path),
-                                    progress=False), **kw})
-
-
-def _assert_the_envs_applied_the_curriculum(run) -> None:
-    """The run's log: iterations 1-3 had the scales 1, 0.5, 0, and the envs applied them (the batch's force)."""
-    with (run / "log.csv").open() as f:
-        rows = list(csv.DictReader(f))[1:]
-    assert [float(r["root_assist_scale"]) for r in rows] == [1.0, 0.5, 0.0]
-    forces = [float(r["root_assist_force"]) for r in rows]
-    # At half the gains the root strays further, so the force does not halve (tests/test_root_assist.py checks
-    # the scale itself); at 0 there is none.
-    assert forces[0] > 20.0 and forces[1] > 20.0 and forces[2] == 0.0
-
-
-def test_an_assist_curriculum_reaches_every_worker_and_falls_to_no_assist(tmp_path):
-    """Iteration 1's episodes have the root assist at the full scale, iteration 2's at half, iteration 3's none:
-    the scale reaches the workers with the weights, and the env applies it (the force the batch records)."""
-    config = _assist_curriculum(tmp_path)
-    assert [config.root_assist_scale(steps) for steps in (0, 1, 2, 3)] == [1.0, 0.5, 0.0, 0.0]
-    finetune(config)
-    _assert_the_envs_applied_the_curriculum(tmp_path)
-    card = json.loads((tmp_path / "card.json").read_text())
-    assert card["config"]["root_assist"] == 1.0 and "--root_assist 1.0" in card["command"]
-    with pytest.raises(ValueError, match="root_assist_iterations"):
-        FinetuneConfig(skill="spin", init_from="residual:spinkick", root_assist=0.5)
-    with pytest.raises(ValueError, match="set root_assist"):
-        FinetuneConfig(skill="spin", init_from="residual:spinkick", root_assist_iterations=10)
-    # Adaptive: a step only after an iteration that fell at most root_assist_max_falls times per 1000 frames.
-    # At a hundredth of the assist the tracker falls as without one (within about a second), so it never steps.
-    held = finetune(dataclasses.replace(config, root_assist=0.01, root_assist_max_falls=1.0, iterations=2,
-                                        eval_interval=2, out_dir=str(tmp_path / "held")))
-    with (tmp_path / "held" / "log.csv").open() as f:
-        rows = list(csv.DictReader(f))[1:]
-    assert [float(r["root_assist_scale"]) for r in rows] == [pytest.approx(0.01, abs=1e-12)] * 2
-    assert all(1000 * int(r["falls"]) / 128 > 1.0 for r in rows) and held.card is not None
-    # Orientation only: no force on the root, a torque toward the clip's orientation.
-    finetune(dataclasses.replace(config, root_assist_position=False, iterations=1, eval_interval=1,
-                                 out_dir=str(tmp_path / "turn")))
-    with (tmp_path / "turn" / "log.csv").open() as f:
-        turned = list(csv.DictReader(f))[1]
-    assert float(turned["root_assist_force"]) == 0.0 and float(turned["root_assist_torque"]) > 1.0
-
-
-def test_ray_actors_receive_the_assist_scale_with_the_weights(tmp_path, local_ray):
-    """The curriculum above with Ray actors as the workers (a local Ray on 127.0.0.1): the scale buffer travels
-    with the weights through the Ray weight sync, so each iteration's episodes have the scale the schedule says,
-    and the envs apply it."""
-    pytest.importorskip("ray")
-    finetune(_assist_curriculum(tmp_path, backend="ray"))
-    _assert_the_envs_applied_the_curriculum(tmp_path)
-
-
+@pytest.mark.slow
 def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_path):
     actor, _ = initial_networks(FinetuneConfig(skill="walk"))
     with torch.no_grad():
@@ -351,7 +289,7 @@ def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_p
     assert all(torch.equal(value, old["policy"][key]) for key, value in last.state_dict().items())
     # A checkpoint written before the digest and the starting actor were kept resumes from the file.
     assert old["init_digests"] == {"init_actor_sha256": loaded}
-    del old["init_digests"], old["pretrained"], old["assist_steps"]
+    del old["init_digests"], old["pretrained"]
     save_checkpoint(run / "checkpoint.pt", old)
     finetune(config(iterations=2, resume=True))
     init.unlink()  # the file the run started from is gone: the checkpoint holds the weights and the digest
@@ -370,6 +308,7 @@ def test_init_files_are_hashed_when_loaded_and_a_resume_needs_them_no_more(tmp_p
         finetune(config(out_dir=str(tmp_path / "fresh")))
 
 
+@pytest.mark.slow
 def test_min_reward_ends_training_episodes_of_a_clip_without_fall_contacts(tmp_path):
     """Roll's fall contacts are off, so its training episodes end only at the time limit; with min_reward the
     residual tracker's lost rolls end them, counted as falls, and the card records the setting."""
@@ -387,6 +326,7 @@ def test_min_reward_ends_training_episodes_of_a_clip_without_fall_contacts(tmp_p
         dataclasses.replace(config, min_reward=1.0)
 
 
+@pytest.mark.slow
 def test_a_start_band_trains_on_its_starts_and_the_card_records_it(tmp_path):
     """Every training episode started in backflip's take-off band (share 1), from which DeepMimic's actor falls
     0.5-0.6 s later: each of the 4 rows falls at least twice in its 64 steps (2.1 s). The card records the band."""
@@ -404,6 +344,7 @@ def test_a_start_band_trains_on_its_starts_and_the_card_records_it(tmp_path):
         dataclasses.replace(config, start_band=(0.39, 0.33, 1.0))
 
 
+@pytest.mark.slow
 def test_select_from_keeps_a_later_actor_that_scores_below_the_starting_one(tmp_path):
     """An actor lr of 1e-2 wrecks walk's actor in one step, so its evaluation scores below the pre-trained
     actor's; with select_from 2 that iteration is still the one selected (the rule without it keeps iteration 0)."""

@@ -1,24 +1,28 @@
-"""PPO imitation policies in mjhumanoid with TorchRL: DeepMimic's pre-trained actors fine-tuned, or new ones.
+"""PPO fine-tuning of the humanoid's imitation experts in mjhumanoid, with TorchRL: DeepMimic's pre-trained actors
+continued under MuJoCo's contacts, or new ones.
 
-DeepMimic's actors were trained in Bullet; under MuJoCo's contacts the walking policy drifts to the left (45
-degrees of heading in 10 s) and keeps 87% of pybullet's reward, as the reward's world-frame root and end-effector
-terms decay. This module continues DeepMimic's own PPO in mjhumanoid, from the pre-trained actor and critic:
+DeepMimic's actors were trained in Bullet; under MuJoCo's contacts they drift off the clip (the walk loses
+heading) and keep less of the reward, as its world-frame root and end-effector terms decay (the figures are in
+docs/training-experts.md). This module continues DeepMimic's own PPO in mjhumanoid, from the pre-trained actor
+and critic. Where each value of the recipe comes from:
 
-- episodes under RSI from a ``MultiSyncCollector`` whose workers each step ``envs_per_worker`` humanoids as one
-  batched env (:func:`svae_torchrl.rl.envs.make_batched_env`, the actor's forward batched over them), each worker
-  playing its own seeded episodes; with ``backend="ray"`` the workers are Ray actors (TorchRL's
-  ``Collector(backend="ray")``, weights sent by its ``RayWeightSyncScheme``) with the same episodes and seeds, so
-  the batches are the process workers' (tested);
-- DeepMimic's exploration: at each step, with probability ``exploration_rate`` (0.2, DeepMimic's rate at the
-  end of its annealing, which the shipped policies were last trained under), an action sampled from a Gaussian
-  around the actor's mean with the fixed std ``0.05 a_norm.std`` (:data:`mjhumanoid.experts.EXPLORATION_NOISE`),
-  else the mean itself; discount 0.95 and GAE lambda 0.95;
-- TorchRL's ``GAE`` and ``ClipPPOLoss`` (ratio clip 0.2); as in DeepMimic the actor's minibatches are drawn from
-  the exploratory steps only, with their advantages normalised over those steps and clipped to 4 standard
-  deviations, and the critic's from all steps;
-- unlike DeepMimic (momentum SGD at 2.5e-6 / 0.01, one epoch, actor weight decay), Adam at 1e-5 / 1e-4 for
-  4 epochs (``critic_epochs`` sets the critic's apart), with a few iterations that fit only the critic to the
-  new dynamics before the actor moves; ``precision`` may run the update's matrix products in bfloat16.
+- DeepMimic's agent file (``ct_agent_humanoid_ppo.txt``): batches of 4096 steps (``BatchSize``) in minibatches of
+  256 (``MiniBatchSize``), ratio clip 0.2 (``RatioClip``), discount 0.95 (``Discount``), GAE lambda 0.95
+  (``TDLambda``), advantages normalised over the exploratory steps and clipped to 4 standard deviations
+  (``NormAdvClip``). Its exploration: at each step, with probability ``exploration_rate`` (0.2, its
+  ``ExpParamsEnd`` rate: the end of its annealing, which the shipped policies were last trained under), an action
+  sampled from a Gaussian around the actor's mean with the fixed std ``0.05 a_norm.std`` (its ``Noise``,
+  :data:`mjhumanoid.experts.EXPLORATION_NOISE`), else the mean itself; the actor's minibatches are drawn from the
+  exploratory steps only, the critic's from all steps. Its episodes: RSI, ended by a fall, and, for a clip that
+  does not loop (kick), where the clip ends.
+- Ours: Adam at 1e-5 (actor) / 1e-4 (critic) for 4 epochs (``critic_epochs`` sets the critic's apart), where
+  DeepMimic has momentum SGD at 2.5e-6 / 0.01, one epoch and actor weight decay, and a few iterations
+  (``critic_warmup``) that fit only the critic to the new dynamics before the actor moves.
+- TorchRL's: ``GAE`` and ``ClipPPOLoss``, and the collector: a ``MultiSyncCollector`` whose workers each step
+  ``envs_per_worker`` humanoids as one batched env (:func:`svae_torchrl.rl.envs.make_batched_env`, the actor's
+  forward batched over them), each worker playing its own seeded episodes; with ``backend="ray"`` the workers are
+  Ray actors (TorchRL's ``Collector(backend="ray")``, weights sent by its ``RayWeightSyncScheme``) with the same
+  episodes and seeds, so the batches are the process workers' (tested).
 
 ``init_from`` says where the actor and critic start: ``"deepmimic"`` (the skill's own DeepMimic actor and
 critic), ``"deepmimic:SKILL"`` (another skill's, for a clip DeepMimic ships no policy for), or
@@ -26,17 +30,6 @@ critic), ``"deepmimic:SKILL"`` (another skill's, for a clip DeepMimic ships no p
 plus a correction network that starts at zero, its hidden layers and the critic from SKILL's). ``init_actor`` /
 ``init_critic`` then load state-dict files into those networks (a run's ``best.pt``, a shipped expert's ``.pt``;
 a run's ``checkpoint.pt`` gives its last actor or critic), to continue from a selected actor in a new run.
-Episodes of a clip that does not loop (kick) end where the clip ends, as in DeepMimic.
-
-``root_assist`` > 0 trains under an assist curriculum: the training episodes' root is pulled toward the clip's
-by the labelled root assist (:mod:`mjhumanoid.root_assist`), its wrench scaled by ``root_assist`` in the first
-iteration and falling linearly to 0 in ``root_assist_iterations`` steps, one per iteration (then none), so the
-actor first learns the motion held up and then its own balance (``root_assist_position`` false: the assist only
-turns the root toward the clip's orientation, and leaves the actor to move it). With ``root_assist_max_falls``
-the curriculum adapts: an iteration takes its step only if its episodes fell at most that often per 1000 frames,
-so the assist is held where the actor cannot yet do without it. The scale rides with the actions
-(``keys.ROOT_ASSIST_SCALE``, from a buffer of the collectors' policy, so every worker gets it with the weights).
-Evaluations, and so the selection, never have the assist.
 
 ``min_reward`` > 0 adds an early termination on tracking failure to the training episodes: one ends, as a fall
 does, at a step whose imitation reward is below it (:class:`~mjhumanoid.vector.VectorImitation`), and the log's
@@ -109,7 +102,7 @@ from svae_torchrl.rl.envs import check_start_band, make_worker_env
 from svae_torchrl.rl.ray_backend import BACKENDS, UNBOUNDED_FRAMES, ray_init_config
 from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json, sha256_of
 
-__all__ = ["EXPLORATORY", "AssistSchedule", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead",
+__all__ = ["EXPLORATORY", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead",
            "SeededWorkerCollector", "evaluate_policy", "finetune", "initial_networks", "make_actor", "make_critic"]
 
 EXPLORATORY = "exploratory"  # bool [..., 1]: the step's action was sampled, not the mean
@@ -118,22 +111,22 @@ _EVAL_STREAM = 7  # seed stream of the evaluation start times
 _EPISODES_PER_WORKER = 1_000_000  # length of each worker's episode schedule: far more than any run plays
 
 Backend = Annotated[str, one_of(BACKENDS, "backend")]
-#: Number formats of the update's matrix products: bfloat16 runs them under CPU autocast (AMX where the CPU has
-#: it); parameters, optimiser state and log-probabilities stay float32.
-PRECISIONS = ("float32", "bfloat16")
-Precision = Annotated[str, one_of(PRECISIONS, "precision")]
+
+
+# The config ------------------------------------------------------------------------------------------------------
 
 
 @dataclass
 class FinetuneConfig:
-    """Settings of one fine-tuning run: DeepMimic's (ct_agent_humanoid_ppo.txt) for the batch, minibatch, clip,
-    discount, lambda, exploration and advantage clip; the optimiser's are ours (see the module doc)."""
+    """Settings of one fine-tuning run, each a ``svae-finetune`` flag: DeepMimic's (ct_agent_humanoid_ppo.txt) for
+    the batch, minibatch, clip, discount, lambda, exploration and advantage clip; the optimiser's are ours (see
+    the module doc)."""
 
-    skill: str = "walk"
+    skill: str = "walk"  # the clip to imitate (a name of mjhumanoid.catalogue)
     init_from: str = "deepmimic"  # "deepmimic", "deepmimic:SKILL" or "residual:SKILL" (see the module doc)
     init_actor: str = ""  # a state-dict file loaded into init_from's actor (a run's best.pt); empty: none
     init_critic: str = ""  # the same for its critic (a run's checkpoint.pt: its last critic)
-    iterations: PositiveInt = 40
+    iterations: PositiveInt = 40  # PPO iterations: each collects one batch and updates on it
     frames_per_batch: PositiveInt = 4096  # DeepMimic's BatchSize
     workers: PositiveInt = 2  # collector workers (processes, or Ray actors)
     backend: Backend = "process"  # process (local worker processes) or ray (Ray actors; pip install ray==2.60.0)
@@ -142,7 +135,6 @@ class FinetuneConfig:
     envs_per_worker: PositiveInt = 16  # humanoids each worker steps together (one batched env)
     epochs: PositiveInt = 4  # the actor's passes over each batch
     critic_epochs: PositiveInt = 4  # the critic's
-    precision: Precision = "float32"  # of the update's matrix products: float32 or bfloat16 (CPU autocast)
     minibatch: PositiveInt = 256  # DeepMimic's MiniBatchSize
     actor_lr: NonNegativeFloat = 1e-5  # Adam
     critic_lr: NonNegativeFloat = 1e-4  # Adam
@@ -153,11 +145,6 @@ class FinetuneConfig:
     noise: PositiveFloat = EXPLORATION_NOISE  # exploration std in units of a_norm.std
     exploration_rate: float = 0.2  # DeepMimic's ExpParamsEnd Rate: fraction of steps that explore
     advantage_clip: float = 4.0  # DeepMimic's NormAdvClip, in standard deviations
-    root_assist: NonNegativeFloat = 0.0  # scale of the root assist in the first iteration's episodes (0: none)
-    root_assist_iterations: NonNegativeInt = 0  # steps in which that scale falls linearly to 0, one per iteration
-    root_assist_max_falls: NonNegativeFloat = 0.0  # > 0: only iterations with at most these falls per 1000
-    # frames take a step (an adaptive curriculum)
-    root_assist_position: bool = True  # the assist pulls the root's position too (false: its orientation only)
     time_limit: PositiveFloat = 10.0  # s per training episode
     min_reward: NonNegativeFloat = 0.0  # > 0: a training episode also ends, as a fall, at a step rewarded less
     start_band: tuple[float, ...] = ()  # LO,HI,SHARE: that share of training episodes starts at a phase in [LO, HI]
@@ -165,11 +152,11 @@ class FinetuneConfig:
     eval_seconds: PositiveFloat = 10.0  # s per evaluation run
     eval_random_starts: PositiveInt = 6  # seeded clip times evaluated besides phase 0: the selection score
     select_from: NonNegativeInt = 0  # first iteration whose actor may be selected (0: the starting actor too)
-    seed: NonNegativeInt = 0
-    out_dir: str = "runs/finetune"
+    seed: NonNegativeInt = 0  # of the learner's minibatches, the workers' episodes and exploration, the eval starts
+    out_dir: str = "runs/finetune"  # where the run writes best.pt, last.pt, log.csv, card.json and checkpoint.pt
     checkpoint_interval: PositiveInt = 10  # iterations between checkpoints (and at the last one)
     resume: bool = False  # continue from out_dir/checkpoint.pt
-    progress: bool = True
+    progress: bool = True  # show a progress bar
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -195,77 +182,9 @@ class FinetuneConfig:
                              "could be selected")
         if not 0 < self.exploration_rate <= 1:
             raise ValueError(f"exploration_rate must be in (0, 1], got {self.exploration_rate}")
-        if self.root_assist > 0 and self.root_assist_iterations == 0:
-            raise ValueError("root_assist needs root_assist_iterations >= 1 to fall to 0 over: a policy trained "
-                             "under a constant assist would need it to stand")
-        if self.root_assist == 0 and (self.root_assist_iterations or self.root_assist_max_falls
-                                      or not self.root_assist_position):
-            raise ValueError("root_assist_iterations, root_assist_max_falls and root_assist_position shape the "
-                             "assist curriculum: set root_assist (its first scale) too")
-
-    def root_assist_scale(self, steps: int) -> float:
-        """The root assist's scale after ``steps`` steps of the curriculum: ``root_assist`` at 0, 0 from
-        ``root_assist_iterations`` on."""
-        if self.root_assist == 0:
-            return 0.0
-        return self.root_assist * max(0.0, 1.0 - steps / self.root_assist_iterations)
-
-    def root_assist_takes_step(self, falls_per_kframe: float) -> bool:
-        """Whether an iteration whose episodes fell ``falls_per_kframe`` times per 1000 frames takes a step."""
-        return self.root_assist_max_falls == 0 or falls_per_kframe <= self.root_assist_max_falls
 
 
-@dataclass
-class FinetuneResult:
-    """What :func:`finetune` did: evaluations by iteration (0 = the pre-trained actor) and the files written."""
-
-    evaluations: dict[int, dict[str, float]] = field(default_factory=dict)
-    best_iteration: int = 0
-    best_weights: Path | None = None
-    last_weights: Path | None = None
-    card: Path | None = None
-
-
-class GaussianHead(nn.Module):
-    """DeepMimic's stochastic policy: ``(loc, scale)`` = (the actor's mean action, a fixed per-dim std)."""
-
-    scale: Tensor
-
-    def __init__(self, policy: DeepMimicPolicy, noise: float = EXPLORATION_NOISE) -> None:
-        super().__init__()
-        self.policy = policy
-        self.register_buffer("scale", noise * policy.action_std.detach().clone())
-
-    def forward(self, state: Tensor) -> tuple[Tensor, Tensor]:
-        loc = self.policy(state)
-        return loc, self.scale.expand_as(loc)
-
-
-class ExplorationGate(nn.Module):
-    """DeepMimic's exploration rate: keeps the sampled action with probability ``rate``, else takes the mean,
-    and says which it did (``EXPLORATORY``)."""
-
-    def __init__(self, rate: float) -> None:
-        super().__init__()
-        self.rate = float(rate)
-
-    def forward(self, loc: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
-        explore = torch.rand(loc.shape[:-1] + (1,), device=loc.device) < self.rate
-        return torch.where(explore, action, loc), explore
-
-
-class AssistSchedule(nn.Module):
-    """Writes the root assist's current scale (a buffer, so that the collectors' weight sync carries it to every
-    worker) beside each action, for the env to apply."""
-
-    scale: Tensor
-
-    def __init__(self, scale: float) -> None:
-        super().__init__()
-        self.register_buffer("scale", torch.tensor([float(scale)], dtype=torch.float64))  # the env's precision
-
-    def forward(self, loc: Tensor) -> Tensor:
-        return self.scale.expand(loc.shape[:-1] + (1,))
+# The networks: the actor and critic init_from names, the actor's Gaussian, DeepMimic's exploration ----------------
 
 
 def _check_init_files(config: FinetuneConfig) -> None:
@@ -306,6 +225,21 @@ def initial_networks(config: FinetuneConfig, *, load_files: bool = True) -> tupl
     return actor, critic
 
 
+class GaussianHead(nn.Module):
+    """DeepMimic's stochastic policy: ``(loc, scale)`` = (the actor's mean action, a fixed per-dim std)."""
+
+    scale: Tensor
+
+    def __init__(self, policy: DeepMimicPolicy, noise: float = EXPLORATION_NOISE) -> None:
+        super().__init__()
+        self.policy = policy
+        self.register_buffer("scale", noise * policy.action_std.detach().clone())
+
+    def forward(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        loc = self.policy(state)
+        return loc, self.scale.expand_as(loc)
+
+
 def make_actor(policy: DeepMimicPolicy, noise: float = EXPLORATION_NOISE) -> ProbabilisticActor:
     """The TorchRL actor: samples ``"action"`` ~ N(policy(state), (noise a_norm.std)^2) and its log-prob."""
     head = TensorDictModule(GaussianHead(policy, noise), in_keys=[keys.STATE], out_keys=["loc", "scale"])
@@ -316,6 +250,157 @@ def make_actor(policy: DeepMimicPolicy, noise: float = EXPLORATION_NOISE) -> Pro
 def make_critic(critic: DeepMimicCritic) -> ValueOperator:
     """The TorchRL value network: writes ``"state_value"`` from ``"state"``."""
     return ValueOperator(critic, in_keys=[keys.STATE])
+
+
+class ExplorationGate(nn.Module):
+    """DeepMimic's exploration rate: keeps the sampled action with probability ``rate``, else takes the mean,
+    and says which it did (``EXPLORATORY``)."""
+
+    def __init__(self, rate: float) -> None:
+        super().__init__()
+        self.rate = float(rate)
+
+    def forward(self, loc: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        explore = torch.rand(loc.shape[:-1] + (1,), device=loc.device) < self.rate
+        return torch.where(explore, action, loc), explore
+
+
+# The collector: seeded workers playing their own episodes, acting with the learner's weights ----------------------
+
+
+class SeededWorkerCollector(Collector):
+    """A Ray actor's collector, seeded as TorchRL seeds a process worker: its env, then torch's and numpy's global
+    generators (the exploration draws from torch's), then a reset, so its batches are the process worker's."""
+
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        out = super().set_seed(seed, static_seed=static_seed)
+        torch.manual_seed(seed)
+        np.random.seed(seed)
+        self.reset()
+        return out
+
+
+def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: int) -> MultiSyncCollector | Collector:
+    """Workers playing episodes of their own id shards (processes, or Ray actors), acting with ``actor`` through
+    DeepMimic's exploration gate; each resume (``generation``) moves to unplayed ids. A batch is [workers,
+    envs_per_worker, steps] whatever the backend."""
+    gate = TensorDictModule(ExplorationGate(config.exploration_rate), in_keys=["loc", keys.ACTION],
+                            out_keys=[keys.ACTION, EXPLORATORY])
+    w, first = config.workers, generation * config.workers * _EPISODES_PER_WORKER
+    env_fns = [functools.partial(make_worker_env, config.skill, num_envs=config.envs_per_worker, seed=config.seed,
+                                 rsi=True, time_limit=config.time_limit, end_with_clip=True,
+                                 min_reward=config.min_reward, start_band=config.start_band or None,
+                                 episode_ids=range(first + i, first + w * _EPISODES_PER_WORKER, w)) for i in range(w)]
+    policy = TensorDictSequential(actor, gate)
+    if config.backend == "ray":
+        # sync: one batch from every actor per iteration, stacked; between iterations no actor is collecting, so
+        # update_policy_weights_() reaches every one before the next batch starts.
+        collector = Collector(env_fns, policy, backend="ray", num_collectors=w, sync=True,
+                              frames_per_batch=config.frames_per_batch, total_frames=UNBOUNDED_FRAMES,
+                              weight_sync_schemes={"policy": RayWeightSyncScheme()}, backend_options={
+                                  "ray_init_config": ray_init_config(config.ray_address or None, num_cpus=w),
+                                  "remote_configs": {"num_cpus": 1}, "collector_class": SeededWorkerCollector,
+                                  "collector_kwargs": {"auto_register_policy_transforms": False}})
+        collector.update_policy_weights_()  # joins the actors to the weight sync, which sends the weights
+    else:
+        # num_threads: TorchRL would leave this process one thread per core not taken by a worker (one, on two
+        # cores), but the update runs while the workers wait, so it keeps all of torch's threads
+        collector = MultiSyncCollector(env_fns, policy, frames_per_batch=config.frames_per_batch, total_frames=-1,
+                                       cat_results="stack", auto_register_policy_transforms=False,
+                                       num_threads=torch.get_num_threads(),
+                                       # workers see new weights only at update_policy_weights_(), never mid-step
+                                       weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
+    collector.set_seed(config.seed + generation)
+    return collector
+
+
+def _policy_lag(batch: TensorDictBase, policy: nn.Module) -> float:
+    """Largest gap between the mean actions the workers took at the first and last step of a batch [workers,
+    envs, steps] and the learner's ``policy`` at the same states, computed as a worker did (one forward over its
+    envs' rows), so that it is 0 exactly when they acted with the learner's weights (a forward over other rows
+    rounds differently). Weights change only between batches, so those steps stand for the batch."""
+    states, loc = batch[keys.STATE], batch["loc"]
+    return max(float((loc[w, :, t] - policy(states[w, :, t])).abs().max())
+               for w in range(batch.shape[0]) for t in {0, batch.shape[-1] - 1})
+
+
+# The update: GAE, advantages normalised and clipped, the clipped PPO loss on the exploratory steps, the critic's --
+
+
+def _objectives(config: FinetuneConfig, actor: ProbabilisticActor, value: ValueOperator) -> tuple[GAE, ClipPPOLoss]:
+    """TorchRL's GAE (``gamma``, ``lmbda``; not normalised there: :func:`_normalise_advantage` does it as DeepMimic
+    does) and clipped PPO loss (``clip_epsilon``, no entropy bonus, an L2 critic loss)."""
+    advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=value, average_gae=False)
+    # critic_coeff=None: the forward pass gives the actor's clipped objective only; the critic loss is taken
+    # separately (loss_critic), on other minibatches.
+    loss_fn = ClipPPOLoss(actor, value, clip_epsilon=config.clip_epsilon, entropy_bonus=False,
+                          loss_critic_type="l2", critic_coeff=None)
+    return advantage, loss_fn
+
+
+def _advantages(batch: TensorDictBase, advantage: GAE, clip: float) -> TensorDictBase:
+    """The batch flattened to its steps, with GAE's advantages and value targets, the advantages normalised and
+    clipped (:func:`_normalise_advantage`)."""
+    with torch.no_grad():
+        advantage(batch)
+    flat = batch.reshape(-1)
+    _normalise_advantage(flat, clip)
+    return flat
+
+
+def _normalise_advantage(batch: TensorDictBase, clip: float) -> None:
+    """DeepMimic's advantage normalisation: by the mean and std over the exploratory steps, clipped to +-clip."""
+    adv = batch["advantage"]
+    explored = batch[EXPLORATORY].reshape(adv.shape)
+    sample = adv[explored] if bool(explored.any()) else adv
+    batch["advantage"] = ((adv - sample.mean()) / sample.std().clamp(min=1e-8)).clamp(-clip, clip)
+
+
+def _critic_pass(flat: TensorDictBase, loss_fn: ClipPPOLoss, critic_opt: torch.optim.Optimizer,
+                 minibatch: int) -> list[tuple[float, float]]:
+    """One epoch of the critic over minibatches of every step: (loss, explained variance) of each step taken."""
+    steps = []
+    for idx in torch.randperm(len(flat)).split(minibatch):
+        loss, _, variance = loss_fn.loss_critic(flat[idx])
+        critic_opt.zero_grad()
+        loss.mean().backward()
+        critic_opt.step()
+        steps.append((loss.mean().item(), float(variance.mean()) if variance is not None else float("nan")))
+    return steps
+
+
+def _actor_pass(flat: TensorDictBase, explored: Tensor, loss_fn: ClipPPOLoss, actor_opt: torch.optim.Optimizer,
+                minibatch: int) -> list[float]:
+    """One epoch of the actor over minibatches of the ``explored`` steps only, as in DeepMimic: the clipped PPO
+    objective of each step taken."""
+    objectives = []
+    for idx in explored[torch.randperm(len(explored))].split(minibatch):
+        objective = loss_fn(flat[idx])["loss_objective"]
+        actor_opt.zero_grad()
+        objective.backward()
+        actor_opt.step()
+        objectives.append(objective.item())
+    return objectives
+
+
+def _update(flat: TensorDictBase, loss_fn: ClipPPOLoss, actor_opt: torch.optim.Optimizer,
+            critic_opt: torch.optim.Optimizer, config: FinetuneConfig, *, actor_moves: bool) -> dict[str, float]:
+    """The PPO update on a batch's steps: each epoch the critic's pass (``critic_epochs`` of them), then, where
+    ``actor_moves`` (past ``critic_warmup``), the actor's (``epochs``). Its columns of the log."""
+    explored = torch.nonzero(flat[EXPLORATORY].reshape(-1)).reshape(-1)
+    critic_steps, objectives = [], []
+    for epoch in range(max(config.epochs, config.critic_epochs)):
+        if epoch < config.critic_epochs:
+            critic_steps += _critic_pass(flat, loss_fn, critic_opt, config.minibatch)
+        if actor_moves and epoch < config.epochs:
+            objectives += _actor_pass(flat, explored, loss_fn, actor_opt, config.minibatch)
+    return {"loss_objective": float(np.mean(objectives)) if objectives else float("nan"),
+            "loss_critic": float(np.mean([loss for loss, _ in critic_steps])),
+            "explained_variance": float(np.mean([explained for _, explained in critic_steps])),
+            "critic_steps": len(critic_steps), "actor_steps": len(objectives)}
+
+
+# Evaluation and selection: the mean actor from phase 0 and seeded starts; the best mean over those starts ---------
 
 
 def evaluate_policy(policy: DeepMimicPolicy, skill: str, starts: list[float], seconds: float
@@ -342,56 +427,13 @@ def _evaluation(policy: DeepMimicPolicy, config: FinetuneConfig, starts: list[fl
             "min_up": min(up for up, _ in runs[1:])}
 
 
-class SeededWorkerCollector(Collector):
-    """A Ray actor's collector, seeded as TorchRL seeds a process worker: its env, then torch's and numpy's global
-    generators (the exploration draws from torch's), then a reset, so its batches are the process worker's."""
-
-    def set_seed(self, seed: int, static_seed: bool = False) -> int:
-        out = super().set_seed(seed, static_seed=static_seed)
-        torch.manual_seed(seed)
-        np.random.seed(seed)
-        self.reset()
-        return out
+def _selects(config: FinetuneConfig, run: _RunState, iteration: int, score: float) -> bool:
+    """Whether the actor evaluated at ``iteration`` with ``score`` replaces the selected one: a candidate
+    (``select_from`` on) that scores higher, or the first candidate whatever its score."""
+    return iteration >= config.select_from and (score > run.best_score or run.best_iteration < config.select_from)
 
 
-def _collector(config: FinetuneConfig, actor: ProbabilisticActor, generation: int,
-               assist: AssistSchedule | None = None) -> MultiSyncCollector | Collector:
-    """Workers playing episodes of their own id shards (processes, or Ray actors); each resume (``generation``)
-    moves to unplayed ids. A batch is [workers, envs_per_worker, steps] whatever the backend. With ``assist``,
-    the envs have the root assist, scaled as its buffer says."""
-    gate = TensorDictModule(ExplorationGate(config.exploration_rate), in_keys=["loc", keys.ACTION],
-                            out_keys=[keys.ACTION, EXPLORATORY])
-    w, first = config.workers, generation * config.workers * _EPISODES_PER_WORKER
-    env_fns = [functools.partial(make_worker_env, config.skill, num_envs=config.envs_per_worker, seed=config.seed,
-                                 rsi=True, time_limit=config.time_limit, end_with_clip=True,
-                                 min_reward=config.min_reward, start_band=config.start_band or None,
-                                 root_assist=assist is not None and (config.root_assist_position
-                                                                     or {"kp_pos": 0.0, "kd_pos": 0.0}),
-                                 episode_ids=range(first + i, first + w * _EPISODES_PER_WORKER, w)) for i in range(w)]
-    modules = [actor, gate]
-    if assist is not None:
-        modules.append(TensorDictModule(assist, in_keys=["loc"], out_keys=[keys.ROOT_ASSIST_SCALE]))
-    policy = TensorDictSequential(*modules)
-    if config.backend == "ray":
-        # sync: one batch from every actor per iteration, stacked; between iterations no actor is collecting, so
-        # update_policy_weights_() reaches every one before the next batch starts.
-        collector = Collector(env_fns, policy, backend="ray", num_collectors=w, sync=True,
-                              frames_per_batch=config.frames_per_batch, total_frames=UNBOUNDED_FRAMES,
-                              weight_sync_schemes={"policy": RayWeightSyncScheme()}, backend_options={
-                                  "ray_init_config": ray_init_config(config.ray_address or None, num_cpus=w),
-                                  "remote_configs": {"num_cpus": 1}, "collector_class": SeededWorkerCollector,
-                                  "collector_kwargs": {"auto_register_policy_transforms": False}})
-        collector.update_policy_weights_()  # joins the actors to the weight sync, which sends the weights
-    else:
-        # num_threads: TorchRL would leave this process one thread per core not taken by a worker (one, on two
-        # cores), but the update runs while the workers wait, so it keeps all of torch's threads
-        collector = MultiSyncCollector(env_fns, policy, frames_per_batch=config.frames_per_batch, total_frames=-1,
-                                       cat_results="stack", auto_register_policy_transforms=False,
-                                       num_threads=torch.get_num_threads(),
-                                       # workers see new weights only at update_policy_weights_(), never mid-step
-                                       weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
-    collector.set_seed(config.seed + generation)
-    return collector
+# Checkpoint and resume, and the run's files -----------------------------------------------------------------------
 
 
 #: Config fields a resumed run may change: how long it runs, how often it saves, what it shows, and where its
@@ -402,16 +444,17 @@ _RESUMABLE_CHANGES = ("iterations", "checkpoint_interval", "resume", "progress",
 
 #: Fields added since checkpoints were first written, and the value each had then, read off an older config.
 _IMPLIED_BEFORE: dict[str, Callable[[dict], object]] = {"critic_epochs": lambda saved: saved["epochs"],
-                                                        "precision": lambda saved: "float32",
                                                         "init_actor": lambda saved: "",
                                                         "init_critic": lambda saved: "",
-                                                        "root_assist": lambda saved: 0.0,
-                                                        "root_assist_iterations": lambda saved: 0,
-                                                        "root_assist_max_falls": lambda saved: 0.0,
-                                                        "root_assist_position": lambda saved: True,
                                                         "min_reward": lambda saved: 0.0,
                                                         "start_band": lambda saved: (),
                                                         "select_from": lambda saved: 0}
+
+
+#: Fields retired since checkpoints were first written (no shipped expert used them: the bfloat16 update and the
+#: root-assist curriculum), and the value that turned each off: a checkpoint that holds one resumes only there.
+_RETIRED = {"precision": "float32", "root_assist": 0.0, "root_assist_iterations": 0, "root_assist_max_falls": 0.0,
+            "root_assist_position": True}
 
 
 @dataclass
@@ -427,7 +470,21 @@ class _RunState:
     best_iteration: int = 0
     wall_s: float = 0.0  # seconds of training so far, over every start of the run (evaluations included)
     init_digests: dict[str, str] = field(default_factory=dict)  # of the init files, hashed when they were loaded
-    assist_steps: int = 0  # steps the root-assist curriculum has taken
+
+
+def _write_state(path: Path, state: dict) -> None:
+    """A state dict to ``path``, atomically (a reader never sees half a file)."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(path, buffer.getbuffer())
+
+
+def _write_log(path: Path, rows: list[dict]) -> None:
+    fields = list(dict.fromkeys(k for row in rows for k in row))
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy: nn.Module, critic: nn.Module,
@@ -436,19 +493,29 @@ def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy:
     save_checkpoint(path, {"config": asdict(config), "iteration": run.iteration, "generation": run.generation,
                            "best_score": run.best_score, "best_state": run.best_state,
                            "best_iteration": run.best_iteration, "rows": run.rows, "wall_s": run.wall_s,
-                           "init_digests": run.init_digests, "assist_steps": run.assist_steps,
+                           "init_digests": run.init_digests,
                            "evaluations": {str(k): v for k, v in run.evaluations.items()},
                            "policy": policy.state_dict(), "critic": critic.state_dict(),
                            "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
                            "pretrained": pretrained.state_dict(), "rng": global_rng_state()})
 
 
+def _saved_config(path: Path, saved: dict) -> dict:
+    """A checkpoint's config as today's fields: the retired ones dropped where they were off (refused, naming the
+    field, where not), the ones added since filled in with the value they had then."""
+    saved = dict(saved)
+    for name, off in _RETIRED.items():
+        if name in saved and (value := saved.pop(name)) != off:
+            raise ValueError(f"{path} was written with {name}={value!r}, an option that has been retired; resume "
+                             "it with a checkout from before, or start a new --out_dir")
+    return {**{k: implied(saved) for k, implied in _IMPLIED_BEFORE.items() if k not in saved}, **saved}
+
+
 def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Module,
             actor_opt: torch.optim.Optimizer, critic_opt: torch.optim.Optimizer, pretrained: nn.Module) -> _RunState:
     """Restore the run (and ``pretrained``, the actor it began from) from the checkpoint at ``path``."""
     payload = load_checkpoint(path)
-    saved, asked = payload["config"], asdict(config)
-    saved = {**{k: implied(saved) for k, implied in _IMPLIED_BEFORE.items() if k not in saved}, **saved}
+    saved, asked = _saved_config(path, payload["config"]), asdict(config)
     changed = sorted(k for k in asked if k not in _RESUMABLE_CHANGES and saved.get(k) != asked[k])
     if changed:
         settings = ", ".join(f"{k}={saved.get(k)!r}" for k in changed)
@@ -472,7 +539,38 @@ def _resume(path: Path, config: FinetuneConfig, policy: nn.Module, critic: nn.Mo
     digests = payload["init_digests"] if "init_digests" in payload else init_file_digests(config)
     return _RunState(payload["iteration"], payload["generation"] + 1, payload["best_score"], payload["best_state"],
                      payload["rows"], {int(k): v for k, v in payload["evaluations"].items()},
-                     payload["best_iteration"], payload["wall_s"], digests, payload.get("assist_steps", 0))
+                     payload["best_iteration"], payload["wall_s"], digests)
+
+
+def _write_card(path: Path, config: FinetuneConfig, run: _RunState, starts: list[float], policy: nn.Module) -> None:
+    """The run's card: its command (the fields off their defaults), config, evaluation starts, init files'
+    digests, and the starting and selected actors' evaluations."""
+    atomic_write_json(path, {
+        "skill": config.skill, "policy": type(policy).__name__,
+        "command": "svae-finetune " + " ".join(
+            f"--{k} {','.join(map(str, v)) if isinstance(v, tuple) else v}" for k, v in asdict(config).items()
+            if v != getattr(FinetuneConfig, k)
+            and k not in ("resume", "progress")),
+        "config": asdict(config), "eval_starts": starts, "resumed": run.generation,
+        **run.init_digests,
+        "pretrained": run.evaluations[0], "best_iteration": run.best_iteration,
+        "best": run.evaluations.get(run.best_iteration, run.evaluations[0]),
+        "frames": config.iterations * config.frames_per_batch, "wall_s": run.wall_s,
+    })
+
+
+# The training loop ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class FinetuneResult:
+    """What :func:`finetune` did: evaluations by iteration (0 = the pre-trained actor) and the files written."""
+
+    evaluations: dict[int, dict[str, float]] = field(default_factory=dict)
+    best_iteration: int = 0
+    best_weights: Path | None = None
+    last_weights: Path | None = None
+    card: Path | None = None
 
 
 def finetune(config: FinetuneConfig) -> FinetuneResult:
@@ -491,89 +589,49 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     if checkpoint.exists() and not config.resume:
         raise ValueError(f"{checkpoint} exists: pass --resume true to continue that run, or use another --out_dir")
     resuming = config.resume and checkpoint.exists()
+    # The networks, PPO's objectives and the optimisers; the starting actor, which drift is measured from.
     torch.manual_seed(config.seed)
     policy, critic = initial_networks(config, load_files=not resuming)
     digests = {} if resuming else init_file_digests(config)
     actor, value = make_actor(policy, config.noise), make_critic(critic)
-    advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=value, average_gae=False)
-    # critic_coeff=None: the forward pass gives the actor's clipped objective only; the critic loss is taken
-    # separately (loss_critic), on other minibatches.
-    loss_fn = ClipPPOLoss(actor, value, clip_epsilon=config.clip_epsilon, entropy_bonus=False,
-                          loss_critic_type="l2", critic_coeff=None)
+    advantage, loss_fn = _objectives(config, actor, value)
     actor_opt = torch.optim.Adam(policy.parameters(), lr=config.actor_lr, fused=True)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=config.critic_lr, fused=True)
     pretrained = copy.deepcopy(policy)
     starts = _eval_starts(config)
     if resuming:
         run = _resume(checkpoint, config, policy, critic, actor_opt, critic_opt, pretrained)
-    else:
+    else:  # iteration 0: the starting actor's evaluation, selected until an actor beats it
         first = _evaluation(policy, config, starts)
         run = _RunState(0, 0, first["score"], copy.deepcopy(policy.state_dict()),
                         [{"iteration": 0, "frames": 0, **first}], {0: first}, init_digests=digests)
     wall_before = run.wall_s
     _write_state(out / "best.pt", run.best_state)  # a run stopped mid-way still has its selected actor
-    assist = AssistSchedule(config.root_assist_scale(run.assist_steps)) if config.root_assist > 0 else None
-    collector = _collector(config, actor, run.generation, assist) if run.iteration < config.iterations else None
+    collector = _collector(config, actor, run.generation) if run.iteration < config.iterations else None
     bar = tqdm(total=config.iterations, initial=run.iteration, desc=f"PPO {config.skill}", unit="it",
                disable=not config.progress)
-    autocast = functools.partial(torch.autocast, "cpu", dtype=torch.bfloat16, enabled=config.precision == "bfloat16")
     started = time.perf_counter()
     try:
         for iteration, batch in enumerate(collector if collector is not None else (), start=run.iteration + 1):
             collect_s = time.perf_counter() - started
-            with torch.no_grad():
-                advantage(batch)
-            flat = batch.reshape(-1)
-            _normalise_advantage(flat, config.advantage_clip)
+            flat = _advantages(batch, advantage, config.advantage_clip)
             with torch.no_grad():  # did the workers act with the current weights? how far has the actor moved?
                 policy_lag = _policy_lag(batch, policy)
                 drift = float((flat["loc"] - pretrained(flat[keys.STATE])).abs().max())
-            explored = torch.nonzero(flat[EXPLORATORY].reshape(-1)).reshape(-1)
-            actor_moves = iteration > config.critic_warmup
-            critic_losses, objectives, explained = [], [], []
-            for epoch in range(max(config.epochs, config.critic_epochs)):
-                for idx in torch.randperm(len(flat)).split(config.minibatch) if epoch < config.critic_epochs else ():
-                    with autocast():
-                        loss, _, variance = loss_fn.loss_critic(flat[idx])
-                    critic_opt.zero_grad()
-                    loss.mean().backward()
-                    critic_opt.step()
-                    critic_losses.append(loss.mean().item())
-                    explained.append(float(variance.mean()) if variance is not None else float("nan"))
-                if not actor_moves or epoch >= config.epochs:
-                    continue
-                for idx in explored[torch.randperm(len(explored))].split(config.minibatch):
-                    with autocast():
-                        objective = loss_fn(flat[idx])["loss_objective"]
-                    actor_opt.zero_grad()
-                    objective.backward()
-                    actor_opt.step()
-                    objectives.append(objective.item())
-            falls = int(batch[keys.NEXT, "terminated"].sum())
-            assist_row = {}
-            if assist is not None:  # the scale this batch had, the mean force the envs applied; the next scale
-                wrench = batch[keys.NEXT, keys.ROOT_ASSIST]
-                assist_row = {"root_assist_scale": float(batch[keys.ROOT_ASSIST_SCALE].mean()),
-                              "root_assist_force": float(wrench[..., :3].norm(dim=-1).mean()),
-                              "root_assist_torque": float(wrench[..., 3:].norm(dim=-1).mean())}
-                run.assist_steps += config.root_assist_takes_step(1000 * falls / config.frames_per_batch)
-                assist.scale.fill_(config.root_assist_scale(run.assist_steps))
+            actor_moves = iteration > config.critic_warmup  # before: only the critic learns
+            losses = _update(flat, loss_fn, actor_opt, critic_opt, config, actor_moves=actor_moves)
             collector.update_policy_weights_()
             row = {"iteration": iteration, "frames": iteration * config.frames_per_batch,
                    "exploratory": float(flat[EXPLORATORY].float().mean()),
                    "batch_reward": float(batch[keys.NEXT, "reward"].mean()),
-                   "falls": falls,
-                   "loss_objective": float(np.mean(objectives)) if objectives else float("nan"),
-                   "loss_critic": float(np.mean(critic_losses)), "explained_variance": float(np.mean(explained)),
-                   "critic_steps": len(critic_losses), "actor_steps": len(objectives),
+                   "falls": int(batch[keys.NEXT, "terminated"].sum()), **losses,
                    "policy_lag": policy_lag, "drift_from_pretrained": drift, "collect_s": collect_s,
-                   "update_s": time.perf_counter() - started - collect_s, **assist_row}
+                   "update_s": time.perf_counter() - started - collect_s}
             if iteration % config.eval_interval == 0 or iteration == config.iterations:
                 evaluation = _evaluation(policy, config, starts)
                 run.evaluations[iteration] = evaluation
                 row.update(evaluation)
-                candidate = iteration >= config.select_from
-                if candidate and (evaluation["score"] > run.best_score or run.best_iteration < config.select_from):
+                if _selects(config, run, iteration, evaluation["score"]):
                     run.best_score, run.best_state = evaluation["score"], copy.deepcopy(policy.state_dict())
                     run.best_iteration = iteration
                     _write_state(out / "best.pt", run.best_state)
@@ -594,52 +652,11 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     result = FinetuneResult(evaluations=run.evaluations, best_iteration=run.best_iteration,
                             best_weights=out / "best.pt", last_weights=out / "last.pt", card=out / "card.json")
     _write_state(result.last_weights, policy.state_dict())
-    atomic_write_json(result.card, {
-        "skill": config.skill, "policy": type(policy).__name__,
-        "command": "python scripts/finetune_policy.py " + " ".join(
-            f"--{k} {','.join(map(str, v)) if isinstance(v, tuple) else v}" for k, v in asdict(config).items()
-            if v != getattr(FinetuneConfig, k)
-            and k not in ("resume", "progress")),
-        "config": asdict(config), "eval_starts": starts, "resumed": run.generation,
-        **run.init_digests,
-        "pretrained": run.evaluations[0], "best_iteration": run.best_iteration,
-        "best": run.evaluations.get(run.best_iteration, run.evaluations[0]),
-        "frames": config.iterations * config.frames_per_batch, "wall_s": run.wall_s,
-    })
+    _write_card(result.card, config, run, starts, policy)
     return result
 
 
-def _write_state(path: Path, state: dict) -> None:
-    """A state dict to ``path``, atomically (a reader never sees half a file)."""
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    atomic_write_bytes(path, buffer.getbuffer())
-
-
-def _policy_lag(batch: TensorDictBase, policy: nn.Module) -> float:
-    """Largest gap between the mean actions the workers took at the first and last step of a batch [workers,
-    envs, steps] and the learner's ``policy`` at the same states, computed as a worker did (one forward over its
-    envs' rows), so that it is 0 exactly when they acted with the learner's weights (a forward over other rows
-    rounds differently). Weights change only between batches, so those steps stand for the batch."""
-    states, loc = batch[keys.STATE], batch["loc"]
-    return max(float((loc[w, :, t] - policy(states[w, :, t])).abs().max())
-               for w in range(batch.shape[0]) for t in {0, batch.shape[-1] - 1})
-
-
-def _normalise_advantage(batch: TensorDictBase, clip: float) -> None:
-    """DeepMimic's advantage normalisation: by the mean and std over the exploratory steps, clipped to +-clip."""
-    adv = batch["advantage"]
-    explored = batch[EXPLORATORY].reshape(adv.shape)
-    sample = adv[explored] if bool(explored.any()) else adv
-    batch["advantage"] = ((adv - sample.mean()) / sample.std().clamp(min=1e-8)).clamp(-clip, clip)
-
-
-def _write_log(path: Path, rows: list[dict]) -> None:
-    fields = list(dict.fromkeys(k for row in rows for k in row))
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows(rows)
+# The command line -------------------------------------------------------------------------------------------------
 
 
 def install_run(run_dir: Path) -> Path:
