@@ -14,6 +14,7 @@ from tensordict import TensorDict
 from mjhumanoid.experts import DeepMimicCritic, DeepMimicPolicy, read_checkpoint, skill_checkpoint
 from mjhumanoid.experts.zoo import load_finetuned
 from svae_torchrl.checkpoint import save_checkpoint
+from svae_torchrl.config_cli import ConfigError, ConfigParser
 from svae_torchrl.rl.ppo import (
     EXPLORATORY,
     ExplorationGate,
@@ -25,6 +26,7 @@ from svae_torchrl.rl.ppo import (
     initial_networks,
     make_actor,
 )
+from svae_torchrl.rl.ppo import main as ppo_main
 from svae_torchrl.safe_files import sha256_of
 
 CRITIC = "agent/main/critic"
@@ -73,6 +75,39 @@ def test_advantage_is_normalised_over_exploratory_steps_and_clipped():
 def test_missing_finetuned_weights_say_how_to_make_them(tmp_path):
     with pytest.raises(FileNotFoundError, match="svae-finetune"):
         load_finetuned("jump", path=tmp_path / "jump.pt")
+
+
+@pytest.mark.parametrize("flag, value", [
+    ("gamma", "-1"), ("gamma", "1.5"), ("lmbda", "-0.1"), ("lmbda", "1e20"), ("clip_epsilon", "0"),
+    ("clip_epsilon", "1"), ("clip_epsilon", "-0.2"), ("advantage_clip", "0"), ("advantage_clip", "-4"),
+    ("advantage_clip", "1e20"), ("exploration_rate", "0"), ("exploration_rate", "1.5"), ("actor_lr", "1e20"),
+    ("critic_lr", "-1"), ("noise", "1e20"), ("time_limit", "1e20"), ("eval_seconds", "1e20"),
+])
+def test_ppo_settings_outside_their_range_are_refused_as_usage_errors_naming_the_flag(tmp_path, capsys, flag, value):
+    """From a flag (exit 2 before any file is written), a config file or Python, with the same bound named."""
+    run = tmp_path / "run"
+    with pytest.raises(SystemExit) as exited:
+        ppo_main([f"--{flag}", value, "--out_dir", str(run)])
+    err = capsys.readouterr().err
+    assert exited.value.code == 2 and f"argument --{flag}: expected a number" in err and repr(value) in err
+    assert not run.exists()
+    config_file = tmp_path / "config.json"
+    config_file.write_text(json.dumps({flag: float(value), "out_dir": str(run)}))
+    with pytest.raises(SystemExit) as exited:
+        ppo_main(["--config", str(config_file)])
+    assert exited.value.code == 2 and f"{flag}: expected a number" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match=rf"^{flag}: expected a number"):
+        FinetuneConfig(**{flag: float(value)})
+    assert not run.exists()
+
+
+def test_ppo_config_accepts_the_edges_of_each_range():
+    parsed, _ = ConfigParser(FinetuneConfig).parse(["--gamma", "0", "--lmbda", "1", "--clip_epsilon", "0.999",
+                                                    "--advantage_clip", "1000", "--exploration_rate", "1",
+                                                    "--actor_lr", "0", "--noise", "10", "--eval_seconds", "3600"])
+    assert (parsed.gamma, parsed.lmbda, parsed.clip_epsilon, parsed.advantage_clip, parsed.exploration_rate,
+            parsed.actor_lr, parsed.noise, parsed.eval_seconds) == (0.0, 1.0, 0.999, 1000.0, 1.0, 0.0, 10.0, 3600.0)
+    assert FinetuneConfig(gamma=1, lmbda=0).gamma == 1.0
 
 
 @pytest.mark.slow

@@ -28,11 +28,19 @@ from torch import Tensor, nn
 from mjhumanoid.experts.deepmimic_files import skill_checkpoint
 from mjhumanoid.experts.tf_checkpoint import CheckpointReader
 
-__all__ = ["EXPLORATION_NOISE", "DeepMimicPolicy"]
+__all__ = ["EXPLORATION_NOISE", "MAX_MAGNITUDE", "MAX_WEIGHT", "MIN_STD", "DeepMimicPolicy", "check_plausible"]
 
 # ExpParams "Noise" in pybullet_data/data/agents/ct_agent_humanoid_ppo.txt (the same at start and end
 # of training): PPOAgent samples a = mean + noise * N(0, 1) * a_norm.std (ppo_agent.py, _build_nets).
 EXPLORATION_NOISE = 0.05
+
+# What a trained actor's entries stay within, with orders of magnitude to spare: the shipped actors (DeepMimic's
+# and the fine-tuned ones) have normaliser stds >= 0.02, normaliser and feedforward entries |x| <= 12.6 (backflip's
+# a_norm std) and layer weights and biases |w| <= 0.27.
+MIN_STD = 1e-6  # normaliser stds: a state divided by 0 makes every action NaN
+MAX_MAGNITUDE = 1e4  # normaliser means and stds, residual feedforward (state and action units)
+MAX_WEIGHT = 1e3  # hidden and output layers' weights and biases
+_LAYER_PREFIXES = ("hidden0.", "hidden1.", "output.")
 
 _ACTOR = "agent/main/actor"
 _LAYERS = (f"{_ACTOR}/0/dense", f"{_ACTOR}/1/dense", f"{_ACTOR}/dense")
@@ -44,6 +52,27 @@ _USED = (
 
 
 T = TypeVar("T")
+
+
+def check_plausible(state: Mapping[str, Tensor]) -> None:
+    """Refuse an actor state dict no training makes, with a ``ValueError`` naming the entry and the bound: a NaN or
+    inf, a normaliser std (``*_std``) below :data:`MIN_STD`, a layer entry beyond :data:`MAX_WEIGHT` or another
+    beyond :data:`MAX_MAGNITUDE` (weights scaled by 1e30 act as confidently as real ones, but not sanely)."""
+    for name, value in state.items():
+        if not value.is_floating_point() or not value.numel():
+            continue
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{name} holds NaN or inf")
+        largest = float(value.abs().max())
+        bound, label = (MAX_WEIGHT, "MAX_WEIGHT") if name.startswith(_LAYER_PREFIXES) else (
+            MAX_MAGNITUDE, "MAX_MAGNITUDE")
+        if largest > bound:
+            raise ValueError(f"{name} has an entry of magnitude {largest:.3g}, beyond the plausible {label} = "
+                             f"{bound:g}")
+        if name.endswith("_std") and (smallest := float(value.min())) < MIN_STD:
+            raise ValueError(f"{name} has an entry {smallest:.3g}, below MIN_STD = {MIN_STD:g} (a normaliser std "
+                             "must be positive)")
+
 
 def build_from_checkpoint(prefix: str | os.PathLike[str], names: tuple[str, ...],
                           build: Callable[[Mapping[str, np.ndarray]], T]) -> T:
@@ -151,6 +180,7 @@ class DeepMimicPolicy(nn.Module):
             policy.action_std.copy_(checkpoint_vector(tensors, f"{_NORM}/a_norm/std", action_size))
         if not bool((policy.state_std > 0).all()):
             raise ValueError("s_norm/std has non-positive entries")
+        check_plausible(policy.state_dict())
         return policy
 
     def weights_sha256(self) -> str:

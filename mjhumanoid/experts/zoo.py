@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
@@ -40,19 +41,27 @@ def load_finetuned(skill: str, path: str | os.PathLike[str] | None = None) -> De
     """A skill's policy trained by PPO in mjhumanoid (fine-tuned from DeepMimic's actor, or a
     :class:`~mjhumanoid.experts.residual_policy.ResidualPolicy` where the state dict holds a feedforward table):
     the state dict at ``path`` (default: the shipped ``FINETUNED_DIR/<skill>.pt``; a run's ``checkpoint.pt``
-    gives its last actor, to evaluate a run still training), loaded with ``weights_only``."""
+    gives its last actor, to evaluate a run still training), loaded with ``weights_only``.
+
+    Every file is refused (``ValueError`` naming it) unless it is an actor's state dict with plausible entries
+    (:func:`~mjhumanoid.experts.deepmimic_policy.check_plausible`); the shipped file must also hold the weights
+    its card's ``weights_sha256`` records, so that weights altered after they were evaluated never act."""
     import torch
     from torch import Tensor
 
-    from mjhumanoid.experts.deepmimic_policy import DeepMimicPolicy
+    from mjhumanoid.experts.deepmimic_policy import DeepMimicPolicy, check_plausible
     from mjhumanoid.experts.residual_policy import ResidualPolicy
 
-    path = Path(path) if path is not None else FINETUNED_DIR / f"{skill}.pt"
+    shipped = FINETUNED_DIR / f"{skill}.pt"
+    path = Path(path) if path is not None else shipped
     if not path.is_file():
-        shipped = ", ".join(finetuned_skills()) or "none"
-        raise FileNotFoundError(f"no fine-tuned weights at {path}; fine-tuned skills: {shipped} "
+        shipped_skills = ", ".join(finetuned_skills()) or "none"
+        raise FileNotFoundError(f"no fine-tuned weights at {path}; fine-tuned skills: {shipped_skills} "
                                 "(svae-finetune makes them)")
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as error:
+        raise ValueError(f"{path} cannot be read as a torch state dict: {error}") from None
     if isinstance(state, Mapping) and "iteration" in state and "policy" in state:  # a run's checkpoint.pt
         state = state["policy"]
     if not isinstance(state, Mapping) or not all(isinstance(v, Tensor) for v in state.values()):
@@ -63,13 +72,40 @@ def load_finetuned(skill: str, path: str | os.PathLike[str] | None = None) -> De
     bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
     if bad:
         raise ValueError(f"{path}: fine-tuned weights {bad} hold NaN or inf; rerun svae-finetune")
-    (h0, size_in), (h1, _), (size_out, _) = (state[f"{k}.weight"].shape for k in ("hidden0", "hidden1", "output"))
-    if "feedforward" in state:
-        policy = ResidualPolicy(size_in, size_out, (h0, h1), samples=state["feedforward"].shape[0] - 1)
-    else:
-        policy = DeepMimicPolicy(size_in, size_out, (h0, h1))
-    policy.load_state_dict(state)
+    try:
+        check_plausible(state)
+        weights = [state[f"{k}.weight"] for k in ("hidden0", "hidden1", "output")]
+        if any(w.ndim != 2 for w in weights) or ("feedforward" in state and state["feedforward"].ndim != 2):
+            raise ValueError("its layer weights and feedforward table must be matrices")
+        (h0, size_in), (h1, _), (size_out, _) = (w.shape for w in weights)
+        if "feedforward" in state:
+            policy = ResidualPolicy(size_in, size_out, (h0, h1), samples=state["feedforward"].shape[0] - 1)
+        else:
+            policy = DeepMimicPolicy(size_in, size_out, (h0, h1))
+        policy.load_state_dict(state)
+    except (ValueError, RuntimeError) as error:  # RuntimeError: load_state_dict's missing, extra or reshaped keys
+        reason = " ".join(str(error).split())  # load_state_dict's is several lines
+        raise ValueError(f"{path} is not a plausible DeepMimic actor: {reason}") from None
+    if path == shipped or path.resolve() == shipped.resolve():
+        _check_card_digest(skill, path, policy.weights_sha256())
     return policy
+
+
+def _check_card_digest(skill: str, path: Path, digest: str) -> None:
+    """Refuse the shipped weights at ``path`` unless their digest is the ``weights_sha256`` that
+    ``FINETUNED_DIR/<skill>.json`` records (a card without one, as a hand-dropped candidate's, checks nothing)."""
+    card_path = FINETUNED_DIR / f"{skill}.json"
+    if not card_path.is_file():
+        return
+    try:
+        card = json.loads(card_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{card_path}, the card of {path}, cannot be read: {error}") from None
+    recorded = card.get("weights_sha256") if isinstance(card, dict) else None
+    if recorded is not None and recorded != digest:
+        raise ValueError(f"{path} does not hold the weights its card {card_path} records (weights_sha256 "
+                         f"{digest}, the card's {recorded}): altered or replaced since it was shipped; reinstall "
+                         "it with svae-finetune --install_from RUN")
 
 
 def install(run_dir: Path, held_out: Mapping[str, object], weights_sha256: str) -> Path:

@@ -53,6 +53,7 @@ actors, under a rule fixed before the run.
 
 from __future__ import annotations
 
+import argparse
 import copy
 import csv
 import functools
@@ -82,7 +83,7 @@ from mjhumanoid.catalogue import load_catalogue
 from mjhumanoid.experts import EXPLORATION_NOISE, SKILLS, DeepMimicCritic, DeepMimicPolicy
 from mjhumanoid.experts.residual_policy import ResidualPolicy
 from svae_torchrl import keys
-from svae_torchrl.arg_types import one_of
+from svae_torchrl.arg_types import finite_float, one_of
 from svae_torchrl.checkpoint import (
     check_finite,
     global_rng_state,
@@ -94,7 +95,6 @@ from svae_torchrl.config_cli import (
     ConfigParser,
     NonNegativeFloat,
     NonNegativeInt,
-    PositiveFloat,
     PositiveInt,
     check_fields,
 )
@@ -111,6 +111,33 @@ _EVAL_STREAM = 7  # seed stream of the evaluation start times
 _EPISODES_PER_WORKER = 1_000_000  # length of each worker's episode schedule: far more than any run plays
 
 Backend = Annotated[str, one_of(BACKENDS, "backend")]
+
+
+def _within(what: str, inside: Callable[[float], bool]) -> Callable[[str], float]:
+    """An argparse type (and config validator) for a finite number that ``inside`` accepts; a usage error saying
+    it expected ``what`` otherwise, as :mod:`svae_torchrl.arg_types`' types give."""
+
+    def check(text: str) -> float:
+        value = finite_float(text)
+        if not inside(value):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return value
+
+    check.__name__ = what  # argparse names the type in some messages
+    return check
+
+
+ClosedUnit = Annotated[float, _within("a number in [0, 1]", lambda v: 0 <= v <= 1)]  # discounts, GAE's lambda
+OpenUnit = Annotated[float, _within("a number in (0, 1)", lambda v: 0 < v < 1)]  # the PPO ratio clip
+ExplorationRate = Annotated[float, _within("a number in (0, 1]", lambda v: 0 < v <= 1)]
+# Adam's step size: above 1 every update overshoots the weights' own scale (ours are 1e-6 .. 1e-4)
+LearningRate = Annotated[float, _within("a number in [0, 1]", lambda v: 0 <= v <= 1)]
+# Advantages are normalised, so a clip of more than 1e3 standard deviations clips nothing: a typo, not a choice
+AdvantageClip = Annotated[float, _within("a number in (0, 1000]", lambda v: 0 < v <= 1e3)]
+# Exploration std in a_norm.std units (DeepMimic's 0.05): at 10 the sampled PD targets are noise, not a policy
+Noise = Annotated[float, _within("a number in (0, 10]", lambda v: 0 < v <= 10)]
+# An episode's simulated seconds (ours are 10): an hour at most, so that evaluating a policy that never falls ends
+EpisodeSeconds = Annotated[float, _within("a number of seconds in (0, 3600]", lambda v: 0 < v <= 3600)]
 
 
 # The config ------------------------------------------------------------------------------------------------------
@@ -136,20 +163,20 @@ class FinetuneConfig:
     epochs: PositiveInt = 4  # the actor's passes over each batch
     critic_epochs: PositiveInt = 4  # the critic's
     minibatch: PositiveInt = 256  # DeepMimic's MiniBatchSize
-    actor_lr: NonNegativeFloat = 1e-5  # Adam
-    critic_lr: NonNegativeFloat = 1e-4  # Adam
+    actor_lr: LearningRate = 1e-5  # Adam
+    critic_lr: LearningRate = 1e-4  # Adam
     critic_warmup: NonNegativeInt = 2  # iterations that update only the critic
-    clip_epsilon: float = 0.2  # DeepMimic's RatioClip
-    gamma: float = 0.95  # DeepMimic's Discount
-    lmbda: float = 0.95  # DeepMimic's TDLambda
-    noise: PositiveFloat = EXPLORATION_NOISE  # exploration std in units of a_norm.std
-    exploration_rate: float = 0.2  # DeepMimic's ExpParamsEnd Rate: fraction of steps that explore
-    advantage_clip: float = 4.0  # DeepMimic's NormAdvClip, in standard deviations
-    time_limit: PositiveFloat = 10.0  # s per training episode
+    clip_epsilon: OpenUnit = 0.2  # DeepMimic's RatioClip
+    gamma: ClosedUnit = 0.95  # DeepMimic's Discount
+    lmbda: ClosedUnit = 0.95  # DeepMimic's TDLambda
+    noise: Noise = EXPLORATION_NOISE  # exploration std in units of a_norm.std
+    exploration_rate: ExplorationRate = 0.2  # DeepMimic's ExpParamsEnd Rate: fraction of steps that explore
+    advantage_clip: AdvantageClip = 4.0  # DeepMimic's NormAdvClip, in standard deviations
+    time_limit: EpisodeSeconds = 10.0  # s per training episode
     min_reward: NonNegativeFloat = 0.0  # > 0: a training episode also ends, as a fall, at a step rewarded less
     start_band: tuple[float, ...] = ()  # LO,HI,SHARE: that share of training episodes starts at a phase in [LO, HI]
     eval_interval: PositiveInt = 2  # iterations between evaluations
-    eval_seconds: PositiveFloat = 10.0  # s per evaluation run
+    eval_seconds: EpisodeSeconds = 10.0  # s per evaluation run
     eval_random_starts: PositiveInt = 6  # seeded clip times evaluated besides phase 0: the selection score
     select_from: NonNegativeInt = 0  # first iteration whose actor may be selected (0: the starting actor too)
     seed: NonNegativeInt = 0  # of the learner's minibatches, the workers' episodes and exploration, the eval starts
@@ -180,8 +207,6 @@ class FinetuneConfig:
         if self.select_from > self.iterations:
             raise ValueError(f"select_from ({self.select_from}) is past iterations ({self.iterations}): no actor "
                              "could be selected")
-        if not 0 < self.exploration_rate <= 1:
-            raise ValueError(f"exploration_rate must be in (0, 1], got {self.exploration_rate}")
 
 
 # The networks: the actor and critic init_from names, the actor's Gaussian, DeepMimic's exploration ----------------
