@@ -6,7 +6,8 @@ step, the config (:meth:`TrainConfig.to_dict`), the window samplers' states and 
 written to a temporary file beside the target and moved over it with ``os.replace``: a run killed while saving
 leaves the previous checkpoint intact. It carries a SHA-256 digest of its content (every tensor's dtype, shape
 and bytes, every plain value), recomputed on load, so one flipped byte inside a tensor is refused; a full disk
-while saving is a :class:`~svae_torchrl.safe_files.DiskFullError`, and the previous checkpoint stays.
+while saving is a :class:`~svae_torchrl.safe_files.DiskFullError`, and the previous checkpoint stays (the message
+says whether there is one to resume from).
 """
 
 from __future__ import annotations
@@ -84,12 +85,15 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()  # serialised first: torch.save turns a write error into a bare RuntimeError
     torch.save({**payload, DIGEST: payload_digest(payload)}, buffer)
+    previous = path.is_file()  # what a full disk leaves: the message must not promise a checkpoint that is not there
     try:
         atomic_write_bytes(path, buffer.getbuffer())
     except DiskFullError as err:
+        kept = ("the previous checkpoint is intact: free space and rerun with --resume" if previous else
+                "no checkpoint had been saved there yet, so there is nothing to resume: free space and start the "
+                "run again (not with --resume)")
         raise DiskFullError(err.errno, f"no space left writing {path} ({free_bytes(path) / 1e6:.1f} MB free); "
-                                       "the previous checkpoint is intact: free space and rerun with --resume"
-                            ) from err
+                                       f"{kept}") from err
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

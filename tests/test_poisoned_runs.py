@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -25,6 +28,7 @@ from svae_torchrl.cvae.training import load_trained, train
 from svae_torchrl.safe_files import CorruptFileError
 
 TINY = [*TINY_TRAIN_ARGS, "--steps", "3"]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _batches(config: TrainConfig) -> CompositionBatches:
@@ -88,6 +92,32 @@ def test_non_finite_weights_are_refused(trained, tmp_path):
     save_checkpoint(forged, {k: v for k, v in state.items() if k != "sha256"})
     with pytest.raises(CorruptFileError, match=f"{name} holds non-finite"):
         _resume(config, forged, tmp_path)
+
+
+def test_init_from_refuses_what_resume_refuses(trained, tmp_path):
+    """A checkpoint with a valid digest but an inf LSTM weight, or with no digest, does not start a run."""
+    config, checkpoint = trained
+    state = load_checkpoint(checkpoint)
+    name = next(k for k in state["model"] if "lstm" in k and "weight" in k)
+    state["model"][name][0, 0] = float("inf")
+    forged = tmp_path / "inf.pt"
+    save_checkpoint(forged, {k: v for k, v in state.items() if k != "sha256"})
+    assert torch.isinf(load_checkpoint(forged)["model"][name]).any()  # its digest is valid
+    legacy = tmp_path / "legacy.pt"
+    torch.save({k: v for k, v in load_checkpoint(checkpoint).items() if k != "sha256"}, legacy)
+    for bad, message in ((forged, f"--init_from {forged}: {name} holds non-finite"),
+                         (legacy, "carries no sha256 digest")):
+        fresh = dataclasses.replace(config, out_dir=str(tmp_path / bad.stem), init_from=str(bad))
+        with pytest.raises(CorruptFileError, match=message):
+            train(fresh, _batches(fresh))
+        assert not (tmp_path / bad.stem / "checkpoint.pt").exists()
+    cmd = [sys.executable, "-m", "svae_torchrl.cvae.training", *TINY, "--out_dir", str(tmp_path / "cli"),
+           "--init_from", str(forged)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    assert proc.stderr.strip().splitlines()[-1].startswith(f"train: --init_from {forged}: {name} holds non-finite")
+    assert sorted(p.name for p in (tmp_path / "cli").iterdir()) == [".lock"]
 
 
 def test_a_checkpoint_without_a_digest_is_refused(trained, tmp_path):

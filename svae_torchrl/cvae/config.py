@@ -121,7 +121,8 @@ class TrainConfig:
     logger: LoggerName = "csv"  # "csv" (torchrl CSVLogger) or "tensorboard" (needs the tensorboard package)
     progress: bool = True  # tqdm progress bar
     resume: bool = False  # continue from out_dir/checkpoint.pt (config must match, steps may grow)
-    overwrite: bool = False  # start afresh in an out_dir holding an earlier run (its checkpoint and logs go)
+    overwrite: bool = False  # start afresh in an out_dir holding an earlier run (the files a run writes go: its
+    #   checkpoints, final_eval.json and log files; anything else in the folder stays)
 
     def __post_init__(self) -> None:
         check_fields(self)  # each field's type and bound, as its annotation says

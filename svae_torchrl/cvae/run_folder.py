@@ -6,7 +6,10 @@
   parent, and a moved output folder (with its dataset inside) is still the same run.
 * :func:`dataset_fingerprint`: what identifies a dataset independently of where it lies: the SHA-256s its card
   records for the skills used.
-* :func:`used_output`: what a previous run left in a training folder (checkpoint, logs).
+* :data:`RUN_OUTPUT`, :func:`used_output`: everything a training run writes in its folder, and which of it an
+  earlier run left there (a fresh run refuses to start over any of it without --resume or --overwrite).
+* :func:`run_log_files`: the log files a run writes under ``logs/`` (what ``--overwrite`` deletes and a resume
+  truncates), so a user's own file in ``logs/`` is never touched.
 """
 
 from __future__ import annotations
@@ -19,13 +22,17 @@ from pathlib import Path
 
 from svae_torchrl.rl.data import read_card
 
-__all__ = ["CHECKPOINT", "FINAL_EVAL", "PATH_FIELDS", "SELECTED", "dataset_fingerprint", "portable_config",
-           "used_output"]
+__all__ = ["CHECKPOINT", "FINAL_EVAL", "LOGS", "LOG_GROUPS", "PATH_FIELDS", "RUN_OUTPUT", "SELECTED",
+           "dataset_fingerprint", "portable_config", "run_log_files", "used_output"]
 
 #: What a training run leaves in its folder besides its logs.
 CHECKPOINT = "checkpoint.pt"  # the latest state (model, optimiser, generators, sampler, training seconds)
 SELECTED = "selected.pt"  # weights of the evaluation with the lowest validation generation MSE
 FINAL_EVAL = "final_eval.json"  # the selected model on the test windows (written when a run finishes)
+LOGS = "logs"  # TorchRL's logger: CSV under logs/scalars/<group>/<name>.csv, or TensorBoard's event files
+LOG_GROUPS = ("train", "eval", "validation")  # the first part of every scalar name a run logs
+#: Everything ``train`` writes in ``out_dir`` (besides its ``.lock``), in the order an error lists them.
+RUN_OUTPUT = (CHECKPOINT, SELECTED, FINAL_EVAL, LOGS)
 PATH_FIELDS = ("out_dir", "data", "init_from")  # the TrainConfig fields that are paths
 
 
@@ -51,6 +58,20 @@ def dataset_fingerprint(root: str | os.PathLike, skills: Sequence[str]) -> str:
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
 
-def used_output(folder: str | os.PathLike, names: Sequence[str]) -> list[str]:
-    """Which of ``names`` (files or folders) exist in ``folder``."""
-    return [n for n in names if (Path(folder) / n).exists()]
+def used_output(folder: str | os.PathLike, names: Sequence[str] = RUN_OUTPUT) -> list[str]:
+    """Which of ``names`` (files or folders; default everything a run writes) exist in ``folder`` (a dangling
+    symlink counts: it is there)."""
+    return [n for n in names if os.path.lexists(Path(folder) / n)]
+
+
+def run_log_files(folder: str | os.PathLike) -> list[Path]:
+    """The files a run's logger wrote under ``folder/logs``: CSV scalars of the run's groups
+    (``logs/scalars/{train,eval,validation}/**.csv``) and TensorBoard event files (``logs/events.out.tfevents.*``);
+    regular files only, symlinks never followed."""
+    logs = Path(folder) / LOGS
+    found = [*logs.glob("events.out.tfevents.*")]
+    for group in LOG_GROUPS:
+        root = logs / "scalars" / group
+        if root.is_dir() and not root.is_symlink():
+            found += root.rglob("*.csv")
+    return sorted(p for p in found if p.is_file() and not p.is_symlink())

@@ -11,7 +11,6 @@ import argparse
 import errno
 import json
 import random
-import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -33,7 +32,7 @@ from svae_torchrl.checkpoint import (
     save_checkpoint,
     set_global_rng_state,
 )
-from svae_torchrl.config_cli import ConfigParser
+from svae_torchrl.config_cli import ConfigError, ConfigParser
 from svae_torchrl.cvae.batches import CompositionBatches, EpisodeWindows, SkillSplit, tracking_episodes
 from svae_torchrl.cvae.config import TrainConfig
 from svae_torchrl.cvae.evaluate import EvalSet, evaluate, generation_score
@@ -49,18 +48,21 @@ from svae_torchrl.cvae.objectives import CompositionKLLoss, CVAELoss, NonVariati
 from svae_torchrl.cvae.run_folder import (
     CHECKPOINT,
     FINAL_EVAL,
+    LOG_GROUPS,
+    LOGS,
     SELECTED,
     dataset_fingerprint,
+    run_log_files,
     used_output,
 )
 from svae_torchrl.folder_lock import FolderLockedError, lock_folder
-from svae_torchrl.safe_files import DiskFullError, atomic_write_text
+from svae_torchrl.rl.data import read_card
+from svae_torchrl.safe_files import CorruptFileError, DiskFullError, atomic_write_text
 
 # Fields a resumed run may change: they do not alter what is computed at a given step.
 # out_dir and data are where the run and its dataset lie, not what they are (the dataset is compared by content).
 _RESUMABLE_CHANGES = frozenset({"steps", "resume", "progress", "log_interval", "checkpoint_interval", "logger",
                                 "overwrite", "out_dir", "data", "init_from"})  # init_from: read at step 0 only
-_EARLIER_RUN = (CHECKPOINT, "logs")  # what a run leaves in out_dir
 
 
 @dataclass
@@ -271,22 +273,80 @@ def train(config: TrainConfig, batches: CompositionBatches | None = None, *, sto
     step as if killed there (for tests), without the final checkpoint. Holds ``out_dir``'s lock throughout; an
     ``out_dir`` holding an earlier run needs ``resume`` or ``overwrite``.
     """
+    check_paths(config, data=batches is None)
     with lock_folder(config.out_dir):
-        earlier = used_output(config.out_dir, _EARLIER_RUN)
+        earlier = used_output(config.out_dir)
         if earlier and not (config.resume or config.overwrite):
             raise ValueError(f"{config.out_dir} holds an earlier run ({', '.join(earlier)}); pass --resume to "
                              "continue it or --overwrite to start afresh (deletes them), or use another --out_dir")
         return _train(config, batches, stop_after=stop_after)
 
 
+def check_paths(config: TrainConfig, *, data: bool = True) -> None:
+    """Refuse, with a :class:`ConfigError` naming the flag and the fix, path flags that cannot work, before
+    anything is locked or written: an ``--out_dir`` that is (under) a file, ``--resume`` without a checkpoint,
+    an ``--init_from`` that is no file and (when ``data``: the batches come from it) a ``--data`` that is no
+    dataset or lacks a skill of the run."""
+    out = Path(config.out_dir)
+    existing = next((p for p in (out, *out.parents) if p.exists()), None)  # the nearest part that is there
+    if existing is not None and not existing.is_dir():
+        raise ConfigError(f"--out_dir {out}: {existing} is a file, not a folder; pass a folder path (missing "
+                          "folders are created)")
+    if config.resume and not (out / CHECKPOINT).is_file():
+        raise ConfigError(f"--resume: there is no {out / CHECKPOINT} to continue; run without --resume to start "
+                          "afresh (with --overwrite if the folder holds an earlier run's files)")
+    if config.init_from and not config.resume and not Path(config.init_from).is_file():
+        what = "a folder" if Path(config.init_from).is_dir() else "missing"
+        raise ConfigError(f"--init_from {config.init_from} is {what}; pass the checkpoint file of a run "
+                          f"(<run>/{CHECKPOINT} or <run>/{SELECTED})")
+    if config.data and data:
+        root = Path(config.data)
+        if not root.is_dir():
+            raise ConfigError(f"--data {root} is {'a file' if root.exists() else 'missing'}; pass a dataset "
+                              "folder written by svae-collect, or leave --data empty to train on clip-tracking "
+                              "rollouts")
+        try:
+            card = read_card(root)["skills"]
+        except FileNotFoundError:
+            raise ConfigError(f"--data {root} holds no dataset card: it is not a dataset written by svae-collect "
+                              f"(collect one with: svae-collect --out {root} --skills {' '.join(config.skills())})"
+                              ) from None
+        missing = [s for s in (*config.skills(), *config.control_subskills) if s not in card]
+        if missing:
+            raise ConfigError(f"--data {root} has no demonstrations of {', '.join(missing)} (it holds "
+                              f"{', '.join(sorted(card)) or 'none'}); collect them with svae-collect --out {root} "
+                              f"--skills {' '.join(missing)}, or pick --complex_skill / --subskills among those")
+
+
+def _init_weights(path: Path) -> dict[str, torch.Tensor]:
+    """``--init_from``'s model weights, checked as a resume checks its checkpoint (digest, finite values) before
+    any data is read."""
+    model = load_checkpoint(path).get("model")
+    if not isinstance(model, dict):
+        raise CorruptFileError(f"--init_from {path} holds no model weights; pass a training checkpoint")
+    check_finite(model, f"--init_from {path}")
+    return model
+
+
+def _load_init(path: Path, model: dict[str, torch.Tensor], loss: CVAELoss) -> None:
+    """Load ``--init_from``'s weights, refused naming the file if they are another model's (size, objective)."""
+    try:
+        loss.load_state_dict(model)
+    except RuntimeError as err:
+        detail = next((line.strip() for line in str(err).splitlines()[1:] if line.strip()), str(err))
+        raise ValueError(f"--init_from {path} holds another model than this config builds ({detail.rstrip('.')}); "
+                         "pass the same --objective and model sizes as the run that wrote it") from None
+
+
 def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_after: int | None) -> TrainResult:
     clock = TrainingClock()
+    init = _init_weights(Path(config.init_from)) if config.init_from and not config.resume else None
     seed_everything(config.seed)
     batches = batches or make_batches(config)
     loss = build_loss(config, batches.state_dim, batches.action_dim, fit_normalizer(config, batches),
                       fit_delta_normalizer(config, batches))
-    if config.init_from and not config.resume:
-        loss.load_state_dict(load_checkpoint(Path(config.init_from))["model"])  # bootstrap: pretrained weights
+    if init is not None:
+        _load_init(Path(config.init_from), init, loss)  # bootstrap: pretrained weights
     optimiser = torch.optim.Adam(loss.parameters(), lr=config.lr)
     eval_set = make_eval_set(config, batches, "test") if config.eval_interval else None
     validation_set = make_eval_set(config, batches, "validation") if config.eval_interval else None
@@ -294,10 +354,9 @@ def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_afte
     data_id = dataset_fingerprint(config.data, config.skills()) if config.data else ""
     start, clock.before = _restore(path, config, loss, optimiser, batches, data_id) if config.resume else (0, 0.0)
     if config.resume:
-        _truncate_csv_logs(Path(config.out_dir) / "logs" / "scalars", start)
+        _truncate_csv_logs(Path(config.out_dir), start)
     elif config.overwrite:  # only now, with the config and the data checked
-        path.unlink(missing_ok=True)
-        shutil.rmtree(Path(config.out_dir) / "logs", ignore_errors=True)
+        _remove_run_output(Path(config.out_dir))
     logger, result = make_logger(config), TrainResult(checkpoint=path)
     selection = Selection(Path(config.out_dir) / SELECTED, fresh=start == 0)
 
@@ -384,7 +443,7 @@ def write_final_evaluation(config: TrainConfig, batches: CompositionBatches, los
         "splits": {skill: split.summary() for skill, split in splits.items()},
     }
     path = Path(config.out_dir) / FINAL_EVAL
-    path.write_text(json.dumps(record, indent=1))
+    atomic_write_text(path, json.dumps(record, indent=1))  # a full disk leaves no torn record
     return path
 
 
@@ -412,10 +471,26 @@ def _restore(path: Path, config: TrainConfig, loss: CVAELoss, optimiser: torch.o
     return int(state["step"]), state.get("train_s")
 
 
-def _truncate_csv_logs(folder: Path, step: int) -> None:
+def _remove_run_output(out_dir: Path) -> None:
+    """``--overwrite``: delete what a run wrote (:data:`~svae_torchrl.cvae.run_folder.RUN_OUTPUT`: its
+    checkpoints, final evaluation and log files) and the log folders left empty; anything else stays."""
+    for name in (CHECKPOINT, SELECTED, FINAL_EVAL):
+        (out_dir / name).unlink(missing_ok=True)
+    for log in run_log_files(out_dir):
+        log.unlink()
+    logs = out_dir / LOGS  # then the folders the logger made, where they are left empty (deepest first)
+    groups = [logs / "scalars" / group for group in LOG_GROUPS]
+    made = [*(p for g in groups if g.is_dir() for p in g.rglob("*")), *groups, logs / "scalars", logs / "videos",
+            logs / "texts", logs]
+    for folder in sorted(made, key=lambda p: len(p.parts), reverse=True):
+        if folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
+            folder.rmdir()
+
+
+def _truncate_csv_logs(out_dir: Path, step: int) -> None:
     """Drop CSV rows logged after ``step`` (written by a run killed after its last checkpoint): the resumed
-    run logs those steps again."""
-    for csv in folder.rglob("*.csv"):
+    run logs those steps again. Only the run's own CSV files (:func:`run_log_files`) are rewritten."""
+    for csv in (p for p in run_log_files(out_dir) if p.suffix == ".csv"):
         rows = csv.read_text(errors="replace").splitlines(keepends=True)
         whole = [r for r in rows if r.endswith("\n") and r.split(",", 1)[0].isdigit()]  # a cut last line goes
         atomic_write_text(csv, "".join(r for r in whole if int(r.split(",", 1)[0]) <= step))
@@ -428,8 +503,10 @@ _EXAMPLES = """examples:
   python -m svae_torchrl.cvae.training --data demos/ --objective variational_mi    # recorded demonstrations
 
 --config reads a JSON or TOML file of TrainConfig fields (svae_torchrl/cvae/config.py; the reproduction writes one per
-run); flags given with it override it. Writes out_dir/checkpoint.pt and TorchRL CSV logs under
-out_dir/logs/scalars/ (train/*.csv every log_interval, eval/*.csv every eval_interval).
+run); flags given with it override it. Writes out_dir/checkpoint.pt, selected.pt and final_eval.json (with
+evaluations) and TorchRL CSV logs under out_dir/logs/scalars/ (train/*.csv every log_interval, eval/*.csv and
+validation/*.csv every eval_interval); a folder holding any of them needs --resume or --overwrite (which deletes
+only those files).
 """
 
 
@@ -444,7 +521,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> None:
     """The command line: a usage error exits 2 before anything is written; a run that cannot start or go on (a
     locked or used folder, a refused resume, a full disk) exits 1 with the reason; else train and print the last
     loss, the evaluations and the checkpoint."""
-    config, _ = config_parser(prog or "svae-train").parse_or_exit(sys.argv[1:] if argv is None else argv)
+    parser = config_parser(prog or "svae-train")
+    config, _ = parser.parse_or_exit(sys.argv[1:] if argv is None else argv)
+    try:
+        check_paths(config)
+    except ConfigError as err:
+        argparse.ArgumentParser.error(parser, str(err))  # a usage error, as parse_or_exit prints one (exit 2)
+    except (ValueError, OSError) as err:  # a damaged dataset card
+        sys.exit(f"train: {err}")
     try:
         result = train(config)
     except (ValueError, FolderLockedError, DiskFullError) as err:
@@ -452,7 +536,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> None:
     except OSError as err:  # e.g. the CSV logger's own write on a full disk
         if err.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise
-        sys.exit(f"train: no space left on the device ({err}); free some space and rerun with --resume")
+        again = ("--resume" if (Path(config.out_dir) / CHECKPOINT).is_file()
+                 else "--overwrite (no checkpoint was saved yet, so there is nothing to resume)")
+        sys.exit(f"train: no space left on the device ({err}); free some space and rerun with {again}")
     last = max(result.losses) if result.losses else None
     if last is not None:
         print(f"step {last}: loss {result.losses[last]:.6g}")
