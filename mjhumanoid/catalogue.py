@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from mjhumanoid.motion import is_motion_path
+from mjhumanoid.motion import is_motion_path, read_json
 
 __all__ = ["Skill", "load_catalogue", "CATALOGUE"]
 
@@ -22,16 +21,21 @@ class Skill:
 
 
 def load_catalogue(path: str | Path = CATALOGUE) -> dict[str, Skill]:
-    """Parse and validate the catalogue: every subskill must itself be a skill, and not composite."""
+    """Parse and validate the catalogue: every subskill must itself be a skill, and not composite. The file is
+    read as :func:`~mjhumanoid.motion.read_json` reads (regular file, bounded depth); every defect is a
+    ``ValueError`` naming it."""
     path = Path(path)
-    try:
-        raw = json.loads(path.read_text())["skills"]
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
-        raise ValueError(f"{path}: expected {{'skills': {{name: {{'clip': ...}}}}}} ({err})") from err
+    raw = read_json(path)  # MotionFormatError (a ValueError) names the file
+    if not isinstance(raw, dict) or not isinstance(raw.get("skills"), dict):
+        raise ValueError(f"{path}: expected {{'skills': {{name: {{'clip': ...}}}}}}")
+    raw = raw["skills"]
     skills = {}
     for name, entry in raw.items():
         if not isinstance(entry, dict) or not isinstance(entry.get("clip"), str):
             raise ValueError(f"{path}: skill {name!r} needs a 'clip' string")
+        subskills = entry.get("subskills", [])
+        if not isinstance(subskills, list) or not all(isinstance(sub, str) for sub in subskills):
+            raise ValueError(f"{path}: skill {name!r} has 'subskills' {subskills!r}; expected a list of names")
         clip = entry["clip"]
         if is_motion_path(clip):
             clip = str(path.parent / clip)  # an absolute path stays as it is

@@ -13,6 +13,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
+import stat
 from functools import cached_property
 from pathlib import Path
 
@@ -25,7 +27,7 @@ from mjhumanoid.compiled_record import PicklesWithoutRecords, compiled_record
 from mjhumanoid.frames import quat_to_deepmimic, quat_to_mujoco, vec_to_deepmimic, vec_to_mujoco
 from mjhumanoid.layout import Layout
 
-__all__ = ["Clip", "MotionFormatError", "clip_path", "is_motion_path", "available_clips", "reference_at"]
+__all__ = ["Clip", "MotionFormatError", "clip_path", "is_motion_path", "available_clips", "read_json", "reference_at"]
 
 LOOP_MODES = ("wrap", "none")
 
@@ -33,6 +35,11 @@ LOOP_MODES = ("wrap", "none")
 #: Plausible bounds of a clip's entries: frame durations (s), and root positions (m), quaternion entries and joint
 #: angles (rad), beyond which derived velocities and observations stop being finite or meaningful.
 MIN_FRAME_DURATION, MAX_FRAME_DURATION, MAX_POSE_ENTRY = 1e-4, 60.0, 1e4
+#: Ceilings of a JSON file read here (motion files, the catalogue): its size and how deeply it nests.
+MAX_JSON_BYTES, MAX_JSON_DEPTH = 1 << 28, 64
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"),
+          (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"))
 
 
 class MotionFormatError(ValueError):
@@ -57,17 +64,74 @@ def is_motion_path(name_or_path: str | os.PathLike) -> bool:
     return bool(p.suffix) or os.sep in str(name_or_path) or p.is_file()
 
 
+def _what_is(mode: int) -> str:
+    return next((name for test, name in _KINDS if test(mode)), "not a regular file")
+
+
 def clip_path(name_or_path: str | os.PathLike) -> Path:
     """A clip name from pybullet_data (``"walk"``) or a path to any DeepMimic-format file."""
     p = Path(name_or_path)
     if is_motion_path(name_or_path):
-        if not p.is_file():
-            raise FileNotFoundError(f"motion file {p} does not exist")
+        try:
+            mode = p.stat().st_mode
+        except FileNotFoundError:
+            raise FileNotFoundError(f"motion file {p} does not exist") from None
+        except OSError as err:
+            raise MotionFormatError(f"motion file {p} cannot be read ({err.strerror})") from None
+        if not stat.S_ISREG(mode):
+            raise MotionFormatError(f"motion file {p} is {_what_is(mode)}, not a regular file")
         return p
     candidate = _motions_dir() / f"humanoid3d_{name_or_path}.txt"
     if not candidate.is_file():
         raise KeyError(f"no clip named {name_or_path!r}; pybullet_data ships: {', '.join(available_clips())}")
     return candidate
+
+
+def _loads(text: str, where: Path, max_depth: int) -> object:
+    """JSON ``text`` nested at most ``max_depth`` deep, integers read as floats (never an OverflowError)."""
+    brackets = np.frombuffer(_JSON_STRING.sub("", text).encode(), dtype=np.uint8)
+    steps = (brackets == ord("[")).astype(np.int64) + (brackets == ord("{")) - (brackets == ord("]")) \
+        - (brackets == ord("}"))
+    depth = int(np.cumsum(steps).max()) if steps.size else 0
+    if depth > max_depth:
+        raise MotionFormatError(f"{where}: JSON nested {depth} deep, beyond the {max_depth} a valid file needs")
+    try:
+        return json.loads(text, parse_int=float)
+    except (ValueError, RecursionError) as err:  # JSONDecodeError is a ValueError
+        raise MotionFormatError(f"{where}: not valid JSON ({err})") from None
+
+
+def read_json(path: str | os.PathLike, *, max_depth: int = MAX_JSON_DEPTH) -> object:
+    """The JSON value of the regular file ``path``, opened non-blocking (a FIFO is refused, not waited on), at
+    most :data:`MAX_JSON_BYTES` long and ``max_depth`` deep; integers are read as floats. Every failure is a
+    :class:`MotionFormatError` naming the file (``FileNotFoundError`` when it is missing)."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} does not exist") from None
+    except OSError as err:
+        raise MotionFormatError(f"{path} cannot be read ({err.strerror})") from None
+    with os.fdopen(fd, "rb") as f:
+        info = os.fstat(f.fileno())
+        if not stat.S_ISREG(info.st_mode):
+            raise MotionFormatError(f"{path} is {_what_is(info.st_mode)}, not a regular file")
+        if info.st_size > MAX_JSON_BYTES:
+            raise MotionFormatError(f"{path} is {info.st_size} bytes, beyond the {MAX_JSON_BYTES} of a JSON file")
+        os.set_blocking(f.fileno(), True)
+        raw = f.read(min(info.st_size + 1, MAX_JSON_BYTES + 1))
+    try:
+        text = raw.decode()
+    except UnicodeDecodeError as err:
+        raise MotionFormatError(f"{path}: not valid JSON ({err})") from None
+    return _loads(text, path, max_depth)
+
+
+def _finite(v: int | float) -> bool:
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int beyond a float's range
+        return False
 
 
 class Clip(PicklesWithoutRecords):
@@ -107,10 +171,7 @@ class Clip(PicklesWithoutRecords):
     @classmethod
     def load(cls, name_or_path: str | os.PathLike, layout: Layout) -> Clip:
         path = clip_path(name_or_path)
-        try:
-            data = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise MotionFormatError(f"{path}: not valid JSON ({err})") from err
+        data = read_json(path)
         frames = _validate(data, path, layout)
         return cls(path.stem.removeprefix("humanoid3d_"), path, data["Loop"], frames, layout)
 
@@ -304,8 +365,9 @@ def _validate(data: object, path: Path, layout: Layout) -> np.ndarray:
             n = len(frame) if isinstance(frame, list) else type(frame).__name__
             raise MotionFormatError(f"{path}: frame {k} has {n} entries, expected {width}")
         for v in frame:
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise MotionFormatError(f"{path}: frame {k} holds a non-finite or non-numeric value {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
+                raise MotionFormatError(f"{path}: frame {k} holds a non-finite or non-numeric value "
+                                        f"{repr(v)[:40]}{'...' if len(repr(v)) > 40 else ''}")
         frames[k] = frame
         if frames[k, 0] < 0 or (k < len(raw) - 1 and frames[k, 0] == 0):
             raise MotionFormatError(f"{path}: frame {k} has duration {frames[k, 0]}; durations must be positive")

@@ -44,6 +44,9 @@ __all__ = [
 FPS = 30  # control rate of the environment: one frame per state
 DEFAULT_WIDTH, DEFAULT_HEIGHT = 480, 360  # pixels per panel
 LONG_RENDER = 300  # frames; progress bars by default from here on
+#: Ceilings of a render: a panel's side (pixels), a video's length (s), and the frames it holds in memory (bytes:
+#: 8 GiB; a 30000 x 30000 panel alone would be 2.7 GB a frame, and its offscreen buffers 13 GiB).
+MAX_SIDE, MAX_SECONDS, MAX_FRAME_BYTES = 4096, 3600.0, 8 << 30
 #: Browser-playable (fourcc, suffix) pairs, best first.
 _BROWSER_FORMATS = (("vp09", ".mp4"), ("VP80", ".webm"))
 _SHADOW_SIZE = 2048  # shadow map texels: the scene's 4096 costs frame rate, little gain: docs/code-notes.md#render
@@ -72,8 +75,8 @@ class HumanoidRenderer:
     def __init__(
         self, width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT, *, camera: TrackingCamera | None = None
     ) -> None:
-        if width < 16 or height < 16:
-            raise ValueError(f"frame size must be at least 16 x 16 pixels, got {width} x {height}")
+        if not (16 <= width <= MAX_SIDE and 16 <= height <= MAX_SIDE):
+            raise ValueError(f"frame size must be 16 x 16 to {MAX_SIDE} x {MAX_SIDE} pixels, got {width} x {height}")
         self.model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
         if width > self.model.vis.global_.offwidth or height > self.model.vis.global_.offheight:
             self.model.vis.global_.offwidth = max(width, self.model.vis.global_.offwidth)
@@ -316,11 +319,16 @@ def play_expert(task: str, expert: str, *, seconds: float, seed: int = 0, rsi: b
     return np.stack(qpos)
 
 
-def _positive(kind: type) -> object:
+def _bounded(kind: type, high: float, low: float = 0.0) -> object:
+    """An argparse type: a finite ``kind`` value in (``low``, ``high``]; else a usage error naming the bound."""
     def parse(text: str) -> object:
-        value = kind(text)
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+        try:
+            value = kind(text)
+        except (ValueError, OverflowError):
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
+                                             f"got {text!r}") from None
+        if (kind is float and not np.isfinite(value)) or not low < value <= high:
+            raise argparse.ArgumentTypeError(f"must be a finite number > {low:g} and <= {high:g}, got {text}")
         return value
     return parse
 
@@ -334,12 +342,19 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("task", choices=ALL_TASKS, metavar="TASK", help=f"one of: {', '.join(ALL_TASKS)}")
     parser.add_argument("--expert", choices=EXPERTS, default="deepmimic", help="who acts (default: deepmimic)")
     parser.add_argument("--out", type=Path, required=True, help="video path (.mp4: VP9, plays in browsers)")
-    parser.add_argument("--seconds", type=_positive(float), default=5.0, help="length, unless it falls first")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the episode (with --rsi: its start phase)")
+    parser.add_argument("--seconds", type=_bounded(float, MAX_SECONDS), default=5.0,
+                        help=f"length, unless it falls first (at most {MAX_SECONDS:g})")
+    parser.add_argument("--seed", type=_bounded(int, 2**32 - 1, -1), default=0,
+                        help="seed of the episode (with --rsi: its start phase), 0..2**32-1")
     parser.add_argument("--rsi", action="store_true", help="start at a random phase of the clip")
-    parser.add_argument("--width", type=_positive(int), default=640)
-    parser.add_argument("--height", type=_positive(int), default=480)
+    parser.add_argument("--width", type=_bounded(int, MAX_SIDE, 15), default=640, help=f"pixels, 16..{MAX_SIDE}")
+    parser.add_argument("--height", type=_bounded(int, MAX_SIDE, 15), default=480, help=f"pixels, 16..{MAX_SIDE}")
     args = parser.parse_args(argv)
+    frame_bytes = (int(args.seconds * FPS) + 2) * args.width * args.height * 3
+    if frame_bytes > MAX_FRAME_BYTES:
+        parser.error(f"--seconds {args.seconds:g} at --width {args.width} x --height {args.height} holds "
+                     f"{frame_bytes / 2**30:.1f} GiB of frames, beyond the {MAX_FRAME_BYTES / 2**30:g} GiB ceiling; "
+                     "shorten it or make it smaller")
     try:
         qpos = play_expert(args.task, args.expert, seconds=args.seconds, seed=args.seed, rsi=args.rsi)
     except ValueError as err:

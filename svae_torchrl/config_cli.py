@@ -49,13 +49,13 @@ from svae_torchrl.arg_types import (
     positive_int,
     strict_bool,
 )
-from svae_torchrl.safe_files import atomic_write_text
+from svae_torchrl.safe_files import CorruptFileError, atomic_write_text, open_regular
 
 __all__ = ["ConfigError", "ConfigParser", "NonNegativeFloat", "NonNegativeInt", "PositiveFloat", "PositiveInt",
            "check_fields", "field_docs", "load_config_file", "override", "parse_assignments", "write_config_file"]
 
-PositiveInt = Annotated[int, positive_int]  # >= 1: counts, sizes
-NonNegativeInt = Annotated[int, non_negative_int]  # >= 0: seeds, intervals where 0 disables
+PositiveInt = Annotated[int, positive_int]  # 1..MAX_COUNT (10**9): counts, sizes
+NonNegativeInt = Annotated[int, non_negative_int]  # 0..MAX_SEED (2**32 - 1): seeds, intervals where 0 disables
 PositiveFloat = Annotated[float, positive_float]  # > 0: rates, floors
 NonNegativeFloat = Annotated[float, non_negative_float]  # >= 0: weights, noise levels
 
@@ -67,11 +67,18 @@ class ConfigError(ValueError):
     """A value, key or file that the config cannot take; the message names it and what is accepted."""
 
 
+_INT64 = 2**63 - 1
+
+
 def _integer(text: str) -> int:
+    """A plain ``int`` field: any integer a 64-bit signed integer holds."""
     try:
-        return int(text)
+        value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if abs(value) > _INT64:
+        raise argparse.ArgumentTypeError(f"expected an integer of at most 64 bits, got {text!r}")
+    return value
 
 
 def _text(text: str) -> str:
@@ -115,7 +122,11 @@ class _Field:
             ok, text = isinstance(value, str), value
         else:  # numbers.Integral / Real take numpy's scalars too; a bool is not a number here
             ok = isinstance(value, numbers.Integral if kind is int else numbers.Real) and not isinstance(value, bool)
-            text = repr(kind(value)) if ok else ""
+            try:
+                text = repr(kind(value)) if ok else ""
+            except OverflowError:  # an integer beyond a float's range, e.g. 10**400 for a float field
+                raise ConfigError(f"{self.name}: expected a finite number, got an integer of "
+                                  f"{len(str(abs(value)))} digits") from None
         if not ok:
             raise ConfigError(f"{self.name}: expected {_KIND_NAMES[kind]}, got {value!r}")
         try:
@@ -238,14 +249,18 @@ def load_config_file(cls: type, path: str | os.PathLike) -> dict[str, Any]:
     """The checked values of a JSON (``.json``) or TOML (``.toml``) file of ``cls`` fields; unknown keys, wrong
     types and out-of-range values are a :class:`ConfigError` naming the file and the key."""
     path = Path(path)
-    readers = {".json": json.loads, ".toml": tomllib.loads}
+    readers = {".json": functools.partial(json.loads, parse_int=_json_int), ".toml": tomllib.loads}
     if path.suffix.lower() not in readers:
         raise ConfigError(f"{path}: a config file is .json or .toml")
     try:
-        values = readers[path.suffix.lower()](path.read_text())
+        fd, _ = open_regular(path)  # non-blocking: a FIFO is refused, not waited on
+        with os.fdopen(fd, "rb") as f:
+            values = readers[path.suffix.lower()](f.read().decode())
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+    except CorruptFileError as err:
+        raise ConfigError(str(err)) from None
+    except (ValueError, RecursionError) as err:  # JSONDecodeError, TOMLDecodeError, UnicodeDecodeError, depth
         raise ConfigError(f"{path}: not a valid {path.suffix[1:].upper()} file ({err})") from None
     if not isinstance(values, dict):
         raise ConfigError(f"{path}: expected an object of config keys, got {type(values).__name__}")
@@ -257,6 +272,11 @@ def load_config_file(cls: type, path: str | os.PathLike) -> dict[str, Any]:
         return {key: fields[key].check(value) for key, value in values.items()}
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None
+
+
+def _json_int(text: str) -> int | float:
+    """A JSON integer; one of more than 4000 digits (beyond Python's conversion limit) as a float, refused later."""
+    return int(text) if len(text) <= 4000 else float(text)
 
 
 def write_config_file(config: object, path: str | os.PathLike) -> Path:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -68,6 +69,9 @@ def test_a_dataclass_becomes_typed_flags_with_its_comments_as_help(capsys):
     (["--stesp", "3"], "unknown config key --stesp; did you mean --steps, --sizes? (keys: steps, noise, mode"),
     (["--ste", "3"], "unknown config key --ste"),  # no abbreviations
     (["3"], "expected --key value, got '3'"),
+    (["--steps", "100000000000000000000"], "--steps: expected an integer <= 1000000000 (the ceiling of this count)"),
+    (["--sizes", "4," + "9" * 5000],  # beyond Python's digit limit: refused, and shown cut
+     "--sizes: expected an integer >= 1, got '99999999999999999999'... (5000 characters)"),
 ])
 def test_a_bad_flag_is_a_config_error_naming_it(argv, message):
     with pytest.raises(ConfigError) as err:
@@ -113,6 +117,11 @@ def test_a_config_file_round_trips_and_flags_override_it(tmp_path):
     ('{"objective": "elbo"}', "objective: unknown objective 'elbo'"),
     ('{"steps": 3', "not a valid JSON file"),
     ("[1, 2]", "expected an object of config keys, got list"),
+    ('{"latent_dim": 100000000000000000000}', "latent_dim: expected an integer <= 1000000000 (the ceiling"),
+    ('{"batch_size": 1e20}', "batch_size: expected an integer, got 1e+20"),
+    ('{"seed": 5000000000}', "seed: expected an integer <= 4294967295"),
+    ('{"lr": 1' + "0" * 400 + "}", "lr: expected a finite number, got an integer of 401 digits"),
+    ('{"steps": ' + "[" * 100_000 + "]" * 100_000 + "}", "not a valid JSON file"),
 ])
 def test_a_bad_config_file_names_the_file_and_the_key(tmp_path, text, message):
     path = tmp_path / "bad.json"
@@ -120,3 +129,10 @@ def test_a_bad_config_file_names_the_file_and_the_key(tmp_path, text, message):
     with pytest.raises(ConfigError) as err:
         TrainConfig.from_args(["--config", str(path)])
     assert str(err.value).startswith(f"{path}: ") and message in str(err.value), str(err.value)
+
+
+def test_a_config_file_that_is_a_fifo_is_refused_at_once_saying_so(tmp_path):
+    path = tmp_path / "config.json"
+    os.mkfifo(path)  # opening it for reading would block until a writer came
+    with pytest.raises(ConfigError, match=r"config\.json cannot be opened read-only as a regular file: it is a FIFO"):
+        TrainConfig.from_args(["--config", str(path)])

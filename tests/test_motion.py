@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import mujoco
@@ -150,3 +151,44 @@ def test_random_frames_load_or_fail_clearly(tmp_path, layout, frames, durations)
         return
     t = np.linspace(-1, 3 * clip.cycle_time, 11)
     assert np.all(np.isfinite(clip.qpos(t))) and np.all(np.isfinite(clip.qvel(t)))
+
+
+def test_a_motion_value_written_as_a_400_digit_integer_is_a_format_error_naming_the_frame(tmp_path, layout):
+    data = _walk_json()
+    data["Frames"][0] = data["Frames"][0][1:]  # its duration goes back in as the integer 99...9
+    text = json.dumps(data).replace('"Frames": [[', '"Frames": [[' + "9" * 400 + ", ", 1)
+    path = _write(tmp_path, text)
+    with pytest.raises(MotionFormatError, match=r"frame 0 holds a non-finite or non-numeric value inf"):
+        Clip.load(path, layout)
+
+
+def test_a_deeply_nested_motion_file_is_a_format_error_not_a_recursion_error(tmp_path, layout):
+    path = _write(tmp_path, '{"Loop": "wrap", "Frames": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(MotionFormatError, match=r"clip\.txt: JSON nested 100001 deep, beyond the 64"):
+        Clip.load(path, layout)
+
+
+def test_a_motion_path_that_is_a_directory_or_a_fifo_says_what_it_is(tmp_path, layout):
+    folder = tmp_path / "clip.txt"
+    folder.mkdir()
+    with pytest.raises(MotionFormatError, match=r"clip\.txt is a directory, not a regular file"):
+        Clip.load(folder, layout)
+    fifo = tmp_path / "pipe.txt"
+    os.mkfifo(fifo)
+    with pytest.raises(MotionFormatError, match=r"pipe\.txt is a FIFO \(named pipe\), not a regular file"):
+        Clip.load(fifo, layout)
+    with pytest.raises(FileNotFoundError, match=r"missing\.txt does not exist"):
+        Clip.load(tmp_path / "missing.txt", layout)
+
+
+def test_a_catalogue_that_nests_too_deep_or_is_a_fifo_fails_clearly(tmp_path):
+    from mjhumanoid.catalogue import load_catalogue
+
+    deep = tmp_path / "c.json"
+    deep.write_text('{"skills": ' + "[" * 5000 + "]" * 5000 + "}")
+    with pytest.raises(ValueError, match=r"c\.json: JSON nested 5001 deep"):
+        load_catalogue(deep)
+    fifo = tmp_path / "pipe.json"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match=r"pipe\.json is a FIFO"):  # refused without waiting for a writer
+        load_catalogue(fifo)

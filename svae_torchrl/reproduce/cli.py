@@ -21,7 +21,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
-from svae_torchrl.arg_types import non_negative_float, positive_int  # noqa: E402
+from svae_torchrl.arg_types import int_in, non_negative_float, positive_int  # noqa: E402
 from svae_torchrl.config_cli import ConfigError, parse_assignments  # noqa: E402
 from svae_torchrl.cvae.config import TrainConfig  # noqa: E402
 from svae_torchrl.folder_lock import FolderLockedError  # noqa: E402
@@ -29,6 +29,9 @@ from svae_torchrl.reproduce import reproduce  # noqa: E402
 from svae_torchrl.reproduce.presets import EXPERT_SPECS, PRESETS  # noqa: E402
 from svae_torchrl.rl.envs import NOISE_SCALES  # noqa: E402
 from svae_torchrl.rl.ray_backend import BACKENDS, ray_init_config  # noqa: E402
+
+#: Ceilings of the reproduction's counts: training seeds per task and objective, training runs in parallel.
+MAX_SEEDS, MAX_WORKERS = 1000, 1024
 
 
 def _expert(text: str) -> tuple[str, str]:
@@ -47,10 +50,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--demos", type=Path, help="dataset folder to reuse or fill (default OUT/demos)")
     parser.add_argument("--tasks", nargs="+", help="composite skills (default: the preset's)")
     parser.add_argument("--objectives", nargs="+", help="objectives (default: the preset's)")
-    parser.add_argument("--seeds", type=positive_int, help="number of seeds, 0..N-1 (default: the preset's)")
+    parser.add_argument("--seeds", type=int_in(1, MAX_SEEDS),
+                        help=f"number of seeds, 0..N-1, N at most {MAX_SEEDS} (default: the preset's)")
     parser.add_argument("--steps", type=positive_int,
                         help="optimiser steps per run (a multiple of the eval interval)")
-    parser.add_argument("--workers", type=positive_int, help="training runs in parallel (default: the preset's)")
+    parser.add_argument("--workers", type=int_in(1, MAX_WORKERS),
+                        help=f"training runs in parallel, at most {MAX_WORKERS} (default: the preset's)")
     parser.add_argument("--backend", choices=BACKENDS, default=None,
                         help="ray: each training run is a Ray task (pip install ray==2.60.0); default process, or "
                              "ray with --ray_address")

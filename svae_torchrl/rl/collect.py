@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -37,18 +38,17 @@ from tqdm import tqdm
 
 from mjhumanoid.experts.acting import expert_weights_sha256
 from svae_torchrl import keys
-from svae_torchrl.arg_types import one_of, positive_int
+from svae_torchrl.arg_types import int_in, one_of, positive_float_at_most
 from svae_torchrl.config_cli import (
     ConfigParser,
     NonNegativeFloat,
     NonNegativeInt,
-    PositiveFloat,
-    PositiveInt,
     check_fields,
 )
 from svae_torchrl.folder_lock import FolderLockedError, lock_folder
 from svae_torchrl.rl.data import (
     CARD,
+    MAX_EPISODES,
     STORED_ACTIONS,
     WEIGHTS_DIGEST,
     card_entry,
@@ -71,11 +71,16 @@ from svae_torchrl.rl.envs import (
     skill_names,
 )
 from svae_torchrl.rl.ray_backend import BACKENDS, UNBOUNDED_FRAMES, ray_init_config
-from svae_torchrl.safe_files import DiskFullError, atomic_write_json
+from svae_torchrl.safe_files import CorruptFileError, DiskFullError, atomic_write_json
 
 Expert = Annotated[str, one_of(EXPERTS, "expert")]
 StoredAction = Annotated[str, one_of(STORED_ACTIONS, "stored action")]
 NoiseScale = Annotated[str, one_of(NOISE_SCALES, "noise scale")]
+#: Ceilings of collection's counts: episodes per skill (the card's), collector processes, humanoids per process.
+MAX_WORKERS, MAX_ENVS = 1024, 4096
+Episodes = Annotated[int, int_in(1, MAX_EPISODES)]
+MAX_TIME_LIMIT = 3600.0  # seconds per episode: 108,000 steps at 30 Hz
+TimeLimit = Annotated[float, positive_float_at_most(MAX_TIME_LIMIT)]
 
 PARTIAL = ".partial"
 FRAMES_PER_WORKER = 32  # collector polling granularity, in steps per humanoid
@@ -187,7 +192,7 @@ def _traj_lengths(batch: TensorDict) -> list[int]:
 
 
 def _card_or_empty(out: Path) -> dict:
-    return read_card(out) if (out / CARD).is_file() else {"skills": {}}
+    return read_card(out) if os.path.lexists(out / CARD) else {"skills": {}}  # a FIFO or folder: read_card says
 
 
 def _claim_partial(partial: Path, config: dict) -> None:
@@ -309,9 +314,9 @@ class CollectConfig:
     stored_action: StoredAction = "executed"  # executed (noise included) or expert (its clean action)
     end_with_clip: bool = False  # end a non-looping clip's episodes (kick) where the clip ends
     rsi: bool = True  # start each episode at a random clip time (false: at the first frame)
-    time_limit: PositiveFloat = DEFAULT_TIME_LIMIT  # seconds per episode
+    time_limit: TimeLimit = DEFAULT_TIME_LIMIT  # seconds per episode (at most 3600)
     seed: NonNegativeInt = 0  # with (skill, episode id), seeds every episode
-    episodes: PositiveInt = 10  # episodes per skill
+    episodes: Episodes = 10  # episodes per skill (at most 10**6)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -336,14 +341,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, required=True, help="dataset folder (rerun to resume)")
     parser.add_argument("--skills", nargs="*", type=one_of(skill_names(), "skill"), default=list(skill_names()),
                         help="catalogue skills")
-    parser.add_argument("--workers", type=positive_int, default=1,
-                        help="collector processes (MultiAsyncCollector if > 1)")
+    parser.add_argument("--workers", type=int_in(1, MAX_WORKERS), default=1,
+                        help=f"collector processes (MultiAsyncCollector if > 1; at most {MAX_WORKERS})")
     parser.add_argument("--backend", choices=BACKENDS, default="process",
                         help="ray: the workers are Ray actors (pip install ray==2.60.0)")
     parser.add_argument("--ray_address", default=None, help="an existing Ray cluster (default RAY_ADDRESS, else a "
                         "local Ray on 127.0.0.1)")
-    parser.add_argument("--envs", type=positive_int, default=DEFAULT_NUM_ENVS,
-                        help="humanoids each process steps together (one batched env; the data do not depend on it)")
+    parser.add_argument("--envs", type=int_in(1, MAX_ENVS), default=DEFAULT_NUM_ENVS,
+                        help="humanoids each process steps together (one batched env; the data do not depend on it; "
+                        f"at most {MAX_ENVS})")
     parser.add_argument("--verify_weights", action="store_true",
                         help="collect nothing: replay every episode of each collected skill with the expert that "
                         "acts now; record its weights' digest in the card if they match the stored ones bit for bit")
@@ -361,8 +367,9 @@ def main(argv: list[str] | None = None) -> None:
             ray_init = ray_init_config(args.ray_address, num_cpus=args.workers) if args.backend == "ray" else None
             entry = collect_skill(args.out, skill, config, workers=args.workers, num_envs=args.envs,
                                   backend=args.backend, ray_init=ray_init)
-        except (DiskFullError, FolderLockedError) as err:
-            sys.exit(f"collect: {err}")
+        except (DiskFullError, FolderLockedError, CorruptFileError, ValueError, OSError, RuntimeError) as err:
+            # a full disk, a locked --out, a corrupt card or settings that conflict with it: one line, exit 1
+            sys.exit(f"collect: {str(err).splitlines()[0] if str(err) else type(err).__name__}")
         print(f"{skill:10s} {entry['num_steps']:6d} steps  falls {entry['falls']:3d}/{settings.episodes}  "
               f"mean reward {entry['mean_reward']:.3f}  root assist {entry['mean_root_assist_force_N']:.0f} N")
     print(f"collected {len(args.skills)} skill(s) in {time.perf_counter() - start:.1f} s -> {args.out}")

@@ -4,8 +4,9 @@ Layout of a dataset root (format in ``docs/data.md``): ``card.json`` (the datase
 collection config, episode lengths, falls, rewards, and a ``storage`` manifest giving every file's dtype, shape,
 size and SHA-256) and ``<skill>/`` one raw tensor file per entry (``state.memmap``, ``next/state.memmap``, ...:
 one step per row, episodes contiguous and in id order). Loading reads each file read-only, checks its size and
-checksum, and refuses non-finite or absurd states and actions, episode ids that disagree with the card's
-``lengths``, and done flags off the episode ends, each with an error naming the file.
+checksum, and refuses non-finite values and values outside their field's plausible range (:data:`FIELD_BOUNDS`:
+ids, counts, times, forces), episode ids that disagree with the card's ``lengths``, and done flags off the episode
+ends, each with an error naming the file.
 
 :class:`DemosExperienceReplay` is a TorchRL offline dataset (a ``BaseDatasetExperienceReplay``, like
 ``MinariExperienceReplay`` or ``D4RLExperienceReplay``) over one skill, in TED layout (``episode``,
@@ -22,7 +23,6 @@ torch.Size([8, 32, 197])
 
 from __future__ import annotations
 
-import json
 import shutil
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -34,21 +34,40 @@ from torchrl.data.datasets.common import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs import Transform
 
+from mjhumanoid.experts.acting import EXPERTS
 from mjhumanoid.root_assist import RootAssist
 from svae_torchrl import keys
-from svae_torchrl.safe_files import CorruptFileError, atomic_write_json, read_tensors, write_tensors
+from svae_torchrl.safe_files import CorruptFileError, atomic_write_json, read_json, read_tensors, write_tensors
 
-__all__ = ["CARD", "CONFIG_DEFAULTS", "FORMAT", "STORED_ACTIONS", "WEIGHTS_DIGEST", "CorruptFileError",
+__all__ = ["CARD", "CONFIG_DEFAULTS", "FIELD_BOUNDS", "FORMAT", "MAX_EPISODE_STEPS", "MAX_EPISODES",
+           "STORED_ACTIONS", "WEIGHTS_DIGEST", "CorruptFileError",
            "DemoWindows", "DemosExperienceReplay", "card_entry", "collected_with",
            "load_skill", "read_card", "read_episode", "reuse_problem", "save_episode", "write_card", "write_storage"]
 
 CARD = "card.json"
 FORMAT = "svae_torchrl.demos/2"  # version 1: torchrl ReplayBuffer.dumps folders (read through pickle)
 EPISODE_MANIFEST = "manifest.json"
-#: Largest magnitude a stored entry may have; beyond it the data is corrupt (the 197-D state's positions are in
-#: metres and its velocities in m/s and rad/s; PD targets are angles in radians). Others: _DEFAULT_LIMIT.
-VALUE_LIMITS = {keys.STATE: 1e4, keys.ACTION: 1e4, keys.NEXT_STATE: 1e4}
-_DEFAULT_LIMIT = 1e7
+#: Ceilings of a card's counts: episodes per skill and steps per episode (10**6 steps: over 9 hours at 30 Hz).
+MAX_EPISODES, MAX_EPISODE_STEPS = 10**6, 10**6
+#: The one table of plausible values of every stored entry, (lowest, highest) inclusive; beyond them the data is
+#: corrupt. The 197-D state's positions are in metres, its velocities in m/s and rad/s (collected states stay
+#: within about 25); PD targets are angles in radians; the root assist's wrench in N and N m (its gains give a
+#: few hundred); times in seconds. Entries not listed: _OTHER. docs/data.md shows this table.
+FIELD_BOUNDS: dict[str | tuple[str, str], tuple[float, float]] = {
+    keys.STATE: (-1e3, 1e3),
+    keys.NEXT_STATE: (-1e3, 1e3),
+    keys.ACTION: (-1e3, 1e3),
+    keys.EXPERT_ACTION: (-1e3, 1e3),
+    (keys.NEXT, "reward"): (-1e3, 1e3),
+    keys.CLIP_TIME: (0.0, 1e5),
+    keys.ROOT_ASSIST: (-1e5, 1e5),
+    keys.STEP_COUNT: (0, MAX_EPISODE_STEPS),
+    keys.EPISODE_ID: (0, MAX_EPISODES - 1),
+    keys.SKILL_ID: (0, 10**4),
+    keys.EXPERT_ID: (0, len(EXPERTS) - 1),
+    keys.SEED: (0, 2**63 - 1),
+}
+_OTHER = (-1e7, 1e7)
 _REQUIRED = (keys.STATE, keys.ACTION, keys.NEXT_STATE, keys.EPISODE_ID, keys.SKILL_ID, (keys.NEXT, "done"))
 _TED_FLAGS = ("done", "terminated", "truncated")
 #: What a dataset stores as "action": the action the env executed (noise included), or the expert's clean one.
@@ -83,14 +102,14 @@ def reuse_problem(entry: dict, want: dict, digest: str | None) -> str | None:
 def read_card(root: str | Path) -> dict:
     """The dataset card of a collected dataset (per skill: expert, root assist, episodes, lengths, storage)."""
     path = Path(root) / CARD
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: {root} is not a dataset written by svae-collect "
-                                "(svae_torchrl.rl.collect)")
     try:
-        card = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CorruptFileError(f"{path} is not valid JSON ({err}); it was cut or edited. Delete the skills it "
-                               "listed and recollect (collection resumes per episode)") from err
+        card = read_json(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} not found: {root} is not a dataset written by svae-collect "
+                                "(svae_torchrl.rl.collect)") from None
+    except CorruptFileError as err:
+        raise CorruptFileError(f"{err}; it was cut or edited. Delete the skills it listed and recollect "
+                               "(collection resumes per episode)") from None
     if not isinstance(card, dict) or not isinstance(card.get("skills"), dict):
         raise CorruptFileError(f"{path} has no 'skills' object: not a dataset card")
     return card
@@ -111,8 +130,8 @@ def read_episode(folder: Path) -> TensorDict:
     """An episode saved by :func:`save_episode`, verified against its manifest."""
     where = folder / EPISODE_MANIFEST
     try:
-        manifest = json.loads(where.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
+        manifest = read_json(where)
+    except (OSError, CorruptFileError) as err:
         raise CorruptFileError(f"{where} cannot be read ({err}); delete {folder} and rerun to recollect it") from err
     return read_tensors(folder, manifest, where=str(where))
 
@@ -155,13 +174,19 @@ def _skill_entry(root: Path, skill: str) -> dict:
     if skill not in card["skills"]:
         raise KeyError(f"skill {skill!r} is not in the dataset at {root}; it has: {', '.join(card['skills'])}")
     entry = card["skills"][skill]
+    if not isinstance(entry, dict):
+        raise CorruptFileError(f"{path}: {skill}'s entry is {type(entry).__name__}, not an object")
     if card.get("format") != FORMAT or "storage" not in entry:
         raise CorruptFileError(f"{path} is a dataset of format {card.get('format', 'svae_torchrl.demos/1')!r}, "
                                f"read through pickle; this version reads only {FORMAT!r}. Recollect it with "
                                "python -m svae_torchrl.rl.collect into a new --out (same seed: same episodes)")
     lengths = entry.get("lengths")
-    if not isinstance(lengths, list) or not lengths or not all(isinstance(n, int) and n >= 1 for n in lengths):
-        raise CorruptFileError(f"{path}: {skill}'s 'lengths' must be a non-empty list of positive integers")
+    if not isinstance(lengths, list) or not 1 <= len(lengths) <= MAX_EPISODES or not all(
+            isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= MAX_EPISODE_STEPS for n in lengths):
+        raise CorruptFileError(f"{path}: {skill}'s 'lengths' must be a list of 1 to {MAX_EPISODES} integers in "
+                               f"1..{MAX_EPISODE_STEPS}")
+    if not isinstance(entry["storage"], dict):
+        raise CorruptFileError(f"{path}: {skill}'s 'storage' is not an object")
     if entry.get("num_steps") != sum(lengths) or entry["storage"].get("num_rows") != sum(lengths):
         raise CorruptFileError(f"{path}: {skill}'s lengths sum to {sum(lengths)} steps, but num_steps is "
                                f"{entry.get('num_steps')} and the storage holds {entry['storage'].get('num_rows')}")
@@ -177,15 +202,16 @@ def _check_values(data: TensorDict, entry: dict, where: str) -> None:
         raise CorruptFileError(f"{where}: the storage lacks {missing}")
     for key in present:
         value = data.get(key)
-        if not value.is_floating_point():
+        if value.dtype == torch.bool or not value.numel():
             continue
         name = key if isinstance(key, str) else "/".join(key)
-        if not torch.isfinite(value).all():
+        if value.is_floating_point() and not torch.isfinite(value).all():
             raise CorruptFileError(f"{where}: {name}.memmap holds non-finite values (NaN or inf)")
-        limit = VALUE_LIMITS.get(key, _DEFAULT_LIMIT)
-        if value.numel() and value.abs().max() > limit:
-            raise CorruptFileError(f"{where}: {name}.memmap holds {float(value.abs().max()):.3g}, beyond the "
-                                   f"plausible {limit:g}")
+        low, high = FIELD_BOUNDS.get(key, _OTHER)
+        least, most = value.min().item(), value.max().item()
+        if least < low or most > high:
+            bad = least if least < low else most
+            raise CorruptFileError(f"{where}: {name}.memmap holds {bad:.6g}, beyond the plausible {low:g}..{high:g}")
     ids, lengths = data[keys.EPISODE_ID].reshape(-1), entry["lengths"]
     expected = torch.repeat_interleave(torch.arange(len(lengths)), torch.tensor(lengths))
     if ids.shape != expected.shape or not torch.equal(ids, expected):
