@@ -182,6 +182,22 @@ def test_report_with_assets_beside_it_plays_in_chromium(assets, tmp_path):
         write_report(tmp_path / "r3", page, "", {}, "")
 
 
+def test_a_report_written_over_planted_links_replaces_the_links_and_leaves_the_users_files(assets, tmp_path):
+    """report.html and an asset copied beside it are written to files of their own, never through a link."""
+    out = tmp_path / "report"
+    (out / "assets").mkdir(parents=True)
+    user_page, user_video = tmp_path / "notes.txt", tmp_path / "holiday.mp4"
+    user_page.write_text("my notes")
+    user_video.write_bytes(b"my video")
+    (out / "report.html").symlink_to(user_page)
+    (out / "assets" / assets["video"].name).symlink_to(user_video)
+    page = write_report(out, assets["figure"], "<p>table</p>", {"clip": assets["video"]}, "", embed_limit_mb=0)
+    assert not page.is_symlink() and "<p>table</p>" in page.read_text()
+    copied = out / "assets" / assets["video"].name
+    assert not copied.is_symlink() and copied.read_bytes() == assets["video"].read_bytes()
+    assert user_page.read_text() == "my notes" and user_video.read_bytes() == b"my video"
+
+
 def test_heldout_figure_draws_baselines_and_a_z_sensitivity_panel(tmp_path):
     steps = [0, 25, 50]
     objectives = ("cvae", "composition_kl")

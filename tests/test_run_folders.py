@@ -295,6 +295,18 @@ def test_a_rerun_with_an_invalid_override_is_refused_before_it_starts_and_delete
     assert {p: p.read_bytes() for p in spec.out_dir.rglob("*") if p.is_file()} == kept
 
 
+def test_a_runs_log_planted_as_a_link_is_refused_and_the_users_file_is_untouched(tmp_path):
+    """The reproduction appends a run's train.log only to a file of its own: a link there fails that run, by name."""
+    spec = {s.id: s for s in plan_runs(PRESETS["smoke"], tmp_path, tmp_path / "demos")}["backflip/cvae/seed0"]
+    spec.out_dir.mkdir(parents=True)
+    user = tmp_path / "diary.txt"
+    user.write_text("dear diary")
+    (spec.out_dir / "train.log").symlink_to(user)
+    [result] = run_all([spec], 1, {**os.environ, "PYTHONPATH": str(ROOT)})
+    assert result.status == "failed" and "train.log is a symlink" in result.tail
+    assert user.read_text() == "dear diary" and not (spec.out_dir / CHECKPOINT).exists()
+
+
 def _assert_same(got, want, where: str) -> None:
     """Nested dicts / lists of tensors and plain values, equal bit for bit."""
     if isinstance(want, dict):

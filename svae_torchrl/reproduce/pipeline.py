@@ -9,7 +9,6 @@ skips what is finished: collected skills, finished runs (interrupted ones resume
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import time
@@ -26,6 +25,7 @@ from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summa
 from svae_torchrl.reproduce.results_json import build_results, headline_html, results_html, verdict_text
 from svae_torchrl.reproduce.runs import RunResult, base_config, plan_runs, run_all
 from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
+from svae_torchrl.safe_files import atomic_write_json, atomic_write_text, read_json
 
 __all__ = ["reproduce", "child_env"]
 
@@ -64,7 +64,7 @@ def _videos(preset: Preset, out: Path, demos: Path, results: Sequence[RunResult]
     finished = {r.spec.id: r for r in results if r.finished}
     folder = out / "videos"
     manifest_path = folder / "manifest.json"
-    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    manifest = read_json(manifest_path) if manifest_path.is_file() else {}
     videos: dict[str, Path] = {}
     notes: list[str] = []
     seeds = [preset.video_seed, *(s for s in preset.seeds if s != preset.video_seed)]
@@ -97,7 +97,7 @@ def _videos(preset: Preset, out: Path, demos: Path, results: Sequence[RunResult]
                     continue
                 paths = [p for p in (comparison, interpolation) if p is not None]
                 manifest[name] = {"key": key, "files": [p.name for p in paths]}
-                manifest_path.write_text(json.dumps(manifest, indent=1))
+                atomic_write_json(manifest_path, manifest)
                 print(f"[videos] wrote {', '.join(p.name for p in paths)}", flush=True)
             videos[f"{task}: demonstration | generated | zero-shot composition "
                    f"({objective}, seed {seed})"] = paths[0]
@@ -180,7 +180,7 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None,
         table, markdown = summary_html(records)
         markdown += "\n" + verdict_text(summary) + "\n"
         table += results_html(summary)
-        (out / "summary.md").write_text(markdown)
+        atomic_write_text(out / "summary.md", markdown)
         table += extra_metrics_html(results)
         print(markdown, flush=True)
     with timings.stage("render"):
@@ -202,7 +202,7 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None,
                        for r in results},
               "render": {"frames": stats.frames, "render_s": stats.render_s, "encode_s": stats.encode_s,
                          "render_fps": stats.render_fps}}
-    (out / "timings.json").write_text(json.dumps(timing, indent=1))
+    atomic_write_json(out / "timings.json", timing)
     print("stage wall times: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.stages.items())
           + f"; total {timing['total_s']:.1f} s; rendering {stats.render_fps:.1f} frames/s")
     if failed:

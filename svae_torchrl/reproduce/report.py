@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import base64
 import os
-import shutil
 from collections.abc import Mapping, Sequence
 from html import escape
 from pathlib import Path
 from typing import Protocol
+
+from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_text
 
 __all__ = ["write_report"]
 
@@ -50,7 +51,7 @@ def _source(path: Path, out_dir: Path, embed: bool) -> str:
     if not path.resolve().is_relative_to(out_dir.resolve()):
         target = out_dir / "assets" / path.name
         target.parent.mkdir(exist_ok=True)
-        shutil.copyfile(path, target)
+        atomic_write_bytes(target, path.read_bytes())  # never through a link already at the target
         path = target
     return escape(path.resolve().relative_to(out_dir.resolve()).as_posix())
 
@@ -112,5 +113,5 @@ def write_report(
 </html>
 """
     path = out_dir / "report.html"
-    path.write_text(page, encoding="utf-8")
+    atomic_write_text(path, page)
     return path

@@ -22,6 +22,7 @@ import numpy as np
 from svae_torchrl.cvae.run_folder import FINAL_EVAL
 from svae_torchrl.reproduce.presets import Preset
 from svae_torchrl.reproduce.runs import RunResult
+from svae_torchrl.safe_files import atomic_write_json
 
 __all__ = ["build_results", "curve", "curve_mean", "first_reaching", "headline_html", "paired", "results_html",
            "verdict_text"]
@@ -222,7 +223,7 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
         out["tasks"][task] = entry
     out["verdict"] = _verdict(out["tasks"], preset, labels)
     out["targets"] = _targets(out["tasks"])
-    path.write_text(json.dumps(out, indent=1))
+    atomic_write_json(path, out)
     return out
 
 

@@ -16,8 +16,10 @@ stop the others.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import fnmatch
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -27,6 +29,7 @@ from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 from tqdm import tqdm
 
@@ -34,6 +37,7 @@ from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.config_cli import override, write_config_file
 from svae_torchrl.cvae.config import TrainConfig
 from svae_torchrl.cvae.run_folder import CHECKPOINT, PATH_FIELDS, SELECTED, portable_config
+from svae_torchrl.folder_lock import UnusableFolderError
 from svae_torchrl.reproduce.presets import Preset
 from svae_torchrl.rl.ray_backend import ray_tasks
 from svae_torchrl.safe_files import atomic_write_json, sha256_of
@@ -208,6 +212,18 @@ def _tail(path: Path, offset: int) -> str:
     return "\n".join(lines[-_TAIL_LINES:])
 
 
+def _open_log(path: Path) -> IO[str]:
+    """``path`` opened for appending, never through a link (a linked ``train.log`` is refused, naming it)."""
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise UnusableFolderError(f"{path} is a symlink; a run writes its log only to a file of its own: "
+                                      "remove the link and rerun") from None
+        raise
+    return os.fdopen(fd, "a")
+
+
 def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
     """Run (or resume, or skip) one training run in its own process, from its ``config.json``."""
     if spec.config is None:  # refused before anything ran: what the folder holds stays as it is
@@ -219,7 +235,7 @@ def execute(spec: RunSpec, env: Mapping[str, str]) -> RunResult:
     resume = "--resume" if (spec.out_dir / CHECKPOINT).is_file() else "--overwrite"
     cmd = [sys.executable, "-m", TRAIN_MODULE, "--config", str(config), resume]
     start = time.perf_counter()
-    with (spec.out_dir / LOG).open("a") as log:
+    with _open_log(spec.out_dir / LOG) as log:
         offset = log.tell()
         log.write(f"$ {shlex.join(cmd)}\n")
         log.flush()

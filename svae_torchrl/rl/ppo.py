@@ -100,7 +100,7 @@ from svae_torchrl.config_cli import (
 )
 from svae_torchrl.rl.envs import check_start_band, make_worker_env
 from svae_torchrl.rl.ray_backend import BACKENDS, UNBOUNDED_FRAMES, ray_init_config
-from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json, sha256_of
+from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json, atomic_write_text, sha256_of
 
 __all__ = ["EXPLORATORY", "ExplorationGate", "FinetuneConfig", "FinetuneResult", "GaussianHead",
            "SeededWorkerCollector", "evaluate_policy", "finetune", "initial_networks", "make_actor", "make_critic"]
@@ -505,11 +505,12 @@ def _write_state(path: Path, state: dict) -> None:
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:
-    fields = list(dict.fromkeys(k for row in rows for k in row))
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows(rows)
+    """The log rows as CSV, atomically (a link at ``path`` is replaced, never written through)."""
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, text.getvalue())
 
 
 def _save_checkpoint(path: Path, config: FinetuneConfig, run: _RunState, policy: nn.Module, critic: nn.Module,
