@@ -165,16 +165,16 @@ def test_zero_shot_trains_without_complex_demos_and_bootstrap_starts_from_its_se
 
 @pytest.mark.parametrize("objective", ["variational_mi", "nonvariational_mi", "composition_kl"])
 def test_every_loss_term_logs_its_share_of_the_encoder_gradient(objective, demos, tmp_path):
-    """train/grad_share/<term> every log_interval: each term's ||d term / d encoder|| over their sum, so the
-    shares of one step sum to 1 and the shaping term's is positive."""
-    train(tiny(tmp_path, "--data", str(demos), "--objective", objective, "--steps", "2", "--log_interval", "1",
-               "--eval_interval", "0"))
+    """train/grad_share/<term> every grad_share_interval (and not between): each term's ||d term / d encoder||
+    over their sum, so the shares of one step sum to 1 and the shaping term's is positive."""
+    train(tiny(tmp_path, "--data", str(demos), "--objective", objective, "--steps", "3", "--log_interval", "1",
+               "--grad_share_interval", "2", "--eval_interval", "0"))
     shaping = "composition" if objective == "composition_kl" else "mi"
     terms = ("state", "action", "kl", "rollout", shaping)
     shares = {t: csv_rows(tmp_path, f"train/grad_share/{t}") for t in terms}
-    for step in (1, 2):
-        assert sum(shares[t][step] for t in terms) == pytest.approx(1.0)
-        assert all(0 < shares[t][step] < 1 for t in terms), {t: shares[t][step] for t in terms}
+    assert all(sorted(shares[t]) == [2] for t in terms) and sorted(csv_rows(tmp_path, "train/loss")) == [1, 2, 3]
+    assert sum(shares[t][2] for t in terms) == pytest.approx(1.0)
+    assert all(0 < shares[t][2] < 1 for t in terms), {t: shares[t][2] for t in terms}
     state = load_checkpoint(tmp_path / "checkpoint.pt")["model"]
     deltas = state["state_decoder_network.module.delta_normalizer.scale"]  # fitted to the demos' deltas, saved
     assert deltas.shape == (197,) and not torch.equal(deltas, torch.ones(197))

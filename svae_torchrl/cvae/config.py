@@ -116,6 +116,8 @@ class TrainConfig:
     #   (horizon = the encoded window, complex_window)
     physics_eval: bool = True  # also run the policy in mjhumanoid physics (needs 197-D states, 36-D actions)
     log_interval: NonNegativeInt = 10  # log training losses every this many steps
+    grad_share_interval: NonNegativeInt = 50  # log each loss term's share of the encoder gradient every this many
+    #   steps (0: never); one measurement costs about a step (a backward pass per term), so it is sparse
     checkpoint_interval: NonNegativeInt = 50  # write out_dir/checkpoint.pt every this many steps (and at the end)
     out_dir: str = "runs/default"  # checkpoint and logs (out_dir/logs/scalars/*.csv)
     logger: LoggerName = "csv"  # "csv" (torchrl CSVLogger) or "tensorboard" (needs the tensorboard package)

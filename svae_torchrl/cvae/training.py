@@ -61,7 +61,8 @@ from svae_torchrl.safe_files import CorruptFileError, DiskFullError, atomic_writ
 
 # Fields a resumed run may change: they do not alter what is computed at a given step.
 # out_dir and data are where the run and its dataset lie, not what they are (the dataset is compared by content).
-_RESUMABLE_CHANGES = frozenset({"steps", "resume", "progress", "log_interval", "checkpoint_interval", "logger",
+_RESUMABLE_CHANGES = frozenset({"steps", "resume", "progress", "log_interval", "grad_share_interval",
+                                "checkpoint_interval", "logger",
                                 "overwrite", "out_dir", "data", "init_from"})  # init_from: read at step 0 only
 
 
@@ -376,7 +377,8 @@ def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_afte
         out = loss(batches.sample(config.batch_size))
         total = sum(value for key, value in out.items() if key.startswith("loss_"))
         logging = bool(config.log_interval) and step % config.log_interval == 0
-        shares = encoder_grad_shares(out, loss) if logging else {}  # no draws: resumes stay exact
+        measure = bool(config.grad_share_interval) and step % config.grad_share_interval == 0
+        shares = encoder_grad_shares(out, loss) if measure else {}  # no draws: resumes stay exact
         optimiser.zero_grad()
         total.backward()
         if config.max_grad_norm:
@@ -388,9 +390,9 @@ def _train(config: TrainConfig, batches: CompositionBatches | None, *, stop_afte
             logger.log_scalar("train/loss", result.losses[step], step=step)
             for name, value in out.items():
                 logger.log_scalar(f"train/{name}", value.item(), step=step)
-            for name, share in shares.items():
-                logger.log_scalar(f"train/grad_share/{name}", share, step=step)
             progress.set_postfix(loss=f"{result.losses[step]:.4g}")
+        for name, share in shares.items():
+            logger.log_scalar(f"train/grad_share/{name}", share, step=step)
         if eval_set is not None and step % config.eval_interval == 0:
             evaluate_and_log(step)
         if step == stop_after:

@@ -10,6 +10,9 @@ import math
 import torch
 from torch import Tensor
 
+from svae_torchrl.cvae.modules.noise import standard_normal
+from svae_torchrl.cvae.modules.vmap_mode import in_ensemble_call
+
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -45,7 +48,7 @@ def sum_of_independent_gaussians(loc: Tensor, scale: Tensor) -> tuple[Tensor, Te
 
 def rsample_diag_gaussian(loc: Tensor, scale: Tensor, num_samples: int) -> Tensor:
     """Reparameterised samples loc + scale * eps on a new leading dimension: [num_samples, *loc.shape]."""
-    eps = torch.randn((num_samples, *loc.shape), dtype=loc.dtype, device=loc.device)
+    eps = standard_normal((num_samples, *loc.shape), loc)
     return loc + scale * eps
 
 
@@ -90,9 +93,12 @@ class DiagGaussianMixture:
         if self.num_components == 1:
             loc, scale = self.loc[..., 0, :], self.scale[..., 0, :]
         else:
+            if in_ensemble_call():
+                raise NotImplementedError("an ensemble step cannot sample a mixture's component (its draws are "
+                                          "made ahead as Gaussian noise); train a num_mixtures > 1 model alone")
             with torch.no_grad():
                 index = torch.distributions.Categorical(logits=self.logits).sample()
             index = index[..., None, None].expand(*index.shape, 1, self.loc.shape[-1])
             loc = self.loc.gather(-2, index).squeeze(-2)
             scale = self.scale.gather(-2, index).squeeze(-2)
-        return loc + scale * torch.randn_like(loc)
+        return loc + scale * standard_normal(loc.shape, loc)

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from svae_torchrl.cvae.modules._checks import check_input
+from svae_torchrl.cvae.modules.vmap_mode import in_ensemble_call
 from svae_torchrl.cvae.normalizer import StateNormalizer
 
 
@@ -62,7 +63,8 @@ class TrajectoryEncoder(nn.Module):
         x = sequences[0] if len(sequences) == 1 else torch.cat(sequences, dim=-1)
         check_input(x, "encoder input", last_dim=self.input_dim, min_ndim=2)
         batch, (steps, width) = x.shape[:-2], x.shape[-2:]
-        hidden, _ = self.lstm(x.reshape(-1, steps, width))  # [N, T, 2H]
+        x = x.reshape(-1, steps, width)
+        hidden = unrolled_lstm(self.lstm, x) if in_ensemble_call() else self.lstm(x)[0]  # [N, T, 2H]
         weights = self.attention(hidden).softmax(dim=-2)  # [N, T, 1], sums to 1 over time
         pooled = (weights * hidden).sum(dim=-2)
         log_std = self.log_std_head(pooled).clamp(self.config.min_log_std, self.config.max_log_std)
@@ -75,3 +77,25 @@ class TrajectoryEncoder(nn.Module):
         loc, scale = self.encode(*sequences)
         shape = (*sequences[0].shape[:-1], self.latent_dim)
         return loc.unsqueeze(-2).expand(shape), scale.unsqueeze(-2).expand(shape)
+
+
+def unrolled_lstm(lstm: nn.LSTM, x: Tensor) -> Tensor:
+    """``lstm(x)[0]`` for a batch-first, bidirectional ``lstm`` from zero states, written as one matrix product
+    per step (PyTorch's fused LSTM has no ``vmap`` rule): x [N, T, in] -> [N, T, 2H]."""
+    for layer in range(lstm.num_layers):
+        outputs = []
+        for suffix in (f"_l{layer}", f"_l{layer}_reverse"):
+            w_ih, w_hh = getattr(lstm, "weight_ih" + suffix), getattr(lstm, "weight_hh" + suffix)
+            bias = getattr(lstm, "bias_ih" + suffix) + getattr(lstm, "bias_hh" + suffix)
+            inputs = x @ w_ih.transpose(-1, -2) + bias  # every step's input projection at once
+            h = c = x.new_zeros(x.shape[0], lstm.hidden_size)
+            steps = range(x.shape[1]) if suffix.endswith(str(layer)) else reversed(range(x.shape[1]))
+            hs = [None] * x.shape[1]
+            for t in steps:
+                i, f, g, o = (inputs[:, t] + h @ w_hh.transpose(-1, -2)).chunk(4, dim=-1)
+                c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+                h = torch.sigmoid(o) * torch.tanh(c)
+                hs[t] = h
+            outputs.append(torch.stack(hs, dim=1))
+        x = torch.cat(outputs, dim=-1)
+    return x

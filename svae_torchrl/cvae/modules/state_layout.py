@@ -77,7 +77,7 @@ class StateLayout(nn.Module):
             q = state[..., self.quaternion_index]  # [..., Q, 4]
             norm = q.norm(dim=-1, keepdim=True).clamp_min(MIN_QUATERNION_NORM)
             sign = torch.where(q[..., :1] < 0, -1.0, 1.0).to(q.dtype)
-            out[..., self.quaternion_index] = sign * q / norm
+            out = out.index_copy(-1, self.quaternion_index.flatten(), (sign * q / norm).flatten(-2))  # vmap-safe
         if self.phase_index is not None:
             out[..., self.phase_index] = torch.remainder(state[..., self.phase_index], 1.0)
         return out

@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 from svae_torchrl.cvae.modules._checks import check_input
 from svae_torchrl.cvae.modules.distributions import DiagGaussianMixture
+from svae_torchrl.cvae.modules.noise import standard_normal
 from svae_torchrl.cvae.modules.state_layout import StateLayout
 from svae_torchrl.cvae.normalizer import StateNormalizer
 
@@ -399,7 +400,7 @@ class ConditionalWaveNet(nn.Module):
                 state = self._draw(params, mode)
             state = self.valid(state)
             states.append(state)
-            fed = self.valid(state + noise_scale * torch.randn_like(state)) if noise_std else state
+            fed = self.valid(state + noise_scale * standard_normal(state.shape, state)) if noise_std else state
         return torch.stack(states, dim=-2)
 
     def rollout_naive(self, first_state: Tensor, z: Tensor, steps: int, *, mode: RolloutMode = "mean") -> Tensor:

@@ -16,6 +16,7 @@ from svae_torchrl.cvae.modules.distributions import (
     rsample_diag_gaussian,
     sum_of_independent_gaussians,
 )
+from svae_torchrl.cvae.modules.noise import standard_normal
 from svae_torchrl.cvae.objectives.cvae import GROUPS, CVAELoss, Group, Posterior
 
 TauSource = Literal["subskill_sum", "complex_posterior"]
@@ -166,7 +167,7 @@ class TrajectoryMILoss(CompositionLoss):
                           k.z: z.unsqueeze(-2).expand(*batch, latent_dim)}, batch_size=batch)
         self.policy_network(tau)
         loc, scale = tau.get(k.action_loc), tau.get(k.action_scale)
-        tau.set(k.action, loc if self.tau_mode == "mean" else loc + scale * torch.randn_like(loc))
+        tau.set(k.action, loc if self.tau_mode == "mean" else loc + scale * standard_normal(loc.shape, loc))
         return tau
 
     def bound_entries(self, posteriors: Mapping[Group, Posterior]) -> int:

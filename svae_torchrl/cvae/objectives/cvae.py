@@ -14,7 +14,9 @@ from torch import Tensor
 from torchrl.objectives import LossModule
 
 from svae_torchrl import keys
+from svae_torchrl.cvae.modules._checks import all_finite
 from svae_torchrl.cvae.modules.distributions import DiagGaussianMixture, diag_gaussian_log_prob, kl_to_standard_normal
+from svae_torchrl.cvae.modules.noise import standard_normal
 
 Group = Literal["complex", "subskills"]
 GROUPS: tuple[Group, ...] = ("complex", "subskills")
@@ -193,7 +195,7 @@ class CVAELoss(LossModule):
                 value = windows.get(name, default=None)
                 if value is None:
                     raise ValueError(f"{group} windows have no {name!r} entry")
-                if not torch.isfinite(value).all():
+                if not all_finite(value):
                     raise ValueError(f"{group} windows: {name!r} contains NaN or inf values")
             out[group] = windows
         return out
@@ -264,7 +266,7 @@ class CVAELoss(LossModule):
         action_nll, state_nll, kl, scaled_kl, action_se, state_se, latents = [], [], [], [], [], [], []
         for group in self.reconstruct:
             loc, scale = posteriors[group]
-            z = loc + scale * torch.randn_like(loc)
+            z = loc + scale * standard_normal(loc.shape, loc)
             decoded = self.decode(windows[group], z)
             action_nll.append(self.loss_action(decoded).flatten())
             state_nll.append(self.loss_state(decoded).flatten())
