@@ -1,6 +1,6 @@
 """Seed-steps per core-second: K seeds as one vmapped ensemble step against the same K seeds one at a time.
 
-The quick preset's main-protocol runs of one task (``svae_torchrl.reproduce.presets``: its model, batch and
+The quick preset's runs of one task (``svae_torchrl.reproduce.presets``: its model, batch and
 windows) on its demonstrations (``--data``: a dataset the quick preset collected, e.g. ``OUT/demos``), seeds
 0..K-1, one thread. Per objective, each round times one :class:`~svae_torchrl.cvae.ensemble.EnsembleStep` of the
 K members and one ordinary training step (loss, backward, clip, Adam) of each of K separate models, in
@@ -32,10 +32,11 @@ from svae_torchrl.reproduce.runs import plan_runs
 
 
 def quick_configs(data: Path, task: str, objective: str, seeds: int) -> list[TrainConfig]:
-    """The quick preset's main-protocol configs of ``task`` / ``objective`` for seeds 0..seeds-1 on ``data``."""
+    """The quick preset's configs (its first protocol: the paper's) of ``task`` / ``objective`` for seeds
+    0..seeds-1 on ``data``."""
     preset = dataclasses.replace(PRESETS["quick"], seeds=tuple(range(seeds)))
     specs = [s for s in plan_runs(preset, Path("/nonexistent-benchmark-out"), data)
-             if s.task == task and s.objective == objective and s.protocol == "main"]
+             if s.task == task and s.objective == objective and s.protocol == preset.protocols[0]]
     return [s.config for s in sorted(specs, key=lambda s: s.seed)]
 
 

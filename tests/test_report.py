@@ -344,3 +344,39 @@ def test_an_objective_without_statistics_is_not_judged_and_says_why():
     assert verdict["composition_kl"]["verdict"] == "not judged: no zero-shot form (its term needs complex demos)"
     assert verdict["variational_mi"]["verdict"].startswith("not judged: no finished zero-shot or bootstrap runs")
     assert "cvae" not in verdict
+
+
+def _paper_tasks(cvae: list[float], other: list[float], *, auc_shift: float = 0.0) -> dict:
+    """Two tasks whose paper-protocol entries give cvae and variational_mi these final errors per seed (the areas
+    are the finals plus ``auc_shift`` for variational_mi)."""
+    def entry(finals: list[float], shift: float) -> dict:
+        per_seed = {str(i): v for i, v in enumerate(finals)}
+        return {"paper_figure3": {"final": {"per_seed": per_seed},
+                                  "auc": {"per_seed": {k: v + shift for k, v in per_seed.items()}}}}
+    return {task: {"objectives": {"cvae": entry(cvae, 0.0), "variational_mi": entry(other, auc_shift)}}
+            for task in ("spinkick", "backflip")}
+
+
+def test_the_paper_claim_reads_one_symmetric_rule_and_untestable_readings_count_towards_neither_side():
+    """Supported needs every task x measure better, contradicted every one worse (each a one-sided signed-rank
+    test at 0.05: with 5 seeds all 5 differences of one sign); anything else is inconclusive, saying why."""
+    from svae_torchrl.reproduce.presets import PRESETS
+    from svae_torchrl.reproduce.results_json import _paper_claim
+
+    preset = PRESETS["quick"]
+    base = [1.0, 1.1, 0.9, 1.05, 0.95]
+    better = [v - 0.1 - 0.01 * i for i, v in enumerate(base)]
+    worse = [v + 0.1 + 0.01 * i for i, v in enumerate(base)]
+    claim = _paper_claim(_paper_tasks(base, better), preset)["variational_mi"]
+    assert claim["reading"] == "supported" and claim["seeds"] == 5 and claim["tests"] == 8
+    assert claim["p_better"]["spinkick/final"] == pytest.approx(1 / 32) == claim["smallest_possible_p"]
+    assert claim["effect"]["backflip/auc"] < 0 and claim["ci"]["backflip/auc"][1] < 0
+    assert _paper_claim(_paper_tasks(base, worse), preset)["variational_mi"]["reading"] == "contradicted"
+    # Better finals but a worse area: inconclusive, both named.
+    mixed = _paper_claim(_paper_tasks(base, better, auc_shift=0.3), preset)["variational_mi"]
+    assert mixed["reading"] == "inconclusive" and "better on spinkick/final" in mixed["reason"]
+    assert "worse on spinkick/auc" in mixed["reason"]
+    # Four seeds cannot be tested: better on every one still reads inconclusive, not supported.
+    few = _paper_claim(_paper_tasks(base[:4], better[:4]), preset)["variational_mi"]
+    assert few["reading"] == "inconclusive" and "untestable" in few["reason"] and few["seeds"] == 4
+    assert _paper_claim({"spinkick": {"objectives": {}}}, preset)["nonvariational_mi"]["reading"] == "not judged"

@@ -64,9 +64,10 @@ def _frames(path: Path) -> tuple[int, int]:
 def test_every_stage_writes_a_valid_output(first):
     out, proc = first
     assert proc.returncode == 1, proc.stderr[-3000:]  # 1: a run crashed, everything else done
-    figure = imread(out / "figure3.png")
-    assert figure.ndim == 3 and figure.shape[0] > 100 and figure.shape[1] > 100
-    assert (out / "figure3.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for name in ("paper_figure3.png", "figure3.png"):  # the paper protocol's Figure 3, then the extensions'
+        figure = imread(out / name)
+        assert figure.ndim == 3 and figure.shape[0] > 100 and figure.shape[1] > 100
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     width, _ = SMOKE.video_size
     comparison = next((out / "videos").glob("backflip_composition_kl.*"))
@@ -82,7 +83,7 @@ def test_every_stage_writes_a_valid_output(first):
     assert trained and all(0 < v["train_s"] <= v["wall_s"] for v in trained)  # the training process's own clock
 
     report = (out / "report.html").read_text()
-    assert report.count("<video") == 2 and "data:image/png;base64," in report
+    assert report.count("<video") == 2 and report.count("data:image/png;base64,") == 2
     jump = DeepMimicPolicy.from_skill("jump").weights_sha256()[:12]
     assert f"jump: expert deepmimic, weights sha256 {jump} without root assist" in report
     assert "action noise 0.015 x DeepMimic&#x27;s action-normaliser std per entry (stored: the noisy" in report
@@ -97,6 +98,8 @@ def test_every_stage_writes_a_valid_output(first):
     # is judged, and the line says why: composition_kl has no zero-shot form, and the broken objective's runs
     # all crashed (it is listed, not dropped).
     verdict = verdict_text(json.loads((out / "results.json").read_text()))
+    assert verdict.startswith("Verdict on the paper's claim, better and faster than eq. 1 (paper protocol") and (
+        "nonvariational_mi: not judged (no finished paper-protocol runs of nonvariational_mi and cvae)" in verdict)
     assert verdict.endswith(": composition_kl: not judged: no zero-shot form (its term needs complex demos); "
                             "nonvariational_mi: not judged: no finished zero-shot or bootstrap runs of it and of "
                             "cvae")
@@ -134,13 +137,37 @@ def test_results_json_holds_the_held_out_protocol(first):
     assert final["selected_step"] in (0, 3, 6) and final["test"]["generation_mse_normalized"] > 0
 
 
+def test_results_json_holds_the_paper_protocols_figure_3_and_the_estimator_check(first):
+    """The paper protocol (section 4): trained on the subskills, the complex demos only through tau~ from their
+    posterior, each seed its own split; Figure 3's held-out curve per seed, its final and area, the diagnostics
+    logged over training, and the MI estimators against a known mutual information."""
+    out, _ = first
+    results = json.loads((out / "results.json").read_text())
+    run = out / "runs" / "backflip" / "paper" / "cvae" / "seed0"
+    config = TrainConfig.from_args(["--config", str(run / "config.json")])
+    assert config.reconstruct == ("subskills",) and config.tau_source == "complex_posterior"
+    assert config.split_seed == config.seed == 0 and config.train_on_complex
+    paper = results["tasks"]["backflip"]["objectives"]["cvae"]["paper_figure3"]
+    final = json.loads((run / "final_eval.json").read_text())["test"]["generation_mse_normalized"]
+    assert paper["seeds"] == ["0"] and [row[0] for row in paper["curve"]] == [0, 3, 6]
+    assert all(row[1] == row[2] > 0 for row in paper["curve"]) and paper["final"]["per_seed"] == {"0": final}
+    assert paper["auc"]["mean"] == pytest.approx((paper["curve"][1][1] + paper["curve"][2][1]) / 2)
+    assert paper["mi_bound"]["per_seed"] == {"0": None} and paper["diagnostics"]["mi_bound"] == []  # eq. 1: none
+    assert [row[0] for row in paper["diagnostics"]["z_scale"]] == [2, 4, 6]  # logged every log_interval
+    assert results["tasks"]["backflip"]["paper_baselines"]["hold_still"] > 0
+    check = results["mi_estimator_check"]
+    assert check["true_mi"] > 0 and abs(check["variational_mi"] - check["true_mi"]) < 5 * check["variational_mi_se"]
+    assert check["counterexample"]["true_mi"] == 0 and check["counterexample"]["nonvariational_mi"] > 0.5
+
+
 def test_a_crashed_run_is_reported_and_the_others_finish(first):
     out, proc = first
     timings = json.loads((out / "timings.json").read_text())
     assert {k: v["status"] for k, v in timings["runs"].items()} == {
         "backflip/cvae/seed0": "done", "backflip/composition_kl/seed0": "done", BROKEN: "failed",
         "backflip/zeroshot/cvae/seed0": "done", "backflip/bootstrap/cvae/seed0": "done",
-        "backflip/zeroshot/nonvariational_mi/seed0": "failed", "backflip/bootstrap/nonvariational_mi/seed0": "failed"}
+        "backflip/zeroshot/nonvariational_mi/seed0": "failed", "backflip/bootstrap/nonvariational_mi/seed0": "failed",
+        "backflip/paper/cvae/seed0": "done", "backflip/paper/nonvariational_mi/seed0": "failed"}
     assert f"[train] FAILED {BROKEN}" in proc.stdout + proc.stderr
     # A bootstrap run whose zero-shot run failed never starts, from whatever weights that run may have left.
     assert ("not started: its zero-shot run backflip/zeroshot/nonvariational_mi/seed0 did not finish"
@@ -185,8 +212,8 @@ def test_a_rerun_skips_what_finished(first):
     assert "[train] skip backflip/cvae/seed0" in log and "[train] skip backflip/composition_kl/seed0" in log
     runs = json.loads((out / "timings.json").read_text())["runs"]
     assert [k for k, v in runs.items() if v["skipped"]] == [
-        "backflip/cvae/seed0", "backflip/composition_kl/seed0", "backflip/zeroshot/cvae/seed0",
-        "backflip/bootstrap/cvae/seed0"]
+        "backflip/paper/cvae/seed0", "backflip/cvae/seed0", "backflip/composition_kl/seed0",
+        "backflip/zeroshot/cvae/seed0", "backflip/bootstrap/cvae/seed0"]
     assert runs[BROKEN]["status"] == "failed"
     assert all(v["train_s"] == json.loads((out / "runs" / k / "done.json").read_text())["train_s"] > 0
                for k, v in runs.items() if v["skipped"])  # a skipped run keeps the time it was trained in
@@ -205,9 +232,13 @@ def test_presets_fit_the_question():
     paper = PRESETS["paper"]
     assert paper.demos.episodes >= 32 and dict(paper.windows) == {"spinkick": 39, "backflip": 53}
     assert cycle_steps("backflip") == 53 and len(PRESETS["sweep"].lambdas) >= 4
-    specs = {s.id: s for s in plan_runs(PRESETS["quick"], Path("o"), Path("d"))}
+    quick = plan_runs(PRESETS["quick"], Path("o"), Path("d"))  # the paper's experiment: 3 objectives x 5 seeds
+    assert len(quick) == 30 and {s.protocol for s in quick} == {"paper"} and len(PRESETS["quick"].seeds) >= 5
+    assert all(s.config.reconstruct == ("subskills",) and s.config.tau_source == "complex_posterior"
+               and s.config.split_seed == s.seed for s in quick)  # each seed its own split
+    specs = {s.id: s for s in plan_runs(PRESETS["extensions"], Path("o"), Path("d"))}
     zeroshot, boot = specs["spinkick/zeroshot/cvae/seed1"], specs["spinkick/bootstrap/cvae/seed1"]
-    assert not zeroshot.config.train_on_complex and zeroshot.config.steps == PRESETS["quick"].protocol_steps
+    assert not zeroshot.config.train_on_complex and zeroshot.config.steps == PRESETS["extensions"].protocol_steps
     assert boot.config.init_from == str(Path("o/runs/spinkick/zeroshot/cvae/seed1/selected.pt").absolute())
     assert specs["spinkick/cvae/seed0"].config.control_subskills == ("roll",)  # the wrong-subskill control set
     assert specs["spinkick/cvae/seed0"].config.complex_window == 32  # the preset's train fields
@@ -221,12 +252,11 @@ def test_presets_fit_the_question():
 
 
 def test_the_full_presets_collect_noisy_demos_and_their_decoders_do_not_read_the_phase():
-    """quick, sweep and paper: demos with noise in the executed action, 0.02 x DeepMimic's per-entry action std
-    (0.015 in the paper preset, as its verdict was measured; docs/reproduce.md), and every run's state decoder
-    blind to the phase entry."""
+    """quick, paper, extensions and sweep: demos with noise in the executed action, 0.02 x DeepMimic's per-entry
+    action std (docs/reproduce.md), and every run's state decoder blind to the phase entry."""
     from svae_torchrl.reproduce.runs import plan_runs
 
-    for name, noise in (("quick", 0.02), ("sweep", 0.02), ("paper", 0.015)):
+    for name, noise in (("quick", 0.02), ("paper", 0.02), ("extensions", 0.02), ("sweep", 0.02)):
         preset = PRESETS[name]
         assert (preset.demos.noise_std, preset.demos.noise_scale, preset.demos.stored_action) == (
             noise, "a_norm", "executed")

@@ -1,8 +1,9 @@
 """The stages in order, each timed: demonstrations, training runs, figure and table, videos, report.
 
 Layout of ``out``: ``demos/`` (unless ``--demos`` names another dataset), ``runs/<task>/<objective>/seed<k>/``
-(zero-shot and bootstrap runs under ``runs/<task>/zeroshot/...`` and ``runs/<task>/bootstrap/...``),
-``figure3.png``, ``results.json``, ``summary.md``, ``videos/``, ``report.html``, ``timings.json`` (this
+(the paper protocol's, zero-shot and bootstrap runs under ``runs/<task>/paper/...``, ``runs/<task>/zeroshot/...``
+and ``runs/<task>/bootstrap/...``), ``paper_figure3.png`` (the paper protocol), ``figure3.png`` (the runs
+trained on the task), ``results.json``, ``summary.md``, ``videos/``, ``report.html``, ``timings.json`` (this
 invocation's stage wall times, per-run training times, rendering frame rates). Rerunning with the same ``out``
 skips what is finished: collected skills, finished runs (interrupted ones resume), videos of unchanged runs.
 """
@@ -19,6 +20,7 @@ from pathlib import Path
 from svae_torchrl.cvae.run_folder import CHECKPOINT
 from svae_torchrl.folder_lock import lock_folder
 from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
+from svae_torchrl.reproduce.paper_figure import plot_paper_figure3
 from svae_torchrl.reproduce.presets import Preset
 from svae_torchrl.reproduce.report import write_report
 from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_heldout_figure
@@ -58,6 +60,18 @@ class Timings:
             print(f"== {name}: {self.stages[name]:.1f} s", flush=True)
 
 
+def _figures(preset: Preset, results: Sequence[RunResult], summary: dict, out: Path) -> dict[str, Path]:
+    """{caption: PNG}: the paper protocol's Figure 3 (``paper_figure3.png``) first where it ran, then the
+    extension runs' held-out figure (``figure3.png``) where they ran."""
+    figures = {}
+    if "paper" in preset.protocols and any(r.finished and r.spec.protocol == "paper" for r in results):
+        figures["Figure 3, paper protocol"] = plot_paper_figure3(summary["tasks"], out / "paper_figure3.png")
+    if "main" in preset.protocols or not figures:
+        figures["Held-out evaluation of the runs trained on the task (beyond the paper)"] = write_heldout_figure(
+            results, summary, out / "figure3.png")
+    return figures
+
+
 def _videos(preset: Preset, out: Path, demos: Path, results: Sequence[RunResult], stats: RenderStats
             ) -> tuple[dict[str, Path], list[str]]:
     """Render (or reuse) each task's videos; returns {caption: path} and notes on what could not be rendered."""
@@ -72,7 +86,9 @@ def _videos(preset: Preset, out: Path, demos: Path, results: Sequence[RunResult]
     interpolated = next(o for o in (preset.interpolation_objective, chosen[0]) if o in preset.objectives)
     for task in preset.tasks:
         for objective in dict.fromkeys([*chosen, interpolated]):
-            run = next((finished[i] for i in (f"{task}/{objective}/seed{s}" for s in seeds) if i in finished), None)
+            middle = "" if preset.primary_protocol() == "main" else f"{preset.primary_protocol()}/"
+            run = next((finished[i] for i in (f"{task}/{middle}{objective}/seed{s}" for s in seeds) if i in finished),
+                       None)
             if run is None:
                 notes.append(f"No video of {task} / {objective}: none of its runs finished.")
                 continue
@@ -174,14 +190,15 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None,
     with timings.stage("train"):
         results = run_all(plan_runs(preset, out, demos, overrides), preset.workers, env, ray_init=ray_init)
     with timings.stage("figure"):
-        records = records_of(results)
+        primary = preset.primary_protocol()
+        records = records_of(results, primary)
         summary = build_results(preset, results, out / "results.json")
-        figure = write_heldout_figure(results, summary, out / "figure3.png")
+        figures = _figures(preset, results, summary, out)
         table, markdown = summary_html(records)
         markdown += "\n" + verdict_text(summary) + "\n"
         table += results_html(summary)
         atomic_write_text(out / "summary.md", markdown)
-        table += extra_metrics_html(results)
+        table += extra_metrics_html(results, primary)
         print(markdown, flush=True)
     with timings.stage("render"):
         videos, video_notes = _videos(preset, out, demos, results, stats)
@@ -192,7 +209,9 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None,
                  f"Stage wall times of this invocation: {stage_times} (the report stage itself excluded). "
                  f"Rendering: {stats.frames} frames at {stats.render_fps:.1f} frames/s (encoding "
                  f"{stats.encode_s:.1f} s)."]
+        figure, *extra = figures.values()
         report = write_report(out, figure, table, videos, notes, headline=headline_html(summary),
+                              extra_figures=dict(zip(list(figures)[1:], extra, strict=True)),
                               title=f"Reproduction report ({preset.name})")
 
     failed = [r for r in results if r.status == "failed"]

@@ -1,8 +1,9 @@
 """Budgets of ``svae-reproduce``: which tasks, objectives, seeds, demonstrations, steps and videos a run does.
 
-``smoke`` exercises every stage in seconds (tests); ``quick`` is the README default (both tasks, 2 seeds, every
-objective, 600 steps; its wall time is in docs/reproduce.md); ``paper`` is the paper's comparison (both tasks,
-5 seeds, every objective, 1500 steps).
+``smoke`` exercises every stage in seconds (tests); ``quick`` is the README default, the paper's experiment
+(section 4: eqs. 1, 6 and 7 trained on the subskills, 5 seeds, both tasks; its wall time is in docs/reproduce.md);
+``paper`` is the same at more seeds and steps; ``extensions`` runs our protocols beyond the paper (training on
+the complex skill, zero-shot, bootstrap, the composition KL); ``sweep`` sweeps lambda.
 The expert of each skill is part of the preset (:func:`default_expert`): the policy fine-tuned in mjhumanoid where
 one is shipped, else DeepMimic's (walk, jump, spinkick, backflip), else the clip-tracking expert held up by the
 labelled root-assist wrench, a diagnostic stand-in.
@@ -25,8 +26,12 @@ from svae_torchrl.cvae.config import OBJECTIVES, TrainConfig
 from svae_torchrl.rl.data import STORED_ACTIONS
 from svae_torchrl.rl.envs import NOISE_SCALES
 
-__all__ = ["EXPERT_SPECS", "NOISY_DEMOS", "PAPER_DEMOS_NOISE", "DemoSpec", "Preset", "PRESETS", "default_expert",
-           "parse_expert"]
+__all__ = ["EXPERT_SPECS", "NOISY_DEMOS", "PAPER_OBJECTIVES", "PROTOCOLS", "DemoSpec", "Preset", "PRESETS",
+           "default_expert", "parse_expert"]
+
+#: Eq. 1, eq. 6 and eq. 7: the three sets of VAEs of the paper's experiment (section 4).
+PAPER_OBJECTIVES = ("cvae", "variational_mi", "nonvariational_mi")
+PROTOCOLS = ("paper", "main", "zeroshot", "bootstrap")
 
 #: Expert specs a skill may name: the svae-collect expert, with the root-assist wrench on or off.
 EXPERT_SPECS = {"deepmimic_finetuned": ("deepmimic_finetuned", False), "deepmimic": ("deepmimic", False),
@@ -125,13 +130,18 @@ class Preset:
     video_size: tuple[int, int] = (320, 240)  # pixels per panel (width, height)
     interpolation_points: int = 3  # panels of the latent interpolation between the first two subskills
     interpolation_objective: str = "composition_kl"  # whose model (seed video_seed) the interpolation decodes
-    # The protocols run: "main" (train on the task), "zeroshot" (train on the subskills only; decode the sum of
-    # their embeddings against held-out complex demos), "bootstrap" (start from the zero-shot run's selected
-    # weights, train on the task, count iterations to the threshold).
+    # The protocols run: "paper" (the paper's section 4: eq. 1, 6 and 7 trained on the subskills, the complex
+    # demos entering only through tau~ generated from their posterior; Figure 3 = held-out complex-demo
+    # generation error over training; each seed its own episode split), and our extensions: "main" (train on
+    # the task), "zeroshot" (train on the subskills only; decode the sum of their embeddings against held-out
+    # complex demos), "bootstrap" (start from the zero-shot run's selected weights, train on the task, count
+    # iterations to the threshold).
     protocols: tuple[str, ...] = ("main", "zeroshot", "bootstrap")
     protocol_steps: int = 0  # optimiser steps of zero-shot and bootstrap runs (0: steps)
     #: composition_kl's term is defined on complex demos, so it has no subskill-only (zero-shot) form.
     zeroshot_objectives: tuple[str, ...] = ("cvae", "variational_mi", "nonvariational_mi")
+    #: The paper protocol's three sets of VAEs (eq. 1, eq. 6, eq. 7), those of ``objectives``.
+    paper_objectives: tuple[str, ...] = PAPER_OBJECTIVES
     threshold: float = 1.0  # bootstrap: iterations until held-out normalised generation MSE <= this
     lambdas: tuple[float, ...] = ()  # lambda sweep: each shaping objective at each of these (() = the default)
     windows: tuple[tuple[str, int], ...] = ()  # per-task complex window (transitions), overriding train
@@ -150,11 +160,15 @@ class Preset:
             raise ValueError("a preset needs at least one task, objective and seed")
         if self.steps < 1 or self.eval_interval < 1 or self.steps % self.eval_interval:
             raise ValueError(f"eval_interval ({self.eval_interval}) must divide steps ({self.steps})")
-        unknown = set(self.protocols) - {"main", "zeroshot", "bootstrap"}
-        if unknown or "main" not in self.protocols or ("bootstrap" in self.protocols
-                                                        and "zeroshot" not in self.protocols):
-            raise ValueError(f"protocols must include 'main' and may add 'zeroshot' and 'bootstrap' (which needs "
-                             f"'zeroshot'); got {self.protocols}")
+        unknown = set(self.protocols) - set(PROTOCOLS)
+        if unknown or not {"main", "paper"} & set(self.protocols) or (
+                {"zeroshot", "bootstrap"} & set(self.protocols) and "main" not in self.protocols) or (
+                "bootstrap" in self.protocols and "zeroshot" not in self.protocols):
+            raise ValueError(f"protocols must include 'paper' or 'main'; 'zeroshot' needs 'main', and 'bootstrap' "
+                             f"needs 'zeroshot'; got {self.protocols}")
+        if "paper" in self.protocols and not self.paper_runs():
+            raise ValueError(f"the paper protocol trains {', '.join(self.paper_objectives)}; none is among the "
+                             f"objectives {', '.join(self.objectives)}")
         if self.workers < 1 or self.video_steps < 2 or self.interpolation_points < 2:
             raise ValueError("need workers >= 1, video_steps >= 2 and interpolation_points >= 2")
         for overrides in (self.train, *self.objective_train.values()):
@@ -163,6 +177,15 @@ class Preset:
             parse_expert(spec)
             if skill not in catalogue:
                 raise ValueError(f"expert given for unknown skill {skill!r}")
+
+    def paper_runs(self) -> tuple[str, ...]:
+        """The objectives the paper protocol trains: :attr:`paper_objectives` among :attr:`objectives`."""
+        return tuple(o for o in self.paper_objectives if o in self.objectives)
+
+    def primary_protocol(self) -> str:
+        """The protocol whose runs the tables, the held-out figure and the videos show: "main" if run, else
+        "paper"."""
+        return "main" if "main" in self.protocols else "paper"
 
     def skills(self) -> tuple[str, ...]:
         """Every skill to collect: each task, then its subskills, without repeats."""
@@ -186,8 +209,6 @@ class Preset:
 #: (falls in 16 episodes of 4 s: spinkick 1, backflip 4, jump 1, against 0 / 3 / 0 at 0.015 and 4 / 9 / 0 at
 #: 0.025; docs/reproduce.md).
 NOISY_DEMOS = {"noise_std": 0.02, "noise_scale": "a_norm"}
-#: The paper preset's: 0.015, the level its measured verdict (README) was run at.
-PAPER_DEMOS_NOISE = {"noise_std": 0.015, "noise_scale": "a_norm"}
 #: The model of the quick and sweep presets: windows of 32 transitions, lr 5e-3, a state decoder that does not
 #: read the clip phase (it reaches the decoder only through z), batches of 32 rows and the free-running term at
 #: weight 30 (with the noise, they made spinkick's cvae decoder read z: docs/reproduce.md).
@@ -196,40 +217,49 @@ _QUICK_MODEL = {"complex_window": 32, "subskill_window": 32, "lr": 5e-3, "decode
 
 _TINY_MODEL = {"latent_dim": 4, "encoder_hidden": 8, "attention_size": 8, "wavenet_channels": 8,
                "wavenet_dilations": (1, 2), "policy_hidden": (16,), "batch_size": 4, "complex_window": 8,
-               "subskill_window": 8, "eval_windows": 8, "checkpoint_interval": 3}
+               "subskill_window": 8, "eval_windows": 8, "checkpoint_interval": 3, "log_interval": 2}
+
+#: The paper protocol's model: the quick model at batches of 16 (a third of the step time of 32 rows with the
+#: subskills reconstructed: 0.16-0.25 s per step, docs/reproduce.md).
+_PAPER_MODEL = {**_QUICK_MODEL, "batch_size": 16}
+#: Each shaping objective's lambda: the extension protocols' (read off test-split tables before the paper protocol
+#: existed, so not chosen on validation: docs/reproduce.md says so).
+_LAMBDAS = {"variational_mi": {"lmbda": 0.3}, "composition_kl": {"lmbda": 0.3}, "nonvariational_mi": {"lmbda": 0.15}}
+_QUICK_DEMOS = DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS)
 
 PRESETS: dict[str, Preset] = {
-    # Every stage, tiny: 1 task, 1 seed, 2 objectives, 6 steps, one short small video.
-    "smoke": Preset("smoke", tasks=("backflip",), objectives=("cvae", "composition_kl"), seeds=(0,), steps=6,
-                    eval_interval=3, train=_TINY_MODEL, demos=DemoSpec(episodes=3, time_limit=1.0),
+    # Every stage, tiny: 1 task, 1 seed, 3 objectives (two in the paper protocol), 6 steps, one short small video.
+    "smoke": Preset("smoke", tasks=("backflip",), objectives=("cvae", "composition_kl", "nonvariational_mi"),
+                    seeds=(0,), steps=6, eval_interval=3, train=_TINY_MODEL,
+                    demos=DemoSpec(episodes=3, time_limit=1.0),
+                    protocols=("paper", "main", "zeroshot", "bootstrap"),
                     video_objectives=("composition_kl",), video_steps=8, video_size=(96, 72),
                     interpolation_points=2),
-    # README default: both tasks, 2 seeds, every objective at the default model size, all three protocols;
-    # 600 steps (100 for zero-shot and bootstrap) at lr 5e-3: the decoder learns to read z only after several
-    # hundred steps (measured in the README). Windows of 32 transitions (1.07 s;
-    # spinkick's cycle is 39 steps, backflip's 53): the measured cost choice. 16 episodes of 4 s per skill: the
-    # test split holds 4 episodes per skill (the z test needs windows of 2 or more; 8 x 10 s left spinkick one
-    # after its falls).
+    # README default: the paper's experiment (section 4, Figure 3) on both tasks, 5 seeds (the paper's number),
+    # the three objectives, 200 steps at lr 5e-3, evaluated every 25; windows of 32 transitions (1.07 s;
+    # spinkick's cycle is 39 steps, backflip's 53); 16 episodes of 4 s per skill. What it leaves out (the paper
+    # preset runs it): more seeds and steps. Our extensions (training on the complex skill, zero-shot,
+    # bootstrap, the composition KL) are in the "extensions" preset.
+    "quick": Preset("quick", objectives=PAPER_OBJECTIVES, seeds=(0, 1, 2, 3, 4), steps=200, eval_interval=25,
+                    protocols=("paper",), train=_PAPER_MODEL, objective_train=_LAMBDAS, demos=_QUICK_DEMOS,
+                    video_objectives=("cvae", "nonvariational_mi"), video_size=(320, 240)),
+    # The paper's experiment at more seeds, data and steps: 10 seeds, 32 episodes per skill, complex windows of
+    # one clip cycle, 600 steps evaluated every 50, videos of every objective.
+    "paper": Preset("paper", objectives=PAPER_OBJECTIVES, seeds=tuple(range(10)), steps=600, eval_interval=50,
+                    protocols=("paper",), train=_PAPER_MODEL, objective_train=_LAMBDAS,
+                    windows=(("spinkick", cycle_steps("spinkick")), ("backflip", cycle_steps("backflip"))),
+                    demos=DemoSpec(episodes=32, time_limit=4.0, workers=2, **NOISY_DEMOS),
+                    video_objectives=PAPER_OBJECTIVES, video_steps=90, video_size=(640, 480)),
+    # Our extensions beyond the paper: both tasks, 2 seeds, every objective at the default model size, trained
+    # on the task ("main"), zero-shot and bootstrap; 600 steps (100 for zero-shot and bootstrap) at lr 5e-3: the
+    # decoder learns to read z only after several hundred steps (docs/reproduce.md).
     # Each shaping objective's lambda gives its term a mean share of the encoder's gradient inside 10-60% beside
     # the free-running term at weight 30 (variational_mi and composition_kl 0.3, nonvariational_mi 0.15: 16-41%
     # over the first 100 steps, docs/reproduce.md; at 0.1 / 0.05 they fell to 3-15%).
-    "quick": Preset("quick", seeds=(0, 1), steps=600, eval_interval=25, protocol_steps=100, threshold=0.8,
-                    train=_QUICK_MODEL,
-                    objective_train={"variational_mi": {"lmbda": 0.3}, "composition_kl": {"lmbda": 0.3},
-                                     "nonvariational_mi": {"lmbda": 0.15}},
-                    demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS), video_size=(640, 480)),
-    # The paper's comparison: both tasks, 5 seeds, every objective, 32 episodes per skill, complex windows of
-    # one clip cycle, videos of every objective. Zero-shot and bootstrap runs train 500 steps: main runs from
-    # scratch reach the threshold (1.0) by step 200-300, and 1500 would make these 60 of the 100 runs most of
-    # the preset's cost (docs/reproduce.md).
-    "paper": Preset("paper", seeds=(0, 1, 2, 3, 4), steps=1500, eval_interval=100, protocol_steps=500,
-                    train={"subskill_window": 32, "decoder_reads_phase": False},
-                    windows=(("spinkick", cycle_steps("spinkick")), ("backflip", cycle_steps("backflip"))),
-                    demos=DemoSpec(episodes=32, workers=2, **PAPER_DEMOS_NOISE), video_objectives=OBJECTIVES,
-                    video_steps=90, video_size=(640, 480), interpolation_points=5),
+    "extensions": Preset("extensions", seeds=(0, 1), steps=600, eval_interval=25, protocol_steps=100, threshold=0.8,
+                         train=_QUICK_MODEL, objective_train=_LAMBDAS, demos=_QUICK_DEMOS, video_size=(640, 480)),
     # Lambda sweep of the shaping objectives (cvae as the reference), main protocol only.
     "sweep": Preset("sweep", seeds=(0, 1), steps=200, eval_interval=25, protocols=("main",),
                     lambdas=(0.01, 0.1, 1.0, 10.0),
-                    train=_QUICK_MODEL, demos=DemoSpec(episodes=16, time_limit=4.0, workers=1, **NOISY_DEMOS),
-                    video_objectives=("composition_kl",)),
+                    train=_QUICK_MODEL, demos=_QUICK_DEMOS, video_objectives=("composition_kl",)),
 }

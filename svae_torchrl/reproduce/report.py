@@ -64,6 +64,7 @@ def write_report(
     notes: str | Sequence[str],
     *,
     headline: str = "",
+    extra_figures: Mapping[str, str | os.PathLike] | None = None,
     title: str = "Compositional skill embeddings: reproduction report",
     embed_limit_mb: float = 64.0,
 ) -> Path:
@@ -71,10 +72,12 @@ def write_report(
 
     ``table`` is an object with ``to_html()`` (a :class:`~svae_torchrl.reproduce.figures.Summary`) or ready HTML;
     ``videos`` maps a caption to a video file (mp4 or webm); ``headline`` is ready HTML that opens the page;
-    ``notes`` is plain text, one string per paragraph (blank lines split a single string into paragraphs), last.
+    ``notes`` is plain text, one string per paragraph (blank lines split a single string into paragraphs), last;
+    ``extra_figures`` maps a caption to a PNG shown after the figure.
     """
     out_dir = Path(out_dir)
-    assets = [Path(figure_png)] + [Path(v) for v in videos.values()]
+    extra_figures = extra_figures or {}
+    assets = [Path(figure_png), *(Path(f) for f in extra_figures.values())] + [Path(v) for v in videos.values()]
     for path in assets:
         if not path.is_file():
             raise FileNotFoundError(f"report asset {path} does not exist")
@@ -91,6 +94,9 @@ def write_report(
     )
     notes_html = "\n".join(f"<p>{escape(p)}</p>" for p in paragraphs if p)
     figure_src = _source(Path(figure_png), out_dir, embed)
+    extra_html = "\n".join(f'<figure><img alt="{escape(caption)}" src="{_source(Path(path), out_dir, embed)}">'
+                           f"<figcaption>{escape(caption)}</figcaption></figure>"
+                           for caption, path in extra_figures.items())
     page = f"""<!DOCTYPE html>
 <html lang="en">
 <head>
@@ -101,8 +107,9 @@ def write_report(
 <body>
 <h1>{escape(title)}</h1>
 {headline}
-<h2>MSE over training (Figure 3 analogue)</h2>
-<figure><img id="figure" alt="MSE over training iterations" src="{figure_src}"></figure>
+<h2>Held-out generation error over training (Figure 3)</h2>
+<figure><img id="figure" alt="held-out generation error over training iterations" src="{figure_src}"></figure>
+{extra_html}
 <h2>Videos</h2>
 {video_html}
 <h2>Tables</h2>

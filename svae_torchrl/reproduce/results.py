@@ -34,9 +34,9 @@ def _scalars(result: RunResult) -> Path:
     return result.spec.out_dir / "logs" / "scalars"
 
 
-def records_of(results: Sequence[RunResult]) -> list[EvalRecord]:
-    """Every evaluation of every finished run of the main protocol (held-out normalised MSE)."""
-    return [r for res in results if res.finished and res.spec.protocol == "main"
+def records_of(results: Sequence[RunResult], protocol: str = "main") -> list[EvalRecord]:
+    """Every evaluation of every finished run of ``protocol`` (held-out normalised MSE)."""
+    return [r for res in results if res.finished and res.spec.protocol == protocol
             for r in records_from_scalar_logs(_scalars(res), task=res.spec.task, objective=res.spec.label,
                                               seed=res.spec.seed)]
 
@@ -54,7 +54,8 @@ def write_heldout_figure(results: Sequence[RunResult], summary: dict, path: Path
     tasks = summary["tasks"]
     baselines = {t: e.get("baselines", {}) for t, e in tasks.items()}
     z = {t: {o: {k: entry["z_sensitivity"][k]["mean"] for k in ("own", "shuffled", "zero")}
-             for o, entry in e["objectives"].items()} for t, e in tasks.items() if "objectives" in e}
+             for o, entry in e["objectives"].items() if "z_sensitivity" in entry}
+         for t, e in tasks.items() if "objectives" in e}
     return plot_heldout_figure(curves, baselines, z, path)
 
 
@@ -94,11 +95,12 @@ def _last(path: Path) -> float:
     return float(rows[-1][1]) if rows else math.nan
 
 
-def extra_metrics_html(results: Sequence[RunResult]) -> str:
-    """Mean over finished seeds of the final values of :data:`EXTRA_METRICS`, per (task, objective)."""
+def extra_metrics_html(results: Sequence[RunResult], protocol: str = "main") -> str:
+    """Mean over finished seeds of the final values of :data:`EXTRA_METRICS`, per (task, objective) of
+    ``protocol``."""
     groups: dict[tuple[str, str], list[RunResult]] = {}
     for res in results:
-        if res.finished and res.spec.protocol == "main":
+        if res.finished and res.spec.protocol == protocol:
             groups.setdefault((res.spec.task, res.spec.label), []).append(res)
     head = "".join(f"<th>{escape(h)}</th>" for h in ("task", "objective", "seeds", *(c for _, c in EXTRA_METRICS)))
     rows = []

@@ -19,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from svae_torchrl.cvae.mi_estimators import counterexample, estimator_check, scale_sweep
 from svae_torchrl.cvae.run_folder import FINAL_EVAL
-from svae_torchrl.reproduce.presets import Preset
+from svae_torchrl.reproduce.presets import PAPER_OBJECTIVES, Preset
 from svae_torchrl.reproduce.runs import RunResult
 from svae_torchrl.safe_files import atomic_write_json
 
@@ -35,6 +36,9 @@ ALPHA = 0.05  # size of each one-sided signed-rank test a reading rests on
 #: threshold are reported with their statistics but left out: counted in evaluation intervals, they tie
 #: (every objective at 75 steps on spinkick in the quick preset) and a tie reads as no evidence either way.
 VERDICT_MEASURES = ("zero_shot_mse", "bootstrap_curve_mse")
+#: The paper claim's measures (paper protocol): the selected model's held-out error, and the curve's area.
+PAPER_MEASURES = ("final", "auc")
+MI_CHECK_SAMPLES = 20_000  # Monte-Carlo draws of the estimator check (standard errors about 0.02 nats)
 
 
 def curve(run: RunResult, name: str) -> tuple[list[int], list[float]]:
@@ -176,21 +180,22 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
     labels = list(dict.fromkeys(r.spec.label for r in results))
     for task in preset.tasks:
         main = [r for r in finished if r.spec.task == task and r.spec.protocol == "main"]
-        finals = [f for f in (_final(r) for r in main) if f is not None]
+        paper = [r for r in finished if r.spec.task == task and r.spec.protocol == "paper"]
+        finals = [f for f in (_final(r) for r in main or paper) if f is not None]
         if not finals:
-            out["tasks"][task] = {"note": "no finished main run with a final_eval.json"}
+            out["tasks"][task] = {"note": "no finished main or paper run with a final_eval.json"}
             continue
-        test = finals[0]["test"]
         entry: dict[str, object] = {
-            "baselines": {"hold_still": test["hold_still_mse_normalized"],
-                          "dataset_mean": test["dataset_mean_mse_normalized"],
-                          "hold_still_pose": test["hold_still_mse_pose_normalized"],
-                          "dataset_mean_pose": test["dataset_mean_mse_pose_normalized"],
-                          "hold_still_raw": test["hold_still_mse"], "dataset_mean_raw": test["dataset_mean_mse"]},
-            "horizon": finals[0]["horizon"], "test_windows": finals[0]["test_windows"],
-            "held_out": all(f["held_out"] for f in finals), "data": finals[0]["splits"], "objectives": {},
+            "baselines": _baselines(finals), "horizon": finals[0]["horizon"],
+            "test_windows": finals[0]["test_windows"], "held_out": all(f["held_out"] for f in finals),
+            "data": finals[0]["splits"], "objectives": {},
         }
+        if paper:
+            entry["paper_baselines"] = _baselines([f for f in (_final(r) for r in paper) if f is not None])
         for label in labels:
+            paper_runs = runs_of(task, "paper", label)
+            if paper_runs:
+                entry["objectives"].setdefault(label, {})["paper_figure3"] = _paper_entry(paper_runs)
             runs = runs_of(task, "main", label)
             if not runs:
                 continue
@@ -200,7 +205,7 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
                       for kind, group in (("bootstrap", boots), ("scratch", runs))}
             steps_to = {kind: {seed: first_reaching(*c, preset.threshold) for seed, c in by_seed.items()}
                         for kind, by_seed in curves.items()}
-            entry["objectives"][label] = {
+            entry["objectives"].setdefault(label, {}).update({
                 "generation_mse": _summary(_per_seed(runs, "generation_mse_normalized")),
                 "generation_mse_pose": _summary(_per_seed(runs, "generation_mse_pose_normalized")),
                 "generation_mse_raw": _summary(_per_seed(runs, "generation_mse")),
@@ -218,12 +223,100 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
                 "bootstrap_curve_mse": _summary({seed: curve_mean(*c) for seed, c in curves["bootstrap"].items()})
                 if boots else None,
                 "grad_share": share, "grad_share_note": share_note,
-            }
+            })
         entry["comparisons"] = _comparisons(entry["objectives"], preset, entry["baselines"])
         out["tasks"][task] = entry
-    out["verdict"] = _verdict(out["tasks"], preset, labels)
+    out["verdict"] = {"paper_claim": _paper_claim(out["tasks"], preset),
+                      "diagnostics": _verdict(out["tasks"], preset,
+                                              [r.spec.label for r in results if r.spec.protocol != "paper"])}
     out["targets"] = _targets(out["tasks"])
+    draws = {"samples": MI_CHECK_SAMPLES}  # docs/mi-estimators.md
+    out["mi_estimator_check"] = {**estimator_check(**draws), "scale_sweep": scale_sweep(**draws),
+                                 "counterexample": counterexample(math.sqrt(0.1), **draws)}
     atomic_write_json(path, out)
+    return out
+
+
+def _baselines(finals: Sequence[dict]) -> dict[str, float]:
+    """The trivial baselines on the test windows, the mean over runs (a seed with its own split has its own)."""
+    names = {"hold_still": "hold_still_mse_normalized", "dataset_mean": "dataset_mean_mse_normalized",
+             "hold_still_pose": "hold_still_mse_pose_normalized",
+             "dataset_mean_pose": "dataset_mean_mse_pose_normalized", "hold_still_raw": "hold_still_mse",
+             "dataset_mean_raw": "dataset_mean_mse"}
+    return {name: float(np.mean([f["test"][key] for f in finals])) for name, key in names.items()}
+
+
+def _seed_grid(runs: Sequence[RunResult], name: str) -> list[list[float | None]]:
+    """A logged scalar of every run on one step grid: rows ``[step, mean over seeds, value per seed...]`` (seeds
+    in run order; None where a seed did not log that step); [] when no run logged it."""
+    by_seed = [dict(zip(*curve(r, name))) for r in runs]
+    rows = []
+    for step in sorted(set().union(*by_seed)):
+        values = [values_at.get(step) for values_at in by_seed]
+        known = [v for v in values if v is not None]
+        rows.append([step, float(np.mean(known)), *values])
+    return rows
+
+
+def _paper_entry(runs: Sequence[RunResult]) -> dict[str, object]:
+    """Figure 3 of the paper protocol for one objective: the held-out complex-demo generation error (decoded
+    from the complex posterior) over training; ``final`` = the validation-selected model's, ``auc`` = the mean
+    of the curve after step 0 (its area over the steps, per evaluation); the MI bound, H(V) and the posterior
+    scale over training beside it (the last MI bound per seed: None where the objective has none)."""
+    runs = sorted(runs, key=lambda r: r.spec.seed)
+    name = "eval/generation_mse_normalized"
+    last_bound = {str(r.spec.seed): (curve(r, "train/mi_bound")[1] or [None])[-1] for r in runs}
+    return {"seeds": [str(r.spec.seed) for r in runs], "curve": _seed_grid(runs, name),
+            "final": _summary(_per_seed(runs, "generation_mse_normalized")),
+            "auc": _summary({str(r.spec.seed): curve_mean(*curve(r, name)) for r in runs}),
+            "mi_bound": _summary(last_bound),
+            "diagnostics": {scalar: _seed_grid(runs, f"train/{scalar}") for scalar in ("mi_bound", "entropy_v",
+                                                                                         "z_scale")}}
+
+
+def _paper_claim(tasks: dict[str, dict], preset: Preset) -> dict[str, dict]:
+    """The paper's claim that the shaped objectives "attain better overall performance and train faster" than
+    eq. 1, per shaped objective on the paper protocol: per task, the paired (objective - cvae) final held-out
+    error and area under the held-out curve, each read by one-sided signed-rank tests of size :data:`ALPHA`
+    both ways. One symmetric rule: 'supported' when every task x measure reads better, 'contradicted' when
+    every one reads worse (each an intersection of tests, so of size ALPHA), else 'inconclusive' with the
+    reason; a reading that cannot be tested (too few seeds, not measured) counts towards neither side."""
+    out = {}
+    for label in PAPER_OBJECTIVES[1:]:
+        stats = {}
+        for task, entry in tasks.items():
+            objectives = entry.get("objectives", {})
+            mine = objectives.get(label, {}).get("paper_figure3")
+            ref = objectives.get(REFERENCE, {}).get("paper_figure3")
+            if mine and ref:
+                for measure in PAPER_MEASURES:
+                    stats[f"{task}/{measure}"] = _pair(mine[measure]["per_seed"], ref[measure]["per_seed"], preset)
+        if not stats:
+            out[label] = {"reading": "not judged", "reason": f"no finished paper-protocol runs of {label} and "
+                          f"{REFERENCE}", "seeds": 0, "tests": 0}
+            continue
+        readings = {k: s["reading"] for k, s in stats.items()}
+        better = [k for k, r in readings.items() if r == "better"]
+        worse = [k for k, r in readings.items() if r == "worse"]
+        untestable = [k for k, r in readings.items() if r in ("too few seeds", "not measured")]
+        n = min(s["n"] for s in stats.values())
+        if len(better) == len(readings):
+            reading, reason = "supported", f"better on every task and measure ({', '.join(better)})"
+        elif len(worse) == len(readings):
+            reading, reason = "contradicted", f"worse on every task and measure ({', '.join(worse)})"
+        else:
+            reading = "inconclusive"
+            reason = "; ".join(part for part in (
+                f"untestable: {', '.join(untestable)} (fewer than {MIN_SEEDS} paired seeds)" if untestable else "",
+                f"better on {', '.join(better)}" if better else "", f"worse on {', '.join(worse)}" if worse else "",
+                f"no difference shown on {', '.join(k for k, r in readings.items() if r == 'inconclusive')}"
+                if "inconclusive" in readings.values() else "") if part)
+        out[label] = {"reading": reading, "reason": reason, "seeds": n, "tests": 2 * len(stats),
+                      "smallest_possible_p": 0.5 ** n if n else None,
+                      "effect": {k: s["mean_difference"] for k, s in stats.items()},
+                      "ci": {k: s["ci95"] for k, s in stats.items()},
+                      "p_better": {k: s["p_better"] for k, s in stats.items()},
+                      "p_worse": {k: s["p_worse"] for k, s in stats.items()}, "measures": readings}
     return out
 
 
@@ -285,11 +378,11 @@ def _comparisons(objectives: dict[str, dict], preset: Preset, baselines: dict[st
     headroom or whose subskill sums compose on neither side (:func:`_zero_shot_headroom`) reads 'no headroom'
     or 'no composition' whatever its statistics."""
     ref = objectives.get(REFERENCE)
-    if ref is None:
+    if ref is None or "generation_mse" not in ref:
         return {}
     out = {}
     for label, entry in objectives.items():
-        if label == REFERENCE:
+        if label == REFERENCE or "generation_mse" not in entry:
             continue
         measures = {}
         measures["generation_mse"] = _pair(entry["generation_mse"]["per_seed"], ref["generation_mse"]["per_seed"],
@@ -333,8 +426,9 @@ def _verdict(tasks: dict[str, dict], preset: Preset, labels: Sequence[str]) -> d
         stats = {f"{task}/{name}": entry["comparisons"][label][name] for task, entry in tasks.items()
                  for name in VERDICT_MEASURES if name in entry.get("comparisons", {}).get(label, {})}
         if not stats:
-            why = ("no zero-shot form (its term needs complex demos)"
-                   if label.split("@")[0] not in preset.zeroshot_objectives
+            base = label.split("@")[0]
+            why = ("no zero-shot form (its term needs complex demos)" if base == "composition_kl"
+                   else "the preset runs no zero-shot runs of it" if base not in preset.zeroshot_objectives
                    else f"no finished zero-shot or bootstrap runs of it and of {REFERENCE}")
             verdict[label] = {"verdict": f"not judged: {why}", "n_seeds": 0, "statistics": {}}
             continue
@@ -374,7 +468,7 @@ def _targets(tasks: dict[str, dict]) -> dict[str, object]:
         if "objectives" not in entry or not entry["objectives"]:
             continue
         means = {k: v["generation_mse"]["mean"] for k, v in entry["objectives"].items()
-                 if v["generation_mse"]["mean"] is not None}
+                 if "generation_mse" in v and v["generation_mse"]["mean"] is not None}
         if not means:
             continue
         best = min(means, key=means.get)
@@ -397,11 +491,17 @@ def _fmt(value: object) -> str:
 
 
 def verdict_text(summary: dict) -> str:
-    """One line: each objective's verdict on the paper's claim, from results.json's paired statistics."""
-    verdicts = "; ".join(f"{k}: {v['verdict']}" + (f" ({v['n_seeds']} paired seed{'s' * (v['n_seeds'] != 1)})"
-                                                   if v["n_seeds"] else "")
-                         for k, v in summary["verdict"].items())
-    return f"Verdict (paired over seeds, objective - cvae, zero-shot and bootstrap): {verdicts or 'none'}"
+    """The verdict on the paper's claim (paper protocol), then the extensions' diagnostic verdict, from
+    results.json's paired statistics."""
+    claim = "; ".join(f"{k}: {v['reading']} ({v['reason']}; {v['seeds']} paired seed{'s' * (v['seeds'] != 1)}, "
+                      f"{v['tests']} one-sided tests)" if v["seeds"] else f"{k}: {v['reading']} ({v['reason']})"
+                      for k, v in summary["verdict"]["paper_claim"].items())
+    diagnostics = "; ".join(f"{k}: {v['verdict']}" + (f" ({v['n_seeds']} paired seed{'s' * (v['n_seeds'] != 1)})"
+                                                      if v["n_seeds"] else "")
+                            for k, v in summary["verdict"]["diagnostics"].items())
+    text = ("Verdict on the paper's claim, better and faster than eq. 1 (paper protocol: final held-out error "
+            f"and area under the held-out curve, objective - cvae, paired over seeds): {claim or 'not judged'}")
+    return text + (f". Diagnostics beyond the paper (zero-shot and bootstrap): {diagnostics}" if diagnostics else "")
 
 
 def _shares_text(shares: dict[str, float] | None) -> str | None:
@@ -427,12 +527,22 @@ def headline_html(summary: dict) -> str:
     for task, entry in summary["tasks"].items():
         if "objectives" not in entry:
             continue
-        b = entry["baselines"]
+        if "paper_baselines" in entry:
+            b = entry["paper_baselines"]
+            scores = ", ".join(f"{label} {_fmt(o['paper_figure3']['final']['mean'])} (curve mean "
+                               f"{_fmt(o['paper_figure3']['auc']['mean'])})"
+                               for label, o in entry["objectives"].items() if "paper_figure3" in o)
+            parts.append(f"<p><b>{escape(task)}</b>, paper protocol (trained on the subskills): held-out complex-"
+                         f"demo generation MSE from the complex posterior (normalised, mean over seeds) "
+                         f"{escape(scores)}; baselines: hold-still {_fmt(b['hold_still'])}, dataset mean "
+                         f"{_fmt(b['dataset_mean'])}.</p>")
         scores = ", ".join(f"{label} {_fmt(o['generation_mse']['mean'])}"
-                           for label, o in entry["objectives"].items())
-        parts.append(f"<p><b>{escape(task)}</b>: held-out generation MSE (normalised, mean over seeds) "
-                     f"{escape(scores)}; baselines: hold-still {_fmt(b['hold_still'])}, dataset mean "
-                     f"{_fmt(b['dataset_mean'])}.</p>")
+                           for label, o in entry["objectives"].items() if "generation_mse" in o)
+        if scores:
+            b = entry["baselines"]
+            parts.append(f"<p><b>{escape(task)}</b>, trained on the task (beyond the paper): held-out generation "
+                         f"MSE (normalised, mean over seeds) {escape(scores)}; baselines: hold-still "
+                         f"{_fmt(b['hold_still'])}, dataset mean {_fmt(b['dataset_mean'])}.</p>")
     return "\n".join(parts)
 
 
@@ -454,6 +564,8 @@ def results_html(summary: dict) -> str:
                      f"{entry['test_windows']} test windows, held out: {entry['held_out']}.</p>")
         rows = []
         for label, o in entry["objectives"].items():
+            if "generation_mse" not in o:
+                continue
             zs, zc = o["zero_shot_mse"], o["zero_shot_controls"]
             boot = o["iterations_to_threshold"].get("bootstrap")
             cells = [label, o["generation_mse"]["mean"], o["generation_mse_pose"]["mean"],
@@ -464,12 +576,59 @@ def results_html(summary: dict) -> str:
                      (o["bootstrap_curve_mse"] or {}).get("mean"),
                      _shares_text(o["grad_share"])]
             rows.append("<tr>" + "".join(f"<td>{escape(_fmt(c))}</td>" for c in cells) + "</tr>")
-        parts.append('<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
-                     + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
+        if rows:
+            parts.append('<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
+                         + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
+        parts.append(_paper_table(entry))
     parts.append(f"<p>{escape(verdict_text(summary))}</p>")
-    parts.append(_verdict_table(summary["verdict"]))
+    parts.append(_claim_table(summary["verdict"]["paper_claim"]))
+    parts.append(_verdict_table(summary["verdict"]["diagnostics"]))
     parts.append(f"<p>Targets: {escape(json.dumps(summary['targets']))}</p>")
     return "".join(parts)
+
+
+def _paper_table(entry: dict) -> str:
+    """The paper protocol's numbers of one task: per objective, final and curve-mean held-out error per seed,
+    and the last MI bound."""
+    from html import escape
+
+    rows = []
+    for label, o in entry["objectives"].items():
+        paper = o.get("paper_figure3")
+        if paper:
+            cells = [label, paper["final"]["mean"], _per_seed_text(paper["final"]["per_seed"]), paper["auc"]["mean"],
+                     _per_seed_text(paper["auc"]["per_seed"]), paper["mi_bound"]["mean"]]
+            rows.append("<tr>" + "".join(f"<td>{escape(_fmt(c))}</td>" for c in cells) + "</tr>")
+    if not rows:
+        return ""
+    head = ("objective (paper protocol)", "final (selected model)", "per seed", "curve mean", "per seed",
+            "last MI bound (nats)")
+    return ('<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
+            + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
+
+
+def _claim_table(claim: dict) -> str:
+    """What the paper-claim verdict rests on: per objective and task x measure, the reading, the mean paired
+    difference (objective - cvae), its CI and the one-sided p-values."""
+    from html import escape
+
+    measures = list(dict.fromkeys(k for v in claim.values() for k in v.get("measures", {})))
+    if not measures:
+        return ""
+    rows = []
+    for label, v in claim.items():
+        cells = [escape(label), escape(v["reading"])]
+        for m in measures:
+            if m not in v.get("measures", {}):
+                cells.append("")
+                continue
+            ci = v["ci"][m]
+            cells.append(escape(f"{v['measures'][m]}: {_fmt(v['effect'][m])} [{_fmt(ci and ci[0])}, "
+                                f"{_fmt(ci and ci[1])}] (p better {_fmt(v['p_better'][m])}, worse "
+                                f"{_fmt(v['p_worse'][m])})"))
+        rows.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    head = "".join(f"<th>{escape(m)}</th>" for m in ("objective", "paper claim", *measures))
+    return f'<table class="summary"><thead><tr>{head}</tr></thead><tbody>{"".join(rows)}</tbody></table>'
 
 
 def _verdict_table(verdict: dict) -> str:

@@ -61,7 +61,7 @@ class RunSpec:
     seed: int
     out_dir: Path
     config: TrainConfig | None
-    protocol: str = "main"  # "main", "zeroshot" or "bootstrap" (svae_torchrl.reproduce.presets.Preset.protocols)
+    protocol: str = "main"  # "paper", "main", "zeroshot" or "bootstrap" (svae_torchrl.reproduce.presets.PROTOCOLS)
     variant: str = ""  # e.g. "@lmbda0.3" in a lambda sweep
     error: str = ""
 
@@ -126,7 +126,10 @@ def _variants(preset: Preset, objective: str) -> list[tuple[str, dict[str, float
     return [(f"@lmbda{value:g}", {"lmbda": float(value)}) for value in preset.lambdas]
 
 
-def _protocol_changes(preset: Preset, protocol: str, zeroshot_dir: Path) -> dict[str, object]:
+def _protocol_changes(preset: Preset, protocol: str, seed: int, zeroshot_dir: Path) -> dict[str, object]:
+    if protocol == "paper":  # section 4: the subskills reconstructed; the complex demos only through tau~ from
+        # their posterior (eqs. 6, 7); each seed its own episode split, so seeds replicate the data too
+        return {"reconstruct": ("subskills",), "tau_source": "complex_posterior", "split_seed": seed}
     steps = {"steps": preset.protocol_steps} if preset.protocol_steps else {}
     if protocol == "zeroshot":  # no complex demo in training; tau~ from V (the complex posterior is not there)
         return {**steps, "train_on_complex": False, "tau_source": "subskill_sum"}
@@ -150,7 +153,9 @@ def plan_runs(preset: Preset, out: Path, demos: Path,
     for protocol in preset.protocols:
         for task in preset.tasks:
             for objective in preset.objectives:
-                if protocol != "main" and objective not in preset.zeroshot_objectives:
+                if protocol in ("zeroshot", "bootstrap") and objective not in preset.zeroshot_objectives:
+                    continue
+                if protocol == "paper" and objective not in preset.paper_runs():
                     continue
                 for variant, variant_changes in _variants(preset, objective):
                     for seed in preset.seeds:
@@ -164,7 +169,7 @@ def plan_runs(preset: Preset, out: Path, demos: Path,
                             base = override(bases[task], preset.objective_train.get(objective, {}))
                             config = dataclasses.replace(
                                 base, objective=objective, seed=seed, **variant_changes,
-                                **_protocol_changes(preset, protocol, zeroshot_dir), out_dir=str(run_dir))
+                                **_protocol_changes(preset, protocol, seed, zeroshot_dir), out_dir=str(run_dir))
                             config = _absolute_paths(override(config, extra))
                         except ValueError as err:
                             specs.append(dataclasses.replace(spec, out_dir=run_dir,

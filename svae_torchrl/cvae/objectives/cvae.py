@@ -65,7 +65,8 @@ class CVAELoss(LossModule):
 
     Returns (from ``forward``): ``loss_action``, ``loss_state``, ``loss_kl`` (beta * KL / (T x D)), whose sum is
     eq. 1 rescaled, and detached diagnostics ``kl`` (unweighted, nats per window), ``action_mse`` and
-    ``state_mse`` (one-step, teacher-forced, of the predicted means, raw units); with ``rollout_weight`` > 0
+    ``state_mse`` (one-step, teacher-forced, of the predicted means, raw units) and ``z_scale`` (the mean
+    posterior scale over every window encoded: a shrinking latent shows there); with ``rollout_weight`` > 0
     also ``loss_rollout`` and detached ``rollout_mse`` (unweighted).
 
     Examples:
@@ -86,7 +87,7 @@ class CVAELoss(LossModule):
         >>> data = TensorDict({"complex": windows(4, 10), "subskills": windows(4, 3, 10)}, batch_size=[4])
         >>> out = loss(data)
         >>> sorted(out.keys())
-        ['action_mse', 'kl', 'loss_action', 'loss_kl', 'loss_state', 'state_mse']
+        ['action_mse', 'kl', 'loss_action', 'loss_kl', 'loss_state', 'state_mse', 'z_scale']
         >>> sum(v for k, v in out.items() if k.startswith("loss_")).backward()
     """
 
@@ -120,7 +121,7 @@ class CVAELoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    out_keys = ["loss_action", "loss_state", "loss_kl", "kl", "action_mse", "state_mse"]
+    out_keys = ["loss_action", "loss_state", "loss_kl", "kl", "action_mse", "state_mse", "z_scale"]
     _schedulable_buffers = frozenset({"beta"})
 
     def __init__(
@@ -300,6 +301,7 @@ class CVAELoss(LossModule):
         posteriors = {group: self.posterior(w) for group, w in windows.items()}
         out = self._reconstruction_terms(windows, posteriors)
         out.update(self._shaping_terms(windows, posteriors))
+        out["z_scale"] = torch.cat([scale.flatten() for _, scale in posteriors.values()]).mean().detach()
         return TensorDict(out, batch_size=[])
 
 
