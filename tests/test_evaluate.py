@@ -255,4 +255,12 @@ def test_falls_are_cut_and_too_short_episodes_dropped(episodes):
     assert ends_in_fall(episode) and cut_before_fall(episode, 5).batch_size[0] == 19
     split = SkillSplit.from_episodes("spinkick", [episode, *episodes["spinkick"], episode.clone()], window=20,
                                      test_fraction=0.25, validation_fraction=0.25, seed=0, fall_margin=5)
-    assert split.falls == 2 and sum(split.dropped.values()) == 2 and split.held_out
+    # Two of the four fit a window: too few to hold one out, and the split says so.
+    assert split.falls == 2 and sum(split.dropped.values()) == 2 and not split.held_out
+    # The episodes a window fits are split first: every split gets one, whichever seed.
+    standing = episodes["spinkick"] * 2
+    for seed in range(8):
+        split = SkillSplit.from_episodes("spinkick", [episode, *standing, episode.clone()], window=20,
+                                         test_fraction=0.25, validation_fraction=0.25, seed=seed, fall_margin=5)
+        assert split.held_out and all(len(getattr(split, name)) >= 1 for name in ("train", "validation", "test"))
+        assert sorted(i for ids in split.ids.values() for i in ids) == list(range(2 + len(standing)))

@@ -216,9 +216,11 @@ class SkillSplit:
     """One skill's episodes split by episode id into train / validation / test, falls cut.
 
     An episode that ends in a fall loses its last ``fall_margin`` steps; one left shorter than ``window``
-    (the skill's training window) is dropped from its split, since no window fits it. ``held_out`` is false
-    when there were too few episodes to split (fewer than 3): then every split is every episode, and results
-    must say they are not held out.
+    (the skill's training window) is dropped from its split, since no window fits it. The episodes a window
+    fits are split first (:func:`split_episodes` over them), the others apart, so every split holds one
+    whenever three do (a skill of short episodes, such as kick's clip-long ones, would otherwise leave a split
+    empty for some seeds). ``held_out`` is false when fewer than 3 episodes fit a window: then every split is
+    every such episode, and results must say they are not held out.
     """
 
     skill: str
@@ -235,18 +237,22 @@ class SkillSplit:
     def from_episodes(cls, skill: str, episodes: Sequence[TensorDictBase], *, window: int, test_fraction: float,
                       validation_fraction: float, seed: int, fall_margin: int) -> SkillSplit:
         episodes = list(episodes)
-        ids = split_episodes(len(episodes), test_fraction=test_fraction, validation_fraction=validation_fraction,
-                             seed=seed)
-        parts, dropped = {}, {}
-        for name in SPLITS:
-            cut = [cut_before_fall(episodes[i], fall_margin) for i in ids[name]]
-            parts[name] = [e for e in cut if e.batch_size[0] >= window]
-            dropped[name] = len(cut) - len(parts[name])
-        if not parts["train"]:
+        cut = [cut_before_fall(e, fall_margin) for e in episodes]
+        fits = [i for i, e in enumerate(cut) if e.batch_size[0] >= window]
+        if not fits:
             raise ValueError(f"{skill}: no training episode is {window} steps long after cutting falls "
                              f"({fall_margin} steps; lengths {[e.batch_size[0] for e in episodes]}): collect more "
                              "or longer episodes, or use a shorter window")
-        return cls(skill, parts["train"], parts["validation"], parts["test"], ids, len(episodes) >= 3,
+        short = [i for i in range(len(cut)) if i not in fits]
+        fractions = {"test_fraction": test_fraction, "validation_fraction": validation_fraction, "seed": seed}
+        kept = split_episodes(len(fits), **fractions)
+        # short episodes only count as dropped; fewer than 3 cannot be split, so they go to train
+        left = split_episodes(len(short), **fractions) if len(short) >= 3 else {"train": list(range(len(short)))}
+        ids = {name: sorted([fits[i] for i in kept[name]] + [short[i] for i in left.get(name, [])])
+               for name in SPLITS}
+        parts = {name: [cut[fits[i]] for i in kept[name]] for name in SPLITS}
+        dropped = {name: len(left.get(name, [])) for name in SPLITS}
+        return cls(skill, parts["train"], parts["validation"], parts["test"], ids, len(fits) >= 3,
                    sum(ends_in_fall(e) for e in episodes), dropped, [e.batch_size[0] for e in episodes])
 
     def summary(self) -> dict[str, object]:
