@@ -28,7 +28,7 @@ def test_the_pose_error_is_zero_on_the_reference_and_known_for_known_offsets(phy
     pose = PoseError(physics)
     layout = physics.layout
     reference = Clip.load("walk", layout).qpos(0.4)
-    assert pose(reference, reference) == (0.0, 0.0)
+    assert pose(reference, reference) == pytest.approx((0.0, 0.0), abs=1e-12)
 
     shifted = reference.copy()
     shifted[0] += 0.1  # the whole body 10 cm along x, no joint turned

@@ -72,7 +72,7 @@ def test_installed_package_loads_a_task_and_collects_the_smoke_demos_outside_the
 
 
 CONSOLE_SCRIPTS = ("mjhumanoid-render", "mjhumanoid-viewer", "mjhumanoid-evaluate", "svae-collect", "svae-finetune",
-                   "svae-train", "svae-reproduce")
+                   "svae-train", "svae-closed-loop", "svae-reproduce")
 
 
 @pytest.mark.parametrize("name", CONSOLE_SCRIPTS)

@@ -353,8 +353,8 @@ def _paper_tasks(cvae: list[float], other: list[float], *, auc_shift: float = 0.
         per_seed = {str(i): v for i, v in enumerate(finals)}
         return {"paper_figure3": {"final": {"per_seed": per_seed},
                                   "auc": {"per_seed": {k: v + shift for k, v in per_seed.items()}}}}
-    return {task: {"objectives": {"cvae": entry(cvae, 0.0), "variational_mi": entry(other, auc_shift)}}
-            for task in ("spinkick", "backflip")}
+    return {task: {"objectives": {"cvae": entry(cvae, 0.0), "variational_mi": entry(other, auc_shift)},
+                   "paper_baselines": {"dataset_mean": 1.5}} for task in ("spinkick", "backflip")}
 
 
 def test_the_paper_claim_reads_one_symmetric_rule_and_untestable_readings_count_towards_neither_side():
@@ -380,3 +380,10 @@ def test_the_paper_claim_reads_one_symmetric_rule_and_untestable_readings_count_
     few = _paper_claim(_paper_tasks(base[:4], better[:4]), preset)["variational_mi"]
     assert few["reading"] == "inconclusive" and "untestable" in few["reason"] and few["seeds"] == 4
     assert _paper_claim({"spinkick": {"objectives": {}}}, preset)["nonvariational_mi"]["reading"] == "not judged"
+    # Neither side below the dataset mean on any task: said in the reason, whatever the tests read.
+    tasks = _paper_tasks(base, better)
+    for entry in tasks.values():
+        entry["paper_baselines"]["dataset_mean"] = 0.5
+    blind = _paper_claim(tasks, preset)["variational_mi"]
+    assert blind["headroom"] == {"spinkick": False, "backflip": False} and "no headroom" in blind["reason"]
+    assert claim["headroom"] == {"spinkick": True, "backflip": True} and "no headroom" not in claim["reason"]

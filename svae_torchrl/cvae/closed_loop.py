@@ -69,7 +69,8 @@ from svae_torchrl.rl.data import read_card
 from svae_torchrl.rl.envs import episode_seed
 from svae_torchrl.safe_files import atomic_write_text
 
-__all__ = ["CLOSED_LOOP_STREAM", "SOURCES", "PoseError", "closed_loop_seeds", "evaluate_closed_loop", "load_run"]
+__all__ = ["CLOSED_LOOP_STREAM", "SOURCES", "Latents", "PoseError", "closed_loop_seeds", "evaluate_closed_loop",
+           "load_run"]
 
 CLOSED_LOOP_STREAM = 35  # seed stream of the starts (issue 35); collection seeds episodes from (seed, skill, id)
 SOURCES = ("own_z", "mean_z", "composed", "wrong_set")
@@ -396,11 +397,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="svae-closed-loop", description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help=f"a training run folder ({SELECTED} or {CHECKPOINT}) or checkpoint")
     parser.add_argument("--data", type=Path, required=True, help="the dataset written by svae-collect")
-    parser.add_argument("--skill", type=one_of(load_catalogue(), "skill"), required=True)
+    parser.add_argument("--skill", type=one_of(load_catalogue(), "skill"), required=True, help="a catalogue skill")
     parser.add_argument("--starts", type=int_in(1, MAX_STARTS), default=20, help="RSI starts (>= 20 to report)")
     parser.add_argument("--seconds", type=positive_float_at_most(MAX_SECONDS), default=4.0, help="horizon (s)")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seeds the starts' stream")
-    parser.add_argument("--sources", nargs="+", type=one_of(SOURCES, "latent source"), default=list(SOURCES))
+    parser.add_argument("--sources", nargs="+", type=one_of(SOURCES, "latent source"), default=list(SOURCES),
+                        help=f"latent sources (default: all of {', '.join(SOURCES)})")
     parser.add_argument("--json", type=Path, default=None, help="write the record here")
     parser.add_argument("--progress", type=strict_bool, default=True, help="a progress bar (true/false)")
     args = parser.parse_args(argv)

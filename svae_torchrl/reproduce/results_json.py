@@ -274,6 +274,21 @@ def _paper_entry(runs: Sequence[RunResult]) -> dict[str, object]:
                                                                                          "z_scale")}}
 
 
+def _paper_headroom(tasks: dict[str, dict], label: str) -> dict[str, bool]:
+    """Per task, whether ``label`` or cvae generates the held-out complex demos better than the dataset-mean
+    baseline (median of the final errors over seeds): where neither does, neither has learnt the complex skill
+    and their difference says nothing of the claim."""
+    out = {}
+    for task, entry in tasks.items():
+        objectives, mean = entry.get("objectives", {}), entry.get("paper_baselines", {}).get("dataset_mean")
+        finals = [objectives.get(o, {}).get("paper_figure3", {}).get("final", {}).get("per_seed", {})
+                  for o in (label, REFERENCE)]
+        if mean is not None and all(finals):
+            out[task] = any(float(np.median([v for v in f.values() if _measured(v)] or [math.inf])) < mean
+                            for f in finals)
+    return out
+
+
 def _paper_claim(tasks: dict[str, dict], preset: Preset) -> dict[str, dict]:
     """The paper's claim that the shaped objectives "attain better overall performance and train faster" than
     eq. 1, per shaped objective on the paper protocol: per task, the paired (objective - cvae) final held-out
@@ -299,6 +314,7 @@ def _paper_claim(tasks: dict[str, dict], preset: Preset) -> dict[str, dict]:
         better = [k for k, r in readings.items() if r == "better"]
         worse = [k for k, r in readings.items() if r == "worse"]
         untestable = [k for k, r in readings.items() if r in ("too few seeds", "not measured")]
+        headroom = _paper_headroom(tasks, label)
         n = min(s["n"] for s in stats.values())
         if len(better) == len(readings):
             reading, reason = "supported", f"better on every task and measure ({', '.join(better)})"
@@ -311,7 +327,10 @@ def _paper_claim(tasks: dict[str, dict], preset: Preset) -> dict[str, dict]:
                 f"better on {', '.join(better)}" if better else "", f"worse on {', '.join(worse)}" if worse else "",
                 f"no difference shown on {', '.join(k for k, r in readings.items() if r == 'inconclusive')}"
                 if "inconclusive" in readings.values() else "") if part)
-        out[label] = {"reading": reading, "reason": reason, "seeds": n, "tests": 2 * len(stats),
+        if not any(headroom.values()):
+            reason += ("; no headroom: on no task does either side generate the held-out complex demos better than "
+                       "the dataset-mean baseline, so the comparison cannot show what the claim is about")
+        out[label] = {"reading": reading, "reason": reason, "seeds": n, "tests": 2 * len(stats), "headroom": headroom,
                       "smallest_possible_p": 0.5 ** n if n else None,
                       "effect": {k: s["mean_difference"] for k, s in stats.items()},
                       "ci": {k: s["ci95"] for k, s in stats.items()},
