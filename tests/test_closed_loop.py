@@ -12,9 +12,16 @@ import torch
 
 from mjhumanoid.motion import Clip
 from mjhumanoid.quaternion import from_axis_angle, mul
-from svae_torchrl.cvae.closed_loop import SOURCES, Latents, PoseError, closed_loop_seeds, evaluate_closed_loop, main
 from svae_torchrl.cvae.config import TrainConfig
 from svae_torchrl.cvae.training import train
+from svae_torchrl.reproduce.closed_loop import (
+    SOURCES,
+    Latents,
+    PoseError,
+    closed_loop_seeds,
+    evaluate_closed_loop,
+    main,
+)
 from svae_torchrl.rl.collect import collect_skill
 
 TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",

@@ -27,7 +27,7 @@ starts), ``reward_ratio`` (to the expert's), ``pose_error_cm`` and ``pose_error_
 over the steps while up, then over starts). Splits are the run's (:class:`~svae_torchrl.cvae.batches.SkillSplit`,
 its ``split_seed``), for any skill of the dataset.
 
-    python -m svae_torchrl.cvae.closed_loop runs/nvmi --data runs/demos --skill spinkick --starts 20 --json cl.json
+    python -m svae_torchrl.reproduce.closed_loop runs/nvmi --data runs/demos --skill spinkick --json cl.json
 """
 
 from __future__ import annotations
