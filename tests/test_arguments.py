@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import runpy
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -86,14 +89,49 @@ CASES = [
 ]
 
 
+#: Cases also run as a real process (the interpreter's own exit status and stderr), one per kind of entry point;
+#: every case runs in this process (each new process would import torch again: 8 s a case).
+IN_A_PROCESS = {0, 3, next(i for i, (argv, _) in enumerate(CASES) if argv[:2] == ["-m", "mjhumanoid.render"])}
+
+
+def _run_here(argv: list[str], monkeypatch, capsys) -> tuple[int, str]:
+    """``python ARGV`` run in this process as ``__main__``: (exit status, stderr)."""
+    module = argv[1] if argv[0] == "-m" else None
+    args = argv[2:] if module else argv[1:]
+    monkeypatch.setattr(sys, "argv", [module or argv[0], *args])
+    monkeypatch.chdir(ROOT)
+    code, threads = 0, torch.get_num_threads()  # a script may set it after parsing: this process keeps its own
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # runpy: the module is imported already
+        try:
+            if module:
+                runpy.run_module(module, run_name="__main__", alter_sys=True)
+            else:
+                runpy.run_path(str(ROOT / argv[0]), run_name="__main__")
+        except SystemExit as exit:
+            code = exit.code if isinstance(exit.code, int) else 1  # sys.exit("message"): status 1
+        finally:
+            torch.set_num_threads(threads)
+    return code, capsys.readouterr().err
+
+
 @pytest.mark.parametrize("argv, message", CASES, ids=[" ".join(c[0][:2] + c[0][-2:]) for c in CASES])
+def test_a_bad_argument_is_a_usage_error(tmp_path, argv, message, monkeypatch, capsys):
+    """Exit 2 with the message on stderr, no exception past the entry point, nothing written."""
+    code, err = _run_here([a.format(tmp=tmp_path) for a in argv], monkeypatch, capsys)
+    assert code == 2 and message in err, (code, err[-2000:])
+    assert not any(tmp_path.iterdir())  # nothing written: the corrected rerun starts clean
+
+
+@pytest.mark.parametrize("index", sorted(IN_A_PROCESS))
 @pytest.mark.slow
-def test_a_bad_argument_is_a_usage_error(tmp_path, argv, message):
+def test_a_bad_argument_in_a_real_process_exits_2_without_a_traceback(tmp_path, index):
+    argv, message = CASES[index]
     argv = [a.format(tmp=tmp_path) for a in argv]
     out = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 2, (out.returncode, out.stderr[-2000:])
     assert message in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
-    assert not any(tmp_path.iterdir())  # nothing written: the corrected rerun starts clean
+    assert not any(tmp_path.iterdir())
 
 
 def test_a_failed_collection_leaves_nothing_that_blocks_the_corrected_rerun(tmp_path):
