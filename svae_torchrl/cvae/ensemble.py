@@ -56,9 +56,8 @@ class EnsembleStep:
         self.size, self.max_grad_norm = len(losses), max_grad_norm
         self.template = copy.deepcopy(losses[0])  # its own weights are swapped out by the stack in each call
         self.params = TensorDict.from_modules(*losses, as_module=True)
-        self.names = [name for name, _ in losses[0].named_parameters()]
         self.state_keys = list(losses[0].state_dict())
-        self.leaves = [self.params.get(tuple(name.split("."))) for name in self.names]
+        self.leaves = [self.params.get(tuple(name.split("."))) for name, _ in losses[0].named_parameters()]
         self.optimiser = torch.optim.Adam(self.leaves, lr=lr)
         self.rng_states = [state.clone() for state in rng_states]
         self._draw_shapes: list[tuple[int, ...]] | None = None

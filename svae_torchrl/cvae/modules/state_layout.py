@@ -72,12 +72,14 @@ class StateLayout(nn.Module):
         self._check(state)
         if self.is_identity:
             return state
-        out = state.clone()
         if self.quaternion_index.numel():
             q = state[..., self.quaternion_index]  # [..., Q, 4]
             norm = q.norm(dim=-1, keepdim=True).clamp_min(MIN_QUATERNION_NORM)
             sign = torch.where(q[..., :1] < 0, -1.0, 1.0).to(q.dtype)
-            out = out.index_copy(-1, self.quaternion_index.flatten(), (sign * q / norm).flatten(-2))  # vmap-safe
+            # a new tensor, out of place: vmap has a batching rule for index_copy, not for index_copy_
+            out = state.index_copy(-1, self.quaternion_index.flatten(), (sign * q / norm).flatten(-2))
+        else:
+            out = state.clone()  # a new tensor: the phase is written into it below
         if self.phase_index is not None:
             out[..., self.phase_index] = torch.remainder(state[..., self.phase_index], 1.0)
         return out
