@@ -34,7 +34,7 @@ SMOKE = PRESETS["smoke"]
 BROKEN = "backflip/nonvariational_mi/seed0"
 ARGS = ["--preset", "smoke", "--objectives", "cvae", "composition_kl", "nonvariational_mi",
         "--override", "*/nonvariational_mi/*", "subskills=bogus", "--noise_std", "0.015", "--noise_scale", "a_norm"]
-STAGES = {"demos", "train", "figure", "render", "report"}
+STAGES = {"demos", "train", "closed_loop", "figure", "render", "report"}
 
 
 def _reproduce(out: Path) -> subprocess.CompletedProcess:
@@ -77,13 +77,17 @@ def test_every_stage_writes_a_valid_output(first):
 
     timings = json.loads((out / "timings.json").read_text())
     assert set(timings["stages"]) == STAGES and all(t >= 0 for t in timings["stages"].values())
-    assert timings["render"]["render_fps"] > 0 and timings["render"]["frames"] == 5 * SMOKE.video_steps
+    policy_video = next((out / "videos").glob("backflip_policy_seed0.*"))  # expert | own z | composed z
+    policy_frames, policy_width = _frames(policy_video)
+    assert policy_width == 3 * width and 1 <= policy_frames <= round(SMOKE.closed_loop.seconds * 30) + 1
+    assert timings["render"]["render_fps"] > 0 and timings["render"]["frames"] > 5 * SMOKE.video_steps
     assert timings["total_s"] >= sum(timings["stages"].values())
     trained = [v for v in timings["runs"].values() if v["status"] == "done"]
     assert trained and all(0 < v["train_s"] <= v["wall_s"] for v in trained)  # the training process's own clock
 
     report = (out / "report.html").read_text()
-    assert report.count("<video") == 2 and report.count("data:image/png;base64,") == 2
+    assert report.count("<video") == 3 and report.count("data:image/png;base64,") == 2
+    assert "the policy decoder acting in physics" in report and "closed loop (policy fitted on the task)" in report
     jump = DeepMimicPolicy.from_skill("jump").weights_sha256()[:12]
     assert f"jump: expert deepmimic, weights sha256 {jump} without root assist" in report
     assert "action noise 0.015 x DeepMimic&#x27;s action-normaliser std per entry (stored: the noisy" in report
@@ -160,6 +164,27 @@ def test_results_json_holds_the_paper_protocols_figure_3_and_the_estimator_check
     assert check["counterexample"]["true_mi"] == 0 and check["counterexample"]["nonvariational_mi"] > 0.5
 
 
+def test_results_json_holds_the_closed_loop_tables(first):
+    """tasks.<task>.closed_loop (policy fitted on the task) and closed_loop_composition, skills.<subskill>.closed_loop:
+    every finished main run's objective with each latent source, the z-free baseline and the expert, from the
+    same held-out starts; the crashed objective is named in a note."""
+    out, _ = first
+    results = json.loads((out / "results.json").read_text())
+    spec = SMOKE.closed_loop
+    for key, fitted in (("closed_loop", ["backflip"]), ("closed_loop_composition", ["backflip", "jump", "roll"])):
+        table = results["tasks"]["backflip"][key]
+        assert (table["starts"], table["horizon_s"], table["seeds"]) == (spec.starts, spec.seconds, ["0"])
+        assert table["policy_fitted_on"] == fitted and set(table["objectives"]) == {"cvae", "composition_kl"}
+        assert set(table["objectives"]["cvae"]) == {"own_z", "mean_z", "composed", "wrong_set"} - (
+            {"wrong_set"} if not SMOKE.control_subskills("backflip") else set())
+        for row in (table["expert"], table["zfree_bc"], *table["objectives"]["cvae"].values()):
+            assert 0 <= row["success"] <= 1 and 0 < row["time_up_min"] <= row["time_up"] <= spec.seconds + 1e-9
+    assert set(results["skills"]) == {"jump", "roll"}
+    assert set(results["skills"]["roll"]["closed_loop"]["objectives"]["cvae"]) >= {"own_z", "mean_z"}
+    report = (out / "report.html").read_text()
+    assert "Closed loop backflip seed 0: no finished run of nonvariational_mi" in report
+
+
 def test_a_crashed_run_is_reported_and_the_others_finish(first):
     out, proc = first
     timings = json.loads((out / "timings.json").read_text())
@@ -209,6 +234,7 @@ def test_a_rerun_skips_what_finished(first):
     log = proc.stdout + proc.stderr
     assert proc.returncode == 1, log[-3000:]  # the broken run is retried, and fails again
     assert "[demos] skip" in log and "[videos] skip backflip_composition_kl" in log
+    assert "[closed loop] skip backflip_seed0.json" in log
     assert "[train] skip backflip/cvae/seed0" in log and "[train] skip backflip/composition_kl/seed0" in log
     runs = json.loads((out / "timings.json").read_text())["runs"]
     assert [k for k, v in runs.items() if v["skipped"]] == [

@@ -69,8 +69,10 @@ from svae_torchrl.rl.data import read_card
 from svae_torchrl.rl.envs import episode_seed
 from svae_torchrl.safe_files import atomic_write_text
 
-__all__ = ["CLOSED_LOOP_STREAM", "SOURCES", "Latents", "PoseError", "closed_loop_seeds", "evaluate_closed_loop",
-           "load_run"]
+__all__ = ["CLOSED_LOOP_STREAM", "SOURCES", "Latents", "PolicyActor", "PoseError", "closed_loop_record",
+           "closed_loop_seeds", "demo_seeds", "evaluate_closed_loop", "load_run", "phase_latents",
+           "recorded_fingerprint", "run_split",
+           "skill_window"]
 
 CLOSED_LOOP_STREAM = 35  # seed stream of the starts (issue 35); collection seeds episodes from (seed, skill, id)
 SOURCES = ("own_z", "mean_z", "composed", "wrong_set")
@@ -124,12 +126,13 @@ class Outcome:
                 "pose_error_deg": float(self.pose_deg.mean())}
 
 
-def closed_loop_seeds(skill: str, count: int, seed: int = 0, exclude: Sequence[int] = ()) -> list[int]:
-    """``count`` env seeds from ``SeedSequence([seed, crc32(skill)], spawn_key=(CLOSED_LOOP_STREAM,))`` (a spawn
-    key, so no collection seed ``SeedSequence([seed, crc32(skill), episode])`` shares its stream), skipping
-    ``exclude`` (the dataset's episode seeds of the skill)."""
+def closed_loop_seeds(skill: str, count: int, seed: int = 0, exclude: Sequence[int] = (),
+                      stream: int = CLOSED_LOOP_STREAM) -> list[int]:
+    """``count`` env seeds from ``SeedSequence([seed, crc32(skill)], spawn_key=(stream,))`` (a spawn key, so no
+    collection seed ``SeedSequence([seed, crc32(skill), episode])`` shares its stream), skipping ``exclude`` (the
+    dataset's episode seeds of the skill)."""
     excluded = set(exclude)
-    state = np.random.SeedSequence([seed, zlib.crc32(skill.encode())], spawn_key=(CLOSED_LOOP_STREAM,))
+    state = np.random.SeedSequence([seed, zlib.crc32(skill.encode())], spawn_key=(stream,))
     drawn = state.generate_state(count + len(excluded)).tolist()
     return [int(s) for s in drawn if s not in excluded][:count]
 
@@ -199,12 +202,31 @@ class Latents:
         return self.z[torch.from_numpy(distance.argmin(1))]
 
 
+def phase_latents(loss: CVAELoss, episodes: Sequence[TensorDictBase], window: int, loops: bool) -> Latents | None:
+    """Tracking latents: the posterior means of ``episodes``' windows at every start step, looked up by the clip
+    phase of their first state (None when no window fits)."""
+    windows = _windows(episodes, window, every_start=True)
+    return None if windows is None else Latents(encode(loss, windows), windows.get(keys.STATE)[:, 0, PHASE].numpy(),
+                                                loops)
+
+
+def skill_window(config: TrainConfig, skill: str) -> int:
+    """The run's window for ``skill``: ``complex_window`` for its complex skill, else ``subskill_window``."""
+    return config.complex_window if skill == config.complex_skill else config.subskill_window
+
+
+def run_split(config: TrainConfig, skill: str, window: int) -> SkillSplit:
+    """``skill``'s episodes split as the run split them (its ``split_seed``; any skill of its dataset)."""
+    skills = config.skills()  # the id matters only without --data
+    return skill_split(config, skill, skills.index(skill) if skill in skills else len(skills), window)
+
+
 class _Sources:
     """Builds each latent source of one run and skill from the dataset's splits (the run's split_seed)."""
 
     def __init__(self, loss: CVAELoss, config: TrainConfig, card: dict, skill: str, loops: bool) -> None:
         self.loss, self.config, self.card, self.skill, self.loops = loss, config, card, skill, loops
-        self.window = config.complex_window if skill == config.complex_skill else config.subskill_window
+        self.window = skill_window(config, skill)
         self.notes: list[str] = []
         self._splits: dict[tuple[str, int], SkillSplit] = {}
 
@@ -217,9 +239,7 @@ class _Sources:
 
     def _split(self, skill: str, window: int) -> SkillSplit:
         if (skill, window) not in self._splits:
-            skills = self.config.skills()  # the id matters only without --data
-            skill_id = skills.index(skill) if skill in skills else len(skills)
-            self._splits[skill, window] = skill_split(self.config, skill, skill_id, window)
+            self._splits[skill, window] = run_split(self.config, skill, window)
         return self._splits[skill, window]
 
     def _mean(self, skill: str, window: int) -> Tensor | None:
@@ -237,12 +257,12 @@ class _Sources:
 
     def _own_z(self) -> Latents | None:
         split = self._split(self.skill, self.window)
-        windows = _windows(split.test, self.window, every_start=True)
-        if windows is None:
+        latents = phase_latents(self.loss, split.test, self.window, self.loops)
+        if latents is None:
             return self._note(f"own_z: no test episode of {self.skill} holds a {self.window}-step window")
         if not split.held_out:
             self._note(f"own_z: {self.skill} has fewer than 3 episodes, so its test split is not held out")
-        return Latents(encode(self.loss, windows), windows.get(keys.STATE)[:, 0, PHASE].numpy(), self.loops)
+        return latents
 
     def _mean_z(self) -> Latents | None:
         z = self._mean(self.skill, self.window)
@@ -261,18 +281,20 @@ class _Sources:
         return self._summed(self.config.control_subskills, "wrong_set")
 
 
-def policy_actor(loss: CVAELoss, latents: Latents, window: int) -> Actor:
-    """pi's mean action under z from ``latents``, set again every ``window`` control steps, clipped to the bounds."""
-    policy, z = loss.policy_network.module, None
+class PolicyActor:
+    """pi's mean action under z from ``latents``, set again every ``window`` control steps (``z`` holds the current
+    one, [N, L]), clipped to the action bounds."""
 
-    def act(envs: VectorImitation, step: int) -> np.ndarray:
-        nonlocal z
-        if step % window == 0:
-            z = latents(envs.state[:, PHASE])
-        loc, _ = policy(torch.as_tensor(envs.state, dtype=torch.float32), z)
+    def __init__(self, loss: CVAELoss, latents: Latents, window: int) -> None:
+        self.policy, self.latents, self.window = loss.policy_network.module, latents, window
+        self.z: Tensor | None = None
+
+    @torch.no_grad()
+    def __call__(self, envs: VectorImitation, step: int) -> np.ndarray:
+        if step % self.window == 0:
+            self.z = self.latents(envs.state[:, PHASE])
+        loc, _ = self.policy(torch.as_tensor(envs.state, dtype=torch.float32), self.z)
         return np.clip(loc.double().numpy(), ACTION_MIN, ACTION_MAX)
-
-    return act
 
 
 def expert_actor(skill: str) -> tuple[str, Actor]:
@@ -291,13 +313,16 @@ def expert_actor(skill: str) -> tuple[str, Actor]:
 
 @torch.no_grad()
 def run_starts(envs: VectorImitation, seeds: Sequence[int], limits: np.ndarray, act: Actor, pose: PoseError,
-               bar: tqdm) -> Outcome:
-    """Run ``act`` from the starts of ``seeds`` until each falls or takes its ``limits`` control steps."""
+               bar: tqdm, trace: list[np.ndarray] | None = None) -> Outcome:
+    """Run ``act`` from the starts of ``seeds`` until each falls or takes its ``limits`` control steps; ``trace``
+    gets the first start's ``qpos`` at every step while it runs (its first pose included), for a video."""
     envs.reset(seeds=seeds)
     clip, n = envs.envs[0].task.clip, envs.num_envs
     running, fell = np.ones(n, bool), np.zeros(n, bool)
     steps, sums = np.zeros(n, np.int64), np.zeros((3, n))  # reward, cm, degrees
     actions = np.zeros((n, ACTION_SIZE))
+    if trace is not None:
+        trace.append(envs.envs[0].physics.data.qpos.copy())
     for step in range(int(limits.max())):
         out = act(envs, step)
         actions[running] = out[running]  # a finished run holds its last action while the others go on
@@ -305,6 +330,8 @@ def run_starts(envs: VectorImitation, seeds: Sequence[int], limits: np.ndarray, 
         for i in np.flatnonzero(running):
             reference = clip.reference(envs.clip_time[i])[0]
             sums[:, i] += (envs.reward[i], *pose(envs.envs[i].physics.data.qpos, reference))
+        if trace is not None and running[0]:
+            trace.append(envs.envs[0].physics.data.qpos.copy())
         steps += running
         ended = running & ((steps >= limits) | envs.terminated)
         fell |= ended & (steps < limits)  # at the horizon the time limit takes precedence, as in dm_control
@@ -327,11 +354,20 @@ def _dataset_card(data_dir: Path, skill: str) -> dict:
     return card
 
 
+def recorded_fingerprint(weights: Path) -> str | None:
+    """The dataset fingerprint recorded with ``weights`` (in the file itself, else in the run's checkpoint beside
+    it), or None."""
+    recorded = load_checkpoint(weights).get("data_fingerprint")
+    checkpoint = weights.parent / CHECKPOINT
+    if recorded is None and weights.name != CHECKPOINT and checkpoint.is_file():
+        recorded = load_checkpoint(checkpoint).get("data_fingerprint")
+    return recorded
+
+
 def data_notes(weights: Path, data_dir: Path, config: TrainConfig) -> list[str]:
     """What to say when ``data_dir`` may not be the dataset the run was trained on (the fingerprint its checkpoint
     records), so that its test split need not be held out from the run."""
-    checkpoint = weights if weights.name == CHECKPOINT else weights.parent / CHECKPOINT
-    recorded = load_checkpoint(checkpoint).get("data_fingerprint") if checkpoint.is_file() else None
+    recorded = recorded_fingerprint(weights)
     if recorded is None:
         return [f"the run's dataset is not recorded (no {CHECKPOINT} beside {weights.name}): its splits are "
                 "assumed to be --data's"]
@@ -343,18 +379,35 @@ def data_notes(weights: Path, data_dir: Path, config: TrainConfig) -> list[str]:
 
 def evaluate_closed_loop(run: str | Path, data_dir: str | Path, skill: str, *, starts: int = 20,
                          seconds: float = 4.0, seed: int = 0, sources: Sequence[str] = SOURCES,
-                         progress: bool = False) -> dict:
-    """The closed-loop record of ``run`` (a run folder or checkpoint) on ``skill`` (see the module doc):
-    ``{"skill", "run", "starts", "horizon_s", "seeds", "start_times", "expert": {...}, "sources": {name: {...}},
-    "notes"}``."""
+                         zfree_bc: str | Path | None = None, progress: bool = False) -> dict:
+    """The closed-loop record of ``run`` (a run folder or checkpoint) on ``skill``: :func:`closed_loop_record` of
+    the loaded run (and ``zfree_bc``, a z-free policy's checkpoint written by ``svae-dagger --zfree``)."""
+    card = _dataset_card(Path(data_dir), skill)
+    loss, config, weights = load_run(run)
+    notes = data_notes(weights, Path(data_dir), config)
+    baseline = load_run(zfree_bc)[0] if zfree_bc is not None else None
+    record = closed_loop_record(loss, config, data_dir, skill, starts=starts, seconds=seconds, seed=seed,
+                                sources=sources, zfree_bc=baseline, card=card, progress=progress)
+    return {**record, "run": str(weights), "notes": notes + record["notes"]}
+
+
+def closed_loop_record(loss: CVAELoss, config: TrainConfig, data_dir: str | Path, skill: str, *, starts: int = 20,
+                       seconds: float = 4.0, seed: int = 0, sources: Sequence[str] = SOURCES,
+                       zfree_bc: CVAELoss | None = None, card: dict | None = None,
+                       traces: dict[str, list[np.ndarray]] | None = None, expert: dict | None = None,
+                       progress: bool = False) -> dict:
+    """The closed-loop record of the model ``loss`` (config ``config``, trained on ``data_dir``) on ``skill`` (see
+    the module doc): ``{"skill", "starts", "horizon_s", "seeds", "start_times", "window", "expert": {...},
+    "sources": {name: {...}}, "zfree_bc": {...} (with a z-free model), "notes"}``. ``traces`` gets, per source
+    and for ``"expert"``, the first start's qpos at every step (:func:`run_starts`). ``expert``: the expert's entry
+    of an earlier record of the same skill, starts, seconds and seed, reused instead of running it again."""
     if not (1 <= starts and math.isfinite(seconds) and seconds > 0):
         raise ValueError(f"need starts >= 1 and a finite seconds > 0, got {starts} and {seconds}")
     if unknown := [s for s in sources if s not in SOURCES]:
         raise ValueError(f"unknown latent sources {unknown}; choose from {', '.join(SOURCES)}")
     if skill not in load_catalogue():
         raise ValueError(f"unknown skill {skill!r}; choose from {', '.join(load_catalogue())}")
-    card = _dataset_card(Path(data_dir), skill)
-    loss, config, weights = load_run(run)
+    card = card if card is not None else _dataset_card(Path(data_dir), skill)
     config = dataclasses.replace(config, data=str(data_dir))
     seeds = closed_loop_seeds(skill, starts, seed, demo_seeds(card, skill))
     envs = VectorImitation(load_catalogue()[skill].clip, starts, seeds=seeds, time_limit=math.inf,
@@ -363,27 +416,36 @@ def evaluate_closed_loop(run: str | Path, data_dir: str | Path, skill: str, *, s
     horizons = np.array([horizon_seconds(clip, t, seconds) for t in envs.start_time])
     limits = np.ceil(horizons / dt - 1e-9).astype(np.int64)
     builder = _Sources(loss, config, card, skill, clip.loop == "wrap")
-    builder.notes += data_notes(weights, Path(data_dir), config)
     latents = {name: z for name in sources if (z := builder.build(name)) is not None}
-    expert_name, expert = expert_actor(skill)
     pose = PoseError(envs.envs[0].physics)
-    with tqdm(total=int(limits.max()) * (1 + len(latents)), desc=f"closed loop {skill}", unit="step",
-              disable=not progress) as bar:
-        expert_summary = run_starts(envs, seeds, limits, expert, pose, bar).summary(dt, horizons)
-        results = {name: run_starts(envs, seeds, limits, policy_actor(loss, z, builder.window), pose, bar)
-                   .summary(dt, horizons) for name, z in latents.items()}
-    for summary in results.values():
-        summary["reward_ratio"] = summary["reward"] / expert_summary["reward"] if expert_summary["reward"] else None
-    return {"skill": skill, "run": str(weights), "starts": starts, "horizon_s": float(seconds), "seeds": seeds,
+    runs = (expert is None) + len(latents) + (zfree_bc is not None)
+    with tqdm(total=int(limits.max()) * runs, desc=f"closed loop {skill}", unit="step", disable=not progress) as bar:
+        def trace(name: str) -> list[np.ndarray] | None:
+            return None if traces is None else traces.setdefault(name, [])
+
+        if expert is None:
+            name, actor = expert_actor(skill)
+            expert = {"name": name, **run_starts(envs, seeds, limits, actor, pose, bar, trace("expert"))
+                      .summary(dt, horizons)}
+        results = {name: run_starts(envs, seeds, limits, PolicyActor(loss, z, builder.window), pose, bar,
+                                    trace(name)).summary(dt, horizons) for name, z in latents.items()}
+        zero = Latents(torch.zeros(zfree_bc.policy_network.module.latent_dim)) if zfree_bc is not None else None
+        baseline = {} if zfree_bc is None else {"zfree_bc": run_starts(
+            envs, seeds, limits, PolicyActor(zfree_bc, zero, builder.window), pose, bar).summary(dt, horizons)}
+    for summary in (*results.values(), *baseline.values()):
+        summary["reward_ratio"] = summary["reward"] / expert["reward"] if expert["reward"] else None
+    return {"skill": skill, "starts": starts, "horizon_s": float(seconds), "seeds": seeds,
             "start_times": envs.start_time.tolist(), "window": builder.window,
-            "expert": {"name": expert_name, **expert_summary}, "sources": results, "notes": builder.notes}
+            "expert": expert, "sources": results, **baseline,
+            "notes": builder.notes}
 
 
 def table(result: dict) -> str:
     """The record as a markdown table, one row per source and the expert's last."""
     head = "| source | success | time up mean / min (s) | reward | reward / expert's | pose error (cm) | (deg) |"
     rows = [head, "|---|---|---|---|---|---|---|"]
-    named = [*result["sources"].items(), (f"expert: {result['expert']['name']}", result["expert"])]
+    baseline = [("zfree_bc", result["zfree_bc"])] if "zfree_bc" in result else []
+    named = [*result["sources"].items(), *baseline, (f"expert: {result['expert']['name']}", result["expert"])]
     for name, s in named:
         ratio = "-" if s.get("reward_ratio") is None else f"{s['reward_ratio']:.3f}"
         rows.append(f"| {name} | {s['success']:.2f} | {s['time_up']:.2f} / {s['time_up_min']:.2f} | "
@@ -403,6 +465,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seeds the starts' stream")
     parser.add_argument("--sources", nargs="+", type=one_of(SOURCES, "latent source"), default=list(SOURCES),
                         help=f"latent sources (default: all of {', '.join(SOURCES)})")
+    parser.add_argument("--zfree_bc", type=Path, default=None,
+                        help="a z-free policy's checkpoint (svae-dagger --zfree true) to run from the same starts")
     parser.add_argument("--json", type=Path, default=None, help="write the record here")
     parser.add_argument("--progress", type=strict_bool, default=True, help="a progress bar (true/false)")
     args = parser.parse_args(argv)
@@ -410,7 +474,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--json {args.json}: pass a file path in an existing folder")
     try:
         result = evaluate_closed_loop(args.run, args.data, args.skill, starts=args.starts, seconds=args.seconds,
-                                      seed=args.seed, sources=args.sources, progress=args.progress)
+                                      seed=args.seed, sources=args.sources, zfree_bc=args.zfree_bc,
+                                      progress=args.progress)
     except (OSError, ValueError) as err:  # a ConfigError or CorruptFileError is a ValueError
         sys.exit(f"svae-closed-loop: {err}")
     print(table(result))

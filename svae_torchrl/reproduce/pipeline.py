@@ -19,6 +19,7 @@ from pathlib import Path
 
 from svae_torchrl.cvae.run_folder import CHECKPOINT
 from svae_torchrl.folder_lock import lock_folder
+from svae_torchrl.reproduce.closed_loop_stage import FOLDER, closed_loop_results, run_closed_loop
 from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
 from svae_torchrl.reproduce.paper_figure import plot_paper_figure3
 from svae_torchrl.reproduce.presets import Preset
@@ -26,7 +27,7 @@ from svae_torchrl.reproduce.report import write_report
 from svae_torchrl.reproduce.results import extra_metrics_html, records_of, summary_html, write_heldout_figure
 from svae_torchrl.reproduce.results_json import build_results, headline_html, results_html, verdict_text
 from svae_torchrl.reproduce.runs import RunResult, base_config, plan_runs, run_all
-from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded
+from svae_torchrl.reproduce.videos import RenderStats, decode, render_decoded, render_policy_videos
 from svae_torchrl.safe_files import atomic_write_json, atomic_write_text, read_json
 
 __all__ = ["reproduce", "child_env"]
@@ -189,10 +190,12 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None,
             check_windows(demos, task, config.complex_window, config.subskill_window)
     with timings.stage("train"):
         results = run_all(plan_runs(preset, out, demos, overrides), preset.workers, env, ray_init=ray_init)
+    with timings.stage("closed_loop"):
+        closed_loop, closed_loop_notes = run_closed_loop(preset, results, demos, out, env)
     with timings.stage("figure"):
         primary = preset.primary_protocol()
         records = records_of(results, primary)
-        summary = build_results(preset, results, out / "results.json")
+        summary = build_results(preset, results, out / "results.json", closed_loop_results(closed_loop, preset))
         figures = _figures(preset, results, summary, out)
         table, markdown = summary_html(records)
         markdown += "\n" + verdict_text(summary) + "\n"
@@ -202,6 +205,10 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None,
         print(markdown, flush=True)
     with timings.stage("render"):
         videos, video_notes = _videos(preset, out, demos, results, stats)
+        policy_videos, policy_notes = render_policy_videos(out / FOLDER, closed_loop, out / "videos",
+                                                           preset.video_size, stats)
+        videos.update(policy_videos)
+        video_notes += closed_loop_notes + policy_notes
     with timings.stage("report"):
         stage_times = ", ".join(f"{k} {v:.1f} s" for k, v in timings.stages.items())
         notes = [_preset_note(preset, demos), *dataset_notes(demos, preset.skills()), *_run_notes(results),

@@ -97,6 +97,35 @@ class DemoSpec:
                 "seed": self.seed, "episodes": self.episodes}
 
 
+CLOSED_LOOP_ARMS = ("tracking", "composition")
+
+
+@dataclass(frozen=True)
+class ClosedLoopSpec:
+    """The closed-loop stage (svae_torchrl/reproduce/closed_loop_stage.py): for each ``seeds`` run of every
+    objective of the primary protocol, the policy decoder fitted by DART and ``rounds`` DAgger rounds
+    (``dagger_starts`` starts, ``steps`` Adam steps per fit), then run from ``starts`` held-out RSI starts of
+    ``seconds``. Arms: ``tracking`` fits it on the complex skill and asks for the complex skill (the NPMP-style
+    test of the skill space); ``composition`` fits it on the skills the run trained on (the subskills in the
+    paper protocol) and asks for the complex skill and each subskill (the composition claim in physics)."""
+
+    arms: tuple[str, ...] = CLOSED_LOOP_ARMS
+    seeds: tuple[int, ...] = (0,)
+    starts: int = 20
+    seconds: float = 4.0
+    rounds: int = 2
+    dagger_starts: int = 32
+    steps: int = 1500
+
+    def __post_init__(self) -> None:
+        if not self.arms or any(a not in CLOSED_LOOP_ARMS for a in self.arms):
+            raise ValueError(f"closed-loop arms must be some of {', '.join(CLOSED_LOOP_ARMS)}, got {self.arms}")
+        if not self.seeds or min(self.starts, self.dagger_starts, self.steps) < 1 or self.rounds < 0:
+            raise ValueError(f"need seeds, starts, dagger_starts, steps >= 1 and rounds >= 0, got {self}")
+        if not (math.isfinite(self.seconds) and self.seconds > 0):
+            raise ValueError(f"seconds must be finite and > 0, got {self.seconds}")
+
+
 def clip_timing(clip: str) -> tuple[str, float]:
     """(loop mode, duration in seconds) of a DeepMimic clip file: "wrap" clips repeat, "none" clips end."""
     data = json.loads(clip_path(clip).read_text())
@@ -145,6 +174,7 @@ class Preset:
     threshold: float = 1.0  # bootstrap: iterations until held-out normalised generation MSE <= this
     lambdas: tuple[float, ...] = ()  # lambda sweep: each shaping objective at each of these (() = the default)
     windows: tuple[tuple[str, int], ...] = ()  # per-task complex window (transitions), overriding train
+    closed_loop: ClosedLoopSpec | None = None  # the closed-loop stage (None: not run)
 
     def __post_init__(self) -> None:
         catalogue = load_catalogue()
@@ -171,6 +201,8 @@ class Preset:
                              f"objectives {', '.join(self.objectives)}")
         if self.workers < 1 or self.video_steps < 2 or self.interpolation_points < 2:
             raise ValueError("need workers >= 1, video_steps >= 2 and interpolation_points >= 2")
+        if self.closed_loop is not None and not set(self.closed_loop.seeds) <= set(self.seeds):
+            raise ValueError(f"closed-loop seeds {self.closed_loop.seeds} must be among the seeds {self.seeds}")
         for overrides in (self.train, *self.objective_train.values()):
             override(TrainConfig(), overrides)  # an unknown field or a bad value fails here, naming it
         for skill, spec in self.demos.experts:
@@ -234,7 +266,8 @@ PRESETS: dict[str, Preset] = {
                     demos=DemoSpec(episodes=3, time_limit=1.0),
                     protocols=("paper", "main", "zeroshot", "bootstrap"),
                     video_objectives=("composition_kl",), video_steps=8, video_size=(96, 72),
-                    interpolation_points=2),
+                    interpolation_points=2,
+                    closed_loop=ClosedLoopSpec(starts=2, seconds=0.3, rounds=1, dagger_starts=2, steps=5)),
     # README default: the paper's experiment (section 4, Figure 3) on both tasks, 5 seeds (the paper's number),
     # the three objectives, 200 steps at lr 5e-3, evaluated every 25; windows of 32 transitions (1.07 s;
     # spinkick's cycle is 39 steps, backflip's 53); 16 episodes of 4 s per skill. What it leaves out (the paper
@@ -242,14 +275,17 @@ PRESETS: dict[str, Preset] = {
     # bootstrap, the composition KL) are in the "extensions" preset.
     "quick": Preset("quick", objectives=PAPER_OBJECTIVES, seeds=(0, 1, 2, 3, 4), steps=200, eval_interval=25,
                     protocols=("paper",), train=_PAPER_MODEL, objective_train=_LAMBDAS, demos=_QUICK_DEMOS,
-                    video_objectives=("cvae", "nonvariational_mi"), video_size=(320, 240)),
+                    video_objectives=("cvae", "nonvariational_mi"), video_size=(320, 240),
+                    closed_loop=ClosedLoopSpec(arms=("tracking",))),
     # The paper's experiment at more seeds, data and steps: 10 seeds, 32 episodes per skill, complex windows of
-    # one clip cycle, 600 steps evaluated every 50, videos of every objective.
-    "paper": Preset("paper", objectives=PAPER_OBJECTIVES, seeds=tuple(range(10)), steps=600, eval_interval=50,
+    # one clip cycle, 300 steps evaluated every 25 (at 600 steps a run's held-out complex-demo error was least at
+    # step 50 and grew to 2.7x that by step 600: docs/results.md), videos of every objective.
+    "paper": Preset("paper", objectives=PAPER_OBJECTIVES, seeds=tuple(range(10)), steps=300, eval_interval=25,
                     protocols=("paper",), train=_PAPER_MODEL, objective_train=_LAMBDAS,
                     windows=(("spinkick", cycle_steps("spinkick")), ("backflip", cycle_steps("backflip"))),
                     demos=DemoSpec(episodes=32, time_limit=4.0, workers=2, **NOISY_DEMOS),
-                    video_objectives=PAPER_OBJECTIVES, video_steps=90, video_size=(640, 480)),
+                    video_objectives=PAPER_OBJECTIVES, video_steps=90, video_size=(640, 480),
+                    closed_loop=ClosedLoopSpec()),
     # Our extensions beyond the paper: both tasks, 2 seeds, every objective at the default model size, trained
     # on the task ("main"), zero-shot and bootstrap; 600 steps (100 for zero-shot and bootstrap) at lr 5e-3: the
     # decoder learns to read z only after several hundred steps (docs/reproduce.md).

@@ -157,8 +157,10 @@ def _grad_share(runs: Sequence[RunResult]) -> tuple[dict[str, float] | None, str
     return {k: float(np.mean(v)) for k, v in shares.items()}, "mean over logged steps and seeds"
 
 
-def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> dict:
-    """Write ``path`` (results.json) and return it."""
+def build_results(preset: Preset, results: Sequence[RunResult], path: Path,
+                  closed_loop: tuple[dict[str, dict], dict[str, dict]] = ({}, {})) -> dict:
+    """Write ``path`` (results.json) and return it; ``closed_loop`` holds the closed-loop stage's tables per task
+    and per subskill (:func:`svae_torchrl.reproduce.closed_loop_stage.closed_loop_results`)."""
     finished = [r for r in results if r.finished]
 
     def runs_of(task: str, protocol: str, label: str) -> list[RunResult]:
@@ -225,7 +227,10 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path) -> d
                 "grad_share": share, "grad_share_note": share_note,
             })
         entry["comparisons"] = _comparisons(entry["objectives"], preset, entry["baselines"])
+        entry.update(closed_loop[0].get(task, {}))
         out["tasks"][task] = entry
+    if closed_loop[1]:
+        out["skills"] = closed_loop[1]
     out["verdict"] = {"paper_claim": _paper_claim(out["tasks"], preset),
                       "diagnostics": _verdict(out["tasks"], preset,
                                               [r.spec.label for r in results if r.spec.protocol != "paper"])}
@@ -599,11 +604,37 @@ def results_html(summary: dict) -> str:
             parts.append('<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
                          + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
         parts.append(_paper_table(entry))
+        for key, what in (("closed_loop", "policy fitted on the task"),
+                          ("closed_loop_composition", "policy fitted on the training skills only")):
+            if key in entry:
+                parts.append(closed_loop_html(f"{task}, closed loop ({what})", entry[key]))
+    for skill, entry in summary.get("skills", {}).items():
+        parts.append(closed_loop_html(f"{skill}, closed loop (policy fitted on the training skills)",
+                                      entry["closed_loop"]))
     parts.append(f"<p>{escape(verdict_text(summary))}</p>")
     parts.append(_claim_table(summary["verdict"]["paper_claim"]))
     parts.append(_verdict_table(summary["verdict"]["diagnostics"]))
     parts.append(f"<p>Targets: {escape(json.dumps(summary['targets']))}</p>")
     return "".join(parts)
+
+
+def closed_loop_html(title: str, table: dict) -> str:
+    """One closed-loop table of results.json: a row per (objective, latent source), the z-free baseline and the
+    expert, means over the seeds listed."""
+    from html import escape
+
+    head = ("policy", "success", "time up (s)", "min (s)", "reward", "reward / expert's", "pose error (cm)",
+            "(deg)")
+    named = [(f"{o} / {src}", row) for o, sources in table["objectives"].items() for src, row in sources.items()]
+    named += [("zfree_bc", table["zfree_bc"]), (f"expert: {table['expert']['name']}", table["expert"])]
+    rows = ["<tr>" + "".join(f"<td>{escape(_fmt(c))}</td>" for c in (
+        name, row.get("success"), row.get("time_up"), row.get("time_up_min"), row.get("reward"),
+        row.get("reward_ratio"), row.get("pose_error_cm"), row.get("pose_error_deg"))) + "</tr>"
+        for name, row in named if row]
+    return (f"<p><b>{escape(title)}</b>: {table['starts']} held-out RSI starts of {table['horizon_s']:g} s, seeds "
+            f"{escape(', '.join(map(str, table['seeds'])))}.</p>" + '<table class="summary"><thead><tr>'
+            + "".join(f"<th>{escape(h)}</th>" for h in head) + "</tr></thead><tbody>" + "".join(rows)
+            + "</tbody></table>")
 
 
 def _paper_table(entry: dict) -> str:

@@ -25,8 +25,9 @@ from svae_torchrl.checkpoint import load_checkpoint
 from svae_torchrl.cvae.config import TrainConfig
 from svae_torchrl.cvae.evaluate import EvalSet, encode, generate, skill_embedding
 from svae_torchrl.cvae.training import load_trained, skill_split
+from svae_torchrl.safe_files import atomic_write_json, read_json, sha256_of
 
-__all__ = ["Decoded", "decode", "RenderStats", "render_decoded"]
+__all__ = ["Decoded", "decode", "RenderStats", "render_decoded", "render_policy_videos"]
 
 
 @dataclass(frozen=True)
@@ -112,3 +113,45 @@ def render_decoded(decoded: Decoded, comparison: Path, interpolation: Path | Non
         labels = [a if w == 0 else b if w == 1 else f"w={w:.2f}" for w in decoded.weights]
         interpolation = _write(interpolation, grid(frames, labels, columns=min(len(frames), 5)), stats)
     return comparison, interpolation
+
+
+#: Panels of the policy video, in order: the poses the closed-loop stage keeps of the first start.
+POLICY_PANELS = {"expert": "expert", "own_z": "own z (policy fitted on the task)",
+                 "composed": "composed z (policy fitted on the training skills)"}
+
+
+def render_policy_videos(folder: Path, records: dict[str, dict], videos: Path, size: tuple[int, int],
+                         stats: RenderStats) -> tuple[dict[str, Path], list[str]]:
+    """Per closed-loop record (``folder/<task>_seed<k>.json``), the physics rollouts of its first start side by
+    side (expert | own z | composed z, each until it falls or reaches the horizon) as ``videos/<task>_policy_seed
+    <k>.mp4``; reused while its poses file is unchanged. Returns {caption: path} and notes."""
+    out, notes = {}, []
+    manifest_path = videos / "manifest.json"
+    manifest = read_json(manifest_path) if manifest_path.is_file() else {}
+    for stem, record in records.items():
+        poses = folder / f"{stem}_qpos.npz"
+        if not poses.is_file():
+            notes.append(f"No policy video of {stem}: {poses.name} is missing")
+            continue
+        key, name = sha256_of(poses.read_bytes()), f"{record['task']}_policy_seed{record['seed']}"
+        entry = manifest.get(name, {})
+        path = videos / entry["files"][0] if entry.get("files") else None
+        if entry.get("key") != key or path is None or not path.is_file():
+            with np.load(poses) as arrays:
+                traced = {k: arrays[k] for k in POLICY_PANELS if k in arrays.files}
+            if not traced:
+                notes.append(f"No policy video of {stem}: no poses were kept")
+                continue
+            width, height = size
+            with HumanoidRenderer(width, height) as renderer:
+                start = time.perf_counter()
+                frames = [renderer.render(q, progress=False) for q in traced.values()]
+                stats.render_s += time.perf_counter() - start
+                stats.frames += sum(len(f) for f in frames)
+            videos.mkdir(parents=True, exist_ok=True)
+            path = _write(videos / f"{name}.mp4", side_by_side(frames, [POLICY_PANELS[k] for k in traced]), stats)
+            manifest[name] = {"key": key, "files": [path.name]}
+            atomic_write_json(manifest_path, manifest)
+        out[f"{record['task']}: the policy decoder acting in physics, first held-out start (expert | own z | "
+            f"composed z; {record['video_objective']}, seed {record['seed']})"] = path
+    return out, notes

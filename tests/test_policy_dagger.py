@@ -1,0 +1,160 @@
+"""The policy decoder fitted for closed loop (DART labels, DAgger rounds) and the closed-loop stage's tables: on a
+tiny spinkick run trained on real collected demos, with the shipped experts labelling."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from mjhumanoid.catalogue import load_catalogue
+from svae_torchrl.cvae.batches import episode_windows
+from svae_torchrl.cvae.config import TrainConfig
+from svae_torchrl.cvae.evaluate import encode
+from svae_torchrl.cvae.training import train
+from svae_torchrl.reproduce.closed_loop import (
+    closed_loop_record,
+    closed_loop_seeds,
+    demo_seeds,
+    load_run,
+    main,
+    run_split,
+)
+from svae_torchrl.reproduce.closed_loop_stage import _job, closed_loop_results
+from svae_torchrl.reproduce.policy_dagger import (
+    DAGGER_STREAM,
+    DaggerConfig,
+    expert_labeller,
+    finetune_policy,
+    held_out_seeds,
+    training_skills,
+)
+from svae_torchrl.reproduce.policy_dagger import main as dagger_main
+from svae_torchrl.reproduce.presets import ClosedLoopSpec, Preset, default_expert, parse_expert
+from svae_torchrl.rl.collect import collect_skill
+from svae_torchrl.rl.data import read_card
+
+TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
+        "--wavenet_dilations", "1,2", "--policy_hidden", "32", "--batch_size", "4", "--complex_window", "6",
+        "--subskill_window", "5", "--eval_windows", "4", "--progress", "false"]
+SECONDS = 1.0
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """Demos of spinkick and its subskills from their default experts (3 episodes of 1 s, noisy actions; spin's
+    tracker held up by the root assist) and a tiny paper-protocol run (subskills reconstructed) trained 4 steps."""
+    root = tmp_path_factory.mktemp("dagger")
+    demos = root / "demos"
+    for skill in ("spinkick", "kick", "spin", "jump", "roll"):
+        expert, assist = parse_expert(default_expert(skill))
+        collect_skill(demos, skill, {"expert": expert, "root_assist": assist, "noise_std": 0.02,
+                                     "noise_scale": "a_norm", "rsi": True, "time_limit": SECONDS, "seed": 0,
+                                     "episodes": 3})
+    train(TrainConfig.from_args([*TINY, "--data", str(demos), "--out_dir", str(root / "run"), "--steps", "4",
+                                 "--eval_interval", "2", "--physics_eval", "false", "--control_subskills", "roll",
+                                 "--reconstruct", "subskills", "--tau_source", "complex_posterior"]))
+    return root / "run", demos
+
+
+def test_the_policy_is_fitted_on_the_skills_its_run_reconstructed():
+    config = TrainConfig()
+    assert training_skills(config) == ("spinkick", "kick", "spin", "jump")
+    assert training_skills(dataclasses.replace(config, reconstruct=("subskills",))) == ("kick", "spin", "jump")
+    assert training_skills(dataclasses.replace(config, train_on_complex=False)) == ("kick", "spin", "jump")
+    with pytest.raises(ValueError, match="rounds >= 0"):
+        DaggerConfig(rounds=-1)
+
+
+def test_dagger_starts_come_from_their_own_stream_away_from_the_demos_and_the_evaluation(run):
+    card = read_card(run[1])
+    held = held_out_seeds(card, ["jump"])["jump"]
+    assert set(demo_seeds(card, "jump")) <= set(held) and set(closed_loop_seeds("jump", 20)) <= set(held)
+    drawn = closed_loop_seeds("jump", 32, 1, held, stream=DAGGER_STREAM)
+    assert len(drawn) == 32 and not set(drawn) & set(held)
+
+
+@pytest.mark.slow
+def test_dart_and_dagger_fit_only_the_policy_on_expert_labels_and_keep_it_up_longer(run):
+    loss, config, _ = load_run(run[0])
+    config = dataclasses.replace(config, data=str(run[1]))
+    before = {k: v.clone() for k, v in loss.state_dict().items()}
+    card = read_card(run[1])
+    dagger = DaggerConfig(rounds=1, starts=6, seconds=SECONDS, steps=400, batch_size=128)
+    tuned, record = finetune_policy(loss, config, ["jump"], dagger, exclude_seeds=held_out_seeds(card, ["jump"]))
+    assert all(torch.equal(v, loss.state_dict()[k]) for k, v in before.items())  # the run's model is untouched
+    changed = {k for k, v in tuned.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith("policy_network.") for k in changed)  # encoder, decoder, normaliser kept
+    rounds = record["rounds"]
+    assert [r["round"] for r in rounds] == [0, 1] and rounds[1]["transitions"] > rounds[0]["transitions"]
+    assert 0.0 <= rounds[1]["rollout_success"]["jump"] <= 1.0
+    # the fitted policy reproduces the expert's clean action at the demos' states far better than the run's
+    windows = torch.stack([w for e in run_split(config, "jump", config.subskill_window).train
+                           for w in episode_windows(e, config.subskill_window)])
+    states = windows["state"].reshape(-1, 197)
+    clean = torch.as_tensor(expert_labeller("jump")(states.double().numpy(), np.zeros(len(states))))
+    z = encode(loss, windows).repeat_interleave(config.subskill_window, 0)
+    with torch.no_grad():
+        error = {name: (model.policy_network.module(states, z)[0].double() - clean).pow(2).mean().item()
+                 for name, model in (("run", loss), ("tuned", tuned))}
+    assert error["tuned"] < 0.5 * error["run"], error
+    up = {name: closed_loop_record(model, config, run[1], "jump", starts=6, seconds=SECONDS, sources=("mean_z",),
+                                   card=card)["sources"]["mean_z"]["time_up"] for name, model in
+          (("run", loss), ("tuned", tuned))}
+    assert up["tuned"] > up["run"], up
+
+
+@pytest.mark.slow
+def test_the_zfree_baseline_is_a_fresh_network_fitted_with_z_at_zero(run):
+    loss, config, _ = load_run(run[0])
+    config = dataclasses.replace(config, data=str(run[1]))
+    zfree, record = finetune_policy(loss, config, ["kick"], DaggerConfig(rounds=0, steps=5), zfree=True)
+    assert record["zfree"] and len(record["rounds"]) == 1
+    first = "policy_network.module.net.0.weight"
+    assert not torch.equal(zfree.state_dict()[first], loss.state_dict()[first])
+    states = torch.zeros(2, 197)
+    z = torch.randn(2, 3)
+    assert zfree.policy_network.module(states, z)[0].shape == (2, 36)
+
+
+@pytest.mark.slow
+def test_the_commands_write_a_fitted_policy_the_closed_loop_command_reads(run, tmp_path, capsys):
+    tuned, zfree = tmp_path / "tuned.pt", tmp_path / "zfree.pt"
+    common = ["--data", str(run[1]), "--skills", "kick", "--rounds", "0", "--steps", "5", "--progress", "false"]
+    dagger_main([str(run[0]), *common, "--out", str(tuned)])
+    dagger_main([str(run[0]), *common, "--out", str(zfree), "--zfree", "true"])
+    assert "round 0:" in capsys.readouterr().out
+    main([str(tuned), "--data", str(run[1]), "--skill", "kick", "--starts", "2", "--seconds", "0.3",
+          "--sources", "mean_z", "--zfree_bc", str(zfree), "--progress", "false"])
+    printed = capsys.readouterr().out
+    assert "| mean_z |" in printed and "| zfree_bc |" in printed and "not recorded" not in printed
+    with pytest.raises(SystemExit) as missing:
+        dagger_main([str(run[0]), "--data", str(run[1]), "--skills", "punch", "--out", str(tmp_path / "x.pt")])
+    assert missing.value.code == 2 or "punch" in str(missing.value.code)
+
+
+@pytest.mark.slow
+def test_the_stage_job_fills_results_tables_for_the_task_and_each_subskill(run, physics):
+    spec = ClosedLoopSpec(starts=2, seconds=0.4, rounds=1, dagger_starts=2, steps=5)
+    job = {"task": "spinkick", "seed": 0, "spec": dataclasses.asdict(spec), "key": {},
+           "runs": {"cvae": str(run[0])}, "demos": str(run[1]), "video_objective": "cvae"}
+    record = _job(job)
+    traces = record.pop("traces")
+    assert set(traces) == {"expert", "own_z", "composed"} and all(t.shape[1] == physics.model.nq for t in traces.values())
+    preset = Preset("t", tasks=("spinkick",), objectives=("cvae",), seeds=(0,), protocols=("paper",),
+                    paper_objectives=("cvae",), closed_loop=spec)
+    tasks, skills = closed_loop_results({"spinkick_seed0": record}, preset)
+    tracking = tasks["spinkick"]["closed_loop"]
+    assert (tracking["starts"], tracking["horizon_s"], tracking["seeds"]) == (2, 0.4, ["0"])
+    assert tracking["policy_fitted_on"] == ["spinkick"]
+    assert set(tracking["objectives"]["cvae"]) == {"own_z", "mean_z", "composed", "wrong_set"}
+    for row in (*tracking["objectives"]["cvae"].values(), tracking["zfree_bc"]):
+        assert 0.0 <= row["success"] <= 1.0 and row["reward_ratio"] == pytest.approx(
+            row["reward"] / tracking["expert"]["reward"])
+    composition = tasks["spinkick"]["closed_loop_composition"]
+    assert composition["policy_fitted_on"] == ["kick", "spin", "jump"]
+    assert set(skills) == set(load_catalogue()["spinkick"].subskills)
+    assert "composed" not in skills["kick"]["closed_loop"]["objectives"]["cvae"]  # kick has no subskills
+    assert skills["jump"]["closed_loop"]["seeds"] == ["spinkick/0"]
