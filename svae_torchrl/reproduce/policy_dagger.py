@@ -72,10 +72,10 @@ class DaggerConfig:
     ``starts`` RSI starts of ``seconds`` per skill, and ``steps`` Adam steps of ``batch_size`` transitions at
     ``lr`` per fit; ``seed`` seeds the starts and the minibatches."""
 
-    rounds: int = 2
+    rounds: int = 4  # backflip's rollouts stayed up from 16%, 72%, 84%, 88% of the starts after rounds 1-4
     starts: int = 32
     seconds: float = 4.0
-    steps: int = 1500
+    steps: int = 1000
     batch_size: int = 256
     lr: float = 1e-3
     seed: int = 0

@@ -113,9 +113,9 @@ class ClosedLoopSpec:
     seeds: tuple[int, ...] = (0,)
     starts: int = 20
     seconds: float = 4.0
-    rounds: int = 2
+    rounds: int = 4
     dagger_starts: int = 32
-    steps: int = 1500
+    steps: int = 1000
 
     def __post_init__(self) -> None:
         if not self.arms or any(a not in CLOSED_LOOP_ARMS for a in self.arms):
