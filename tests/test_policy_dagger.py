@@ -142,7 +142,8 @@ def test_the_stage_job_fills_results_tables_for_the_task_and_each_subskill(run, 
            "runs": {"cvae": str(run[0])}, "demos": str(run[1]), "video_objective": "cvae"}
     record = _job(job)
     traces = record.pop("traces")
-    assert set(traces) == {"expert", "own_z", "composed"} and all(t.shape[1] == physics.model.nq for t in traces.values())
+    assert set(traces) == {"expert", "own_z", "composed"}
+    assert all(t.shape[1] == physics.model.nq for t in traces.values())
     preset = Preset("t", tasks=("spinkick",), objectives=("cvae",), seeds=(0,), protocols=("paper",),
                     paper_objectives=("cvae",), closed_loop=spec)
     tasks, skills = closed_loop_results({"spinkick_seed0": record}, preset)

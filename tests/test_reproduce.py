@@ -79,7 +79,7 @@ def test_every_stage_writes_a_valid_output(first):
     assert set(timings["stages"]) == STAGES and all(t >= 0 for t in timings["stages"].values())
     policy_video = next((out / "videos").glob("backflip_policy_seed0.*"))  # expert | own z | composed z
     policy_frames, policy_width = _frames(policy_video)
-    assert policy_width == 3 * width and 1 <= policy_frames <= round(SMOKE.closed_loop.seconds * 30) + 1
+    assert policy_width == 3 * width and 1 <= policy_frames <= round(SMOKE.closed_loop.seconds * 15) + 2
     assert timings["render"]["render_fps"] > 0 and timings["render"]["frames"] > 5 * SMOKE.video_steps
     assert timings["total_s"] >= sum(timings["stages"].values())
     trained = [v for v in timings["runs"].values() if v["status"] == "done"]
@@ -165,9 +165,9 @@ def test_results_json_holds_the_paper_protocols_figure_3_and_the_estimator_check
 
 
 def test_results_json_holds_the_closed_loop_tables(first):
-    """tasks.<task>.closed_loop (policy fitted on the task) and closed_loop_composition, skills.<subskill>.closed_loop:
-    every finished main run's objective with each latent source, the z-free baseline and the expert, from the
-    same held-out starts; the crashed objective is named in a note."""
+    """tasks.<task>.closed_loop (policy fitted on the task) and closed_loop_composition,
+    skills.<subskill>.closed_loop: every finished main run's objective with each latent source, the z-free
+    baseline and the expert, from the same held-out starts; the crashed objective is named in a note."""
     out, _ = first
     results = json.loads((out / "results.json").read_text())
     spec = SMOKE.closed_loop

@@ -3,8 +3,8 @@
 Layout of ``out``: ``demos/`` (unless ``--demos`` names another dataset), ``runs/<task>/<objective>/seed<k>/``
 (the paper protocol's, zero-shot and bootstrap runs under ``runs/<task>/paper/...``, ``runs/<task>/zeroshot/...``
 and ``runs/<task>/bootstrap/...``), ``closed_loop/`` (the closed-loop stage's records per task and seed,
-:mod:`svae_torchrl.reproduce.closed_loop_stage`), ``paper_figure3.png`` (the paper protocol), ``figure3.png`` (the runs
-trained on the task), ``results.json``, ``summary.md``, ``videos/``, ``report.html``, ``timings.json`` (this
+:mod:`svae_torchrl.reproduce.closed_loop_stage`), ``paper_figure3.png`` (the paper protocol), ``figure3.png``
+(the runs trained on the task), ``results.json``, ``summary.md``, ``videos/``, ``report.html``, ``timings.json`` (this
 invocation's stage wall times, per-run training times, rendering frame rates). Rerunning with the same ``out``
 skips what is finished: collected skills, finished runs (interrupted ones resume), closed-loop records and videos
 of unchanged runs.

@@ -141,12 +141,11 @@ def _dart(loss: CVAELoss, split_train: Sequence, window: int, clip_cycle: float,
 
 
 @torch.no_grad()
-def _visit(loss: CVAELoss, latents: Latents, window: int, skill: str, seeds: Sequence[int], seconds: float,
-           label: Labeller, data: _Data) -> float:
-    """One DAgger round of one skill: the policy from ``seeds``' RSI starts; its states while up, labelled, are
-    added. Returns the fraction of starts that reached their horizon."""
-    clip_name = load_catalogue()[skill].clip
-    envs = VectorImitation(clip_name, len(seeds), seeds=list(seeds), time_limit=math.inf, task_kwargs={"rsi": True})
+def _visit(loss: CVAELoss, latents: Latents, window: int, envs: VectorImitation, seeds: Sequence[int],
+           seconds: float, label: Labeller, data: _Data) -> float:
+    """One DAgger round of one skill: the policy from ``seeds``' RSI starts of ``envs`` (one env per seed); its
+    states while up, labelled, are added. Returns the fraction of starts that reached their horizon."""
+    envs.reset(seeds=list(seeds))
     clip, dt = envs.envs[0].task.clip, envs.envs[0].control_timestep()
     limits = np.ceil(np.array([horizon_seconds(clip, t, seconds) for t in envs.start_time]) / dt - 1e-9)
     act = PolicyActor(loss, latents, window)
@@ -215,12 +214,14 @@ def finetune_policy(loss: CVAELoss, config: TrainConfig, skills: Sequence[str], 
         p.requires_grad_(True)
     generator = torch.Generator().manual_seed(dagger.seed)
     catalogue, data, rounds = load_catalogue(), _Data(), []
-    splits, labels, tracking = {}, {}, {}
+    splits, labels, tracking, envs = {}, {}, {}, {}
     for skill in skills:
         window = skill_window(config, skill)
         splits[skill] = run_split(config, skill, window)
         labels[skill] = expert_labeller(skill)
-        clip = VectorImitation(catalogue[skill].clip, 1, seeds=[0]).envs[0].task.clip
+        envs[skill] = VectorImitation(catalogue[skill].clip, dagger.starts, seeds=range(dagger.starts),
+                                      time_limit=math.inf, task_kwargs={"rsi": True})  # reset with each round's
+        clip = envs[skill].envs[0].task.clip
         _dart(loss, splits[skill].train, window, clip.cycle_time, labels[skill], zfree, data)
         tracked = phase_latents(loss, splits[skill].train, window, clip.loop == "wrap")
         if tracked is None:
@@ -237,7 +238,7 @@ def finetune_policy(loss: CVAELoss, config: TrainConfig, skills: Sequence[str], 
             for skill in skills:
                 exclude = list((exclude_seeds or {}).get(skill, ()))
                 seeds = closed_loop_seeds(skill, dagger.starts, dagger.seed * 1000 + r, exclude, stream=DAGGER_STREAM)
-                success[skill] = _visit(tuned, tracking[skill], skill_window(config, skill), skill, seeds,
+                success[skill] = _visit(tuned, tracking[skill], skill_window(config, skill), envs[skill], seeds,
                                         dagger.seconds, labels[skill], data)
             rounds.append({"round": r, "transitions": len(data), "rollout_success": success,
                            "nll": _fit(policy, data, dagger, generator), "seconds": time.perf_counter() - start})

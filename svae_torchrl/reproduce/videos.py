@@ -89,9 +89,9 @@ def _render(renderer: HumanoidRenderer, pose: StatePose, sequences: list[np.ndar
     return frames
 
 
-def _write(path: Path, frames: np.ndarray, stats: RenderStats) -> Path:
+def _write(path: Path, frames: np.ndarray, stats: RenderStats, fps: float = FPS) -> Path:
     start = time.perf_counter()
-    path = write_video(path, frames)
+    path = write_video(path, frames, fps)
     stats.encode_s += time.perf_counter() - start
     return path
 
@@ -115,9 +115,16 @@ def render_decoded(decoded: Decoded, comparison: Path, interpolation: Path | Non
     return comparison, interpolation
 
 
+POLICY_VIDEO_STRIDE = 2  # the policy video shows every 2nd control step, at 15 frames/s: real time, half the cost
 #: Panels of the policy video, in order: the poses the closed-loop stage keeps of the first start.
 POLICY_PANELS = {"expert": "expert", "own_z": "own z (policy fitted on the task)",
                  "composed": "composed z (policy fitted on the training skills)"}
+
+
+def _strided(qpos: np.ndarray) -> np.ndarray:
+    """Every ``POLICY_VIDEO_STRIDE``-th pose, the last one kept (where the run fell or ended)."""
+    keep = list(range(0, len(qpos), POLICY_VIDEO_STRIDE))
+    return qpos[keep + ([len(qpos) - 1] if keep[-1] != len(qpos) - 1 else [])]
 
 
 def render_policy_videos(folder: Path, records: dict[str, dict], videos: Path, size: tuple[int, int],
@@ -138,7 +145,7 @@ def render_policy_videos(folder: Path, records: dict[str, dict], videos: Path, s
         path = videos / entry["files"][0] if entry.get("files") else None
         if entry.get("key") != key or path is None or not path.is_file():
             with np.load(poses) as arrays:
-                traced = {k: arrays[k] for k in POLICY_PANELS if k in arrays.files}
+                traced = {k: _strided(arrays[k]) for k in POLICY_PANELS if k in arrays.files}
             if not traced:
                 notes.append(f"No policy video of {stem}: no poses were kept")
                 continue
@@ -149,7 +156,8 @@ def render_policy_videos(folder: Path, records: dict[str, dict], videos: Path, s
                 stats.render_s += time.perf_counter() - start
                 stats.frames += sum(len(f) for f in frames)
             videos.mkdir(parents=True, exist_ok=True)
-            path = _write(videos / f"{name}.mp4", side_by_side(frames, [POLICY_PANELS[k] for k in traced]), stats)
+            path = _write(videos / f"{name}.mp4", side_by_side(frames, [POLICY_PANELS[k] for k in traced]), stats,
+                          FPS / POLICY_VIDEO_STRIDE)
             manifest[name] = {"key": key, "files": [path.name]}
             atomic_write_json(manifest_path, manifest)
         out[f"{record['task']}: the policy decoder acting in physics, first held-out start (expert | own z | "
