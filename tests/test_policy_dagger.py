@@ -114,9 +114,9 @@ def test_the_zfree_baseline_is_a_fresh_network_fitted_with_z_at_zero(run):
     assert record["zfree"] and len(record["rounds"]) == 1
     first = "policy_network.module.net.0.weight"
     assert not torch.equal(zfree.state_dict()[first], loss.state_dict()[first])
-    states = torch.zeros(2, 197)
-    z = torch.randn(2, 3)
-    assert zfree.policy_network.module(states, z)[0].shape == (2, 36)
+    torch.manual_seed(123)  # the fresh network is the seed's, whatever the global generator holds
+    again, _ = finetune_policy(loss, config, ["kick"], DaggerConfig(rounds=0, steps=5), zfree=True)
+    assert all(torch.equal(v, again.state_dict()[k]) for k, v in zfree.state_dict().items())
 
 
 @pytest.mark.slow

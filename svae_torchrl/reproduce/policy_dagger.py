@@ -207,9 +207,11 @@ def finetune_policy(loss: CVAELoss, config: TrainConfig, skills: Sequence[str], 
         p.requires_grad_(False)
     policy = tuned.policy_network.module
     if zfree:
-        for layer in policy.net:
-            if isinstance(layer, nn.Linear):
-                layer.reset_parameters()
+        with torch.random.fork_rng():  # a fresh network, the same for the same seed whatever ran before
+            torch.manual_seed(dagger.seed)
+            for layer in policy.net:
+                if isinstance(layer, nn.Linear):
+                    layer.reset_parameters()
     for p in policy.net.parameters():
         p.requires_grad_(True)
     generator = torch.Generator().manual_seed(dagger.seed)
