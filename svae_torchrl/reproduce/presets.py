@@ -278,7 +278,7 @@ PRESETS: dict[str, Preset] = {
                     video_objectives=("cvae", "nonvariational_mi"), video_size=(320, 240),
                     closed_loop=ClosedLoopSpec(arms=("tracking",))),
     # The paper's experiment at more seeds, data and steps: 10 seeds, 32 episodes per skill, complex windows of
-    # one clip cycle, 300 steps evaluated every 25 (at 600 steps a run's held-out complex-demo error was least at
+    # one clip cycle, 300 steps evaluated every 25 (at 600 steps a run's validation complex-demo error was least at
     # step 50 and grew to 2.7x that by step 600: docs/results.md), videos of every objective.
     "paper": Preset("paper", objectives=PAPER_OBJECTIVES, seeds=tuple(range(10)), steps=300, eval_interval=25,
                     protocols=("paper",), train=_PAPER_MODEL, objective_train=_LAMBDAS,
