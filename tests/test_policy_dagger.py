@@ -18,6 +18,7 @@ from svae_torchrl.reproduce.closed_loop import (
     closed_loop_record,
     closed_loop_seeds,
     demo_seeds,
+    expert_labeller,
     load_run,
     main,
     run_split,
@@ -26,7 +27,6 @@ from svae_torchrl.reproduce.closed_loop_stage import _job, closed_loop_results
 from svae_torchrl.reproduce.policy_dagger import (
     DAGGER_STREAM,
     DaggerConfig,
-    expert_labeller,
     finetune_policy,
     held_out_seeds,
     training_skills,
@@ -94,7 +94,7 @@ def test_dart_and_dagger_fit_only_the_policy_on_expert_labels_and_keep_it_up_lon
     windows = torch.stack([w for e in run_split(config, "jump", config.subskill_window).train
                            for w in episode_windows(e, config.subskill_window)])
     states = windows["state"].reshape(-1, 197)
-    clean = torch.as_tensor(expert_labeller("jump")(states.double().numpy(), np.zeros(len(states))))
+    clean = torch.as_tensor(expert_labeller("jump")[1](states.double().numpy(), np.zeros(len(states))))
     z = encode(loss, windows).repeat_interleave(config.subskill_window, 0)
     with torch.no_grad():
         error = {name: (model.policy_network.module(states, z)[0].double() - clean).pow(2).mean().item()

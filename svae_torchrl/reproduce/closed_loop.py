@@ -70,9 +70,8 @@ from svae_torchrl.rl.envs import episode_seed
 from svae_torchrl.safe_files import atomic_write_text
 
 __all__ = ["CLOSED_LOOP_STREAM", "SOURCES", "Latents", "PolicyActor", "PoseError", "closed_loop_record",
-           "closed_loop_seeds", "demo_seeds", "evaluate_closed_loop", "load_run", "phase_latents",
-           "recorded_fingerprint", "run_split",
-           "skill_window"]
+           "closed_loop_seeds", "demo_seeds", "evaluate_closed_loop", "expert_labeller", "load_run",
+           "phase_latents", "recorded_fingerprint", "run_split", "skill_window", "start_limits"]
 
 CLOSED_LOOP_STREAM = 35  # seed stream of the starts (issue 35); collection seeds episodes from (seed, skill, id)
 SOURCES = ("own_z", "mean_z", "composed", "wrong_set")
@@ -297,18 +296,36 @@ class PolicyActor:
         return np.clip(loc.double().numpy(), ACTION_MIN, ACTION_MAX)
 
 
-def expert_actor(skill: str) -> tuple[str, Actor]:
-    """The skill's shipped expert (its name, and it as an actor), with no root assist."""
+Labeller = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (states [N, 197], clip times [N]) -> actions [N, 36]
+
+
+def expert_labeller(skill: str) -> tuple[str, Labeller]:
+    """The skill's shipped expert (its name, labelled when the presets hold it up with the root assist, which it
+    runs without here) and its action at given states and clip times (the tracker reads the clip time)."""
     name, assisted = parse_expert(default_expert(skill))
     expert = batched_expert(name, skill)
 
-    def act(envs: VectorImitation, step: int) -> np.ndarray:
-        inputs = {"state": torch.from_numpy(envs.state).to(torch.float32),
-                  "clip_time": torch.from_numpy(envs.clip_time.copy()).unsqueeze(-1)}
+    @torch.no_grad()
+    def label(states: np.ndarray, clip_times: np.ndarray) -> np.ndarray:
+        inputs = {"state": torch.as_tensor(states, dtype=torch.float32),
+                  "clip_time": torch.as_tensor(clip_times, dtype=torch.float64).unsqueeze(-1)}
         out = expert.policy(*(inputs[k] for k in expert.reads))
-        return np.asarray(out.detach().numpy() if isinstance(out, Tensor) else out, dtype=np.float64)
+        return np.asarray(out.numpy() if isinstance(out, Tensor) else out, dtype=np.float64)
 
-    return (f"{name} (without its root assist)" if assisted else name), act
+    return (f"{name} (without its root assist)" if assisted else name), label
+
+
+def expert_actor(skill: str) -> tuple[str, Actor]:
+    """The skill's shipped expert (its name, and it as an actor), with no root assist."""
+    name, label = expert_labeller(skill)
+    return name, lambda envs, step: label(envs.state, envs.clip_time)
+
+
+def start_limits(envs: VectorImitation, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per env of a fresh reset, its horizon in seconds (:func:`horizon_seconds`) and in control steps."""
+    clip, dt = envs.envs[0].task.clip, envs.envs[0].control_timestep()
+    horizons = np.array([horizon_seconds(clip, t, seconds) for t in envs.start_time])
+    return horizons, np.ceil(horizons / dt - 1e-9).astype(np.int64)
 
 
 @torch.no_grad()
@@ -413,8 +430,7 @@ def closed_loop_record(loss: CVAELoss, config: TrainConfig, data_dir: str | Path
     envs = VectorImitation(load_catalogue()[skill].clip, starts, seeds=seeds, time_limit=math.inf,
                            task_kwargs={"rsi": True})
     clip, dt = envs.envs[0].task.clip, envs.envs[0].control_timestep()
-    horizons = np.array([horizon_seconds(clip, t, seconds) for t in envs.start_time])
-    limits = np.ceil(horizons / dt - 1e-9).astype(np.int64)
+    horizons, limits = start_limits(envs, seconds)
     builder = _Sources(loss, config, card, skill, clip.loop == "wrap")
     latents = {name: z for name in sources if (z := builder.build(name)) is not None}
     pose = PoseError(envs.envs[0].physics)

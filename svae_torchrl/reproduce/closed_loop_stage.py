@@ -65,13 +65,12 @@ def _job(job: dict) -> dict:
     dagger = _dagger(spec, job["seed"])
     arms: dict[str, dict] = {}
     traces: dict[str, np.ndarray] = {}
+    base_loss, base_config, _ = models.get("cvae", next(iter(models.values())))  # the z-free baseline's base
+    base_config = dataclasses.replace(base_config, data=demos)
     for arm in spec.arms:
-        first_config = next(iter(models.values()))[1]
-        fit_on = (task,) if arm == "tracking" else training_skills(first_config)
+        fit_on = (task,) if arm == "tracking" else training_skills(base_config)
         asked = (task,) if arm == "tracking" else tuple(dict.fromkeys((task, *fit_on)))
         exclude = held_out_seeds(card, fit_on)
-        base_loss, base_config, _ = models.get("cvae", next(iter(models.values())))
-        base_config = dataclasses.replace(base_config, data=demos)
         zfree, zfree_fit = finetune_policy(base_loss, base_config, fit_on, dagger, zfree=True, exclude_seeds=exclude)
         entry: dict = {"fit_on": list(fit_on), "dagger": {"zfree_bc": zfree_fit}, "skills": {}}
         for n, (objective, (loss, config, _)) in enumerate(models.items()):
@@ -93,7 +92,7 @@ def _job(job: dict) -> dict:
                 slot["notes"] += [f"{objective}: {note}" for note in record["notes"]]
                 if keep:  # the expert and own z from the tracking arm, composed z from the composition arm
                     wanted = TRACED if arm == "tracking" else ("composed",)
-                    traces.update({f"{name}": np.stack(keep[name]) for name in wanted if keep.get(name)})
+                    traces.update({name: np.stack(keep[name]) for name in wanted if keep.get(name)})
         arms[arm] = entry
     return {"task": task, "seed": job["seed"], "arms": arms, "video_objective": job["video_objective"],
             "seconds": time.perf_counter() - start, "traces": traces}
@@ -118,14 +117,16 @@ def _npz(arrays: Mapping[str, np.ndarray]) -> bytes:
     return buffer.getvalue()
 
 
-def _jobs(preset: Preset, results: Sequence[RunResult], demos: Path, out: Path) -> tuple[list[dict], list[str]]:
-    """The jobs to run (those whose record is missing or was made under another key) and notes."""
+def _jobs(preset: Preset, results: Sequence[RunResult], demos: Path, out: Path
+          ) -> tuple[list[dict], dict[str, dict], list[str]]:
+    """The jobs to run (those whose record is missing or was made under another key), every current job's key by
+    record stem, and notes."""
     spec, primary = preset.closed_loop, preset.primary_protocol()
     finished = {(r.spec.task, r.spec.objective, r.spec.seed): r for r in results
                 if r.finished and r.spec.protocol == primary and not r.spec.variant}
     objectives = preset.paper_runs() if primary == "paper" else preset.objectives
     video = next((o for o in preset.video_objectives if o in objectives), objectives[0])
-    jobs, notes = [], []
+    jobs, keys, notes = [], {}, []
     for task in preset.tasks:
         for seed in spec.seeds:
             runs = {o: finished[task, o, seed].spec.out_dir for o in objectives if (task, o, seed) in finished}
@@ -138,24 +139,25 @@ def _jobs(preset: Preset, results: Sequence[RunResult], demos: Path, out: Path) 
                             for o, d in runs.items()},
                    "demos": sha256_of((demos / "card.json").read_bytes())}))  # as the record keeps it
             target = out / FOLDER / f"{task}_seed{seed}.json"
+            keys[target.stem] = key
             if target.is_file() and read_json(target).get("key") == key:
                 print(f"[closed loop] skip {target.name}: made before from the same runs", flush=True)
                 continue
             jobs.append({"task": task, "seed": seed, "spec": dataclasses.asdict(spec), "key": key,
                          "runs": {o: str(d) for o, d in runs.items()}, "demos": str(demos),
                          "video_objective": video, "target": str(target)})
-    return jobs, notes
+    return jobs, keys, notes
 
 
 def run_closed_loop(preset: Preset, results: Sequence[RunResult], demos: Path, out: Path,
                     env: Mapping[str, str]) -> tuple[dict[str, dict], list[str]]:
-    """Run the stage's missing jobs (``preset.workers`` processes at a time); returns every record on disk for
-    the preset's tasks and seeds, by file stem, and notes (a crashed job's log tail among them)."""
+    """Run the stage's missing jobs (``preset.workers`` processes at a time); returns the records made from the
+    current runs, by file stem, and notes (a crashed job's log tail among them)."""
     if preset.closed_loop is None:
         return {}, []
     folder = out / FOLDER
     folder.mkdir(parents=True, exist_ok=True)
-    jobs, notes = _jobs(preset, results, demos, out)
+    jobs, keys, notes = _jobs(preset, results, demos, out)
 
     def run(job: dict) -> str | None:
         target = Path(job["target"])
@@ -173,11 +175,11 @@ def run_closed_loop(preset: Preset, results: Sequence[RunResult], demos: Path, o
     with ThreadPoolExecutor(max_workers=preset.workers) as pool:
         notes += [n for n in pool.map(run, jobs) if n]
     records = {}
-    for task in preset.tasks:
-        for seed in preset.closed_loop.seeds:
-            path = folder / f"{task}_seed{seed}.json"
-            if path.is_file():
-                records[path.stem] = read_json(path)
+    for stem, key in keys.items():  # a record left from other runs (its job crashed this time) is not theirs
+        path = folder / f"{stem}.json"
+        record = read_json(path) if path.is_file() else None
+        if record is not None and record.get("key") == key:
+            records[stem] = record
     return records, notes
 
 

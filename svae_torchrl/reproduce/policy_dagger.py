@@ -25,7 +25,7 @@ import dataclasses
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -35,9 +35,8 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from mjhumanoid.catalogue import load_catalogue
-from mjhumanoid.experts.acting import batched_expert
 from mjhumanoid.physics import ACTION_SIZE
-from mjhumanoid.vector import VectorImitation, horizon_seconds
+from mjhumanoid.vector import VectorImitation
 from svae_torchrl import keys
 from svae_torchrl.arg_types import int_in, non_negative_int, one_of, positive_float_at_most, strict_bool
 from svae_torchrl.checkpoint import save_checkpoint
@@ -47,23 +46,24 @@ from svae_torchrl.cvae.evaluate import PHASE, encode
 from svae_torchrl.cvae.objectives import CVAELoss
 from svae_torchrl.reproduce.closed_loop import (
     MAX_STARTS,
+    Labeller,
     Latents,
     PolicyActor,
     closed_loop_seeds,
     demo_seeds,
+    expert_labeller,
     load_run,
     phase_latents,
     recorded_fingerprint,
     run_split,
     skill_window,
+    start_limits,
 )
-from svae_torchrl.reproduce.presets import default_expert, parse_expert
 from svae_torchrl.rl.data import read_card
 
 __all__ = ["DAGGER_STREAM", "DaggerConfig", "finetune_policy", "held_out_seeds", "training_skills"]
 
 DAGGER_STREAM = 36  # seed stream of the DAgger rollouts' starts (the evaluation's is 35)
-Labeller = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (states [N, 197], clip times [N]) -> actions [N, 36]
 
 
 @dataclass(frozen=True)
@@ -91,21 +91,6 @@ def training_skills(config: TrainConfig) -> tuple[str, ...]:
     """The skills whose demo actions the run's policy decoder was trained on: the reconstructed window groups'."""
     complex_ = ((config.complex_skill,) if "complex" in config.reconstruct and config.train_on_complex else ())
     return complex_ + (tuple(config.subskills) if "subskills" in config.reconstruct else ())
-
-
-def expert_labeller(skill: str) -> Labeller:
-    """The skill's default expert's clean action at given states (and clip times, which the tracker reads)."""
-    name, _ = parse_expert(default_expert(skill))
-    expert = batched_expert(name, skill)
-
-    @torch.no_grad()
-    def label(states: np.ndarray, clip_times: np.ndarray) -> np.ndarray:
-        inputs = {"state": torch.as_tensor(states, dtype=torch.float32),
-                  "clip_time": torch.as_tensor(clip_times, dtype=torch.float64).unsqueeze(-1)}
-        out = expert.policy(*(inputs[k] for k in expert.reads))
-        return np.asarray(out.numpy() if isinstance(out, Tensor) else out, dtype=np.float64)
-
-    return label
 
 
 class _Data:
@@ -146,8 +131,7 @@ def _visit(loss: CVAELoss, latents: Latents, window: int, envs: VectorImitation,
     """One DAgger round of one skill: the policy from ``seeds``' RSI starts of ``envs`` (one env per seed); its
     states while up, labelled, are added. Returns the fraction of starts that reached their horizon."""
     envs.reset(seeds=list(seeds))
-    clip, dt = envs.envs[0].task.clip, envs.envs[0].control_timestep()
-    limits = np.ceil(np.array([horizon_seconds(clip, t, seconds) for t in envs.start_time]) / dt - 1e-9)
+    _, limits = start_limits(envs, seconds)
     act = PolicyActor(loss, latents, window)
     running, steps = np.ones(len(seeds), bool), np.zeros(len(seeds))
     states, zs, times = [], [], []
@@ -220,7 +204,7 @@ def finetune_policy(loss: CVAELoss, config: TrainConfig, skills: Sequence[str], 
     for skill in skills:
         window = skill_window(config, skill)
         splits[skill] = run_split(config, skill, window)
-        labels[skill] = expert_labeller(skill)
+        labels[skill] = expert_labeller(skill)[1]
         envs[skill] = VectorImitation(catalogue[skill].clip, dagger.starts, seeds=range(dagger.starts),
                                       time_limit=math.inf, task_kwargs={"rsi": True})  # reset with each round's
         clip = envs[skill].envs[0].task.clip
