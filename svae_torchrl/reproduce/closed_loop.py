@@ -70,8 +70,8 @@ from svae_torchrl.rl.envs import episode_seed
 from svae_torchrl.safe_files import atomic_write_text
 
 __all__ = ["CLOSED_LOOP_STREAM", "SOURCES", "Latents", "PolicyActor", "PoseError", "closed_loop_record",
-           "closed_loop_seeds", "demo_seeds", "evaluate_closed_loop", "expert_labeller", "load_run",
-           "phase_latents", "recorded_fingerprint", "run_split", "skill_window", "start_limits"]
+           "closed_loop_seeds", "composed_latent", "demo_seeds", "evaluate_closed_loop", "expert_labeller",
+           "load_run", "phase_latents", "recorded_fingerprint", "run_split", "skill_window", "start_limits"]
 
 CLOSED_LOOP_STREAM = 35  # seed stream of the starts (issue 35); collection seeds episodes from (seed, skill, id)
 SOURCES = ("own_z", "mean_z", "composed", "wrong_set")
@@ -278,6 +278,16 @@ class _Sources:
         if not self.config.control_subskills:
             return self._note("wrong_set: the run has no control_subskills")
         return self._summed(self.config.control_subskills, "wrong_set")
+
+
+def composed_latent(loss: CVAELoss, config: TrainConfig, card: dict, skill: str) -> Tensor:
+    """The ``composed`` source's z of ``skill`` ([L]: the sum of its subskills' mean training-split posterior
+    means); ValueError saying why where it cannot be formed."""
+    builder = _Sources(loss, config, card, skill, loops=True)
+    latents = builder.build("composed")
+    if latents is None:
+        raise ValueError("; ".join(builder.notes))
+    return latents.z
 
 
 class PolicyActor:

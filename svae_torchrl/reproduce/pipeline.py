@@ -1,13 +1,15 @@
-"""The stages in order, each timed: demonstrations, training runs, closed loop, figure and table, videos, report.
+"""The stages in order, each timed: demonstrations, training runs, closed loop, learning speed, figure and table,
+videos, report.
 
 Layout of ``out``: ``demos/`` (unless ``--demos`` names another dataset), ``runs/<task>/<objective>/seed<k>/``
 (the paper protocol's, zero-shot and bootstrap runs under ``runs/<task>/paper/...``, ``runs/<task>/zeroshot/...``
 and ``runs/<task>/bootstrap/...``), ``closed_loop/`` (the closed-loop stage's records per task and seed,
-:mod:`svae_torchrl.reproduce.closed_loop_stage`), ``paper_figure3.png`` (the paper protocol), ``figure3.png``
-(the runs trained on the task), ``results.json``, ``summary.md``, ``videos/``, ``report.html``, ``timings.json`` (this
-invocation's stage wall times, per-run training times, rendering frame rates). Rerunning with the same ``out``
-skips what is finished: collected skills, finished runs (interrupted ones resume), closed-loop records and videos
-of unchanged runs.
+:mod:`svae_torchrl.reproduce.closed_loop_stage`), ``learning_speed/`` (the learning-speed stage's records and PPO
+runs, :mod:`svae_torchrl.reproduce.learning_speed_stage`), ``paper_figure3.png`` (the paper protocol),
+``figure3.png`` (the runs trained on the task), ``learning_speed.png``, ``results.json``, ``summary.md``,
+``videos/``, ``report.html``, ``timings.json`` (this invocation's stage wall times, per-run training times,
+rendering frame rates). Rerunning with the same ``out`` skips what is finished: collected skills, finished runs
+(interrupted ones resume), closed-loop and learning-speed records and videos of unchanged runs.
 """
 
 from __future__ import annotations
@@ -23,6 +25,11 @@ from svae_torchrl.cvae.run_folder import CHECKPOINT
 from svae_torchrl.folder_lock import lock_folder
 from svae_torchrl.reproduce.closed_loop_stage import FOLDER, closed_loop_results, run_closed_loop
 from svae_torchrl.reproduce.demos import check_windows, collect, dataset_notes
+from svae_torchrl.reproduce.learning_speed_stage import (
+    learning_speed_results,
+    plot_learning_speed,
+    run_learning_speed,
+)
 from svae_torchrl.reproduce.paper_figure import plot_paper_figure3
 from svae_torchrl.reproduce.presets import Preset
 from svae_torchrl.reproduce.report import write_report
@@ -194,11 +201,16 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None,
         results = run_all(plan_runs(preset, out, demos, overrides), preset.workers, env, ray_init=ray_init)
     with timings.stage("closed_loop"):
         closed_loop, closed_loop_notes = run_closed_loop(preset, results, demos, out, env)
+    with timings.stage("learning_speed"):
+        learning, learning_notes = run_learning_speed(preset, results, demos, out, env)
     with timings.stage("figure"):
         primary = preset.primary_protocol()
         records = records_of(results, primary)
-        summary = build_results(preset, results, out / "results.json", closed_loop_results(closed_loop, preset))
+        summary = build_results(preset, results, out / "results.json", closed_loop_results(closed_loop, preset),
+                                learning_speed_results(learning))
         figures = _figures(preset, results, summary, out)
+        if (curves := plot_learning_speed(learning, out / "learning_speed.png")) is not None:
+            figures["Learning speed: PPO on the complex skill from each objective's subskill-trained policy"] = curves
         table, markdown = summary_html(records)
         markdown += "\n" + verdict_text(summary) + "\n"
         table += results_html(summary)
@@ -210,7 +222,7 @@ def _reproduce(preset: Preset, out: Path, *, demos: Path | None,
         policy_videos, policy_notes = render_policy_videos(out / FOLDER, closed_loop, out / "videos",
                                                            preset.video_size, stats)
         videos.update(policy_videos)
-        video_notes += closed_loop_notes + policy_notes
+        video_notes += closed_loop_notes + learning_notes + policy_notes
     with timings.stage("report"):
         stage_times = ", ".join(f"{k} {v:.1f} s" for k, v in timings.stages.items())
         notes = [_preset_note(preset, demos), *dataset_notes(demos, preset.skills()), *_run_notes(results),

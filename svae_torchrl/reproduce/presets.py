@@ -26,8 +26,8 @@ from svae_torchrl.cvae.config import OBJECTIVES, TrainConfig
 from svae_torchrl.rl.data import STORED_ACTIONS
 from svae_torchrl.rl.envs import NOISE_SCALES
 
-__all__ = ["EXPERT_SPECS", "NOISY_DEMOS", "PAPER_OBJECTIVES", "PROTOCOLS", "DemoSpec", "Preset", "PRESETS",
-           "default_expert", "parse_expert"]
+__all__ = ["EXPERT_SPECS", "NOISY_DEMOS", "PAPER_OBJECTIVES", "PROTOCOLS", "DemoSpec", "LearningSpeedSpec", "Preset",
+           "PRESETS", "default_expert", "parse_expert"]
 
 #: Eq. 1, eq. 6 and eq. 7: the three sets of VAEs of the paper's experiment (section 4).
 PAPER_OBJECTIVES = ("cvae", "variational_mi", "nonvariational_mi")
@@ -126,6 +126,44 @@ class ClosedLoopSpec:
             raise ValueError(f"seconds must be finite and > 0, got {self.seconds}")
 
 
+@dataclass(frozen=True)
+class LearningSpeedSpec:
+    """The learning-speed stage (svae_torchrl/reproduce/learning_speed.py): for each ``seeds`` run of the paper
+    protocol and each task, PPO on the complex skill for ``frames`` (rounded up to whole batches of
+    ``frames_per_batch``, ``envs`` humanoids) from every objective's subskill-fitted policy at the composed z, the
+    z-free policy fitted on the same subskills and the same network from scratch; evaluated every
+    ``eval_interval`` iterations from ``eval_starts`` seeded starts of ``eval_seconds``; ``target``: the fraction of
+    the expert's score from the same starts that counts as learned."""
+
+    tasks: tuple[str, ...] = ("spinkick",)
+    seeds: tuple[int, ...] = (0, 1, 2)
+    frames: int = 409_600
+    frames_per_batch: int = 4096
+    envs: int = 32
+    actor_lr: float = 5e-5
+    critic_lr: float = 1e-4
+    critic_warmup: int = 3
+    exploration_rate: float = 1.0
+    eval_interval: int = 5
+    eval_starts: int = 8
+    eval_seconds: float = 4.0
+    target: float = 0.8
+    workers: int = 3  # jobs at once: a job's collector and learner take turns, so 3 keep 2 cores busy
+
+    def __post_init__(self) -> None:
+        if not self.tasks or not self.seeds or min(self.frames, self.frames_per_batch, self.envs, self.eval_interval,
+                                                   self.eval_starts, self.workers) < 1:
+            raise ValueError(f"need tasks, seeds and positive frames, batches, envs and evaluations, got {self}")
+        if self.frames_per_batch % self.envs:
+            raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must divide among {self.envs} envs")
+        if not 0 < self.target <= 1.5:
+            raise ValueError(f"target must be in (0, 1.5] (a fraction of the expert's score), got {self.target}")
+
+    def iterations(self) -> int:
+        """PPO iterations of the budget: whole batches, at least ``frames``."""
+        return -(-self.frames // self.frames_per_batch)
+
+
 def clip_timing(clip: str) -> tuple[str, float]:
     """(loop mode, duration in seconds) of a DeepMimic clip file: "wrap" clips repeat, "none" clips end."""
     data = json.loads(clip_path(clip).read_text())
@@ -175,6 +213,7 @@ class Preset:
     lambdas: tuple[float, ...] = ()  # lambda sweep: each shaping objective at each of these (() = the default)
     windows: tuple[tuple[str, int], ...] = ()  # per-task complex window (transitions), overriding train
     closed_loop: ClosedLoopSpec | None = None  # the closed-loop stage (None: not run)
+    learning_speed: LearningSpeedSpec | None = None  # the learning-speed stage (None: not run; needs closed_loop)
 
     def __post_init__(self) -> None:
         catalogue = load_catalogue()
@@ -182,6 +221,12 @@ class Preset:
             if task not in catalogue or not catalogue[task].subskills:
                 raise ValueError(f"task {task!r} is not a composite skill of the catalogue "
                                  f"({', '.join(k for k, v in catalogue.items() if v.subskills)})")
+        if self.learning_speed is not None:
+            if "paper" not in self.protocols or self.closed_loop is None:
+                raise ValueError("the learning-speed stage starts from the paper protocol's runs with the "
+                                 "closed-loop stage's DAgger settings: it needs both")
+            if stray := [t for t in self.learning_speed.tasks if t not in self.tasks]:
+                raise ValueError(f"learning-speed tasks {stray} are not tasks of the preset")
         for objective in (*self.objectives, *self.video_objectives, self.interpolation_objective,
                           *self.objective_train):
             if objective not in OBJECTIVES:
@@ -267,7 +312,10 @@ PRESETS: dict[str, Preset] = {
                     protocols=("paper", "main", "zeroshot", "bootstrap"),
                     video_objectives=("composition_kl",), video_steps=8, video_size=(96, 72),
                     interpolation_points=2,
-                    closed_loop=ClosedLoopSpec(starts=2, seconds=0.3, rounds=1, dagger_starts=2, steps=5)),
+                    closed_loop=ClosedLoopSpec(starts=2, seconds=0.3, rounds=1, dagger_starts=2, steps=5),
+                    learning_speed=LearningSpeedSpec(tasks=("backflip",), seeds=(0,), frames=64, frames_per_batch=32,
+                                                     envs=4, critic_warmup=1, eval_interval=1, eval_starts=1,
+                                                     eval_seconds=0.3)),
     # README default: the paper's experiment (section 4, Figure 3) on both tasks, 5 seeds (the paper's number),
     # the three objectives, 200 steps at lr 5e-3, evaluated every 25; windows of 32 transitions (1.07 s;
     # spinkick's cycle is 39 steps, backflip's 53); 16 episodes of 4 s per skill. What it leaves out (the paper
@@ -285,7 +333,7 @@ PRESETS: dict[str, Preset] = {
                     windows=(("spinkick", cycle_steps("spinkick")), ("backflip", cycle_steps("backflip"))),
                     demos=DemoSpec(episodes=32, time_limit=4.0, workers=2, **NOISY_DEMOS),
                     video_objectives=PAPER_OBJECTIVES, video_steps=90, video_size=(640, 480),
-                    closed_loop=ClosedLoopSpec()),
+                    closed_loop=ClosedLoopSpec(), learning_speed=LearningSpeedSpec()),
     # Our extensions beyond the paper: both tasks, 2 seeds, every objective at the default model size, trained
     # on the task ("main"), zero-shot and bootstrap; 600 steps (100 for zero-shot and bootstrap) at lr 5e-3: the
     # decoder learns to read z only after several hundred steps (docs/reproduce.md).

@@ -14,7 +14,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -158,9 +158,12 @@ def _grad_share(runs: Sequence[RunResult]) -> tuple[dict[str, float] | None, str
 
 
 def build_results(preset: Preset, results: Sequence[RunResult], path: Path,
-                  closed_loop: tuple[dict[str, dict], dict[str, dict]] = ({}, {})) -> dict:
+                  closed_loop: tuple[dict[str, dict], dict[str, dict]] = ({}, {}),
+                  learning_speed: Mapping[str, dict] | None = None) -> dict:
     """Write ``path`` (results.json) and return it; ``closed_loop`` holds the closed-loop stage's tables per task
-    and per subskill (:func:`svae_torchrl.reproduce.closed_loop_stage.closed_loop_results`)."""
+    and per subskill (:func:`svae_torchrl.reproduce.closed_loop_stage.closed_loop_results`), ``learning_speed``
+    the learning-speed stage's per task
+    (:func:`svae_torchrl.reproduce.learning_speed_stage.learning_speed_results`)."""
     finished = [r for r in results if r.finished]
 
     def runs_of(task: str, protocol: str, label: str) -> list[RunResult]:
@@ -228,6 +231,8 @@ def build_results(preset: Preset, results: Sequence[RunResult], path: Path,
             })
         entry["comparisons"] = _comparisons(entry["objectives"], preset, entry["baselines"])
         entry.update(closed_loop[0].get(task, {}))
+        if task in (learning_speed or {}):
+            entry["learning_speed"] = learning_speed[task]
         out["tasks"][task] = entry
     if closed_loop[1]:
         out["skills"] = closed_loop[1]
@@ -608,6 +613,8 @@ def results_html(summary: dict) -> str:
                           ("closed_loop_composition", "policy fitted on the training skills only")):
             if key in entry:
                 parts.append(closed_loop_html(f"{task}, closed loop ({what})", entry[key]))
+        if "learning_speed" in entry:
+            parts.append(learning_speed_html(task, entry["learning_speed"]))
     for skill, entry in summary.get("skills", {}).items():
         parts.append(closed_loop_html(f"{skill}, closed loop (policy fitted on the training skills)",
                                       entry["closed_loop"]))
@@ -635,6 +642,27 @@ def closed_loop_html(title: str, table: dict) -> str:
             f"{escape(', '.join(map(str, table['seeds'])))}.</p>" + '<table class="summary"><thead><tr>'
             + "".join(f"<th>{escape(h)}</th>" for h in head) + "</tr></thead><tbody>" + "".join(rows)
             + "</tbody></table>")
+
+
+def learning_speed_html(task: str, table: dict) -> str:
+    """results.json's learning-speed table of one task: a row per contender (frames to the target per seed, the
+    evaluation score over the expert's at the start, at the end and averaged over the budget), then the paired
+    differences of that average."""
+    from html import escape
+
+    head = ("start", "frames to target per seed", "reached", "score / expert's at start", "at end",
+            "mean over the budget", "PPO s")
+    rows = ["<tr>" + "".join(f"<td>{escape(_fmt(c))}</td>" for c in (
+        name, _per_seed_text(c["frames_to_target"]), c["reached"], c["start_ratio"]["mean"], c["final_ratio"]["mean"],
+        c["mean_ratio"]["mean"], c["train_s"])) + "</tr>" for name, c in table["contenders"].items()]
+    pairs = "; ".join(f"{o} {versus.removeprefix('vs_')}: {p['mean']:+.3f} ({p['seeds_better']}/{p['seeds']} seeds "
+                      f"better)" for o, against in table["paired"].items() for versus, p in against.items())
+    return (f"<p><b>{escape(task)}, learning speed</b>: PPO on {escape(task)} for {table['budget_frames']} frames; "
+            f"target {table['target']:g}x the expert's ({escape(table['expert']['name'])}) score from the same "
+            f"starts; seeds {escape(', '.join(table['seeds']))}. {escape(table['start'])}.</p>"
+            '<table class="summary"><thead><tr>' + "".join(f"<th>{escape(h)}</th>" for h in head)
+            + "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>"
+            f"<p>Mean score ratio over the budget, paired differences: {escape(pairs)}.</p>")
 
 
 def _paper_table(entry: dict) -> str:

@@ -599,8 +599,11 @@ class FinetuneResult:
     card: Path | None = None
 
 
-def finetune(config: FinetuneConfig) -> FinetuneResult:
-    """Train ``config.skill``'s actor from ``config.init_from``; write ``best.pt`` (the best actor's state dict,
+def finetune(config: FinetuneConfig, networks: tuple[nn.Module, nn.Module] | None = None) -> FinetuneResult:
+    """Train ``config.skill``'s actor from ``config.init_from`` (or from ``networks``: an actor, state -> mean
+    action with an ``action_std`` buffer as :class:`DeepMimicPolicy` has, and a critic, state -> value, built by
+    the caller, who passes the same ones again to resume; ``init_from``, ``init_actor`` and ``init_critic`` must
+    then be left at their defaults); write ``best.pt`` (the best actor's state dict,
     for :meth:`load_finetuned`), ``last.pt`` (the final one), ``log.csv``, ``card.json`` and, every
     ``checkpoint_interval`` iterations, ``checkpoint.pt`` to ``config.out_dir``.
 
@@ -617,8 +620,14 @@ def finetune(config: FinetuneConfig) -> FinetuneResult:
     resuming = config.resume and checkpoint.exists()
     # The networks, PPO's objectives and the optimisers; the starting actor, which drift is measured from.
     torch.manual_seed(config.seed)
-    policy, critic = initial_networks(config, load_files=not resuming)
-    digests = {} if resuming else init_file_digests(config)
+    if networks is not None:
+        if (config.init_from, config.init_actor, config.init_critic) != ("deepmimic", "", ""):
+            raise ValueError("finetune was given its networks: leave init_from, init_actor and init_critic unset")
+        policy, critic = networks
+        digests = {}
+    else:
+        policy, critic = initial_networks(config, load_files=not resuming)
+        digests = {} if resuming else init_file_digests(config)
     actor, value = make_actor(policy, config.noise), make_critic(critic)
     advantage, loss_fn = _objectives(config, actor, value)
     actor_opt = torch.optim.Adam(policy.parameters(), lr=config.actor_lr, fused=True)
