@@ -1,5 +1,6 @@
-"""The policy decoder fitted for closed loop (DART labels, DAgger rounds) and the closed-loop stage's tables: on a
-tiny spinkick run trained on real collected demos, with the shipped experts labelling."""
+"""The policy decoder fitted for closed loop (DART labels, DAgger rounds), the closed-loop stage's tables, and the
+learning-speed stage that starts PPO from it: on a tiny spinkick run trained on real collected demos (the paper
+protocol: subskills only), with the shipped experts labelling."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from svae_torchrl.cvae.training import train
 from svae_torchrl.reproduce.closed_loop import (
     closed_loop_record,
     closed_loop_seeds,
+    composed_latent,
     demo_seeds,
     expert_labeller,
     load_run,
@@ -24,6 +26,12 @@ from svae_torchrl.reproduce.closed_loop import (
     run_split,
 )
 from svae_torchrl.reproduce.closed_loop_stage import _job, closed_loop_results
+from svae_torchrl.reproduce.learning_speed import (
+    LatentPolicy,
+    frames_to,
+    fresh_critic,
+    starting_policies,
+)
 from svae_torchrl.reproduce.policy_dagger import (
     DAGGER_STREAM,
     DaggerConfig,
@@ -35,6 +43,7 @@ from svae_torchrl.reproduce.policy_dagger import main as dagger_main
 from svae_torchrl.reproduce.presets import ClosedLoopSpec, Preset, default_expert, parse_expert
 from svae_torchrl.rl.collect import collect_skill
 from svae_torchrl.rl.data import read_card
+from svae_torchrl.rl.ppo import FinetuneConfig, finetune
 
 TINY = ["--latent_dim", "3", "--encoder_hidden", "8", "--attention_size", "8", "--wavenet_channels", "8",
         "--wavenet_dilations", "1,2", "--policy_hidden", "32", "--batch_size", "4", "--complex_window", "6",
@@ -159,3 +168,41 @@ def test_the_stage_job_fills_results_tables_for_the_task_and_each_subskill(run, 
     assert set(skills) == set(load_catalogue()["spinkick"].subskills)
     assert "composed" not in skills["kick"]["closed_loop"]["objectives"]["cvae"]  # kick has no subskills
     assert skills["jump"]["closed_loop"]["seeds"] == ["spinkick/0"]
+
+
+def test_latent_policy_is_the_decoders_mean_action_at_its_z(run):
+    loss, config, _ = load_run(run[0])
+    config = dataclasses.replace(config, data=str(run[1]))
+    z = composed_latent(loss, config, read_card(run[1]), "spinkick")
+    assert z.shape == (3,)
+    actor = LatentPolicy(loss, z, torch.ones(36))
+    states = torch.stack([e["state"][0] for e in run_split(config, "kick", 5).train])
+    with torch.no_grad():
+        assert torch.equal(actor(states), loss.policy_network.module(states, z.expand(len(states), -1))[0])
+    assert all(p.requires_grad for p in actor.parameters())  # PPO moves it; the run's model stays frozen
+    with pytest.raises(ValueError, match="z must be"):
+        LatentPolicy(loss, torch.zeros(4), torch.ones(36))
+
+
+def test_every_contender_gets_the_same_fresh_critic_with_the_tasks_normalisation():
+    first, again = fresh_critic("spinkick", 3), fresh_critic("spinkick", 3)
+    assert all(torch.equal(v, again.state_dict()[k]) for k, v in first.state_dict().items())
+    assert not torch.equal(first.hidden0.weight, fresh_critic("spinkick", 4).hidden0.weight)
+    assert first.hidden0.out_features == 256 and float(first.value_std) > 1.0  # DeepMimic's value scale, not 1
+    assert frames_to([(0, 0.1), (10, 0.5), (20, 0.4)], 0.45) == 10 and frames_to([(0, 0.1)], 0.45) is None
+
+
+def test_finetune_refuses_given_networks_beside_init_options(tmp_path, run):
+    loss, _, _ = load_run(run[0])
+    actor = LatentPolicy(loss, torch.zeros(3), torch.ones(36))
+    config = FinetuneConfig(skill="spinkick", init_from="deepmimic:walk", out_dir=str(tmp_path), progress=False)
+    with pytest.raises(ValueError, match="leave init_from"):
+        finetune(config, networks=(actor, fresh_critic("spinkick", 0)))
+
+
+def test_a_run_that_saw_the_complex_skill_is_no_start_for_learning_it(run):
+    loss, config, _ = load_run(run[0])
+    config = dataclasses.replace(config, data=str(run[1]), reconstruct=("complex", "subskills"))
+    with pytest.raises(ValueError, match="subskill-only"):
+        starting_policies({"cvae": (loss, config)}, read_card(run[1]), "spinkick", DaggerConfig(rounds=0, steps=1),
+                          torch.ones(36), 0)

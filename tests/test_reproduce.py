@@ -17,6 +17,7 @@ from pathlib import Path
 
 import cv2
 import pytest
+import torch
 from matplotlib.image import imread
 
 from mjhumanoid.experts import DeepMimicPolicy
@@ -34,7 +35,7 @@ SMOKE = PRESETS["smoke"]
 BROKEN = "backflip/nonvariational_mi/seed0"
 ARGS = ["--preset", "smoke", "--objectives", "cvae", "composition_kl", "nonvariational_mi",
         "--override", "*/nonvariational_mi/*", "subskills=bogus", "--noise_std", "0.015", "--noise_scale", "a_norm"]
-STAGES = {"demos", "train", "closed_loop", "figure", "render", "report"}
+STAGES = {"demos", "train", "closed_loop", "learning_speed", "figure", "render", "report"}
 
 
 def _reproduce(out: Path) -> subprocess.CompletedProcess:
@@ -86,7 +87,7 @@ def test_every_stage_writes_a_valid_output(first):
     assert trained and all(0 < v["train_s"] <= v["wall_s"] for v in trained)  # the training process's own clock
 
     report = (out / "report.html").read_text()
-    assert report.count("<video") == 3 and report.count("data:image/png;base64,") == 2
+    assert report.count("<video") == 3 and report.count("data:image/png;base64,") == 3  # with learning_speed.png
     assert "the policy decoder acting in physics" in report and "closed loop (policy fitted on the task)" in report
     jump = DeepMimicPolicy.from_skill("jump").weights_sha256()[:12]
     assert f"jump: expert deepmimic, weights sha256 {jump} without root assist" in report
@@ -185,6 +186,38 @@ def test_results_json_holds_the_closed_loop_tables(first):
     assert "Closed loop backflip seed 0: no finished run of nonvariational_mi" in report
 
 
+def test_results_json_holds_the_learning_speed_table(first):
+    """tasks.<task>.learning_speed: PPO on the complex skill from each paper-protocol run's subskill-fitted policy
+    and the two baselines, for the preset's budget, from the same evaluation starts; the crashed objective named."""
+    out, _ = first
+    spec = SMOKE.learning_speed
+    table = json.loads((out / "results.json").read_text())["tasks"]["backflip"]["learning_speed"]
+    record = json.loads((out / "learning_speed" / "backflip_seed0.json").read_text())
+    assert table["budget_frames"] == spec.iterations() * spec.frames_per_batch and table["seeds"] == ["0"]
+    assert list(record["contenders"]) == ["cvae", "zfree_bc", "scratch"] and set(table["contenders"]) == {
+        "cvae", "zfree_bc", "scratch"}
+    expert = table["expert"]["score_per_seed"]["0"]
+    assert expert > 0 and table["paired"]["cvae"]["vs_scratch"]["smallest_possible_p"] == 0.5
+    folder = out / "learning_speed" / "backflip_seed0"
+    starts = {json.dumps(json.loads((folder / name / "card.json").read_text())["eval_starts"])
+              for name in table["contenders"]}
+    assert len(starts) == 1  # paired: every contender from the same starts
+    for name, contender in record["contenders"].items():
+        assert [f for f, _ in contender["curve"]] == [i * spec.frames_per_batch for i in range(spec.iterations() + 1)]
+        assert contender["start_ratio"] == pytest.approx(contender["curve"][0][1] / expert)
+        assert table["contenders"][name]["frames_to_target"] == {"0": contender["frames_to_target"]}
+        state = load_checkpoint(folder / name / "checkpoint.pt")
+        moved = [k for k, v in state["policy"].items() if not torch.equal(v, state["pretrained"][k])]
+        assert moved, name  # PPO moved the actor after the critic's warm-up
+    assert record["contenders"]["zfree_bc"]["curve"][0] != record["contenders"]["scratch"]["curve"][0]
+    cvae, scratch = (table["contenders"][n]["mean_ratio"]["mean"] for n in ("cvae", "scratch"))
+    assert table["paired"]["cvae"]["vs_scratch"]["mean"] == pytest.approx(cvae - scratch)
+    assert imread(out / "learning_speed.png").shape[0] > 100
+    report = (out / "report.html").read_text()
+    assert "backflip, learning speed" in report
+    assert "Learning speed backflip seed 0: no finished paper-protocol run of nonvariational_mi" in report
+
+
 def test_a_crashed_run_is_reported_and_the_others_finish(first):
     out, proc = first
     timings = json.loads((out / "timings.json").read_text())
@@ -234,7 +267,7 @@ def test_a_rerun_skips_what_finished(first):
     log = proc.stdout + proc.stderr
     assert proc.returncode == 1, log[-3000:]  # the broken run is retried, and fails again
     assert "[demos] skip" in log and "[videos] skip backflip_composition_kl" in log
-    assert "[closed loop] skip backflip_seed0.json" in log
+    assert "[closed loop] skip backflip_seed0.json" in log and "[learning speed] skip backflip_seed0.json" in log
     assert "[train] skip backflip/cvae/seed0" in log and "[train] skip backflip/composition_kl/seed0" in log
     runs = json.loads((out / "timings.json").read_text())["runs"]
     assert [k for k, v in runs.items() if v["skipped"]] == [
