@@ -32,7 +32,7 @@ from __future__ import annotations
 import copy
 import csv
 import dataclasses
-import math
+import json
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -148,7 +148,8 @@ def _train(config: FinetuneConfig, policy: LatentPolicy, critic: DeepMimicCritic
     a finished run is left as it is); returns its training seconds, as its card counts them."""
     out = Path(config.out_dir)
     card = out / "card.json"
-    if card.is_file() and read_json(card)["config"] == dataclasses.asdict(config):
+    asked = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(config))).items() if k != "resume"}
+    if card.is_file() and {k: v for k, v in read_json(card)["config"].items() if k != "resume"} == asked:
         return float(read_json(card)["wall_s"])
     resume = (out / "checkpoint.pt").is_file()
     finetune(dataclasses.replace(config, resume=resume), networks=(policy, critic))
@@ -183,6 +184,3 @@ def learning_speed_job(spec: LearningSpeedSpec, task: str, seed: int,
             "target": spec.target, "budget_frames": spec.iterations() * spec.frames_per_batch,
             "dagger": fits, "fit_s": fit_s, "contenders": contenders, "seconds": time.perf_counter() - started}
 
-
-def _nan_to_none(value: float) -> float | None:
-    return None if math.isnan(value) else value
