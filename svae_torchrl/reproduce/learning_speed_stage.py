@@ -4,7 +4,8 @@ paper protocol's runs (trained on the subskills only) of every objective; the jo
 :func:`svae_torchrl.reproduce.learning_speed.learning_speed_job`.
 
 Each job writes ``learning_speed/<task>_seed<k>.json`` (its record and the key it was made under: the runs' configs
-and selected weights' digests, the dataset card's and the stage's settings; a rerun with the same key skips it)
+and selected weights' digests, the dataset card's and the stage's settings but its seed list; a rerun with the same
+key skips it, so adding seeds runs only theirs)
 and its PPO run folders under ``learning_speed/<task>_seed<k>/<contender>/`` (an interrupted job resumes them).
 ``learning_speed_results`` turns the records into results.json's ``tasks.<task>.learning_speed`` and
 ``plot_learning_speed`` draws ``learning_speed.png`` (the curves, per contender, mean and range over the seeds).
@@ -82,8 +83,9 @@ def _jobs(preset: Preset, results: Sequence[RunResult], demos: Path, out: Path
                              f"{', '.join(missing)}")
             if not runs:
                 continue
-            key = json.loads(json.dumps({
-                "spec": dataclasses.asdict(spec), "closed_loop": dataclasses.asdict(preset.closed_loop),
+            key = json.loads(json.dumps({  # the seed list and the parallelism do not change a seed's job
+                "spec": {k: v for k, v in dataclasses.asdict(spec).items() if k not in ("seeds", "workers")},
+                "closed_loop": dataclasses.asdict(preset.closed_loop),
                 "runs": {o: [finished[task, o, seed].spec.record(), sha256_of((d / SELECTED).read_bytes())]
                          for o, d in runs.items()},
                 "demos": sha256_of((demos / "card.json").read_bytes())}))

@@ -333,7 +333,7 @@ PRESETS: dict[str, Preset] = {
                     windows=(("spinkick", cycle_steps("spinkick")), ("backflip", cycle_steps("backflip"))),
                     demos=DemoSpec(episodes=32, time_limit=4.0, workers=2, **NOISY_DEMOS),
                     video_objectives=PAPER_OBJECTIVES, video_steps=90, video_size=(640, 480),
-                    closed_loop=ClosedLoopSpec(), learning_speed=LearningSpeedSpec()),
+                    closed_loop=ClosedLoopSpec(), learning_speed=LearningSpeedSpec(seeds=(0, 1, 2, 3, 4))),
     # Our extensions beyond the paper: both tasks, 2 seeds, every objective at the default model size, trained
     # on the task ("main"), zero-shot and bootstrap; 600 steps (100 for zero-shot and bootstrap) at lr 5e-3: the
     # decoder learns to read z only after several hundred steps (docs/reproduce.md).
