@@ -197,7 +197,8 @@ def test_results_json_holds_the_learning_speed_table(first):
     assert list(record["contenders"]) == ["cvae", "zfree_bc", "scratch"] and set(table["contenders"]) == {
         "cvae", "zfree_bc", "scratch"}
     expert = table["expert"]["score_per_seed"]["0"]
-    assert expert > 0 and table["paired"]["cvae"]["vs_scratch"]["smallest_possible_p"] == 0.5
+    versus = table["paired"]["cvae"]["vs_scratch"]
+    assert expert > 0 and versus["smallest_possible_p"] == 0.5 and versus["p_above"] in (0.5, 1.0, None)
     folder = out / "learning_speed" / "backflip_seed0"
     starts = {json.dumps(json.loads((folder / name / "card.json").read_text())["eval_starts"])
               for name in table["contenders"]}

@@ -30,6 +30,7 @@ from svae_torchrl.reproduce.closed_loop import load_run
 from svae_torchrl.reproduce.closed_loop_stage import _dagger
 from svae_torchrl.reproduce.learning_speed import BASELINES, learning_speed_job
 from svae_torchrl.reproduce.presets import ClosedLoopSpec, LearningSpeedSpec, Preset
+from svae_torchrl.reproduce.results_json import signed_rank_tails
 from svae_torchrl.reproduce.runs import RunResult
 from svae_torchrl.rl.data import read_card
 from svae_torchrl.safe_files import atomic_write_json, read_json, sha256_of
@@ -167,11 +168,13 @@ def _task_table(records: Sequence[dict]) -> dict:
             diffs = [contenders[objective]["mean_ratio_per_seed"][s] - contenders[other]["mean_ratio_per_seed"][s]
                      for s in both]
             if diffs:
+                tails = signed_rank_tails(np.array(diffs))
                 paired.setdefault(objective, {})[f"vs_{other}"] = {
                     "mean_ratio_difference": {s: d for s, d in zip(both, diffs, strict=True)},
                     "mean": float(np.mean(diffs)), "seeds_better": sum(d > 0 for d in diffs), "seeds": len(diffs),
-                    # the exact one-sided signed-rank test's smallest p at this many seeds: 1 / 2^n
-                    "smallest_possible_p": 0.5 ** len(diffs)}
+                    # the exact one-sided signed-rank p that the objective's curve lies above, and its least
+                    # possible value at this many seeds (1 / 2^n)
+                    "p_above": tails and tails[1], "smallest_possible_p": 0.5 ** len(diffs)}
     first = records[0]
     return {"budget_frames": first["budget_frames"], "target": first["target"], "seeds": seeds,
             "expert": {"name": first["expert"]["name"],

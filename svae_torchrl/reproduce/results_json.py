@@ -656,7 +656,8 @@ def learning_speed_html(task: str, table: dict) -> str:
         name, _per_seed_text(c["frames_to_target"]), c["reached"], c["start_ratio"]["mean"], c["final_ratio"]["mean"],
         c["mean_ratio"]["mean"], c["train_s"])) + "</tr>" for name, c in table["contenders"].items()]
     pairs = "; ".join(f"{o} - {versus.removeprefix('vs_')}: {p['mean']:+.3f} ({p['seeds_better']}/{p['seeds']} "
-                      "seeds above)" for o, against in table["paired"].items() for versus, p in against.items())
+                      f"seeds above, one-sided p {_fmt(p.get('p_above'))})"
+                      for o, against in table["paired"].items() for versus, p in against.items())
     return (f"<p><b>{escape(task)}, learning speed</b>: PPO on {escape(task)} for {table['budget_frames']} frames; "
             f"target {table['target']:g}x the expert's ({escape(table['expert']['name'])}) score from the same "
             f"starts; seeds {escape(', '.join(table['seeds']))}. {escape(table['start'])}.</p>"
