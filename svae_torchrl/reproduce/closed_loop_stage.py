@@ -24,11 +24,8 @@ import argparse
 import dataclasses
 import io
 import json
-import subprocess
-import sys
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -39,17 +36,19 @@ from svae_torchrl.reproduce.closed_loop import SOURCES, closed_loop_record, load
 from svae_torchrl.reproduce.policy_dagger import DaggerConfig, finetune_policy, held_out_seeds, training_skills
 from svae_torchrl.reproduce.presets import ClosedLoopSpec, Preset
 from svae_torchrl.reproduce.runs import RunResult
+from svae_torchrl.reproduce.stage_jobs import run_jobs, spec_from_json
 from svae_torchrl.rl.data import read_card
 from svae_torchrl.safe_files import atomic_write_bytes, atomic_write_json, read_json, sha256_of
 
-__all__ = ["closed_loop_results", "run_closed_loop"]
+__all__ = ["closed_loop_results", "dagger_config", "run_closed_loop"]
 
 FOLDER = "closed_loop"
 METRICS = ("success", "time_up", "time_up_min", "reward", "reward_ratio", "pose_error_cm", "pose_error_deg")
 TRACED = ("expert", "own_z", "composed")  # the poses kept for the video
 
 
-def _dagger(spec: ClosedLoopSpec, seed: int) -> DaggerConfig:
+def dagger_config(spec: ClosedLoopSpec, seed: int) -> DaggerConfig:
+    """The DAgger settings of ``spec`` at ``seed``."""
     return DaggerConfig(rounds=spec.rounds, starts=spec.dagger_starts, seconds=spec.seconds, steps=spec.steps,
                         seed=seed)
 
@@ -58,11 +57,10 @@ def _job(job: dict) -> dict:
     """One (task, seed) job: every arm, every objective (see the module doc); returns its record."""
     torch.set_num_threads(1)
     start = time.perf_counter()
-    spec, task, demos = ClosedLoopSpec(**{k: tuple(v) if isinstance(v, list) else v
-                                         for k, v in job["spec"].items()}), job["task"], job["demos"]
+    spec, task, demos = spec_from_json(ClosedLoopSpec, job["spec"]), job["task"], job["demos"]
     card = read_card(Path(demos))
     models = {objective: load_run(run) for objective, run in job["runs"].items()}
-    dagger = _dagger(spec, job["seed"])
+    dagger = dagger_config(spec, job["seed"])
     arms: dict[str, dict] = {}
     traces: dict[str, np.ndarray] = {}
     base_loss, base_config, _ = models.get("cvae", next(iter(models.values())))  # the z-free baseline's base
@@ -158,29 +156,8 @@ def run_closed_loop(preset: Preset, results: Sequence[RunResult], demos: Path, o
     folder = out / FOLDER
     folder.mkdir(parents=True, exist_ok=True)
     jobs, keys, notes = _jobs(preset, results, demos, out)
-
-    def run(job: dict) -> str | None:
-        target = Path(job["target"])
-        job_file, log = target.with_suffix(".job.json"), target.with_suffix(".log")
-        atomic_write_json(job_file, job)
-        with open(log, "w") as stream:
-            done = subprocess.run([sys.executable, "-m", __name__, str(job_file), str(target)], env=dict(env),
-                                  stdout=stream, stderr=subprocess.STDOUT, check=False)
-        if done.returncode:
-            tail = " | ".join(log.read_text(errors="replace").splitlines()[-6:])
-            return f"CLOSED-LOOP JOB {target.stem} crashed (exit {done.returncode}): {tail}"
-        print(f"[closed loop] wrote {target.name}", flush=True)
-        return None
-
-    with ThreadPoolExecutor(max_workers=preset.workers) as pool:
-        notes += [n for n in pool.map(run, jobs) if n]
-    records = {}
-    for stem, key in keys.items():  # a record left from other runs (its job crashed this time) is not theirs
-        path = folder / f"{stem}.json"
-        record = read_json(path) if path.is_file() else None
-        if record is not None and record.get("key") == key:
-            records[stem] = record
-    return records, notes
+    records, crashed = run_jobs(jobs, keys, folder, __name__, preset.workers, env, "closed loop")
+    return records, notes + crashed
 
 
 def _mean(values: Sequence[float | None]) -> float | None:
@@ -216,7 +193,7 @@ def closed_loop_results(records: Mapping[str, dict], preset: Preset) -> tuple[di
     per subskill: {"closed_loop": the composition arm's table}) from the jobs' records."""
     tasks: dict[str, dict] = {}
     subskills: dict[str, dict[str, dict]] = {}  # a subskill's slots over every task's models, "task/seed"
-    dagger = dataclasses.asdict(_dagger(preset.closed_loop, 0)) if preset.closed_loop else None
+    dagger = dataclasses.asdict(dagger_config(preset.closed_loop, 0)) if preset.closed_loop else None
     for task in preset.tasks:
         mine = [r for r in records.values() if r["task"] == task]
         for arm, name in (("tracking", "closed_loop"), ("composition", "closed_loop_composition")):

@@ -166,10 +166,10 @@ def learning_speed_job(spec: LearningSpeedSpec, task: str, seed: int,
     expert = expert_actor(name, task)
     policies, fits = starting_policies(models, card, task, dagger, expert.action_std, seed)
     fit_s = time.perf_counter() - started
-    contenders, expert_score = {}, None
+    contenders, expert_score, critic = {}, None, fresh_critic(task, seed)
     for contender, policy in policies.items():
         config = _ppo_config(spec, task, seed, out / f"{task}_seed{seed}" / contender)
-        train_s = _train(config, policy, fresh_critic(task, seed))
+        train_s = _train(config, policy, copy.deepcopy(critic))
         run_card = read_json(Path(config.out_dir) / "card.json")
         if expert_score is None:  # the same starts for every contender of this seed (the PPO seed sets them)
             runs = evaluate_policy(expert, task, run_card["eval_starts"], spec.eval_seconds)

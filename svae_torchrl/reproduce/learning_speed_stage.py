@@ -16,10 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import subprocess
-import sys
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -27,22 +24,18 @@ import torch
 
 from svae_torchrl.cvae.run_folder import SELECTED
 from svae_torchrl.reproduce.closed_loop import load_run
-from svae_torchrl.reproduce.closed_loop_stage import _dagger
+from svae_torchrl.reproduce.closed_loop_stage import dagger_config
 from svae_torchrl.reproduce.learning_speed import BASELINES, learning_speed_job
 from svae_torchrl.reproduce.presets import ClosedLoopSpec, LearningSpeedSpec, Preset
 from svae_torchrl.reproduce.results_json import signed_rank_tails
 from svae_torchrl.reproduce.runs import RunResult
+from svae_torchrl.reproduce.stage_jobs import run_jobs, spec_from_json
 from svae_torchrl.rl.data import read_card
 from svae_torchrl.safe_files import atomic_write_json, read_json, sha256_of
 
 __all__ = ["learning_speed_results", "plot_learning_speed", "run_learning_speed"]
 
 FOLDER = "learning_speed"
-
-
-def _spec(cls: type, fields: dict):
-    """A spec dataclass from its JSON form (lists back to tuples)."""
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
 
 
 def _job(job: dict) -> dict:
@@ -52,9 +45,9 @@ def _job(job: dict) -> dict:
     for objective, run in job["runs"].items():
         loss, config, _ = load_run(run)
         models[objective] = (loss, dataclasses.replace(config, data=job["demos"]))
-    return learning_speed_job(_spec(LearningSpeedSpec, job["spec"]), job["task"], job["seed"], models,
-                              read_card(Path(job["demos"])), _dagger(_spec(ClosedLoopSpec, job["closed_loop"]),
-                                                                     job["seed"]), Path(job["target"]).parent)
+    dagger = dagger_config(spec_from_json(ClosedLoopSpec, job["closed_loop"]), job["seed"])
+    return learning_speed_job(spec_from_json(LearningSpeedSpec, job["spec"]), job["task"], job["seed"], models,
+                              read_card(Path(job["demos"])), dagger, Path(job["target"]).parent)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -107,35 +100,11 @@ def run_learning_speed(preset: Preset, results: Sequence[RunResult], demos: Path
     from the current runs, by file stem, and notes (a crashed job's log tail among them)."""
     if preset.learning_speed is None:
         return {}, []
-    if preset.closed_loop is None:
-        return {}, ["Learning speed not run: it fits the starting policies with the closed-loop stage's DAgger "
-                    "settings, and this preset has none."]
     folder = out / FOLDER
     folder.mkdir(parents=True, exist_ok=True)
     jobs, keys, notes = _jobs(preset, results, demos, out)
-
-    def run(job: dict) -> str | None:
-        target = Path(job["target"])
-        job_file, log = target.with_suffix(".job.json"), target.with_suffix(".log")
-        atomic_write_json(job_file, job)
-        with open(log, "w") as stream:
-            done = subprocess.run([sys.executable, "-m", __name__, str(job_file), str(target)], env=dict(env),
-                                  stdout=stream, stderr=subprocess.STDOUT, check=False)
-        if done.returncode:
-            tail = " | ".join(log.read_text(errors="replace").splitlines()[-6:])
-            return f"LEARNING-SPEED JOB {target.stem} crashed (exit {done.returncode}): {tail}"
-        print(f"[learning speed] wrote {target.name}", flush=True)
-        return None
-
-    with ThreadPoolExecutor(max_workers=preset.learning_speed.workers) as pool:
-        notes += [n for n in pool.map(run, jobs) if n]
-    records = {}
-    for stem, key in keys.items():
-        path = folder / f"{stem}.json"
-        record = read_json(path) if path.is_file() else None
-        if record is not None and record.get("key") == key:
-            records[stem] = record
-    return records, notes
+    records, crashed = run_jobs(jobs, keys, folder, __name__, preset.learning_speed.workers, env, "learning speed")
+    return records, notes + crashed
 
 
 def _stats(values: Sequence[float]) -> dict:
